@@ -1,0 +1,29 @@
+"""Pure, batched, differentiable camera geometry in the conventions of CONVENTIONS.md."""
+
+from rlwg.geometry.alignment import align_scale_lstsq, umeyama
+from rlwg.geometry.camera import backproject, pixel_grid, project
+from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler
+from rlwg.geometry.se3 import (
+    actions_to_poses,
+    compose,
+    consecutive_relative_poses,
+    invert,
+    poses_to_actions,
+    relative_pose,
+)
+
+__all__ = [
+    "actions_to_poses",
+    "align_scale_lstsq",
+    "backproject",
+    "compose",
+    "consecutive_relative_poses",
+    "euler_to_matrix",
+    "invert",
+    "matrix_to_euler",
+    "pixel_grid",
+    "poses_to_actions",
+    "project",
+    "relative_pose",
+    "umeyama",
+]
