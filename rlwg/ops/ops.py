@@ -1,0 +1,93 @@
+"""Public entry points of ``rlwg.ops``: validate inputs, then run the compiled ``rlwg::`` op for the
+input's device when one is registered, else the PyTorch reference."""
+
+import math
+
+import torch
+
+from rlwg.ops import reference
+from rlwg.ops._loader import load_extension
+
+EXTENSION = load_extension()
+if EXTENSION.source is not None:
+    from rlwg.ops import _meta  # noqa: F401  (register_fake / register_autograd for the rlwg:: ops)
+
+_OPS = {"dtri_counts": "dtri_counts", "so3_geodesic": "so3_geodesic", "gaussian_logprob": "sum_sq_diff"}
+_DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
+
+
+def _compiled(public_name: str, device: torch.device) -> bool:
+    """True when the ``rlwg::`` op behind ``public_name`` has a kernel for ``device``."""
+    if EXTENSION.source is None or device.type not in _DEVICE_KEYS:
+        return False
+    op = f"rlwg::{_OPS[public_name]}"
+    return torch._C._dispatch_has_kernel_for_dispatch_key(op, _DEVICE_KEYS[device.type])
+
+
+def backend_info() -> dict:
+    """Per op and device type, the implementation that runs and why, e.g.
+    ``{"dtri_counts": {"cpu": "rlwg._C (compiled, cpu)", "cuda": ...}, ..., "extension": "..."}``."""
+    info: dict = {}
+    label = {"rlwg._C": "rlwg._C", "jit": "jit"}.get(EXTENSION.source)
+    for name in _OPS:
+        per_device = {}
+        for dev in _DEVICE_KEYS:
+            if _compiled(name, torch.device(dev)):
+                per_device[dev] = f"{label} (compiled, {dev})"
+            elif EXTENSION.source is None:
+                per_device[dev] = f"pytorch reference ({EXTENSION.detail})"
+            else:
+                per_device[dev] = f"pytorch reference (the extension was built without {dev} kernels)"
+        info[name] = per_device
+    info["extension"] = EXTENSION.detail
+    return info
+
+
+def dtri_counts(
+    depth_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    K_src: torch.Tensor,
+    K_tgt: torch.Tensor,
+    *,
+    gamma: float = 0.03,
+    min_depth: float = 1e-3,
+    sampling: str = "nearest",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.
+
+    See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI).
+    """
+    if not _compiled("dtri_counts", depth_src.device):
+        return reference.dtri_counts(
+            depth_src, depth_tgt, R, t, K_src, K_tgt, gamma=gamma, min_depth=min_depth, sampling=sampling
+        )
+    reference.check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling)
+    return torch.ops.rlwg.dtri_counts(
+        depth_src, depth_tgt, R, t, K_src, K_tgt, float(gamma), float(min_depth), sampling
+    )
+
+
+def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle in ``[0, pi]`` of ``R1 @ R2^T`` (``(..., 3, 3)`` each, broadcast), differentiable."""
+    if not _compiled("so3_geodesic", R1.device):
+        return reference.so3_geodesic(R1, R2)
+    reference.check_so3_inputs(R1, R2)
+    batch = torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
+    dtype = torch.promote_types(R1.dtype, R2.dtype)
+    A = R1.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+    B = R2.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+    return torch.ops.rlwg.so3_geodesic(A, B).reshape(batch)  # (...)
+
+
+def gaussian_logprob(x: torch.Tensor, mean: torch.Tensor, std, *, reduction: str = "mean") -> torch.Tensor:
+    """Per-sample log-density of ``x`` under ``N(mean, std^2)``, ``(B, ...) -> (B,)``, differentiable
+    in ``x``, ``mean`` and ``std``; fp32 accumulation, deterministic, no ``(x - mean)^2`` tensor."""
+    if not _compiled("gaussian_logprob", x.device):
+        return reference.gaussian_logprob(x, mean, std, reduction=reduction)
+    reference.check_logprob_inputs(x, mean, reduction)
+    dtype = torch.promote_types(x.dtype, mean.dtype)
+    s2 = torch.ops.rlwg.sum_sq_diff(x.to(dtype), mean.to(dtype))  # (B,) fp32 (fp64 for fp64)
+    std_b = reference.std_as_batch(std, x.shape[0], s2.dtype, x.device)  # (B,)
+    return reference.logprob_from_sum_sq_diff(s2, std_b, math.prod(x.shape[1:]), reduction)
