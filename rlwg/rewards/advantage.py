@@ -1,0 +1,154 @@
+"""The multi-objective group-relative advantage of GRPO (paper eq. 9, CONVENTIONS.md "Group advantage").
+
+Rollouts are laid out contiguously by group: rollouts ``g * G .. g * G + G - 1`` share context ``g``.
+Each reward is z-scored inside its group, the z-scores are summed with weights, and the sum is
+z-scored again. A rollout with any NaN or inf reward is invalid: it gets advantage 0 and enters no
+mean or std, so one failed evaluation does not shift the baseline of the rest of its group.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+STD_EPS = 1e-8
+
+
+@dataclass(frozen=True)
+class AdvantageStats:
+    """What GRPO logs about one batch of rewards (all scalars are 0-dim float tensors).
+
+    ``reward_mean`` / ``reward_std`` are each reward's mean and population std over the valid rollouts
+    of the whole batch; ``group_std`` is each reward's within-group std averaged over groups with at
+    least one valid rollout (the spread eq. 9 actually normalises by). ``zero_std_ratio`` is the
+    fraction of groups whose combined score has std below ``STD_EPS`` (every advantage of such a group
+    is 0, so it teaches nothing), ``reward_zero_std_ratio`` the same per reward, and ``invalid_ratio``
+    the fraction of rollouts with a NaN or inf reward.
+    """
+
+    reward_mean: dict[str, Tensor]
+    reward_std: dict[str, Tensor]
+    group_std: dict[str, Tensor]
+    reward_zero_std_ratio: dict[str, Tensor]
+    zero_std_ratio: Tensor
+    invalid_ratio: Tensor
+
+    def as_dict(self, prefix: str = "") -> dict[str, Tensor]:
+        """Flat ``{name: scalar}`` for ``LightningModule.log_dict``, e.g. ``"reward/trans/mean"``."""
+        out = {f"{prefix}zero_std_ratio": self.zero_std_ratio, f"{prefix}invalid_ratio": self.invalid_ratio}
+        for name in self.reward_mean:
+            out[f"{prefix}reward/{name}/mean"] = self.reward_mean[name]
+            out[f"{prefix}reward/{name}/std"] = self.reward_std[name]
+            out[f"{prefix}reward/{name}/group_std"] = self.group_std[name]
+            out[f"{prefix}reward/{name}/zero_std_ratio"] = self.reward_zero_std_ratio[name]
+        return out
+
+
+def _as_matrix(rewards: Tensor | Mapping[str, Tensor]) -> tuple[Tensor, list[str]]:
+    if isinstance(rewards, Mapping):
+        if not rewards:
+            raise ValueError("group_advantages needs at least one reward, got an empty dict")
+        names = list(rewards)
+        columns = [torch.as_tensor(rewards[n]) for n in names]
+        for name, col in zip(names, columns):
+            if col.ndim != 1:
+                raise ValueError(f"reward {name!r} must have shape (N,), got {tuple(col.shape)}")
+        if len({col.shape[0] for col in columns}) != 1:
+            sizes = {n: c.shape[0] for n, c in zip(names, columns)}
+            raise ValueError(f"every reward must score the same N rollouts, got sizes {sizes}")
+        return torch.stack(columns, dim=-1), names  # (N, K)
+    if not isinstance(rewards, Tensor):
+        raise TypeError(
+            f"rewards must be an (N, K) tensor or a dict of (N,) tensors, got {type(rewards).__name__}"
+        )
+    if rewards.ndim != 2 or rewards.shape[1] == 0:
+        raise ValueError(f"rewards must have shape (N, K) with K >= 1, got {tuple(rewards.shape)}")
+    return rewards, [f"r{k}" for k in range(rewards.shape[1])]
+
+
+def _as_weights(weights: Sequence[float] | Mapping[str, float] | None, names: list[str]) -> Tensor:
+    if weights is None:
+        return torch.ones(len(names), dtype=torch.float64)
+    if isinstance(weights, Mapping):
+        unknown = set(weights) - set(names)
+        if unknown:
+            raise ValueError(f"weights name rewards {sorted(unknown)} that are not among the rewards {names}")
+        w = torch.tensor([float(weights.get(n, 1.0)) for n in names], dtype=torch.float64)
+    else:
+        w = torch.as_tensor(weights, dtype=torch.float64).flatten()
+        if w.numel() != len(names):
+            raise ValueError(f"got {w.numel()} weights for {len(names)} rewards {names}")
+    if not torch.isfinite(w).all():
+        raise ValueError(f"weights must be finite, got {w.tolist()}")
+    return w
+
+
+def _masked_mean_std(x: Tensor, mask: Tensor, count: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean and population std of ``x`` over ``mask`` along dim 1; 0 where nothing is counted."""
+    xm = torch.where(mask, x, torch.zeros_like(x))
+    denom = count.clamp_min(1)
+    mean = xm.sum(dim=1, keepdim=True) / denom  # (groups, 1, ...)
+    dev = torch.where(mask, x - mean, torch.zeros_like(x))
+    std = (dev.square().sum(dim=1, keepdim=True) / denom).sqrt()  # (groups, 1, ...)
+    return mean, std
+
+
+def group_advantages(
+    rewards: Tensor | Mapping[str, Tensor],
+    group_size: int,
+    weights: Sequence[float] | Mapping[str, float] | None = None,
+) -> tuple[Tensor, AdvantageStats]:
+    """Advantages ``A (N,)`` of ``N = groups * group_size`` rollouts from ``K`` rewards (eq. 9).
+
+    ``rewards`` is an ``(N, K)`` tensor (names ``r0..r{K-1}`` in the stats) or a dict ``name -> (N,)``;
+    every reward must be higher-is-better. ``weights`` (default all 1) is a sequence of ``K`` numbers or
+    a dict ``name -> weight`` (missing names weigh 1). Computed in float64, returned in the rewards'
+    floating dtype (float32 for integer rewards).
+    """
+    r, names = _as_matrix(rewards)  # (N, K)
+    if isinstance(group_size, bool) or not isinstance(group_size, int) or group_size < 1:
+        raise ValueError(f"group_size must be a positive int, got {group_size!r}")
+    N, K = r.shape
+    if N == 0 or N % group_size != 0:
+        raise ValueError(
+            f"got N = {N} rollouts, which is not a positive multiple of group_size = {group_size}; "
+            "lay rollouts out contiguously as groups x group_size"
+        )
+    out_dtype = r.dtype if r.is_floating_point() else torch.float32
+    w = _as_weights(weights, names).to(r.device)  # (K,)
+    G = group_size
+    r = r.to(torch.float64).reshape(N // G, G, K)  # (groups, G, K)
+
+    valid = torch.isfinite(r).all(dim=-1)  # (groups, G)
+    count = valid.sum(dim=1, keepdim=True)  # (groups, 1)
+    valid_k = valid.unsqueeze(-1).expand_as(r)  # (groups, G, K)
+    mean_k, std_k = _masked_mean_std(r, valid_k, count.unsqueeze(-1))  # (groups, 1, K)
+    live_k = std_k >= STD_EPS  # (groups, 1, K)
+    z = torch.where(valid_k & live_k, (r - mean_k) / std_k.clamp_min(STD_EPS), torch.zeros_like(r))  # eq. 9
+    s = (z * w).sum(dim=-1)  # (groups, G)
+    mean_s, std_s = _masked_mean_std(s, valid, count)  # (groups, 1)
+    live_s = std_s >= STD_EPS  # (groups, 1)
+    adv = torch.where(valid & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 9
+
+    flat_r = r.reshape(N, K)
+    flat_valid = valid.reshape(N)
+    n_valid = flat_valid.sum()
+    all_mean, all_std = _masked_mean_std(
+        flat_r.unsqueeze(0), flat_valid.view(1, N, 1).expand(1, N, K), n_valid.view(1, 1, 1)
+    )  # (1, 1, K)
+    nonempty = count.squeeze(1) > 0  # (groups,)
+    n_nonempty = nonempty.sum().clamp_min(1)
+    group_std = (std_k.squeeze(1) * nonempty.unsqueeze(-1)).sum(dim=0) / n_nonempty  # (K,)
+    dead_k = (~live_k.squeeze(1)).to(torch.float64).mean(dim=0)  # (K,)
+    stats = AdvantageStats(
+        reward_mean={n: all_mean[0, 0, k].to(out_dtype) for k, n in enumerate(names)},
+        reward_std={n: all_std[0, 0, k].to(out_dtype) for k, n in enumerate(names)},
+        group_std={n: group_std[k].to(out_dtype) for k, n in enumerate(names)},
+        reward_zero_std_ratio={n: dead_k[k].to(out_dtype) for k, n in enumerate(names)},
+        zero_std_ratio=(~live_s).to(out_dtype).mean(),
+        invalid_ratio=(~flat_valid).to(out_dtype).mean(),
+    )
+    return adv.reshape(N).to(out_dtype), stats
