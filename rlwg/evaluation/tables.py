@@ -1,0 +1,220 @@
+"""Tables 1 and 2 of the paper (and the synthetic world's ground-truth table) from the stored records.
+
+``summarize`` turns per-rollout records into one :class:`Stat` per (method, regime, metric); the writers
+lay those out as Markdown, CSV and JSON. Table 1: rows = methods, columns = regime x {T, R, V, DTRI (%)},
+means over every sequence and rollout. Table 2: mean +- std of T and R over the stochastic rollouts
+(the std pooled over sequences and rollouts, the paper's reliability statistic) with, beside it, the
+within-sequence std (the std over the K rollouts of one context, averaged over contexts), which isolates
+the sampler's noise from the spread between sequences. Standard deviations are population ones.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+REGIMES = ("seen", "counterfactual", "unseen")
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    name: str
+    label: str
+    higher_is_better: bool
+    scale: float  # stored value -> displayed value (DTRI is stored as a fraction, shown in %)
+    digits: int
+
+
+TABLE1_METRICS = (
+    MetricSpec("T", "T", False, 1.0, 3),
+    MetricSpec("R", "R", False, 1.0, 3),
+    MetricSpec("V", "V", True, 1.0, 3),
+    MetricSpec("DTRI", "DTRI (%)", True, 100.0, 1),
+)
+TABLE2_METRICS = TABLE1_METRICS[:2]
+GT_METRICS = (
+    MetricSpec("psnr", "PSNR (dB)", True, 1.0, 2),
+    MetricSpec("ssim", "SSIM", True, 1.0, 4),
+)
+
+
+@dataclass(frozen=True)
+class Stat:
+    """Statistics of one metric of one method in one regime (in stored units)."""
+
+    mean: float
+    std: float
+    std_within: float | None  # mean over sequences of the std over their rollouts; None with K = 1
+    n: int  # valid (sequence, rollout) values
+    n_invalid: int  # records whose value is missing (invalid rollout or metric not available)
+
+
+def _pop_std(values: Sequence[float]) -> float:
+    m = math.fsum(values) / len(values)
+    return math.sqrt(math.fsum((v - m) ** 2 for v in values) / len(values))
+
+
+def summarize(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, str], Stat]:
+    """``{(method, regime, metric): Stat}`` over every metric field present in the records."""
+    values: dict[tuple[str, str, str], dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    invalid: dict[tuple[str, str, str], int] = defaultdict(int)
+    metric_names = {m.name for m in TABLE1_METRICS + GT_METRICS}
+    for r in records:
+        for name in metric_names & r.keys():
+            key = (r["checkpoint"], r["regime"], name)
+            v = r[name]
+            if v is None or not math.isfinite(v):
+                invalid[key] += 1
+            else:
+                values[key][int(r["index"])].append(float(v))
+    out = {}
+    for key in sorted(set(values) | set(invalid)):
+        groups = values.get(key, {})
+        flat = [v for idx in sorted(groups) for v in groups[idx]]
+        if not flat:
+            out[key] = Stat(math.nan, math.nan, None, 0, invalid[key])
+            continue
+        within = [_pop_std(g) for g in groups.values() if len(g) >= 2]
+        out[key] = Stat(
+            mean=math.fsum(flat) / len(flat),
+            std=_pop_std(flat),
+            std_within=math.fsum(within) / len(within) if within else None,
+            n=len(flat),
+            n_invalid=invalid[key],
+        )
+    return out
+
+
+def _order(summary: dict, methods: Sequence[str] | None, regimes: Sequence[str] | None):
+    present_methods = {k[0] for k in summary}
+    present_regimes = {k[1] for k in summary}
+    methods = [m for m in (methods or sorted(present_methods)) if m in present_methods]
+    if regimes is None:
+        regimes = [g for g in REGIMES if g in present_regimes] + sorted(present_regimes - set(REGIMES))
+    return methods, [g for g in regimes if g in present_regimes]
+
+
+def _fmt(x: float | None, digits: int) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _arrow(spec: MetricSpec) -> str:
+    return "↑" if spec.higher_is_better else "↓"
+
+
+def _cell(stat: Stat | None, spec: MetricSpec, with_std: bool) -> str:
+    if stat is None:
+        return "–"
+    mean = _fmt(stat.mean * spec.scale, spec.digits)
+    if not with_std:
+        return mean
+    return f"{mean} ± {_fmt(stat.std * spec.scale, spec.digits)}"
+
+
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _json_cell(stat: Stat | None, spec: MetricSpec) -> dict[str, Any] | None:
+    if stat is None:
+        return None
+    d = asdict(stat)
+    for f in ("mean", "std", "std_within"):
+        if d[f] is not None:
+            d[f] = d[f] * spec.scale if math.isfinite(d[f]) else None
+    return d
+
+
+def metric_table(
+    summary: dict[tuple[str, str, str], Stat],
+    metrics: Sequence[MetricSpec],
+    *,
+    methods: Sequence[str] | None = None,
+    regimes: Sequence[str] | None = None,
+    with_std: bool = False,
+    within: bool = False,
+) -> tuple[str, list[list[str]], dict[str, Any]]:
+    """One table: Markdown text, CSV rows (header first) and a JSON-ready dict, in displayed units."""
+    methods, regimes = _order(summary, methods, regimes)
+    header = ["Method"] + [f"{g.capitalize()} {m.label} {_arrow(m)}" for g in regimes for m in metrics]
+    csv_rows: list[list[str]] = [["method"]]
+    for g in regimes:
+        for m in metrics:
+            csv_rows[0] += [f"{g}/{m.name}"] + ([f"{g}/{m.name}_std"] if with_std else [])
+            csv_rows[0] += [f"{g}/{m.name}_std_within"] if within else []
+    md_rows, js = [], {}
+    for method in methods:
+        md_row, csv_row, js[method] = [method], [method], {}
+        for g in regimes:
+            js[method][g] = {}
+            for m in metrics:
+                stat = summary.get((method, g, m.name))
+                md_row.append(_cell(stat, m, with_std))
+                mean = None if stat is None else stat.mean * m.scale
+                csv_row.append(_fmt(mean, 8))
+                if with_std:
+                    csv_row.append(_fmt(None if stat is None else stat.std * m.scale, 8))
+                if within:
+                    sw = None if stat is None or stat.std_within is None else stat.std_within * m.scale
+                    csv_row.append(_fmt(sw, 8))
+                js[method][g][m.name] = _json_cell(stat, m)
+        md_rows.append(md_row)
+        csv_rows.append(csv_row)
+    md = _markdown(header, md_rows)
+    if within:
+        w_header = ["Method"] + [f"{g.capitalize()} σ_rollouts({m.label})" for g in regimes for m in metrics]
+        w_rows = []
+        for method in methods:
+            row = [method]
+            for g in regimes:
+                for m in metrics:
+                    stat = summary.get((method, g, m.name))
+                    row.append(
+                        _fmt(
+                            None if stat is None or stat.std_within is None else stat.std_within * m.scale,
+                            m.digits,
+                        )
+                    )
+            w_rows.append(row)
+        md += "\nWithin-sequence std (over the rollouts of one context, averaged over contexts):\n\n"
+        md += _markdown(w_header, w_rows)
+    return md, csv_rows, js
+
+
+def write_tables(
+    records: Iterable[dict[str, Any]],
+    out_dir: str | Path,
+    *,
+    methods: Sequence[str] | None = None,
+    regimes: Sequence[str] | None = None,
+) -> dict[str, Path]:
+    """Write ``table1``, ``table2`` and ``table_gt`` as ``.md``, ``.csv`` and ``.json``; return the paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarize(records)
+    specs = {
+        "table1": dict(metrics=TABLE1_METRICS),
+        "table2": dict(metrics=TABLE2_METRICS, with_std=True, within=True),
+        "table_gt": dict(metrics=GT_METRICS),
+    }
+    paths: dict[str, Path] = {}
+    for name, kw in specs.items():
+        if not any(k[2] in {m.name for m in kw["metrics"]} for k in summary):
+            continue
+        md, csv_rows, js = metric_table(summary, methods=methods, regimes=regimes, **kw)
+        (out_dir / f"{name}.md").write_text(md, encoding="utf-8")
+        with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
+            csv.writer(f).writerows(csv_rows)
+        (out_dir / f"{name}.json").write_text(
+            json.dumps(js, indent=2, sort_keys=False) + "\n", encoding="utf-8"
+        )
+        paths.update({f"{name}.{ext}": out_dir / f"{name}.{ext}" for ext in ("md", "csv", "json")})
+    return paths
