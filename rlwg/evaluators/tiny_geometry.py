@@ -1,0 +1,280 @@
+"""TinyGeometryNet: the embedded feed-forward 3D evaluator (paper 3.1, in the spirit of VGGT / MapAnything).
+
+A shared per-frame CNN encoder turns each 64 x 64 frame into an 8 x 8 grid of tokens plus one camera
+token; a transformer alternates attention within each frame and across all frames (frame 0 carries a
+reference embedding, so every pose is read relative to it); the camera tokens regress each frame's
+pose ``T_0t`` (6D rotation + metric translation) and a U-Net decoder over the tokens and the encoder's
+skip features regresses log z-depth at input resolution. Intrinsics are not estimated: the net reads
+videos of the synthetic world's pinhole camera (``hfov_deg``), so ``K`` is that camera's.
+
+``valid`` (see :func:`photometric_consistency`): a clip is readable when the net's own depth and
+poses explain it, i.e. warping each frame into the next with them leaves a photometric residual well
+below that of unrelated pixels. Pure noise (nothing to explain) and flat frames give ``valid=False``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from rlwg.evaluators.protocols import GeometryEstimate, check_video
+from rlwg.geometry import backproject, consecutive_relative_poses, project
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+@dataclass(frozen=True)
+class TinyGeometryConfig:
+    dim: int = 192
+    depth: int = 6  # transformer blocks, alternating frame / global attention
+    heads: int = 6
+    widths: tuple[int, int, int] = (32, 64, 96)  # encoder channels at 1, 1/2 and 1/4 resolution
+    image_size: int = 64
+    hfov_deg: float = 70.0
+    log_depth_bias: float = math.log(6.0)  # typical depth of the synthetic world, metres
+    valid_ratio: float = 0.6  # photometric_consistency threshold for valid=True
+    valid_min_contrast: float = 0.01  # mean |I - unrelated I| below this: a flat video, nothing to read
+
+
+def default_intrinsics(H: int, W: int, hfov_deg: float) -> Tensor:
+    """The synthetic world's camera (ARCHITECTURE.md): ``fx = fy = (W/2)/tan(hfov/2)``, centre ``(W-1)/2``."""
+    f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def rotation_6d_to_matrix(d6: Tensor) -> Tensor:
+    """Gram-Schmidt of two predicted columns (Zhou et al. 2019): ``(..., 6) -> (..., 3, 3)``."""
+    a1, a2 = d6[..., :3], d6[..., 3:]
+    b1 = F.normalize(a1, dim=-1)
+    b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)  # columns b1, b2, b3
+
+
+def _conv_block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride, 1),
+        nn.GroupNorm(8, c_out),
+        nn.GELU(),
+        nn.Conv2d(c_out, c_out, 3, 1, 1),
+        nn.GroupNorm(8, c_out),
+        nn.GELU(),
+    )
+
+
+class FrameEncoder(nn.Module):
+    """Per-frame CNN: ``(N, 3, S, S)`` -> skips at 1, 1/2, 1/4 and tokens ``(N, (S/8)^2, dim)``."""
+
+    def __init__(self, widths: tuple[int, int, int], dim: int):
+        super().__init__()
+        w1, w2, w3 = widths
+        self.s1 = _conv_block(3, w1)
+        self.s2 = _conv_block(w1, w2, stride=2)
+        self.s3 = _conv_block(w2, w3, stride=2)
+        self.s4 = nn.Conv2d(w3, dim, 3, 2, 1)
+
+    def forward(self, x: Tensor) -> tuple[list[Tensor], Tensor]:
+        f1 = self.s1(x)  # (N, w1, S, S)
+        f2 = self.s2(f1)  # (N, w2, S/2, S/2)
+        f3 = self.s3(f2)  # (N, w3, S/4, S/4)
+        tokens = self.s4(f3).flatten(2).transpose(1, 2)  # (N, (S/8)^2, dim)
+        return [f1, f2, f3], tokens
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block; attention runs over dimension 1 of whatever grouping it is given."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        G, L, D = x.shape
+        qkv = self.qkv(self.norm1(x)).view(G, L, 3, self.heads, D // self.heads)  # (G, L, 3, h, D/h)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each (G, h, L, D/h)
+        a = F.scaled_dot_product_attention(q, k, v)  # (G, h, L, D/h)
+        x = x + self.proj(a.transpose(1, 2).reshape(G, L, D))  # (G, L, D)
+        return x + self.mlp(self.norm2(x))  # (G, L, D)
+
+
+class DepthDecoder(nn.Module):
+    """U-Net decoder: tokens at 1/8 plus encoder skips -> log-depth ``(N, 1, S, S)``."""
+
+    def __init__(self, widths: tuple[int, int, int], dim: int):
+        super().__init__()
+        w1, w2, w3 = widths
+        self.inp = nn.Conv2d(dim, w3, 1)
+        self.u3 = _conv_block(2 * w3, w3)
+        self.u2 = _conv_block(w3 + w2, w2)
+        self.u1 = _conv_block(w2 + w1, w1)
+        self.out = nn.Conv2d(w1, 1, 3, 1, 1)
+
+    def forward(self, grid: Tensor, skips: list[Tensor]) -> Tensor:
+        f1, f2, f3 = skips
+        x = F.interpolate(self.inp(grid), scale_factor=2, mode="bilinear")  # (N, w3, S/4, S/4)
+        x = self.u3(torch.cat([x, f3], 1))  # (N, w3, S/4, S/4)
+        x = F.interpolate(x, scale_factor=2, mode="bilinear")  # (N, w3, S/2, S/2)
+        x = self.u2(torch.cat([x, f2], 1))  # (N, w2, S/2, S/2)
+        x = F.interpolate(x, scale_factor=2, mode="bilinear")  # (N, w2, S, S)
+        x = self.u1(torch.cat([x, f1], 1))  # (N, w1, S, S)
+        return self.out(x)  # (N, 1, S, S)
+
+
+class TinyGeometryNet(nn.Module):
+    """Embedded 3D evaluator: ``video (B, T, 3, H, W)`` -> poses relative to frame 0, depth, K.
+
+    ``forward`` is the differentiable training path (raw outputs at the net's resolution);
+    ``__call__`` of a frozen instance is the :class:`GeometryEvaluator` protocol: it resizes the
+    video to ``image_size``, runs without gradients and adds ``K`` and the ``valid`` flag. Depth and
+    ``K`` are returned at ``image_size`` (``H' = W' = image_size``); translations are metric
+    (``metric_scale=None``).
+    """
+
+    def __init__(self, config: TinyGeometryConfig | None = None, **overrides):
+        super().__init__()
+        cfg = TinyGeometryConfig(**{**asdict(config or TinyGeometryConfig()), **overrides})
+        if cfg.image_size % 8 or cfg.dim % cfg.heads:
+            raise ValueError(f"image_size must be a multiple of 8 and dim of heads, got {cfg}")
+        self.config = cfg
+        n_tokens = (cfg.image_size // 8) ** 2
+        self.encoder = FrameEncoder(cfg.widths, cfg.dim)
+        self.pos = nn.Parameter(torch.zeros(1, 1, n_tokens + 1, cfg.dim))
+        self.camera_token = nn.Parameter(torch.zeros(1, 1, 1, cfg.dim))
+        self.reference = nn.Parameter(torch.zeros(1, 2, 1, cfg.dim))  # [frame 0, other frames]
+        self.blocks = nn.ModuleList([Block(cfg.dim, cfg.heads) for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.dim)
+        self.pose_head = nn.Sequential(nn.Linear(cfg.dim, cfg.dim), nn.GELU(), nn.Linear(cfg.dim, 9))
+        self.depth_head = DepthDecoder(cfg.widths, cfg.dim)
+        self.register_buffer("K_net", default_intrinsics(cfg.image_size, cfg.image_size, cfg.hfov_deg))
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        # Zero pose output: every frame starts at the identity pose, the right prior at frame 0 and
+        # close to it for small motions; the depth bias starts at the world's typical depth.
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        nn.init.trunc_normal_(self.camera_token, std=0.02)
+        nn.init.trunc_normal_(self.reference, std=0.02)
+        nn.init.zeros_(self.pose_head[-1].weight)
+        nn.init.zeros_(self.pose_head[-1].bias)
+        nn.init.constant_(self.depth_head.out.bias, self.config.log_depth_bias)
+
+    def forward(self, video: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``video (B, T, 3, S, S)`` in [0, 1] -> ``R (B, T, 3, 3), t (B, T, 3), log_depth (B, T, S, S)``."""
+        B, T, _, S, _ = video.shape
+        x = (video.flatten(0, 1) - 0.5) / 0.25  # (BT, 3, S, S)
+        skips, tokens = self.encoder(x)  # tokens (BT, n, D)
+        D = tokens.shape[-1]
+        tokens = tokens.view(B, T, -1, D)  # (B, T, n, D)
+        cam = self.camera_token.expand(B, T, 1, D)  # (B, T, 1, D)
+        ref = torch.cat(
+            [self.reference[:, :1], self.reference[:, 1:].expand(1, T - 1, 1, D)], 1
+        )  # (1, T, 1, D)
+        h = torch.cat([cam, tokens], 2) + self.pos + ref  # (B, T, n+1, D)
+        L = h.shape[2]
+        for i, block in enumerate(self.blocks):
+            if i % 2 == 0:
+                h = block(h.view(B * T, L, D)).view(B, T, L, D)  # frame attention
+            else:
+                h = block(h.view(B, T * L, D)).view(B, T, L, D)  # global attention
+        h = self.norm(h)  # (B, T, n+1, D)
+        pose = self.pose_head(h[:, :, 0]).float()  # (B, T, 9)
+        eye6 = pose.new_tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+        R = rotation_6d_to_matrix(pose[..., :6] + eye6)  # (B, T, 3, 3)
+        t = pose[..., 6:]  # (B, T, 3)
+        first = torch.arange(T, device=video.device) == 0  # frame 0 is the reference, exactly
+        R = torch.where(first.view(1, T, 1, 1), torch.eye(3, device=video.device), R)  # (B, T, 3, 3)
+        t = torch.where(first.view(1, T, 1), torch.zeros_like(t), t)  # (B, T, 3)
+        grid = h[:, :, 1:].transpose(2, 3).reshape(B * T, D, S // 8, S // 8)  # (BT, D, S/8, S/8)
+        log_depth = self.depth_head(grid, skips).float().view(B, T, S, S)  # (B, T, S, S)
+        return R, t, log_depth
+
+    @torch.no_grad()
+    def __call__(self, video: Tensor) -> GeometryEstimate:
+        if self.training:
+            raise RuntimeError("TinyGeometryNet is a frozen evaluator: call .eval() first (forward() trains)")
+        check_video(video, "TinyGeometryNet")
+        B, T = video.shape[:2]
+        S = self.config.image_size
+        frames = video.to(self.K_net.device, torch.float32).clamp(0, 1)
+        if frames.shape[-2:] != (S, S):
+            frames = F.interpolate(frames.flatten(0, 1), size=(S, S), mode="area").view(B, T, 3, S, S)
+        R, t, log_depth = self.forward(frames)
+        depth = log_depth.exp()  # (B, T, S, S)
+        K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
+        ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
+        valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
+        return GeometryEstimate(R=R, t=t, depth=depth, K=K.clone(), metric_scale=None, valid=valid)
+
+
+def photometric_consistency(
+    frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, K: Tensor
+) -> tuple[Tensor, Tensor]:
+    """How well a geometry explains a video: ``(ratio (B,), contrast (B,))``.
+
+    For each consecutive pair, every pixel of frame ``t`` is carried into frame ``t+1`` with its depth
+    and the relative pose, and the grey level found there (bilinear) is compared with its own.
+    ``ratio`` is the median over pairs of that mean absolute residual divided by ``contrast``, the mean
+    absolute difference to an unrelated pixel (frame ``t+1`` rolled by half the image). A correct
+    geometry on a textured video gives a ratio far below 1; on noise nothing can be explained and the
+    ratio stays near 1 whatever the geometry.
+    """
+    B, T, _, H, W = frames.shape
+    gray = frames.mean(2)  # (B, T, H, W)
+    R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
+    X = backproject(depth[:, :-1], K)  # (B, T-1, H, W, 3)
+    X = torch.einsum("btij,bthwj->bthwi", R_rel, X) + t_rel[:, :, None, None]  # (B, T-1, H, W, 3)
+    uv, z = project(X, K)  # (B, T-1, H, W, 2), (B, T-1, H, W)
+    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)  # (B, T-1, H, W, 2)
+    inside = (z > 1e-3) & (grid.abs() <= 1).all(-1) & depth[:, :-1].isfinite()  # (B, T-1, H, W)
+    grid = torch.where(inside[..., None], grid, torch.zeros_like(grid)).flatten(0, 1)  # (B(T-1), H, W, 2)
+    target = gray[:, 1:].flatten(0, 1)[:, None]  # (B(T-1), 1, H, W)
+    warped = F.grid_sample(target, grid, mode="bilinear", align_corners=True).view(B, T - 1, H, W)
+    n = inside.sum((-1, -2)).clamp_min(1)  # (B, T-1)
+    residual = ((warped - gray[:, :-1]).abs() * inside).sum((-1, -2)) / n  # (B, T-1)
+    unrelated = gray[:, 1:].roll((H // 2, W // 2), dims=(-2, -1))  # (B, T-1, H, W)
+    contrast = (unrelated - gray[:, :-1]).abs().mean((-1, -2))  # (B, T-1)
+    ratio = residual / contrast.clamp_min(1e-6)  # (B, T-1)
+    ratio = torch.where(inside.flatten(2).any(-1), ratio, torch.ones_like(ratio))  # nothing overlaps: unread
+    return ratio.median(1).values, contrast.mean(1)
+
+
+def load_pretrained(name: str = "tiny_geometry", device: torch.device | str = "cpu") -> TinyGeometryNet:
+    """The shipped, frozen evaluator from ``rlwg/weights/{name}.safetensors`` (+ ``{name}.json``)."""
+    from safetensors.torch import load_file
+
+    weights, meta = WEIGHTS_DIR / f"{name}.safetensors", WEIGHTS_DIR / f"{name}.json"
+    for path in (weights, meta):
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
+                "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
+            )
+    config = json.loads(meta.read_text())["config"]
+    config["widths"] = tuple(config["widths"])
+    net = TinyGeometryNet(TinyGeometryConfig(**config))
+    state = {k: v.float() for k, v in load_file(str(weights)).items()}
+    net.load_state_dict(state)
+    return net.eval().requires_grad_(False).to(device)
+
+
+def save_pretrained(net: TinyGeometryNet, name: str, directory: Path, extra: dict | None = None) -> Path:
+    """Write ``{name}.safetensors`` (fp16, to stay well under 10 MB) and ``{name}.json`` (config + extra)."""
+    from safetensors.torch import save_file
+
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in net.state_dict().items()}
+    save_file(state, str(directory / f"{name}.safetensors"))
+    meta = {"config": asdict(net.config), **(extra or {})}
+    (directory / f"{name}.json").write_text(json.dumps(meta, indent=2))
+    return directory / f"{name}.safetensors"
