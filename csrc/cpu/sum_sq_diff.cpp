@@ -1,0 +1,104 @@
+// Fused per-row sum of (x - mean)^2 and its gradient on the CPU. Rows are cut into fixed-size
+// chunks (independent of the thread count), each summed with 16 fp32 lanes, and the chunk partials
+// are added in chunk order: the result is bitwise the same for any number of threads.
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include "../checks.h"
+
+namespace rlwg {
+namespace {
+
+constexpr int64_t kChunk = 1 << 14;
+constexpr int kLanes = 16;
+
+template <typename scalar_t, typename T>
+T chunk_sum_sq(const scalar_t* x, const scalar_t* m, int64_t n) {
+  T acc[kLanes] = {};
+  int64_t e = 0;
+  for (; e + kLanes <= n; e += kLanes) {
+    for (int l = 0; l < kLanes; ++l) {
+      const T d = static_cast<T>(x[e + l]) - static_cast<T>(m[e + l]);
+      acc[l] += d * d;
+    }
+  }
+  for (int l = 0; e < n; ++e, ++l) {
+    const T d = static_cast<T>(x[e]) - static_cast<T>(m[e]);
+    acc[l] += d * d;
+  }
+  for (int w = kLanes / 2; w > 0; w /= 2) {
+    for (int l = 0; l < w; ++l) acc[l] += acc[l + w];
+  }
+  return acc[0];
+}
+
+at::Tensor sum_sq_diff_cpu(const at::Tensor& x_, const at::Tensor& mean_) {
+  check_sq_args(x_, mean_);
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+  const int64_t B = x.size(0);
+  const int64_t M = B > 0 ? x.numel() / B : 0;
+  const auto acc = opmath_dtype(x.scalar_type());
+  at::Tensor out = at::empty({B}, x.options().dtype(acc));  // (B,)
+  const int64_t chunks = std::max<int64_t>(1, (M + kChunk - 1) / kChunk);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_cpu", [&] {
+    using T = at::opmath_type<scalar_t>;
+    const scalar_t* px = x.const_data_ptr<scalar_t>();
+    const scalar_t* pm = mean.const_data_ptr<scalar_t>();
+    std::vector<T> partial(B * chunks);
+    at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t c = begin; c < end; ++c) {
+        const int64_t b = c / chunks, lo = (c % chunks) * kChunk, hi = std::min(M, lo + kChunk);
+        partial[c] = lo < hi ? chunk_sum_sq<scalar_t, T>(px + b * M + lo, pm + b * M + lo, hi - lo) : T(0);
+      }
+    });
+    T* o = out.data_ptr<T>();
+    for (int64_t b = 0; b < B; ++b) {
+      double total = 0.0;
+      for (int64_t k = 0; k < chunks; ++k) total += partial[b * chunks + k];
+      o[b] = static_cast<T>(total);
+    }
+  });
+  return out;
+}
+
+at::Tensor sum_sq_diff_backward_cpu(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
+                                    double scale) {
+  check_sq_args(x_, mean_);
+  const int64_t B = x_.size(0);
+  TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::sum_sq_diff_backward: grad must be (", B, ",), got ",
+              grad_.sizes());
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+  const int64_t M = B > 0 ? x.numel() / B : 0;
+  at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);  // (B, ...)
+  const at::Tensor grad = grad_.to(opmath_dtype(x.scalar_type())).contiguous();  // (B,)
+  const int64_t chunks = std::max<int64_t>(1, (M + kChunk - 1) / kChunk);
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_backward_cpu", [&] {
+    using T = at::opmath_type<scalar_t>;
+    const scalar_t* px = x.const_data_ptr<scalar_t>();
+    const scalar_t* pm = mean.const_data_ptr<scalar_t>();
+    const T* pg = grad.const_data_ptr<T>();
+    scalar_t* po = out.data_ptr<scalar_t>();
+    at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t c = begin; c < end; ++c) {
+        const int64_t b = c / chunks, lo = b * M + (c % chunks) * kChunk, hi = std::min(b * M + M, lo + kChunk);
+        const T g = T(2) * T(scale) * pg[b];  // d/dx of (x - mean)^2, times the upstream gradient
+        for (int64_t e = lo; e < hi; ++e) {
+          po[e] = static_cast<scalar_t>(g * (static_cast<T>(px[e]) - static_cast<T>(pm[e])));
+        }
+      }
+    });
+  });
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(rlwg, CPU, m) {
+  m.impl("sum_sq_diff", &sum_sq_diff_cpu);
+  m.impl("sum_sq_diff_backward", &sum_sq_diff_backward_cpu);
+}
+
+}  // namespace rlwg

@@ -1,0 +1,29 @@
+// Schemas of the rlwg:: custom ops. Kernels: cpu/*.cpp (CPU) and cuda/*.cu (CUDA); fake tensors
+// and autograd: rlwg/ops/_meta.py; reference and oracle: rlwg/ops/reference.py.
+#include <Python.h>
+#include <torch/library.h>
+
+#define RLWG_CONCAT_(a, b) a##b
+#define RLWG_CONCAT(a, b) RLWG_CONCAT_(a, b)
+#define RLWG_STR_(a) #a
+#define RLWG_STR(a) RLWG_STR_(a)
+
+// `import rlwg._C` needs a Python module; loading it runs the TORCH_LIBRARY registrations below,
+// after which the ops live in torch.ops.rlwg.
+extern "C" PyMODINIT_FUNC RLWG_CONCAT(PyInit_, TORCH_EXTENSION_NAME)(void) {
+  static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, RLWG_STR(TORCH_EXTENSION_NAME), nullptr, -1, nullptr};
+  return PyModule_Create(&module);
+}
+
+TORCH_LIBRARY(rlwg, m) {
+  // DTRI counts per pair: depths (N, H, W), R (N, 3, 3), t (N, 3), K (N, 3, 3) -> int64 (N,) twice.
+  m.def(
+      "dtri_counts(Tensor depth_src, Tensor depth_tgt, Tensor R, Tensor t, Tensor K_src, Tensor K_tgt, "
+      "float gamma, float min_depth, str sampling) -> (Tensor inliers, Tensor valid)");
+  // Geodesic angle of R1 @ R2^T: (P, 3, 3) twice -> (P,), fp32 (fp64 for fp64 inputs).
+  m.def("so3_geodesic(Tensor R1, Tensor R2) -> Tensor");
+  // Per-row sum of (x - mean)^2 over all non-batch dims: (B, ...) twice -> (B,), fp32 accumulation.
+  m.def("sum_sq_diff(Tensor x, Tensor mean) -> Tensor");
+  // scale * 2 (x - mean) * grad[b], in x's dtype: the fused gradient of sum_sq_diff.
+  m.def("sum_sq_diff_backward(Tensor grad, Tensor x, Tensor mean, float scale) -> Tensor");
+}
