@@ -41,6 +41,7 @@ try:
     from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
     from diffusers.configuration_utils import ConfigMixin, register_to_config
     from diffusers.models.modeling_utils import ModelMixin
+    from diffusers.models.transformers.transformer_cosmos import CosmosTransformerBlock
 except ImportError as err:  # pragma: no cover - only without the extra
     raise ImportError(
         "rlwg.models.cosmos needs diffusers>=0.35: install the extra with `pip install 'rlwg[cosmos]'`"
@@ -52,6 +53,7 @@ __all__ = [
     "CosmosActionEmbedder",
     "CosmosActionWorldModel",
     "WanAutoencoder",
+    "ZeroTextCosmosBlock",
     "conditioning_timestep",
     "transformer_flops",
 ]
@@ -238,9 +240,12 @@ class CosmosActionWorldModel(nn.Module):
                 "action MLPs, or pass the action_dim / num_actions it was trained with"
             )
         self.transformer = transformer if dtype is None else transformer.to(dtype)
-        # Zero text makes every cross-attention exactly 0, so these weights never get a gradient; frozen,
-        # they stay out of the optimizer and of DDP's unused-parameter check, and still save unchanged.
         for block in self.transformer.transformer_blocks:
+            # Same parameters and state-dict keys, the zero-text forward below; the swapped blocks stay
+            # plain modules, so FSDP and activation-checkpoint wrappers apply to them as to any block.
+            block.__class__ = ZeroTextCosmosBlock
+            # Zero text makes every cross-attention exactly 0, so these weights never get a gradient;
+            # frozen, they stay out of the optimizer and DDP's unused-parameter check, and save unchanged.
             block.attn2.requires_grad_(False)
             block.norm2.requires_grad_(False)
         self.action_embedder = action_embedder if dtype is None else action_embedder.to(dtype)
@@ -266,6 +271,11 @@ class CosmosActionWorldModel(nn.Module):
             H // self.spatial_compression,
             W // self.spatial_compression,
         )
+
+    @property
+    def blocks(self) -> nn.ModuleList:
+        """The transformer blocks (what FSDP shards and activation checkpointing wraps)."""
+        return self.transformer.transformer_blocks
 
     def trainable_modules(self) -> list[nn.Module]:
         """Full SFT / GRPO of the DiT and the action MLPs (paper: all DiT parameters, VAE frozen)."""
@@ -310,12 +320,13 @@ class CosmosActionWorldModel(nn.Module):
 
         p_t, p_h, p_w = cfg.patch_size
         hidden = tr.patch_embed(x).flatten(1, 3)  # (B, L, D), L = T' * h/p_h * w/p_w
-        for block in tr.transformer_blocks:
+        for block in self.blocks:
             if self.gradient_checkpointing and torch.is_grad_enabled():
-                args = (block, hidden, emb, lora, rope, extra_pos)
-                hidden = checkpoint(_block_forward, *args, use_reentrant=False)  # (B, L, D)
+                hidden = checkpoint(
+                    block, hidden, emb, lora, rope, extra_pos, use_reentrant=False
+                )  # (B, L, D)
             else:
-                hidden = _block_forward(block, hidden, emb, lora, rope, extra_pos)  # (B, L, D)
+                hidden = block(hidden, emb, lora, rope, extra_pos)  # (B, L, D)
 
         hidden = _modulated(tr.norm_out, hidden, emb, lora[..., : 2 * hidden.shape[-1]], Tl)  # (B, L, D)
         hidden = tr.proj_out(hidden)  # (B, L, p_h * p_w * p_t * C)
@@ -382,15 +393,21 @@ def _gated(hidden: torch.Tensor, gate: torch.Tensor, update: torch.Tensor) -> to
     return hidden + (gate * update.view(B, Tl, L // Tl, D)).view(B, L, D)  # (B, L, D)
 
 
-def _block_forward(block, hidden, emb, lora, rope, extra_pos) -> torch.Tensor:
-    """One ``CosmosTransformerBlock`` with zero text: self-attention and MLP (cross-attention is 0)."""
-    Tl = emb.shape[1]
-    if extra_pos is not None:
-        hidden = hidden + extra_pos  # (B, L, D)
-    x, gate = _modulated(block.norm1, hidden, emb, lora, Tl)  # (B, L, D), (B, T', 1, D)
-    hidden = _gated(hidden, gate, block.attn1(x, image_rotary_emb=rope))  # (B, L, D)
-    x, gate = _modulated(block.norm3, hidden, emb, lora, Tl)
-    return _gated(hidden, gate, block.ff(x))  # (B, L, D)
+class ZeroTextCosmosBlock(CosmosTransformerBlock):
+    """``CosmosTransformerBlock`` with zero text: self-attention and MLP (its cross-attention is 0).
+
+    Never built directly: ``CosmosActionWorldModel`` re-classes the loaded diffusers blocks, keeping
+    their parameters, so its forward takes the per-latent-frame embeddings.
+    """
+
+    def forward(self, hidden, emb, lora, rope, extra_pos) -> torch.Tensor:
+        Tl = emb.shape[1]
+        if extra_pos is not None:
+            hidden = hidden + extra_pos  # (B, L, D)
+        x, gate = _modulated(self.norm1, hidden, emb, lora, Tl)  # (B, L, D), (B, T', 1, D)
+        hidden = _gated(hidden, gate, self.attn1(x, image_rotary_emb=rope))  # (B, L, D)
+        x, gate = _modulated(self.norm3, hidden, emb, lora, Tl)  # (B, L, D), (B, T', 1, D)
+        return _gated(hidden, gate, self.ff(x))  # (B, L, D)
 
 
 def _dtype(name: str | None) -> torch.dtype | None:
@@ -435,6 +452,13 @@ class WanAutoencoder(nn.Module):
         self.spatial_compression = vae.config.scale_factor_spatial
         self.latent_channels = z
 
+    def latent_shape(self, T: int, H: int, W: int) -> tuple[int, int, int, int]:
+        """``(C, T', h, w)`` of a ``T x H x W`` video: causal ``T' = 1 + (T - 1) / 4``, ``h = H / 8``."""
+        s, r = self.spatial_compression, self.temporal_compression
+        if (T - 1) % r or H % s or W % s:
+            raise ValueError(f"video {T}x{H}x{W}: T - 1 must be a multiple of {r}, H and W multiples of {s}")
+        return (self.latent_channels, (T - 1) // r + 1, H // s, W // s)
+
     def train(self, mode: bool = True) -> WanAutoencoder:
         """Stays in eval mode: the VAE is frozen (a Trainer's ``.train()`` must not change it)."""
         return super().train(False)
@@ -444,10 +468,7 @@ class WanAutoencoder(nn.Module):
         """``(B, T, 3, H, W)`` in ``[0, 1]`` -> normalised latent ``(B, C, T', h, w)``, float32."""
         if video.ndim != 5 or video.shape[2] != 3:
             raise ValueError(f"video must be (B, T, 3, H, W) in [0, 1], got {tuple(video.shape)}")
-        B, T, _, H, W = video.shape
-        s, r = self.spatial_compression, self.temporal_compression
-        if (T - 1) % r or H % s or W % s:
-            raise ValueError(f"video {T}x{H}x{W}: T - 1 must be a multiple of {r}, H and W multiples of {s}")
+        self.latent_shape(video.shape[1], video.shape[3], video.shape[4])  # checks the size
         dtype = self.vae.dtype
         x = (video.permute(0, 2, 1, 3, 4) * 2.0 - 1.0).to(dtype)  # (B, 3, T, H, W) in [-1, 1]
         mu = self.vae.encode(x).latent_dist.mode().float()  # (B, C, T', h, w)

@@ -44,7 +44,9 @@ def diffusers_forward(monkeypatch):
         monkeypatch.setattr(diffusers_cosmos, "transforms", stand_in, raising=False)
 
     def run(model, x_t, sigma, context, actions=None):
-        tr = model.transformer
+        # A plain diffusers transformer with the same weights (the wrapper re-classes its own blocks).
+        tr = diffusers_cosmos.CosmosTransformer3DModel(**model.transformer.config).eval()
+        tr.load_state_dict(model.transformer.state_dict())
         b, c, tl, h, w = x_t.shape
         x = torch.cat([context, x_t[:, :, 1:]], dim=2)
         cond = torch.zeros(b, 1, tl, h, w)
@@ -326,3 +328,50 @@ def test_wan_errors_and_round_trip(autoencoder, tmp_path):
     loaded = WanAutoencoder.from_pretrained(tmp_path)
     z = torch.randn(1, 16, 2, 4, 4)
     torch.testing.assert_close(loaded.decode(z), autoencoder.decode(z))
+
+
+# ---- fit with the rest of rlwg ----------------------------------------------------------------------
+
+
+def test_protocol_conformance(model, autoencoder):
+    protocols = pytest.importorskip("rlwg.models.protocols")
+    assert isinstance(model, protocols.WorldModel) and model.prediction_type == "velocity"
+    assert isinstance(autoencoder, protocols.Autoencoder)
+    assert autoencoder.latent_shape(T, H, W) == model.latent_shape(T, H, W) == LATENT
+
+
+def test_checkpoint_wrapped_blocks_match(model):
+    """GRPOModule's activation checkpointing wraps ``model.blocks`` in place: same outputs and grads."""
+    from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
+
+    x_t, sigma, context, actions = _inputs(11)
+    out = model(x_t, sigma, context, actions)
+    out.square().mean().backward()
+    ref_grads = [p.grad.clone() for p in model.parameters() if p.requires_grad]
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    model.zero_grad()
+    for i, block in enumerate(model.blocks):
+        model.blocks[i] = checkpoint_wrapper(block)
+    wrapped = model(x_t, sigma, context, actions)
+    wrapped.square().mean().backward()
+    torch.testing.assert_close(wrapped, out)
+    for g, p in zip(ref_grads, (p for p in model.parameters() if p.requires_grad)):
+        torch.testing.assert_close(p.grad, g)
+    assert model.state_dict().keys() == state.keys()
+
+
+def test_sde_rollout_log_probs_are_reproduced(model, autoencoder):
+    """rlwg's sampler drives the Cosmos model: the update's recomputed log-probs equal the stored ones."""
+    rollout_mod = pytest.importorskip("rlwg.diffusion.rollout")
+    frames = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(12))
+    actions = torch.randn(1, 12, 6, generator=torch.Generator().manual_seed(13)) * 0.1
+    traj = rollout_mod.rollout(model, autoencoder, frames, actions, 2, num_steps=3, eta=1.0, seed=0)
+    assert traj.states.shape == (4, 2, 16, 4, 4, 4) and traj.video.shape == (2, T, 3, 32, 32)
+    assert torch.isfinite(traj.log_probs).all()
+    # The context frame stays the encoded context through every step.
+    torch.testing.assert_close(
+        traj.states[-1, :, :, :1], autoencoder.encode(frames[:, None]).expand(2, -1, -1, -1, -1)
+    )
+    for k in range(3):
+        log_prob, _ = rollout_mod.step_log_prob(model, traj, k)
+        torch.testing.assert_close(log_prob, traj.log_probs[k], rtol=1e-4, atol=1e-4)
