@@ -1,0 +1,32 @@
+"""Rectified-flow sampling of the world model with per-step Gaussian log-probs (paper 3.3)."""
+
+from rlwg.diffusion.rollout import Trajectory, predict, rollout, step_log_prob
+from rlwg.diffusion.schedule import CPU_NUM_STEPS, PAPER_NUM_STEPS, add_noise, timesteps, velocity_target
+from rlwg.diffusion.sde import (
+    NOISE_FORMS,
+    StepOutput,
+    ode_step,
+    sde_sigma,
+    sde_step,
+    sde_transition,
+    transition_log_prob,
+)
+
+__all__ = [
+    "CPU_NUM_STEPS",
+    "NOISE_FORMS",
+    "PAPER_NUM_STEPS",
+    "StepOutput",
+    "Trajectory",
+    "add_noise",
+    "ode_step",
+    "predict",
+    "rollout",
+    "sde_sigma",
+    "sde_step",
+    "sde_transition",
+    "step_log_prob",
+    "timesteps",
+    "transition_log_prob",
+    "velocity_target",
+]

@@ -1,0 +1,21 @@
+"""World models ``W_theta`` (paper 3.1) and the autoencoders whose latents they denoise."""
+
+from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT, ActionDiT_B, ActionDiT_CPU, ActionDiT_S
+from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.models.pretrained import build_world_model, load_pretrained, read_pretrained_config, save_pretrained
+from rlwg.models.protocols import Autoencoder, WorldModel
+
+__all__ = [
+    "ACTIONDIT_PRESETS",
+    "ActionDiT",
+    "ActionDiT_B",
+    "ActionDiT_CPU",
+    "ActionDiT_S",
+    "Autoencoder",
+    "PixelAutoencoder",
+    "WorldModel",
+    "build_world_model",
+    "load_pretrained",
+    "read_pretrained_config",
+    "save_pretrained",
+]

@@ -1,0 +1,334 @@
+"""ActionDiT: the embedded action-conditioned video diffusion transformer (the default ``W_theta``).
+
+Read top to bottom: embedders (timestep, action, 3D sin-cos positions), the attention and the
+adaLN-Zero block, the final layer, the model, then the named size presets.
+
+Conditioning follows Cosmos-Predict2's action-conditioned Video2World model:
+- the context frame ``x_0`` enters by frame replacement: its latent replaces the first latent
+  frame of the noisy input, it carries flow time ``t = 0``, and a mask channel marks it;
+- the actions of each latent frame go through an MLP whose output is added to that frame's
+  timestep embedding and, through a second projection, to every block's adaLN modulation;
+- dropped actions (classifier-free guidance) use a learned null embedding instead.
+Tokens are one spatial patch of one latent frame, so noise level and action stay per frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    return torch.addcmul(shift, x, 1 + scale)  # x * (1 + scale) + shift in one pass
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """``(...,)`` -> ``(..., dim)`` cos/sin features at geometrically spaced frequencies."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[..., None] * freqs  # (..., half)
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)  # (..., dim)
+
+
+def sincos_position_3d(frames: int, rows: int, cols: int, dim: int, device=None) -> torch.Tensor:
+    """Fixed 3D positions ``(T', rows * cols, dim)``: a third of the channels per axis (t, y, x)."""
+    axis_dim = 2 * (dim // 6)
+    t = sinusoidal_embedding(torch.arange(frames, device=device), axis_dim)  # (T', a)
+    y = sinusoidal_embedding(torch.arange(rows, device=device), axis_dim)  # (rows, a)
+    x = sinusoidal_embedding(torch.arange(cols, device=device), axis_dim)  # (cols, a)
+    grid = torch.cat(
+        [
+            t[:, None, None].expand(frames, rows, cols, axis_dim),
+            y[None, :, None].expand(frames, rows, cols, axis_dim),
+            x[None, None, :].expand(frames, rows, cols, axis_dim),
+        ],
+        dim=-1,
+    )  # (T', rows, cols, 3a)
+    grid = F.pad(grid, (0, dim - 3 * axis_dim))  # (T', rows, cols, dim)
+    return grid.reshape(frames, rows * cols, dim)  # (T', N, dim)
+
+
+class TimestepEmbedder(nn.Module):
+    """Per-frame flow time ``t`` in [0, 1] -> ``(B, T', D)``; scaled by 1000 as in DiT's integer steps."""
+
+    def __init__(self, dim: int, frequency_dim: int = 256):
+        super().__init__()
+        self.frequency_dim = frequency_dim
+        self.mlp = nn.Sequential(nn.Linear(frequency_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, sigma: torch.Tensor) -> torch.Tensor:
+        freq = sinusoidal_embedding(sigma * 1000.0, self.frequency_dim)  # (B, T', F)
+        return self.mlp(freq.to(self.mlp[0].weight.dtype))  # (B, T', D)
+
+
+class ActionEmbedder(nn.Module):
+    """Actions ``(B, T-1, 6)`` -> per-latent-frame embedding ``(B, T', D)`` and modulation ``(B, T', M)``.
+
+    Latent frame 0 is the context (pose ``T_00 = I``, the zero action); each later latent frame
+    covers ``frames_per_latent`` pixel frames, whose actions are concatenated.
+    """
+
+    def __init__(self, dim: int, modulation_dim: int, action_dim: int = 6, frames_per_latent: int = 1):
+        super().__init__()
+        self.action_dim = action_dim
+        self.frames_per_latent = frames_per_latent
+        in_dim = action_dim * frames_per_latent
+        self.mlp = nn.Sequential(nn.Linear(in_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.null = nn.Parameter(torch.zeros(dim))
+        self.to_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, modulation_dim))
+
+    def forward(
+        self, actions: torch.Tensor, latent_frames: int, action_mask: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        B = actions.shape[0]
+        r = self.frames_per_latent
+        per_frame = actions.reshape(B, latent_frames - 1, r * self.action_dim)  # (B, T'-1, 6r)
+        context = per_frame.new_zeros(B, 1, r * self.action_dim)  # (B, 1, 6r)
+        a = torch.cat([context, per_frame], dim=1).to(self.mlp[0].weight.dtype)  # (B, T', 6r)
+        emb = self.mlp(a)  # (B, T', D)
+        if action_mask is not None:
+            emb = torch.where(action_mask[:, None, None], emb, self.null.to(emb.dtype))  # (B, T', D)
+        return emb, self.to_modulation(emb)  # (B, T', D), (B, T', M)
+
+
+class Attention(nn.Module):
+    """Multi-head SDPA attention."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"dim {dim} must be divisible by heads {heads}")
+        self.heads = heads
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        B, L, D = x.shape
+        qkv = self.qkv(x).reshape(B, L, 3, self.heads, D // self.heads)  # (B, L, 3, h, d)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (B, h, L, d)
+        out = F.scaled_dot_product_attention(q, k, v)  # (B, h, L, d)
+        return self.proj(out.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
+
+
+class ActionDiTBlock(nn.Module):
+    """adaLN-Zero block: one attention per axis (space, time, or all tokens), then an MLP."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, axes: tuple[str, ...], adaln_rank: int):
+        super().__init__()
+        self.axes = axes
+        self.norms = nn.ModuleList(nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6) for _ in axes)
+        self.attns = nn.ModuleList(Attention(dim, heads) for _ in axes)
+        self.norm_mlp = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+        self.modulation_dim = 3 * (len(axes) + 1) * dim
+        # Low-rank adaLN as Cosmos-Predict2's adaLN-LoRA: a full (D, 9D) projection per block would
+        # hold most of a small model's parameters.
+        self.adaLN_modulation = nn.Sequential(
+            nn.SiLU(), nn.Linear(dim, adaln_rank, bias=False), nn.Linear(adaln_rank, self.modulation_dim)
+        )
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor, action_modulation: torch.Tensor) -> torch.Tensor:
+        B, Tl, N, D = x.shape
+        mod = self.adaLN_modulation(c) + action_modulation  # (B, T', M)
+        chunks = mod[:, :, None].chunk(3 * (len(self.axes) + 1), dim=-1)  # each (B, T', 1, D)
+        for i, (axis, norm, attn) in enumerate(zip(self.axes, self.norms, self.attns)):
+            shift, scale, gate = chunks[3 * i : 3 * i + 3]
+            h = modulate(norm(x), shift, scale)  # (B, T', N, D)
+            if axis == "space":
+                out = attn(h.reshape(B * Tl, N, D)).reshape(B, Tl, N, D)  # (B, T', N, D)
+            elif axis == "time":
+                h = h.transpose(1, 2).reshape(B * N, Tl, D)  # (B*N, T', D)
+                out = attn(h).reshape(B, N, Tl, D).transpose(1, 2)  # (B, T', N, D)
+            else:
+                out = attn(h.reshape(B, Tl * N, D)).reshape(B, Tl, N, D)  # (B, T', N, D)
+            x = torch.addcmul(x, gate, out)  # (B, T', N, D)
+        shift, scale, gate = chunks[-3:]
+        return torch.addcmul(x, gate, self.mlp(modulate(self.norm_mlp(x), shift, scale)))  # (B, T', N, D)
+
+
+class FinalLayer(nn.Module):
+    def __init__(self, dim: int, patch_dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+        self.linear = nn.Linear(dim, patch_dim)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.adaLN_modulation(c)[:, :, None].chunk(2, dim=-1)  # 2 x (B, T', 1, D)
+        return self.linear(modulate(self.norm(x), shift, scale))  # (B, T', N, p*p*C)
+
+
+class ActionDiT(nn.Module):
+    """Velocity-predicting spatio-temporal DiT over latent videos ``(B, C, T', h, w)``.
+
+    ``spatial_compression`` and ``temporal_compression`` describe the autoencoder whose latents the
+    model works on (1 and 1 for ``PixelAutoencoder``); they fix ``latent_shape`` and how many
+    actions share one latent frame.
+    """
+
+    prediction_type = "velocity"
+
+    def __init__(
+        self,
+        latent_channels: int = 3,
+        patch_size: int = 8,
+        dim: int = 256,
+        depth: int = 6,
+        heads: int = 4,
+        mlp_ratio: float = 4.0,
+        attention: str = "factorised",
+        adaln_rank: int = 64,
+        action_dim: int = 6,
+        spatial_compression: int = 1,
+        temporal_compression: int = 1,
+    ):
+        super().__init__()
+        if attention not in ATTENTION_AXES:
+            raise ValueError(f"attention must be one of {sorted(ATTENTION_AXES)}, got {attention!r}")
+        self.latent_channels = latent_channels
+        self.patch_size = patch_size
+        self.dim = dim
+        self.action_dim = action_dim
+        self.spatial_compression = spatial_compression
+        self.temporal_compression = temporal_compression
+        axes = ATTENTION_AXES[attention]
+        # +1 input channel: the frame-replacement mask (1 on context frames), as Cosmos' condition mask.
+        self.patch_embed = nn.Linear((latent_channels + 1) * patch_size**2, dim)
+        self.t_embedder = TimestepEmbedder(dim)
+        self.blocks = nn.ModuleList(
+            ActionDiTBlock(dim, heads, mlp_ratio, axes, adaln_rank) for _ in range(depth)
+        )
+        self.action_embedder = ActionEmbedder(
+            dim, self.blocks[0].modulation_dim, action_dim, frames_per_latent=temporal_compression
+        )
+        self.final_layer = FinalLayer(dim, patch_size**2 * latent_channels)
+        self.initialize_weights()
+
+    def initialize_weights(self) -> None:
+        """DiT's init; every residual branch, the action modulation and the output start at zero.
+
+        With adaLN-Zero each block starts as the identity and the model predicts v = 0, so training
+        begins from a stable function and the action pathway grows from nothing.
+        """
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
+        for mlp in (self.t_embedder.mlp, self.action_embedder.mlp):
+            nn.init.normal_(mlp[0].weight, std=0.02)
+            nn.init.normal_(mlp[2].weight, std=0.02)
+        zero = [block.adaLN_modulation[-1] for block in self.blocks]
+        zero += [self.final_layer.adaLN_modulation[-1], self.final_layer.linear]
+        zero += [self.action_embedder.to_modulation[-1]]
+        for linear in zero:
+            nn.init.zeros_(linear.weight)
+            nn.init.zeros_(linear.bias)
+
+    def latent_shape(self, T: int, H: int, W: int) -> tuple[int, int, int, int]:
+        s, r = self.spatial_compression, self.temporal_compression
+        if (T - 1) % r or H % s or W % s:
+            raise ValueError(
+                f"video (T={T}, H={H}, W={W}) does not fit the autoencoder's compression "
+                f"(temporal {r}: T - 1 must be divisible; spatial {s}: H and W must be divisible)"
+            )
+        h, w = H // s, W // s
+        if h % self.patch_size or w % self.patch_size:
+            raise ValueError(f"latent size {h}x{w} is not divisible by patch_size {self.patch_size}")
+        return (self.latent_channels, 1 + (T - 1) // r, h, w)
+
+    def trainable_modules(self) -> list[nn.Module]:
+        # Full SFT (paper appendix): every parameter of the backbone trains.
+        return [self]
+
+    def patchify(self, x: torch.Tensor) -> torch.Tensor:
+        B, C, Tl, h, w = x.shape
+        p = self.patch_size
+        x = x.reshape(B, C, Tl, h // p, p, w // p, p)  # (B, C, T', h/p, p, w/p, p)
+        return x.permute(0, 2, 3, 5, 1, 4, 6).reshape(
+            B, Tl, (h // p) * (w // p), C * p * p
+        )  # (B, T', N, Cpp)
+
+    def unpatchify(self, x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        B, Tl, _, _ = x.shape
+        p, C = self.patch_size, self.latent_channels
+        x = x.reshape(B, Tl, h // p, w // p, C, p, p)  # (B, T', h/p, w/p, C, p, p)
+        return x.permute(0, 4, 1, 2, 5, 3, 6).reshape(B, C, Tl, h, w)  # (B, C, T', h, w)
+
+    def _check_inputs(self, x_t, sigma, context_latent, actions, action_mask) -> None:
+        if x_t.ndim != 5 or x_t.shape[1] != self.latent_channels:
+            raise ValueError(
+                f"x_t must be a latent video (B, {self.latent_channels}, T', h, w), got {tuple(x_t.shape)}"
+            )
+        B, C, Tl, h, w = x_t.shape
+        if h % self.patch_size or w % self.patch_size:
+            raise ValueError(f"latent size {h}x{w} is not divisible by patch_size {self.patch_size}")
+        if sigma.shape != (B, Tl):
+            raise ValueError(
+                f"sigma must be (B, T') = {(B, Tl)} (one flow time per frame), got {tuple(sigma.shape)}"
+            )
+        if context_latent.ndim != 5 or context_latent.shape[0] != B or context_latent.shape[1] != C:
+            raise ValueError(f"context_latent must be (B, C, 1, h, w), got {tuple(context_latent.shape)}")
+        if context_latent.shape[2] != 1 or context_latent.shape[3:] != (h, w):
+            raise ValueError(
+                f"context_latent must be one latent frame (B, C, 1, {h}, {w}), "
+                f"got {tuple(context_latent.shape)}"
+            )
+        expected = (B, (Tl - 1) * self.temporal_compression, self.action_dim)
+        if actions.shape != expected:
+            raise ValueError(
+                f"actions must be (B, T-1, 6) = {expected} for {Tl} latent frames, got {tuple(actions.shape)}"
+            )
+        if action_mask is not None and (action_mask.shape != (B,) or action_mask.dtype != torch.bool):
+            raise ValueError(
+                f"action_mask must be a bool tensor of shape ({B},), "
+                f"got {action_mask.dtype} {tuple(action_mask.shape)}"
+            )
+
+    def forward(
+        self,
+        x_t: torch.Tensor,
+        sigma: torch.Tensor,
+        context_latent: torch.Tensor,
+        actions: torch.Tensor,
+        *,
+        action_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        self._check_inputs(x_t, sigma, context_latent, actions, action_mask)
+        B, C, Tl, h, w = x_t.shape
+        p = self.patch_size
+        x = torch.cat([context_latent.to(x_t.dtype), x_t[:, :, 1:]], dim=2)  # (B, C, T', h, w)
+        mask = torch.zeros_like(x[:, :1])  # (B, 1, T', h, w)
+        mask[:, :, 0] = 1.0
+        x = torch.cat([x, mask], dim=1)  # (B, C+1, T', h, w)
+        tokens = self.patch_embed(self.patchify(x).to(self.patch_embed.weight.dtype))  # (B, T', N, D)
+        pos = sincos_position_3d(Tl, h // p, w // p, self.dim, device=x.device)  # (T', N, D)
+        tokens = tokens + pos.to(tokens.dtype)  # (B, T', N, D)
+        a, a_mod = self.action_embedder(actions, Tl, action_mask)  # (B, T', D), (B, T', M)
+        c = self.t_embedder(sigma) + a  # (B, T', D)
+        for block in self.blocks:
+            tokens = block(tokens, c, a_mod)  # (B, T', N, D)
+        out = self.final_layer(tokens, c)  # (B, T', N, p*p*C)
+        return self.unpatchify(out, h, w).to(x_t.dtype)  # (B, C, T', h, w)
+
+
+def ActionDiT_CPU(**overrides) -> ActionDiT:
+    """About 4.9M parameters: one forward of 4 rollouts at 64x64x13 takes about 0.17 s on 2 CPU cores."""
+    return ActionDiT(**{"patch_size": 8, "dim": 192, "depth": 6, "heads": 3, **overrides})
+
+
+def ActionDiT_S(**overrides) -> ActionDiT:
+    return ActionDiT(**{"patch_size": 4, "dim": 384, "depth": 12, "heads": 6, **overrides})
+
+
+def ActionDiT_B(**overrides) -> ActionDiT:
+    return ActionDiT(**{"patch_size": 4, "dim": 768, "depth": 12, "heads": 12, **overrides})
+
+
+ACTIONDIT_PRESETS = {"ActionDiT_CPU": ActionDiT_CPU, "ActionDiT_S": ActionDiT_S, "ActionDiT_B": ActionDiT_B}

@@ -1,0 +1,106 @@
+import pytest
+import torch
+
+from rlwg.diffusion import predict, rollout, step_log_prob
+from rlwg.models import ActionDiT, PixelAutoencoder
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(3)
+    m = ActionDiT(patch_size=4, dim=32, depth=2, heads=2)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0, 0.05)
+    return m.eval()
+
+
+def _batch(B=2, T=5, H=16, W=16):
+    g = torch.Generator().manual_seed(7)
+    return torch.rand(B, 3, H, W, generator=g), torch.randn(B, T - 1, 6, generator=g) * 0.2
+
+
+def test_trajectory_shapes_and_context_frame(model):
+    frames, actions = _batch()
+    tr = rollout(model, PixelAutoencoder(), frames, actions, 3, num_steps=4, eta=0.5, seed=0)
+    assert tr.states.shape == (5, 6, 3, 5, 16, 16) and tr.means.shape == (4, 6, 3, 5, 16, 16)
+    assert tr.stds.shape == (4, 6) and tr.log_probs.shape == (4, 6) and tr.timesteps.shape == (5,)
+    assert tr.video.shape == (6, 5, 3, 16, 16)
+    ctx = (frames * 2 - 1).repeat_interleave(3, 0)
+    for k in range(5):
+        torch.testing.assert_close(tr.states[k, :, :, 0], ctx)
+    torch.testing.assert_close(tr.video[:, 0], frames.repeat_interleave(3, 0))
+    assert torch.isfinite(tr.log_probs).all() and (tr.stds > 0).all()
+
+
+def test_same_noise_groups_identical_at_eta_zero_and_differ_at_eta_positive(model):
+    frames, actions = _batch()
+    ae = PixelAutoencoder()
+    ode = rollout(model, ae, frames, actions, 3, num_steps=3, eta=0.0, seed=1)
+    for g in range(2):
+        for i in range(1, 3):
+            assert torch.equal(ode.video[3 * g], ode.video[3 * g + i])
+    assert not torch.equal(ode.video[0], ode.video[3])
+    sde = rollout(model, ae, frames, actions, 3, num_steps=3, eta=0.7, seed=1)
+    assert torch.equal(sde.states[0, 0], sde.states[0, 1])  # same initial noise in a group
+    assert not torch.allclose(sde.video[0], sde.video[1])
+    indep = rollout(model, ae, frames, actions, 3, num_steps=3, eta=0.0, seed=1, same_noise=False)
+    assert not torch.allclose(indep.video[0], indep.video[1])
+
+
+def test_rollouts_are_reproducible_and_independent_of_the_batch(model):
+    frames, actions = _batch()
+    ae = PixelAutoencoder()
+    a = rollout(model, ae, frames, actions, 2, num_steps=3, eta=0.7, seed=5)
+    b = rollout(model, ae, frames, actions, 2, num_steps=3, eta=0.7, seed=5)
+    assert torch.equal(a.states, b.states)
+    first = rollout(model, ae, frames[:1], actions[:1], 2, num_steps=3, eta=0.7, seed=5)
+    torch.testing.assert_close(first.states, a.states[:, :2], atol=1e-5, rtol=1e-5)
+    c = rollout(model, ae, frames, actions, 2, num_steps=3, eta=0.7, seed=6)
+    assert not torch.allclose(a.states[-1], c.states[-1])
+
+
+@pytest.mark.parametrize("cfg_scale", [0.0, 2.0])
+def test_step_log_prob_recomputes_the_stored_log_probs(model, cfg_scale):
+    frames, actions = _batch()
+    tr = rollout(model, PixelAutoencoder(), frames, actions, 2, num_steps=3, eta=0.8, cfg_scale=cfg_scale)
+    for k in range(3):
+        lp, mean = step_log_prob(model, tr, k)
+        torch.testing.assert_close(lp, tr.log_probs[k], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(mean, tr.means[k], atol=1e-5, rtol=1e-5)
+    lp, _ = step_log_prob(model, tr, 0)
+    lp.sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
+    model.zero_grad(set_to_none=True)
+
+
+class _ConstantModel(torch.nn.Module):
+    """Velocity 1 with actions, 3 without: guidance must give cond + s (cond - uncond)."""
+
+    def forward(self, x_t, sigma, context_latent, actions, *, action_mask=None):
+        keep = torch.ones(x_t.shape[0], dtype=torch.bool) if action_mask is None else action_mask
+        return torch.where(keep[:, None, None, None, None], 1.0, 3.0).expand_as(x_t).clone()
+
+
+def test_classifier_free_guidance_convention():
+    m = _ConstantModel()
+    x = torch.zeros(2, 3, 5, 4, 4)
+    ctx, actions = torch.zeros(2, 3, 1, 4, 4), torch.zeros(2, 4, 6)
+    assert torch.equal(predict(m, x, 0.5, ctx, actions, cfg_scale=0.0), torch.ones_like(x))
+    torch.testing.assert_close(
+        predict(m, x, 0.5, ctx, actions, cfg_scale=7.0), torch.full_like(x, 1 + 7 * (1 - 3))
+    )
+
+
+def test_rollout_rejects_bad_inputs(model):
+    frames, actions = _batch()
+    ae = PixelAutoencoder()
+    with pytest.raises(ValueError, match="context_frames"):
+        rollout(model, ae, frames[:, :2], actions)
+    with pytest.raises(ValueError, match="actions"):
+        rollout(model, ae, frames, actions[:1])
+    with pytest.raises(ValueError, match="group_size"):
+        rollout(model, ae, frames, actions, 0)
+    tr = rollout(model, ae, frames, actions, 1, num_steps=2, eta=0.0)
+    with pytest.raises(ValueError, match="eta > 0"):
+        step_log_prob(model, tr, 0)

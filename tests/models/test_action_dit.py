@@ -1,0 +1,149 @@
+import pytest
+import torch
+
+from rlwg.models import (
+    ACTIONDIT_PRESETS,
+    ActionDiT,
+    ActionDiT_CPU,
+    Autoencoder,
+    PixelAutoencoder,
+    WorldModel,
+    load_pretrained,
+    read_pretrained_config,
+    save_pretrained,
+)
+
+
+def _randomise(model: torch.nn.Module) -> torch.nn.Module:
+    # adaLN-Zero makes a fresh model output exactly 0; give every weight a value so that the
+    # conditioning paths can be observed.
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.05)
+    return model.eval()
+
+
+def _inputs(B=2, C=3, T=13, h=16, w=16, temporal_compression=1):
+    Tl = 1 + (T - 1) // temporal_compression
+    x = torch.randn(B, C, Tl, h, w)
+    sigma = torch.rand(B, Tl)
+    sigma[:, 0] = 0
+    ctx = torch.randn(B, C, 1, h, w)
+    actions = torch.randn(B, T - 1, 6) * 0.3
+    return x, sigma, ctx, actions
+
+
+@pytest.mark.parametrize(
+    "kwargs, T, H, W",
+    [
+        (dict(patch_size=8, dim=48, depth=1, heads=2), 13, 64, 64),
+        (dict(patch_size=4, dim=32, depth=2, heads=2, attention="full"), 5, 16, 24),
+        (dict(patch_size=2, dim=32, depth=1, heads=4, latent_channels=16, spatial_compression=8), 13, 64, 32),
+        (dict(patch_size=2, dim=32, depth=1, heads=2, temporal_compression=4), 13, 16, 16),
+    ],
+)
+def test_shapes_for_several_sizes(kwargs, T, H, W):
+    model = _randomise(ActionDiT(**kwargs))
+    C, Tl, h, w = model.latent_shape(T, H, W)
+    assert C == kwargs.get("latent_channels", 3)
+    assert Tl == 1 + (T - 1) // kwargs.get("temporal_compression", 1)
+    assert (h, w) == (H // kwargs.get("spatial_compression", 1), W // kwargs.get("spatial_compression", 1))
+    x, sigma, ctx, actions = _inputs(2, C, T, h, w, kwargs.get("temporal_compression", 1))
+    out = model(x, sigma, ctx, actions)
+    assert out.shape == x.shape
+    assert torch.isfinite(out).all()
+
+
+def test_presets_are_registered_and_cpu_preset_is_a_few_million_parameters():
+    assert set(ACTIONDIT_PRESETS) == {"ActionDiT_CPU", "ActionDiT_S", "ActionDiT_B"}
+    n = sum(p.numel() for p in ActionDiT_CPU().parameters())
+    assert 2e6 < n < 8e6
+
+
+def test_fresh_model_predicts_zero_and_satisfies_protocol():
+    model = ActionDiT_CPU(dim=48, depth=1, heads=2)
+    assert isinstance(model, WorldModel) and model.prediction_type == "velocity"
+    assert isinstance(PixelAutoencoder(), Autoencoder)
+    x, sigma, ctx, actions = _inputs(h=64, w=64)
+    assert torch.equal(model(x, sigma, ctx, actions), torch.zeros_like(x))
+
+
+def test_frame_replacement_ignores_the_noisy_context_frame():
+    model = _randomise(ActionDiT(patch_size=4, dim=32, depth=2, heads=2))
+    x, sigma, ctx, actions = _inputs()
+    x2 = x.clone()
+    x2[:, :, 0] = torch.randn_like(x2[:, :, 0]) * 5
+    torch.testing.assert_close(model(x, sigma, ctx, actions), model(x2, sigma, ctx, actions))
+    ctx2 = ctx + 1.0
+    assert not torch.allclose(model(x, sigma, ctx, actions), model(x, sigma, ctx2, actions))
+
+
+def test_actions_condition_the_output_and_the_mask_drops_them():
+    model = _randomise(ActionDiT(patch_size=4, dim=32, depth=2, heads=2))
+    x, sigma, ctx, actions = _inputs()
+    other = actions.flip(0)
+    assert not torch.allclose(model(x, sigma, ctx, actions), model(x, sigma, ctx, other))
+    drop = torch.zeros(2, dtype=torch.bool)
+    torch.testing.assert_close(
+        model(x, sigma, ctx, actions, action_mask=drop), model(x, sigma, ctx, other, action_mask=drop)
+    )
+    keep = torch.ones(2, dtype=torch.bool)
+    torch.testing.assert_close(model(x, sigma, ctx, actions, action_mask=keep), model(x, sigma, ctx, actions))
+
+
+def test_batch_elements_are_independent():
+    model = _randomise(ActionDiT(patch_size=4, dim=32, depth=2, heads=2))
+    x, sigma, ctx, actions = _inputs(B=3)
+    full = model(x, sigma, ctx, actions)
+    one = model(x[1:2], sigma[1:2], ctx[1:2], actions[1:2])
+    torch.testing.assert_close(full[1:2], one, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(sigma=torch.zeros(2, 12)), "sigma must be"),
+        (dict(actions=torch.zeros(2, 11, 6)), "actions must be"),
+        (dict(ctx=torch.zeros(2, 3, 2, 16, 16)), "context_latent"),
+        (dict(x=torch.zeros(2, 4, 13, 16, 16)), "x_t must be"),
+        (dict(x=torch.zeros(2, 3, 13, 18, 16)), "not divisible"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(change, match):
+    model = ActionDiT(patch_size=4, dim=32, depth=1, heads=2)
+    x, sigma, ctx, actions = _inputs()
+    args = dict(x=x, sigma=sigma, ctx=ctx, actions=actions) | change
+    with pytest.raises(ValueError, match=match):
+        model(args["x"], args["sigma"], args["ctx"], args["actions"])
+    with pytest.raises(ValueError, match="bool"):
+        model(x, sigma, ctx, actions, action_mask=torch.ones(2))
+    with pytest.raises(ValueError, match="divisible"):
+        model.latent_shape(13, 30, 32)
+    with pytest.raises(ValueError, match="attention must be"):
+        ActionDiT(attention="axial")
+
+
+def test_pixel_autoencoder_round_trip_and_range():
+    ae = PixelAutoencoder()
+    video = torch.rand(2, 13, 3, 8, 8)
+    z = ae.encode(video)
+    assert z.shape == (2, 3, 13, 8, 8) == (2, *ae.latent_shape(13, 8, 8))
+    assert z.min() >= -1 and z.max() <= 1
+    torch.testing.assert_close(z[:, :, 4], video[:, 4] * 2 - 1)
+    torch.testing.assert_close(ae.decode(z), video)
+    assert ae.decode(torch.full_like(z, 3.0)).max() == 1.0
+    with pytest.raises(ValueError, match=r"\(B, T, 3, H, W\)"):
+        ae.encode(torch.rand(2, 3, 8, 8))
+
+
+def test_save_and_load_pretrained_round_trip(tmp_path):
+    model = _randomise(ActionDiT_CPU(dim=48, depth=1, heads=2))
+    kwargs = dict(dim=48, depth=1, heads=2)
+    save_pretrained(model, tmp_path / "m", preset="ActionDiT_CPU", model_kwargs=kwargs, metadata={"note": 1})
+    loaded = load_pretrained(tmp_path / "m.safetensors")
+    assert read_pretrained_config(tmp_path / "m")["note"] == 1
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        torch.testing.assert_close(b, a.half().float(), msg=k)
+    with pytest.raises(FileNotFoundError, match="shipped names"):
+        load_pretrained("no_such_model")
