@@ -1,0 +1,539 @@
+"""GRPO post-training of an action-conditioned video world model (GrndCtrl, paper 3.3, appendix).
+
+One iteration (``training_step``, manual optimisation):
+
+1. take ``B`` contexts ``c = (x_0, a_{0:T-1})`` from the datamodule;
+2. sample ``G`` rollouts per context with the SDE sampler under ``no_grad``, keeping every state,
+   the transition means and stds and the old log-probs (``rlwg.diffusion.rollout``);
+3. decode, run the frozen evaluators, score the configured rewards and form the group advantages
+   of eq. 9, invalid rollouts excluded (``rlwg.rewards``);
+4. for each trained step (the first ``timestep_fraction`` of the sampler's steps, or a random subset
+   per rollout) recompute the current policy's transition at the stored state, its log-prob of the
+   stored next state, the ratio to the old log-prob, the clipped surrogate of eq. 10 and the KL to
+   the frozen reference policy, and backward once: memory holds one step's graph, gradients add up
+   over steps and rollouts; clip the gradient norm and step AdamW.
+
+The math is in :mod:`rlwg.training.grpo_loss`; this module only holds state and wires it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import lightning as L
+import torch
+from torch import nn
+
+from rlwg.diffusion import Trajectory, predict, rollout, sde_transition, transition_log_prob
+from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
+from rlwg.rewards.advantage import group_advantages
+from rlwg.rewards.registry import Evaluation, build_rewards
+from rlwg.training.grpo_loss import (
+    approx_kl,
+    clip_fraction,
+    clipped_surrogate,
+    gaussian_mean_kl,
+    likelihood_ratio,
+    num_trained_steps,
+    trained_steps,
+)
+
+__all__ = ["GRPOModule"]
+
+RewardSpec = str | dict[str, Any]
+
+
+class GRPOModule(L.LightningModule):
+    """GRPO post-training (GrndCtrl) of ``world_model`` against verifiable rewards.
+
+    Args:
+        world_model: the policy ``W_theta`` (a ``WorldModel``), or the name of shipped weights for
+            ``rlwg.models.load_pretrained`` (``"sft_default"``).
+        autoencoder: frozen pixel <-> latent map; default ``PixelAutoencoder``.
+        geometry_evaluator, video_evaluator: the frozen evaluators ``E`` and ``V``; either may be
+            ``None`` when no configured reward reads it.
+        rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
+        group_size: ``G`` rollouts per context.
+        num_steps, eta, shift, noise_form, cfg_scale, same_noise: the SDE sampler (``rlwg.diffusion``;
+            Table 5: 35 steps, cfg 0).
+        timestep_fraction, timestep_selection: which steps are trained: the first
+            ``round(fraction * num_steps)`` (``"first"``, the paper: 21 of 35) or a random subset of that
+            size per rollout (``"random"``).
+        inner_epochs: optimizer steps per batch of rollouts, all against the stored old log-probs.
+        clip_range, adv_clip_max: ``epsilon`` of eq. 10 and the bound on ``|A|``.
+        kl_beta: weight of the KL to the reference policy (0: no reference is kept).
+        reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
+            holds it (and runs it) on the CPU.
+        lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate.
+        max_grad_norm: gradient-norm clip (``None``: off).
+        micro_batch_size: rollouts per forward in the update (``None``: one group, ``G``).
+        offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
+        activation_checkpointing: recompute each transformer block in backward (``configure_model``).
+        seed: base seed of the rollout noise; iteration ``k`` on rank ``r`` draws from ``(seed, k, r)``,
+            so a resumed run repeats an uninterrupted one without saving generator states.
+        val_group_size: rollouts per context in validation and the held-out tables.
+        heldout_size, heldout_seed: size and seed of the held-out sets of ``heldout_metrics``.
+    """
+
+    def __init__(
+        self,
+        world_model: nn.Module | str = "sft_default",
+        autoencoder: nn.Module | None = None,
+        geometry_evaluator: nn.Module | None = None,
+        video_evaluator: nn.Module | None = None,
+        rewards: Sequence[RewardSpec] = ("trans", "rot", "dtri", "video"),
+        group_size: int = 8,
+        num_steps: int = 35,
+        eta: float = 1.0,
+        shift: float = 3.0,
+        noise_form: str = "flow_grpo",
+        cfg_scale: float = 0.0,
+        same_noise: bool = True,
+        timestep_fraction: float = 0.6,
+        timestep_selection: str = "first",
+        inner_epochs: int = 1,
+        clip_range: float = 1e-4,
+        adv_clip_max: float | None = 5.0,
+        kl_beta: float = 0.04,
+        reference_device: str = "same",
+        lr: float = 1e-4,
+        weight_decay: float = 0.1,
+        betas: tuple[float, float] = (0.9, 0.99),
+        eps: float = 1e-8,
+        max_grad_norm: float | None = 1.0,
+        micro_batch_size: int | None = None,
+        offload_evaluators: bool = False,
+        activation_checkpointing: bool = False,
+        seed: int = 0,
+        val_group_size: int = 2,
+        heldout_size: int = 4,
+        heldout_seed: int = 10_000,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(
+            ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator"]
+        )
+        self.automatic_optimization = False
+        _check_options(locals())
+        if isinstance(world_model, str):
+            from rlwg.models import load_pretrained
+
+            world_model = load_pretrained(world_model)
+        if autoencoder is None:
+            from rlwg.models import PixelAutoencoder
+
+            autoencoder = PixelAutoencoder()
+        self.world_model = world_model
+        self.autoencoder = _frozen(autoencoder)
+        self.geometry_evaluator = _frozen(geometry_evaluator) if geometry_evaluator is not None else None
+        self.video_evaluator = _frozen(video_evaluator) if video_evaluator is not None else None
+        # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3)
+        self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 else None
+        self.rewards = build_rewards(list(rewards))
+        self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
+        self.num_trained = num_trained_steps(num_steps, timestep_fraction)
+        self._heldout: dict[str, dict[str, torch.Tensor]] = {}
+
+    # ------------------------------------------------------------------ setup
+
+    def configure_model(self) -> None:
+        """FSDP2 over the transformer blocks and the root when the strategy provides a device mesh.
+
+        Under ``ModelParallelStrategy`` Lightning sets ``device_mesh``; single-device and CPU runs
+        leave it ``None`` and use the module as it is. Parameters are bf16 with fp32 gradient
+        reduction on the GPU (Table 5: bfloat16).
+        """
+        nets = [net for net in (self.world_model, self.reference) if net is not None]
+        if self.hparams.activation_checkpointing:
+            from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
+
+            for net in nets:
+                blocks = _blocks(net)
+                for i, block in enumerate(blocks):
+                    if not type(block).__name__.startswith("CheckpointWrapper"):
+                        blocks[i] = checkpoint_wrapper(block)
+        mesh = self.device_mesh
+        if mesh is None:
+            return
+        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+        dp_mesh = (
+            mesh["data_parallel"] if mesh.mesh_dim_names and "data_parallel" in mesh.mesh_dim_names else mesh
+        )
+        mp = None
+        if dp_mesh.device_type == "cuda":
+            mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+        kwargs = {"mesh": dp_mesh} if mp is None else {"mesh": dp_mesh, "mp_policy": mp}
+        for net in nets:
+            for block in _blocks(net):
+                fully_shard(block, **kwargs)
+            fully_shard(net, **kwargs)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        h = self.hparams
+        fused = {"fused": True} if self.device.type == "cuda" else {}
+        return torch.optim.AdamW(
+            self.policy_parameters(),
+            lr=h.lr,
+            weight_decay=h.weight_decay,
+            betas=tuple(h.betas),
+            eps=h.eps,
+            **fused,
+        )
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""
+        modules = (
+            self.world_model.trainable_modules()
+            if hasattr(self.world_model, "trainable_modules")
+            else [self.world_model]
+        )
+        seen, params = set(), []
+        for module in modules:
+            for p in module.parameters():
+                if p.requires_grad and id(p) not in seen:
+                    seen.add(id(p))
+                    params.append(p)
+        if not params:
+            raise ValueError("the world model has no trainable parameters: check trainable_modules()")
+        return params
+
+    def on_fit_start(self) -> None:
+        if self.reference is not None and self.hparams.reference_device == "cpu":
+            self.reference.to("cpu")
+        if self.hparams.offload_evaluators:
+            for ev in (self.geometry_evaluator, self.video_evaluator):
+                if ev is not None:
+                    ev.to("cpu")
+
+    # ------------------------------------------------------------------ rollouts and rewards
+
+    def context_seeds(self, batch: Mapping[str, Any], stream: int, step: int) -> list[int]:
+        """One rollout seed per context from ``(seed, stream, step, context index)``.
+
+        The context index is the dataset's ``index`` when the batch carries one, so a context's
+        rollouts do not depend on the batch or the rank it lands on (one process with a batch of
+        two matches two processes with one each), and a resumed run repeats the noise of an
+        uninterrupted one without saving generator states.
+        """
+        B = batch["frames"].shape[0]
+        if "index" in batch:
+            index = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1).tolist()]
+        else:
+            index = [self.global_rank * B + b for b in range(B)]
+        return [_mix(self.hparams.seed, stream, step, i) for i in index]
+
+    @torch.no_grad()
+    def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
+        """``group_size`` SDE rollouts per context of ``batch``; rollout ``i`` is of context ``i // G``."""
+        h = self.hparams
+        frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
+        if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
+            raise ValueError(
+                "a GRPO batch needs frames (B, T, 3, H, W) and actions (B, T-1, 6), got "
+                f"{tuple(frames.shape)} and {tuple(actions.shape)}"
+            )
+        was_training = self.world_model.training
+        self.world_model.eval()
+        try:
+            parts = [
+                rollout(
+                    self.world_model,
+                    self.autoencoder,
+                    frames[b : b + 1, 0],
+                    actions[b : b + 1],
+                    group_size,
+                    num_steps=h.num_steps,
+                    shift=h.shift,
+                    eta=h.eta,
+                    noise_form=h.noise_form,
+                    cfg_scale=h.cfg_scale,
+                    same_noise=h.same_noise,
+                    seed=seed,
+                )
+                for b, seed in enumerate(seeds)
+            ]
+        finally:
+            self.world_model.train(was_training)
+        return _concat(parts)
+
+    @torch.no_grad()
+    def evaluate(self, video: torch.Tensor) -> Evaluation:
+        """The frozen evaluators' reading of ``video (N, T, 3, H, W)``."""
+        return Evaluation(
+            geometry=self._run_evaluator(self.geometry_evaluator, video),
+            video=self._run_evaluator(self.video_evaluator, video),
+        )
+
+    def _run_evaluator(self, evaluator: nn.Module | None, video: torch.Tensor):
+        if evaluator is None:
+            return None
+        if not self.hparams.offload_evaluators:
+            return evaluator(video)
+        evaluator.to(video.device)
+        try:
+            return evaluator(video)
+        finally:
+            evaluator.to("cpu")
+
+    # ------------------------------------------------------------------ the policy's transition
+
+    def transition(
+        self, net: nn.Module, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean ``(n, C, T', h, w)`` and std ``(n,)`` of ``p(x_{k+1} | x_k)`` under ``net``.
+
+        For rollouts ``rows (n,)`` at their steps ``k (n,)``; the same math as the sampler's step.
+        """
+        device = next(net.parameters()).device
+        x_t = traj.states[k, rows].to(device)  # (n, C, T', h, w)
+        t = traj.timesteps[k].to(device)  # (n,)
+        t_next = traj.timesteps[k + 1].to(device)  # (n,)
+        context_latent = traj.context_latent[rows].to(device)  # (n, C, 1, h, w)
+        actions = traj.actions[rows].to(device)  # (n, T-1, 6)
+        v = predict(
+            net, x_t, t, context_latent, actions, cfg_scale=traj.cfg_scale
+        ).float()  # (n, C, T', h, w)
+        mean, std = sde_transition(v, x_t, t, t_next, eta=traj.eta, noise_form=traj.noise_form)
+        return mean.to(self.device), std.to(self.device)  # (n, C, T', h, w), (n,)
+
+    def _update(
+        self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
+    ) -> dict[str, float]:
+        """Accumulate the gradient of eq. 10 (+ beta KL) over trained steps and rollouts.
+
+        One backward per (trained step, chunk of rollouts): memory holds one step's graph.
+        """
+        h = self.hparams
+        N, S_train = steps.shape
+        # by default one group per forward: the shapes of the rollout's own forwards, so at the first
+        # update the recomputed log-probs equal the stored ones bit for bit
+        chunk = h.micro_batch_size or h.group_size
+        scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 10 over every rollout of this rank
+        n = NUM_CONTEXT_FRAMES
+        sums = dict.fromkeys(("loss", "ratio_mean", "clip_frac", "approx_kl", "kl_ref"), 0.0)
+        for j in range(S_train):
+            for lo in range(0, N, chunk):
+                rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
+                k = steps[rows, j]  # (c,)
+                mean, std = self.transition(self.world_model, traj, k, rows)  # (c, C, T', h, w), (c,)
+                x_next = traj.states[k + 1, rows]  # (c, C, T', h, w)
+                log_prob = transition_log_prob(x_next, mean, std, num_context_frames=n)  # (c,)
+                old = traj.log_probs[k, rows]  # (c,)
+                ratio = likelihood_ratio(log_prob, old)  # (c,)
+                loss_i = clipped_surrogate(
+                    ratio, advantages[rows], clip_range=h.clip_range, adv_clip_max=h.adv_clip_max
+                )  # (c,) eq. 10
+                kl = torch.zeros_like(loss_i)  # (c,)
+                if self.reference is not None:
+                    with torch.no_grad():
+                        ref_mean, _ = self.transition(self.reference, traj, k, rows)  # (c, C, T', h, w)
+                    kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
+                    loss_i = loss_i + h.kl_beta * kl
+                mask = valid[rows]  # (c,)
+                loss = torch.where(mask, loss_i, torch.zeros_like(loss_i)).sum() * scale
+                self.manual_backward(loss)
+                with torch.no_grad():
+                    sums["loss"] += loss.item()
+                    if mask.any():
+                        w = int(mask.sum())
+                        sums["ratio_mean"] += ratio[mask].sum().item()
+                        sums["clip_frac"] += clip_fraction(ratio[mask], h.clip_range).item() * w
+                        sums["approx_kl"] += approx_kl(log_prob[mask], old[mask]).item() * w
+                        sums["kl_ref"] += kl[mask].sum().item()
+        denom = max(1, int(valid.sum()) * S_train)
+        return {key: value if key == "loss" else value / denom for key, value in sums.items()}
+
+    # ------------------------------------------------------------------ one GRPO iteration
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        h = self.hparams
+        start = time.perf_counter()
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+        opt = self.optimizers()
+        iteration = self.global_step // h.inner_epochs
+        traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, iteration))
+        scores = self.rewards(traj, batch, self.evaluate(traj.video))  # name -> (N,)
+        advantages, stats = group_advantages(scores, h.group_size, self.rewards.weights)  # (N,), eq. 9
+        valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
+        N = advantages.shape[0]
+        step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
+        steps = trained_steps(
+            h.num_steps, h.timestep_fraction, N, selection=h.timestep_selection, generator=step_gen
+        )
+        steps = steps.to(self.device)  # (N, S_train)
+        advantages, valid = advantages.to(self.device), valid.to(self.device)
+
+        # the policy is the deterministic network: rollouts and update both run it in eval mode
+        self.world_model.eval()
+        for _ in range(h.inner_epochs):
+            opt.zero_grad(set_to_none=True)
+            diag = self._update(traj, advantages, valid, steps)
+            grad_norm = self._clip_gradients()
+            opt.step()
+
+        summed = self._summed(scores)[valid]  # (N_valid,)
+        logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
+        logs.update({k: torch.tensor(v, dtype=torch.float32) for k, v in diag.items()})
+        logs["reward/sum/mean"] = summed.float().mean() if summed.numel() else torch.tensor(float("nan"))
+        adv_valid = advantages[valid].float()
+        logs["adv/mean"] = adv_valid.mean() if adv_valid.numel() else torch.tensor(0.0)
+        logs["adv/std"] = adv_valid.std(correction=0) if adv_valid.numel() else torch.tensor(0.0)
+        logs["adv/abs_max"] = advantages.abs().max().float()
+        logs["grad_norm"] = grad_norm.cpu()
+        logs["sec_per_iter"] = torch.tensor(time.perf_counter() - start)
+        if self.device.type == "cuda":
+            logs["peak_mem_gb"] = torch.tensor(torch.cuda.max_memory_allocated(self.device) / 2**30)
+        logs = {k: v.detach().to(self.device) for k, v in logs.items()}
+        self.log_dict(logs, on_step=True, batch_size=batch["frames"].shape[0])
+        self.log_dict(
+            {"reward": logs["reward/sum/mean"], "kl": logs["kl_ref"]},
+            on_step=True,
+            prog_bar=True,
+            logger=False,
+            batch_size=batch["frames"].shape[0],
+        )
+        G = h.group_size
+        self.last_rollout = {
+            "video": traj.video[:G].detach().cpu(),
+            "actions": traj.actions[:G].detach().cpu(),
+            "rewards": {name: r[:G].detach().cpu() for name, r in scores.items()},
+            "advantages": advantages[:G].detach().cpu(),
+        }
+
+    def _summed(self, scores: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``sum_k w_k r_k`` per rollout, ``(N,)``."""
+        return torch.stack([scores[name] * self.rewards.weights[name] for name in scores], dim=-1).sum(-1)
+
+    def _clip_gradients(self) -> torch.Tensor:
+        params = [p for p in self.policy_parameters() if p.grad is not None]
+        max_norm = self.hparams.max_grad_norm
+        norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm is not None else math.inf)
+        if hasattr(norm, "full_tensor"):  # a DTensor under FSDP2: the norm over every shard
+            norm = norm.full_tensor()
+        return norm.detach().float()
+
+    # ------------------------------------------------------------------ validation and held-out tables
+
+    @torch.no_grad()
+    def score_contexts(
+        self, batch: Mapping[str, Any], group_size: int, stream: int
+    ) -> dict[str, torch.Tensor]:
+        """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each."""
+        traj = self.sample(batch, group_size, self.context_seeds(batch, stream, 0))
+        evaluation = self.evaluate(traj.video)
+        out = {}
+        if evaluation.geometry is not None:
+            m = self.metric_rewards
+            out["T"] = -m["trans"](traj, batch, evaluation)
+            out["R"] = -m["rot"](traj, batch, evaluation)
+            out["DTRI"] = m["dtri"](traj, batch, evaluation)
+        if evaluation.video is not None:
+            out["V"] = self.metric_rewards["video"](traj, batch, evaluation)
+        scores = self.rewards(traj, batch, evaluation)
+        out["reward"] = self._summed(scores)
+        return out
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        out = self.score_contexts(batch, self.hparams.val_group_size, stream=2)
+        n = out["reward"].shape[0]
+        for key, value in out.items():
+            finite = value[torch.isfinite(value)]
+            if finite.numel():
+                self.log(f"val/{key}", finite.mean(), batch_size=n, sync_dist=True, prog_bar=key == "reward")
+
+    def heldout_metrics(self, regime: str, num_sequences: int) -> dict[str, float]:
+        """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``."""
+        batch = self._heldout_batch(regime, num_sequences)
+        out = self.score_contexts(batch, self.hparams.val_group_size, stream=3)
+        result = {}
+        for key in ("T", "R", "V", "DTRI"):
+            value = out.get(key)
+            finite = value[torch.isfinite(value)] if value is not None else torch.empty(0)
+            result[key] = finite.mean().item() if finite.numel() else float("nan")
+        return result
+
+    def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, torch.Tensor]:
+        key = f"{regime}:{num_sequences}"
+        if key not in self._heldout:
+            from rlwg.data.synthetic import heldout_batch
+
+            self._heldout[key] = heldout_batch(regime, num_sequences, seed=self.hparams.heldout_seed)
+        return {
+            k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
+        }
+
+
+def _frozen(module: nn.Module) -> nn.Module:
+    module.eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module
+
+
+def _blocks(net: nn.Module) -> nn.ModuleList:
+    blocks = getattr(net, "blocks", None)
+    if not isinstance(blocks, nn.ModuleList):
+        raise ValueError(
+            f"{type(net).__name__} has no `blocks` ModuleList to shard or checkpoint; "
+            "FSDP2 and activation checkpointing wrap the transformer blocks"
+        )
+    return blocks
+
+
+def _mix(*parts: int) -> int:
+    """A 63-bit seed from integers (splitmix64 rounds), stable across runs and processes."""
+    x = 0x9E3779B97F4A7C15
+    for p in parts:
+        x = (x ^ (int(p) & 0xFFFFFFFFFFFFFFFF)) * 0xBF58476D1CE4E5B9 & 0xFFFFFFFFFFFFFFFF
+        x ^= x >> 31
+    return x & 0x7FFFFFFFFFFFFFFF
+
+
+def _check_options(args: dict[str, Any]) -> None:
+    if args["group_size"] < 2:
+        raise ValueError(
+            f"group_size must be >= 2 (a group advantage needs several rollouts), got {args['group_size']}"
+        )
+    if args["inner_epochs"] < 1:
+        raise ValueError(f"inner_epochs must be >= 1, got {args['inner_epochs']}")
+    if args["kl_beta"] < 0:
+        raise ValueError(f"kl_beta must be >= 0, got {args['kl_beta']}")
+    if args["reference_device"] not in ("same", "cpu"):
+        raise ValueError(f"reference_device must be 'same' or 'cpu', got {args['reference_device']!r}")
+    if args["timestep_selection"] not in ("first", "random"):
+        raise ValueError(
+            f"timestep_selection must be 'first' or 'random', got {args['timestep_selection']!r}"
+        )
+    if args["micro_batch_size"] is not None and args["micro_batch_size"] < 1:
+        raise ValueError(f"micro_batch_size must be >= 1 or None, got {args['micro_batch_size']}")
+    if not 0.0 <= args["eta"] <= 1.0 or args["eta"] == 0.0:
+        raise ValueError(
+            f"eta must lie in (0, 1], got {args['eta']}: GRPO needs a stochastic sampler (eta = 0 is the ODE)"
+        )
+
+
+def _concat(parts: Sequence[Trajectory]) -> Trajectory:
+    """One Trajectory of the rollouts of several, in order (rollout dim 1 of the per-step tensors)."""
+    first = parts[0]
+    if len(parts) == 1:
+        return first
+    return Trajectory(
+        states=torch.cat([p.states for p in parts], dim=1),  # (S+1, N, C, T', h, w)
+        means=torch.cat([p.means for p in parts], dim=1),  # (S, N, C, T', h, w)
+        stds=torch.cat([p.stds for p in parts], dim=1),  # (S, N)
+        timesteps=first.timesteps,  # (S+1,)
+        log_probs=torch.cat([p.log_probs for p in parts], dim=1),  # (S, N)
+        video=torch.cat([p.video for p in parts]),  # (N, T, 3, H, W)
+        context_latent=torch.cat([p.context_latent for p in parts]),  # (N, C, 1, h, w)
+        actions=torch.cat([p.actions for p in parts]),  # (N, T-1, 6)
+        group_size=first.group_size,
+        eta=first.eta,
+        noise_form=first.noise_form,
+        cfg_scale=first.cfg_scale,
+    )

@@ -1,0 +1,281 @@
+"""GRPOModule on a tiny world model written here (it follows the WorldModel protocol).
+
+The toy world: a "video" of T = 2 frames of 1 x 1 pixels; frame 0 is the context, frame 1 is drawn
+from a two-mode distribution (dark grey or light grey) by a small velocity MLP fitted here with
+flow matching. The toy reward prefers the light mode, so its optimum is known: every rollout light.
+"""
+
+import copy
+
+import lightning as L
+import pytest
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+from rlwg.diffusion import predict, sde_transition
+from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.training.grpo import GRPOModule
+
+LIGHT, DARK = 0.8, 0.2
+
+
+class ToyFlow(nn.Module):
+    """A velocity MLP on the generated frame's 3 channels; the context frame's velocity is 0."""
+
+    prediction_type = "velocity"
+
+    def __init__(self, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(4, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 3)
+        )
+
+    def forward(self, x_t, sigma, context_latent, actions, *, action_mask=None):
+        x1 = x_t[:, :, 1, 0, 0]  # (B, 3)
+        v1 = self.net(torch.cat([x1, sigma[:, 1:2]], dim=1))  # (B, 3)
+        out = torch.zeros_like(x_t)  # (B, 3, 2, 1, 1)
+        out[:, :, 1, 0, 0] = v1
+        return out
+
+    def latent_shape(self, T, H, W):
+        return (3, T, H, W)
+
+    def trainable_modules(self):
+        return [self.net]
+
+
+class LightReward:
+    """Higher for a brighter generated frame: ``-(mean(frame 1) - LIGHT)^2``."""
+
+    name = "light"
+    higher_is_better = True
+
+    def __call__(self, rollout, context, evaluation):
+        return -((rollout.video[:, 1].mean(dim=(1, 2, 3)) - LIGHT) ** 2)
+
+
+class Contexts(Dataset):
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        return {
+            "frames": torch.full((2, 3, 1, 1), 0.5),
+            "actions": torch.zeros(1, 6),
+            "index": i,
+        }
+
+
+def _fit_toy_flow(seed: int = 0, iters: int = 400) -> ToyFlow:
+    g = torch.Generator().manual_seed(seed)
+    model = ToyFlow()
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(iters):
+        light = torch.rand(256, 1, generator=g) < 0.5
+        x0 = torch.where(light, LIGHT, DARK).expand(256, 3) * 2 - 1 + 0.03 * torch.randn(256, 3, generator=g)
+        eps = torch.randn(256, 3, generator=g)
+        t = torch.rand(256, 1, generator=g)
+        xt = (1 - t) * x0 + t * eps
+        v = model.net(torch.cat([xt, t], dim=1))
+        loss = ((v - (eps - x0)) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model
+
+
+@pytest.fixture(scope="module")
+def toy_flow():
+    torch.manual_seed(0)
+    return _fit_toy_flow()
+
+
+def _light_fraction(module: GRPOModule, n: int = 256) -> float:
+    batch = {
+        "frames": torch.full((1, 2, 3, 1, 1), 0.5),
+        "actions": torch.zeros(1, 1, 6),
+        "index": torch.tensor([0]),
+    }
+    traj = module.sample(batch, n, [12345])
+    brightness = traj.video[:, 1].mean(dim=(1, 2, 3))  # (n,)
+    return (brightness > 0.5).float().mean().item()
+
+
+def _module(world_model, **overrides) -> GRPOModule:
+    kwargs = dict(
+        world_model=world_model,
+        autoencoder=PixelAutoencoder(),
+        rewards=[LightReward()],
+        group_size=8,
+        num_steps=8,
+        eta=1.0,
+        shift=1.0,
+        kl_beta=0.0,
+        lr=2e-3,
+        weight_decay=0.0,
+        clip_range=0.2,
+        max_grad_norm=1.0,
+    )
+    kwargs.update(overrides)
+    return GRPOModule(**kwargs)
+
+
+def _trainer(max_steps: int, **kw) -> L.Trainer:
+    return L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_steps=max_steps,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        **kw,
+    )
+
+
+def test_toy_task_reaches_the_preferred_mode(toy_flow):
+    module = _module(copy.deepcopy(toy_flow))
+    before = _light_fraction(module)
+    assert 0.25 < before < 0.75, f"the fitted toy flow should be bimodal, light fraction {before}"
+    _trainer(40).fit(module, DataLoader(Contexts(64), batch_size=2))
+    after = _light_fraction(module)
+    assert after > 0.9 and after > before + 0.2, (before, after)
+
+
+def test_first_update_has_ratio_one_and_zero_kl(toy_flow):
+    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1)
+    batch = next(iter(DataLoader(Contexts(4), batch_size=2)))
+    traj = module.sample(batch, 8, module.context_seeds(batch, 0, 0))
+    for k, lo in [(0, 0), (1, 8), (2, 0)]:
+        rows = torch.arange(lo, lo + 8)  # one group per forward, as the rollout and the update run it
+        ks = torch.full((8,), k)
+        mean, std = module.transition(module.world_model, traj, ks, rows)
+        ref_mean, _ = module.transition(module.reference, traj, ks, rows)
+        from rlwg.diffusion import transition_log_prob
+
+        log_prob = transition_log_prob(traj.states[k + 1, rows], mean, std)
+        assert torch.equal(torch.exp(log_prob - traj.log_probs[k, rows]), torch.ones(8))
+        assert torch.equal(mean[:, :, 1:], ref_mean[:, :, 1:])
+
+
+def _reference_gradient(model, traj, advantages, steps, *, clip_range, beta, ref_model):
+    """Eq. 10 + beta KL over every trained step in one float64 graph, the Gaussian written out by hand."""
+    model = copy.deepcopy(model).double()
+    ref_model = copy.deepcopy(ref_model).double()
+    N, S_train = steps.shape
+    total = 0.0
+    for i in range(N):
+        for j in range(S_train):
+            k = int(steps[i, j])
+            x_t = traj.states[k, i : i + 1].double()
+            x_next = traj.states[k + 1, i : i + 1].double()
+            t, t_next = traj.timesteps[k].double(), traj.timesteps[k + 1].double()
+            ctx, act = traj.context_latent[i : i + 1].double(), traj.actions[i : i + 1].double()
+            mean, std = sde_transition(predict(model, x_t, t, ctx, act), x_t, t, t_next, eta=traj.eta)
+            with torch.no_grad():
+                ref_mean, _ = sde_transition(
+                    predict(ref_model, x_t, t, ctx, act), x_t, t, t_next, eta=traj.eta
+                )
+            d = (x_next - mean)[:, :, 1:]
+            s = std[0]
+            log_prob = (
+                -(d**2) / (2 * s**2) - torch.log(s) - 0.5 * torch.log(torch.tensor(2 * torch.pi))
+            ).mean()
+            rho = torch.exp(log_prob - traj.log_probs[k, i].double())
+            A = float(advantages[i])
+            surrogate = -torch.minimum(rho * A, rho.clamp(1 - clip_range, 1 + clip_range) * A)
+            kl = (((mean - ref_mean)[:, :, 1:]) ** 2 / (2 * s**2)).mean()
+            total = total + (surrogate + beta * kl) / (N * S_train)
+    total.backward()
+    return [p.grad for p in model.parameters()]
+
+
+@pytest.mark.parametrize("selection", ["first", "random"])
+def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection):
+    torch.manual_seed(0)
+    policy = copy.deepcopy(toy_flow)
+    module = _module(policy, kl_beta=0.5, num_steps=5, timestep_fraction=0.6, timestep_selection=selection)
+    # move the policy away from the reference so that ratio != 1 and the KL is not zero
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    batch = next(iter(DataLoader(Contexts(4), batch_size=2)))
+    ref_traj_model = module.reference
+    traj = module.sample(batch, 4, module.context_seeds(batch, 0, 0))
+    # rollouts from the reference play the old policy, so ratios are away from 1 and some get clipped
+    traj_old = copy.deepcopy(traj)
+    with torch.no_grad():
+        N = traj.video.shape[0]
+        for k in range(5):
+            mean, std = module.transition(ref_traj_model, traj, torch.full((N,), k), torch.arange(N))
+            from rlwg.diffusion import transition_log_prob
+
+            traj_old.log_probs[k] = transition_log_prob(traj.states[k + 1], mean, std)
+    advantages = torch.linspace(-1.5, 1.5, N)
+    valid = torch.ones(N, dtype=torch.bool)
+    gen = torch.Generator().manual_seed(3)
+    from rlwg.training.grpo_loss import trained_steps
+
+    steps = trained_steps(5, 0.6, N, selection=selection, generator=gen)
+    module.manual_backward = lambda loss: loss.backward()
+    module.world_model.zero_grad()
+    diag = module._update(traj_old, advantages, valid, steps)
+    got = [p.grad.double() for p in module.world_model.parameters()]
+    want = _reference_gradient(
+        module.world_model,
+        traj_old,
+        advantages,
+        steps,
+        clip_range=module.hparams.clip_range,
+        beta=0.5,
+        ref_model=module.reference,
+    )
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=2e-4, atol=1e-7)
+    assert diag["kl_ref"] > 0 and diag["ratio_mean"] != 1.0
+
+
+def test_invalid_rollouts_contribute_no_gradient(toy_flow):
+    module = _module(copy.deepcopy(toy_flow), kl_beta=0.5, num_steps=4)
+    batch = next(iter(DataLoader(Contexts(2), batch_size=1)))
+    traj = module.sample(batch, 4, module.context_seeds(batch, 0, 0))
+    from rlwg.training.grpo_loss import trained_steps
+
+    steps = trained_steps(4, 0.6, 4)
+    module.manual_backward = lambda loss: loss.backward()
+    adv = torch.tensor([1.0, -1.0, 0.5, -0.5])
+    with torch.no_grad():
+        for p in module.world_model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+
+    def grads(valid):
+        module.world_model.zero_grad()
+        module._update(traj, adv, valid, steps)
+        return torch.cat([p.grad.flatten() for p in module.world_model.parameters()])
+
+    all_valid = grads(torch.tensor([True, True, True, True]))
+    two_invalid = grads(torch.tensor([True, False, True, False]))
+    only_first = grads(torch.tensor([True, False, False, False]))
+    only_third = grads(torch.tensor([False, False, True, False]))
+    torch.testing.assert_close(two_invalid, only_first + only_third, rtol=1e-5, atol=1e-8)
+    assert not torch.allclose(all_valid, two_invalid)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"group_size": 1}, "group_size"),
+        ({"eta": 0.0}, "eta"),
+        ({"reference_device": "gpu"}, "reference_device"),
+        ({"timestep_selection": "last"}, "timestep_selection"),
+        ({"inner_epochs": 0}, "inner_epochs"),
+    ],
+)
+def test_bad_options_raise(toy_flow, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        _module(toy_flow, **kwargs)
