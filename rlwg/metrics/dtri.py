@@ -9,8 +9,7 @@ from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
 from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_pair_ratios, _dtri_update
-
-SAMPLING_MODES = ("nearest", "bilinear")
+from rlwg.ops.reference import SAMPLING_MODES
 
 
 class DTRI(Metric):
