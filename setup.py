@@ -24,11 +24,14 @@ def _extensions():
         return []
     force_cuda = os.environ.get("FORCE_CUDA", "0") == "1"
     use_cuda = bool(cu) and CUDA_HOME is not None and (torch.cuda.is_available() or force_cuda)
-    cxx = ["-O3", "-std=c++17", "-fopenmp"]
+    cxx = ["-O3", "-fopenmp"]
     extra = {"cxx": cxx}
     macros = [("TORCH_EXTENSION_NAME", "_C")]
     if use_cuda:
-        extra["nvcc"] = ["-O3", "-std=c++17", "--use_fast_math", "-lineinfo"]
+        # No fast math and no FMA contraction: the CUDA kernels then do the same IEEE float
+        # operations as the CPU kernels and the PyTorch reference (DTRI counts agree exactly,
+        # so3 keeps its accuracy near 0 and pi); the kernels are bound by memory, not arithmetic.
+        extra["nvcc"] = ["-O3", "--fmad=false", "-lineinfo"]
         macros.append(("RLWG_WITH_CUDA", None))
         return [
             CUDAExtension(
