@@ -1,0 +1,140 @@
+"""The synthetic world as a ``Dataset`` and a ``LightningDataModule``."""
+
+import hashlib
+import json
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
+
+EVAL_REGIMES = ("seen", "counterfactual", "unseen")
+
+
+class SyntheticSequenceDataset(Dataset):
+    """``num_sequences`` sequences of ``regime`` / ``split``, rendered on the fly (deterministic per index).
+
+    With ``cache_dir``, each rendered sample is stored as a ``.pt`` file under a folder named by a hash
+    of every argument that changes the pixels, and read back on later requests.
+    """
+
+    def __init__(
+        self,
+        regime: str = "seen",
+        split: str = "train",
+        num_sequences: int = 1000,
+        *,
+        height: int = 64,
+        width: int = 64,
+        num_frames: int = 13,
+        fps: float = 4.0,
+        hfov_deg: float = 70.0,
+        ssaa: int = 1,
+        counterfactual: str | None = None,
+        cache_dir: str | Path | None = None,
+        device: str = "cpu",
+    ):
+        get_regime(regime)
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
+        if not 0 < num_sequences <= SEED_BLOCK:
+            raise ValueError(f"num_sequences must be in (0, {SEED_BLOCK}], got {num_sequences}")
+        self.regime, self.split, self.num_sequences = regime, split, num_sequences
+        self.options = dict(
+            height=height,
+            width=width,
+            num_frames=num_frames,
+            fps=fps,
+            hfov_deg=hfov_deg,
+            ssaa=ssaa,
+            counterfactual=counterfactual,
+        )
+        self.device = device
+        self.cache = None
+        if cache_dir is not None:
+            key = json.dumps({"regime": regime, "split": split, **self.options}, sort_keys=True)
+            self.cache = Path(cache_dir) / f"{regime}_{split}_{hashlib.sha1(key.encode()).hexdigest()[:12]}"
+            self.cache.mkdir(parents=True, exist_ok=True)
+            (self.cache / "options.json").write_text(key)
+
+    def __len__(self) -> int:
+        return self.num_sequences
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < self.num_sequences:
+            raise IndexError(f"index {index} out of range for {self.num_sequences} sequences")
+        path = self.cache / f"{index:07d}.pt" if self.cache is not None else None
+        if path is not None and path.exists():
+            return torch.load(path, weights_only=True)
+        sample = sample_sequence(self.regime, self.split, index, device=self.device, **self.options)
+        if path is not None:
+            tmp = path.with_suffix(".tmp")
+            torch.save(sample, tmp)
+            tmp.replace(path)  # atomic, so parallel workers never read a half-written file
+        return sample
+
+
+class SyntheticDataModule(L.LightningDataModule):
+    """Train / val loaders of ``regime`` and test loaders of every evaluation regime.
+
+    ``train`` and ``val`` draw from disjoint scene seeds of ``regime``; the test loaders (``eval`` split,
+    ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both.
+    """
+
+    def __init__(
+        self,
+        regime: str = "seen",
+        num_train: int = 2000,
+        num_val: int = 64,
+        num_eval: int = 200,
+        height: int = 64,
+        width: int = 64,
+        num_frames: int = 13,
+        fps: float = 4.0,
+        hfov_deg: float = 70.0,
+        ssaa: int = 1,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        cache_dir: str | None = None,
+        eval_regimes: tuple[str, ...] = EVAL_REGIMES,
+    ):
+        super().__init__()
+        for name in (regime, *eval_regimes):
+            if name not in REGIMES:
+                raise ValueError(f"unknown regime {name!r}; choose one of {tuple(REGIMES)}")
+        self.save_hyperparameters()
+        self.regime, self.eval_regimes = regime, tuple(eval_regimes)
+        self.batch_size, self.num_workers = batch_size, num_workers
+        self.num = {"train": num_train, "val": num_val, "eval": num_eval}
+        self.options = dict(
+            height=height,
+            width=width,
+            num_frames=num_frames,
+            fps=fps,
+            hfov_deg=hfov_deg,
+            ssaa=ssaa,
+            cache_dir=cache_dir,
+        )
+
+    def dataset(self, regime: str, split: str) -> SyntheticSequenceDataset:
+        return SyntheticSequenceDataset(regime, split, self.num[split], **self.options)
+
+    def _loader(self, dataset: Dataset, shuffle: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset(self.regime, "train"), shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset(self.regime, "val"), shuffle=False)
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return [self._loader(self.dataset(name, "eval"), shuffle=False) for name in self.eval_regimes]

@@ -1,0 +1,105 @@
+"""Evaluation regimes of the paper (section 4, "Evaluation Regimes") for the synthetic world, and the
+function that turns ``(regime, split, index)`` into one sequence sample.
+
+- ``seen``: the training scene families with the training action distribution (robot, mostly
+  gentle left turns).
+- ``counterfactual``: the seen regime's scenes and start frames with counterfactual actions (by
+  default the exact mirror); the video is the true render along the counterfactual trajectory.
+- ``unseen``: held-out scene families (other layouts, palettes, textures) and another motion style
+  (walking with stronger bob and sway, S-curves biased to the right).
+
+Seeds: each (scene group, split) owns a block of :data:`SEED_BLOCK` scene seeds, so train, val and
+eval sets never share a scene and every index always gives the same sequence.
+"""
+
+from dataclasses import dataclass
+
+import torch
+
+from rlwg.data.counterfactual import COUNTERFACTUALS
+from rlwg.data.synthetic.render import default_intrinsics, render
+from rlwg.data.synthetic.scene import SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
+from rlwg.data.synthetic.trajectory import MOTION_STYLES, sample_trajectory
+from rlwg.geometry import actions_to_poses
+
+SPLITS = ("train", "val", "eval")
+SEED_BLOCK = 1_000_000
+
+
+@dataclass(frozen=True)
+class Regime:
+    name: str
+    families: tuple[str, ...]
+    motion: str
+    seed_group: int  # regimes sharing a group share their scenes (counterfactual reuses seen)
+    counterfactual: str | None = None
+
+
+REGIMES = {
+    "seen": Regime("seen", SEEN_FAMILIES, "robot", seed_group=0),
+    "counterfactual": Regime("counterfactual", SEEN_FAMILIES, "robot", seed_group=0, counterfactual="mirror"),
+    "unseen": Regime("unseen", UNSEEN_FAMILIES, "walk", seed_group=1),
+}
+
+
+def get_regime(name: str) -> Regime:
+    if name not in REGIMES:
+        raise ValueError(f"unknown regime {name!r}; choose one of {tuple(REGIMES)}")
+    return REGIMES[name]
+
+
+def scene_seed(regime: str, split: str, index: int) -> int:
+    """The scene (and trajectory) seed of sample ``index`` of ``split`` in ``regime``."""
+    group = get_regime(regime).seed_group
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
+    if not 0 <= index < SEED_BLOCK:
+        raise ValueError(f"index must be in [0, {SEED_BLOCK}), got {index}")
+    return (group * len(SPLITS) + SPLITS.index(split) + 1) * SEED_BLOCK + index
+
+
+def sample_sequence(
+    regime: str,
+    split: str,
+    index: int,
+    *,
+    height: int = 64,
+    width: int = 64,
+    num_frames: int = 13,
+    fps: float = 4.0,
+    hfov_deg: float = 70.0,
+    ssaa: int = 1,
+    counterfactual: str | None = None,
+    device: str | torch.device = "cpu",
+) -> dict:
+    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU.
+
+    ``counterfactual`` overrides the regime's counterfactual (a key of ``COUNTERFACTUALS``).
+    """
+    spec = get_regime(regime)
+    seed = scene_seed(regime, split, index)
+    cf = counterfactual if counterfactual is not None else spec.counterfactual
+    if cf is not None and cf not in COUNTERFACTUALS:
+        raise ValueError(f"unknown counterfactual {cf!r}; choose one of {tuple(COUNTERFACTUALS)}")
+    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, num_frames=num_frames, fps=fps)
+    actions = traj.actions
+    if cf is not None:
+        actions = COUNTERFACTUALS[cf](actions)
+    R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
+    # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.
+    path = torch.cat([traj.ground_path, traj.ground_path * torch.tensor([-1.0, 1.0])])
+    family = spec.families[seed % len(spec.families)]
+    scene = Scene.sample(seed, family, camera_height=traj.camera_height, keep_clear=path)
+    K = default_intrinsics(height, width, hfov_deg)
+    frames, depth = render(scene, R.to(device), t.to(device), K.to(device), height, width, ssaa=ssaa)
+    return {
+        "frames": frames.cpu(),  # (T, 3, H, W)
+        "depth": depth.cpu(),  # (T, H, W)
+        "R": R,  # (T, 3, 3)
+        "t": t,  # (T, 3)
+        "K": K,  # (3, 3)
+        "actions": actions,  # (T-1, 6)
+        "index": index,
+        "scene_seed": seed,
+        "regime": regime,
+    }

@@ -1,0 +1,245 @@
+"""Batched analytic ray casting of a :class:`Scene`: RGB and exact z-depth for any poses and intrinsics.
+
+Every pixel of every frame is one ray ``o + s d`` with ``d = R K^-1 (u, v, 1)``; since ``d`` has unit
+z in the camera frame, the ray parameter ``s`` of the first hit *is* the z-depth. Intersections with
+all primitives are computed at once as ``(T, HW, P)`` tensors (no loops over pixels or primitives),
+so the same code runs on CPU or CUDA. Sky pixels get depth ``inf`` (invalid, CONVENTIONS.md).
+"""
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rlwg.data.synthetic.scene import Scene
+from rlwg.data.synthetic.textures import shade_albedo, value_noise
+from rlwg.geometry import euler_to_matrix
+
+_EPS = 1e-4  # nearest admissible hit, metres along the ray's z
+
+
+def default_intrinsics(H: int, W: int, hfov_deg: float = 70.0) -> Tensor:
+    """``(3, 3)`` intrinsics: ``fx = fy = (W / 2) / tan(hfov / 2)``, principal point on the image centre."""
+    if H <= 0 or W <= 0 or not 0.0 < hfov_deg < 180.0:
+        raise ValueError(f"need H, W > 0 and 0 < hfov_deg < 180, got H={H}, W={W}, hfov_deg={hfov_deg}")
+    f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+def render(
+    scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int, ssaa: int = 1
+) -> tuple[Tensor, Tensor]:
+    """Render ``scene`` from camera poses ``T_0t = (R (T, 3, 3), t (T, 3))`` (camera -> world = camera 0).
+
+    ``K``: ``(3, 3)`` or per-frame ``(T, 3, 3)``. ``ssaa``: supersampling factor per axis (anti-aliased
+    colour; the depth stays the exact depth at each pixel centre). Returns ``rgb (T, 3, H, W)`` in
+    [0, 1] and ``depth (T, H, W)`` z-depth in metres (``inf`` for sky). Runs on ``R``'s device.
+    Single poses ``(3, 3), (3,)`` give ``(3, H, W), (H, W)``.
+    """
+    single = R.dim() == 2
+    if single:
+        R, t = R[None], t[None]
+    if R.dim() != 3 or R.shape[-2:] != (3, 3) or t.shape != (R.shape[0], 3):
+        raise ValueError(f"expected R (T, 3, 3) and t (T, 3), got {tuple(R.shape)} and {tuple(t.shape)}")
+    if K.shape not in ((3, 3), (R.shape[0], 3, 3)):
+        raise ValueError(f"K must be (3, 3) or (T, 3, 3) with T = {R.shape[0]}, got {tuple(K.shape)}")
+    if int(ssaa) != ssaa or ssaa < 1 or H < 1 or W < 1:
+        raise ValueError(f"need integer ssaa >= 1 and H, W >= 1, got ssaa={ssaa}, H={H}, W={W}")
+    device = R.device
+    scene = scene.to(device)
+    R, t, K = R.float(), t.float(), K.to(device=device, dtype=torch.float32)
+    if ssaa == 1:
+        rgb, depth = _render(scene, R, t, K, H, W)
+    else:
+        s = int(ssaa)
+        # Sub-pixel k of pixel j sits at j + (k + 0.5) / s - 0.5: scale K about the pixel-corner origin.
+        Ks = K.clone()
+        Ks[..., :2, :] *= s
+        Ks[..., 0, 2] += (s - 1) / 2
+        Ks[..., 1, 2] += (s - 1) / 2
+        rgb_s, depth_s = _render(scene, R, t, Ks, H * s, W * s)
+        rgb = F.avg_pool2d(rgb_s, s)  # (T, 3, H, W)
+        if s % 2 == 1:
+            depth = depth_s[:, s // 2 :: s, s // 2 :: s]  # (T, H, W) the centre sub-pixel is the pixel centre
+        else:
+            depth = _trace(scene, *_rays(scene, R, t, K, H, W))[0].reshape(-1, H, W)  # (T, H, W)
+    if single:
+        return rgb[0], depth[0]
+    return rgb, depth
+
+
+def _rays(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
+    """Ray origins ``(T, 3)`` and directions ``(T, HW, 3)`` in the layout frame, unit z in camera frame."""
+    v, u = torch.meshgrid(
+        torch.arange(H, device=R.device, dtype=torch.float32),
+        torch.arange(W, device=R.device, dtype=torch.float32),
+        indexing="ij",
+    )
+    u, v = u.reshape(-1), v.reshape(-1)  # (HW,)
+    fx, fy, cx, cy = K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 2, None], K[..., 1, 2, None]
+    x, y = (u - cx) / fx, (v - cy) / fy  # (HW,) or (T, HW)
+    d_cam = torch.stack(torch.broadcast_tensors(x, y, torch.ones_like(x)), dim=-1)  # (..., HW, 3)
+    yaw = torch.tensor(scene.layout_yaw, device=R.device)
+    Ry_t = euler_to_matrix(torch.zeros_like(yaw), torch.zeros_like(yaw), yaw).transpose(0, 1)  # (3, 3)
+    R_l = Ry_t @ R  # (T, 3, 3) camera -> layout
+    o = t @ Ry_t.transpose(0, 1)  # (T, 3)
+    d = d_cam @ R_l.transpose(1, 2)  # (T, HW, 3)
+    return o, d
+
+
+def _trace(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+    """First hits: ray parameter ``(T, HW)`` (``inf`` = sky) and primitive index ``(T, HW)``.
+
+    Primitive indices: 0 ground, then boxes, cylinders, spheres in the scene's order.
+    """
+    inf = torch.tensor(float("inf"), device=d.device)
+    h = scene.ground_y
+    dx, dy, dz = d.unbind(-1)  # (T, HW)
+    ox, oy, oz = o[:, None, 0:1], o[:, None, 1:2], o[:, None, 2:3]  # (T, 1, 1)
+    hits = [torch.where(dy > 0, (h - o[:, 1:2]) / dy, inf)[..., None]]  # (T, HW, 1) ground (y down)
+
+    if len(scene.box_mat):
+        lo = scene.box_center - scene.box_half  # (M, 3)
+        hi = scene.box_center + scene.box_half  # (M, 3)
+        inv = 1.0 / d[:, :, None, :]  # (T, HW, 1, 3)
+        t0 = (lo[None] - o[:, None]).unsqueeze(1) * inv  # (T, HW, M, 3)
+        t1 = (hi[None] - o[:, None]).unsqueeze(1) * inv  # (T, HW, M, 3)
+        t_near = torch.minimum(t0, t1).amax(-1)  # (T, HW, M)
+        t_far = torch.maximum(t0, t1).amin(-1)  # (T, HW, M)
+        hits.append(torch.where((t_far >= t_near) & (t_near > _EPS), t_near, inf))
+
+    if len(scene.cyl_mat):
+        oc = o[:, None, [0, 2]] - scene.cyl_center[None, :, [0, 2]]  # (T, C, 2)
+        a = (dx * dx + dz * dz)[..., None]  # (T, HW, 1)
+        b = d[..., [0, 2]] @ oc.transpose(1, 2)  # (T, HW, C)
+        c = (oc * oc).sum(-1)[:, None] - scene.cyl_radius**2  # (T, 1, C)
+        disc = b * b - a * c  # (T, HW, C)
+        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, C)
+        y = oy + s * dy[..., None]  # (T, HW, C)
+        ok = (disc > 0) & (s > _EPS) & (y >= scene.cyl_top) & (y <= h)
+        hits.append(torch.where(ok, s, inf))
+
+    if len(scene.sph_mat):
+        oc = o[:, None] - scene.sph_center[None]  # (T, S, 3)
+        a = (d * d).sum(-1, keepdim=True)  # (T, HW, 1)
+        b = d @ oc.transpose(1, 2)  # (T, HW, S)
+        c = (oc * oc).sum(-1)[:, None] - scene.sph_radius**2  # (T, 1, S)
+        disc = b * b - a * c  # (T, HW, S)
+        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, S)
+        hits.append(torch.where((disc > 0) & (s > _EPS) & (c > 0), s, inf))
+
+    del ox, oz
+    return torch.cat(hits, dim=-1).min(dim=-1)  # (T, HW), (T, HW)
+
+
+def _primitive_table(scene: Scene) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per primitive: kind (P,) (0 ground, 1 box, 2 cylinder, 3 sphere), centre, extent (P, 3), material."""
+    dev = scene.box_center.device
+    one = torch.ones(1, 3, device=dev)
+    cyl_ext = torch.stack([scene.cyl_radius, torch.ones_like(scene.cyl_radius), scene.cyl_radius], -1)
+    sph_ext = scene.sph_radius[:, None].expand(-1, 3)
+    kind = torch.cat(
+        [
+            torch.zeros(1, dtype=torch.int64, device=dev),
+            torch.full_like(scene.box_mat, 1),
+            torch.full_like(scene.cyl_mat, 2),
+            torch.full_like(scene.sph_mat, 3),
+        ]
+    )
+    center = torch.cat([torch.zeros(1, 3, device=dev), scene.box_center, scene.cyl_center, scene.sph_center])
+    extent = torch.cat([one, scene.box_half, cyl_ext.reshape(-1, 3), sph_ext.reshape(-1, 3)])
+    mat = torch.cat(
+        [torch.tensor([scene.ground_mat], device=dev), scene.box_mat, scene.cyl_mat, scene.sph_mat]
+    )
+    return kind, center, extent, mat
+
+
+def _render(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
+    T = R.shape[0]
+    o, d = _rays(scene, R, t, K, H, W)  # (T, 3), (T, HW, 3)
+    s, idx = _trace(scene, o, d)  # (T, HW)
+    dirs = d.reshape(-1, 3)  # (N, 3)
+    unit = dirs / dirs.norm(dim=-1, keepdim=True)  # (N, 3)
+    hit = torch.isfinite(s.reshape(-1))  # (N,)
+    rgb = torch.empty(dirs.shape, device=d.device)  # (N, 3)
+    rgb[~hit] = _sky(scene, unit[~hit])
+    s_hit = s.reshape(-1)[hit]  # (n,)
+    origin = o[:, None].expand(T, H * W, 3).reshape(-1, 3)[hit]  # (n, 3)
+    fx = K[..., 0, 0].reshape(-1, 1).expand(T, H * W).reshape(-1)[hit]  # (n,)
+    rgb[hit] = _shade(scene, origin, dirs[hit], unit[hit], s_hit, idx.reshape(-1)[hit], fx)
+    rgb = rgb.reshape(T, H, W, 3).permute(0, 3, 1, 2).contiguous()  # (T, 3, H, W)
+    return rgb, s.reshape(T, H, W)
+
+
+def _mirror(scene: Scene, p: Tensor) -> Tensor:
+    """Carry layout points or directions ``(..., 3)`` back through the scene's mirror for texture lookups."""
+    return p * torch.tensor([scene.mirror, 1.0, 1.0], device=p.device)
+
+
+def _sky(scene: Scene, unit: Tensor) -> Tensor:
+    """Sky colour ``(n, 3)`` of unit directions ``(n, 3)``: gradient, drifting-free clouds, sun glow."""
+    elev = (-unit[:, 1]).clamp_min(0.0)  # (n,)
+    sky = scene.sky_horizon + (scene.sky_zenith - scene.sky_horizon) * elev[:, None] ** 0.6  # (n, 3)
+    m = _mirror(scene, unit)  # (n, 3)
+    plane = m[:, [0, 2]] / (elev[:, None] + 0.08)  # (n, 2) a cloud layer above the camera
+    n = 0.65 * value_noise(plane * 1.5, scene.seed) + 0.35 * value_noise(plane * 4.0 + 3.0, scene.seed + 1)
+    cover = ((n - (1.0 - scene.clouds)) / 0.25 + 0.5).clamp(0.0, 1.0) * (elev * 6.0).clamp(max=1.0)  # (n,)
+    sky = sky + (0.93 * (0.75 + 0.25 * scene.sun) - sky) * (0.85 * cover[:, None])
+    glow = (unit @ scene.light).clamp_min(0.0) ** 64  # (n,)
+    return (sky + 0.6 * glow[:, None] * scene.sun).clamp(0.0, 1.0)
+
+
+def _shade(
+    scene: Scene, origin: Tensor, dirs: Tensor, unit: Tensor, s: Tensor, idx: Tensor, fx: Tensor
+) -> Tensor:
+    """Colour ``(n, 3)`` of hit rays: procedural albedo, sun + sky light, contact darkening, fog."""
+    kind_t, center_t, extent_t, mat_t = _primitive_table(scene)
+    kind, center, extent = kind_t[idx], center_t[idx], extent_t[idx]  # (n,), (n, 3), (n, 3)
+    p = origin + s[:, None] * dirs  # (n, 3) layout frame
+    q = p - center  # (n, 3) relative to the primitive
+    height = scene.ground_y - p[:, 1]  # (n,) above the ground
+
+    axis = (q / extent).abs().argmax(-1)  # (n,) box face: the slab the point lies on
+    n_box = F.one_hot(axis, 3).to(q.dtype) * torch.sign(q)  # (n, 3)
+    n_cyl = q * torch.tensor([1.0, 0.0, 1.0], device=q.device) / extent[:, :1]  # (n, 3)
+    n_sph = q / extent[:, :1]  # (n, 3)
+    n_gnd = torch.tensor([0.0, -1.0, 0.0], device=q.device).expand_as(q)  # (n, 3)
+    k = kind[:, None]
+    normal = torch.where(
+        k == 0, n_gnd, torch.where(k == 1, n_box, torch.where(k == 2, n_cyl, n_sph))
+    )  # (n, 3)
+
+    # Surface coordinates, read at the un-mirrored point so a reflected scene shows mirrored texels.
+    qm, pm = _mirror(scene, q), _mirror(scene, p)  # (n, 3)
+    e = extent
+    uv_gnd = pm[:, [0, 2]]  # (n, 2)
+    uv_box = torch.where(
+        (axis == 0)[:, None],
+        torch.stack([qm[:, 2] + e[:, 2], height], -1),
+        torch.where(
+            (axis == 2)[:, None],
+            torch.stack([qm[:, 0] + e[:, 0], height], -1),
+            torch.stack([qm[:, 0] + e[:, 0], qm[:, 2] + e[:, 2]], -1),
+        ),
+    )  # (n, 2)
+    uv_cyl = torch.stack([e[:, 0] * torch.atan2(qm[:, 2], qm[:, 0]), height], -1)  # (n, 2)
+    uv_sph = torch.stack([qm[:, 0] + 0.6 * qm[:, 1], qm[:, 2] - 0.6 * qm[:, 1]], -1)  # (n, 2)
+    uv = torch.where(
+        k == 0, uv_gnd, torch.where(k == 1, uv_box, torch.where(k == 2, uv_cyl, uv_sph))
+    )  # (n, 2)
+    face_seed = idx * 3 + torch.where(kind == 1, axis, 0) + 7919 * scene.seed  # (n,) faces of a box differ
+
+    cos = (normal * unit).sum(-1).abs().clamp_min(0.2)  # (n,) obliquity
+    footprint = s / (fx * cos)  # (n,) metres per pixel on the surface
+    albedo = shade_albedo(uv, scene.materials[mat_t[idx]], face_seed, footprint)  # (n, 3)
+
+    ndl = normal @ scene.light  # (n,)
+    ndl = torch.where(kind == 3, (ndl + 0.5) / 1.5, ndl).clamp_min(0.0)  # foliage scatters light round
+    sky_light = 0.8 + 0.2 * (-normal[:, 1])  # (n,) up-facing surfaces see more sky
+    contact = torch.where(kind == 0, 1.0, 1.0 - 0.35 * torch.exp(-height / 0.25))  # (n,)
+    light = scene.ambient * sky_light[:, None] + scene.sun * ndl[:, None]  # (n, 3)
+    colour = albedo * light * contact[:, None]  # (n, 3)
+
+    fog = torch.exp(-scene.fog_density * s * dirs.norm(dim=-1))  # (n,)
+    return (colour * fog[:, None] + scene.sky_horizon * (1.0 - fog[:, None])).clamp(0.0, 1.0)

@@ -1,0 +1,117 @@
+"""Procedural textures: pure functions of surface coordinates, so a mirrored scene can reuse them exactly.
+
+Every texture is evaluated at coordinates the renderer has already carried back through the scene's
+mirror (``x -> mirror * x``), so the reflected scene shows the mirror image of the same texels.
+A material is one row of :data:`MATERIAL_FIELDS`; all patterns are computed branch-free for every
+ray and the material's ``pattern`` picks one, which keeps the renderer free of per-material loops.
+"""
+
+import torch
+from torch import Tensor
+
+# Column layout of a material row.
+MATERIAL_FIELDS = (
+    "a_r", "a_g", "a_b",  # first base colour
+    "b_r", "b_g", "b_b",  # second base colour (noise / cell variation blends A -> B)
+    "c_r", "c_g", "c_b",  # line colour: mortar, grout, window glass, speckles
+    "pattern",  # one of PATTERNS
+    "cell_u", "cell_v",  # cell size in metres (bricks, tiles, windows, stripe period)
+    "line",  # line width as a fraction of the cell
+    "freq",  # noise frequency in cycles per metre
+    "jitter",  # weight of the per-cell random colour against the continuous noise
+    "grain",  # amplitude of the fine multiplicative grain
+)  # fmt: skip
+PATTERNS = {"noise": 0, "bricks": 1, "windows": 2, "tiles": 3, "stripes": 4, "blotches": 5}
+NUM_FIELDS = len(MATERIAL_FIELDS)
+
+
+def material(a, b, c, pattern: str, cell=(1.0, 1.0), line=0.06, freq=2.0, jitter=0.5, grain=0.15) -> list:
+    """One material row (a list of :data:`NUM_FIELDS` floats); colours are RGB in [0, 1]."""
+    return [*a, *b, *c, float(PATTERNS[pattern]), *cell, line, freq, jitter, grain]
+
+
+def hash01(ix: Tensor, iy: Tensor, seed: Tensor | int = 0) -> Tensor:
+    """Integer lattice hash of ``int32`` coordinates to [0, 1): wrapping integer arithmetic only, so it
+    gives the same bits on every device."""
+    if isinstance(seed, Tensor):
+        seed = (seed % 2**31).to(torch.int32)
+    else:
+        seed = torch.tensor(seed % 2**31, dtype=torch.int32, device=ix.device)
+    h = (ix * 73856093) ^ (iy * 19349663) ^ (seed * 83492791)
+    h = h & 0x7FFFFFFF
+    h = ((h ^ (h >> 13)) * 1274126177) & 0x7FFFFFFF
+    h = h ^ (h >> 16)
+    return (h & 0xFFFF).to(torch.float32) * (1.0 / 65536.0)
+
+
+def value_noise(p: Tensor, seed: Tensor | int = 0) -> Tensor:
+    """Smooth 2D value noise in [0, 1] at points ``p (..., 2)``: bilinear blend of lattice hashes."""
+    cell = torch.floor(p)  # (..., 2)
+    f = p - cell  # (..., 2)
+    w = f * f * (3.0 - 2.0 * f)  # (..., 2) smoothstep weights
+    ix, iy = cell.to(torch.int32).unbind(-1)  # (...)
+    wx, wy = w.unbind(-1)  # (...)
+    h00, h10 = hash01(ix, iy, seed), hash01(ix + 1, iy, seed)  # (...)
+    h01, h11 = hash01(ix, iy + 1, seed), hash01(ix + 1, iy + 1, seed)  # (...)
+    top = h00 + wx * (h10 - h00)
+    bottom = h01 + wx * (h11 - h01)
+    return top + wy * (bottom - top)  # (...)
+
+
+def _smoothstep(e0: float, e1: float, x: Tensor) -> Tensor:
+    s = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Tensor:
+    """Albedo ``(N, 3)`` of surface points.
+
+    ``uv (N, 2)``: surface coordinates in metres (``u`` along the surface, ``v`` up or across).
+    ``mat (N, NUM_FIELDS)``: each point's material row. ``seed (N,)`` int decorrelates primitives and
+    faces that share a material. ``footprint (N,)``: the pixel's size on the surface in metres; detail
+    finer than a pixel fades to its mean, so distant surfaces do not alias into flicker between frames.
+    """
+    a, b, c = mat[:, 0:3], mat[:, 3:6], mat[:, 6:9]  # (N, 3)
+    pattern = mat[:, 9].round().to(torch.int64)  # (N,)
+    cell_u, cell_v, line = mat[:, 10], mat[:, 11], mat[:, 12]  # (N,)
+    freq, jitter, grain = mat[:, 13], mat[:, 14], mat[:, 15]  # (N,)
+    u, v = uv[:, 0], uv[:, 1]  # (N,)
+    coarse = value_noise(uv * freq[:, None], seed)  # (N,)
+    fine = value_noise(uv * (4.1 * freq[:, None]) + 17.0, seed + 1)  # (N,)
+    n1 = 0.75 * coarse + 0.25 * fine  # (N,) colour noise
+
+    # Cells: bricks offset every other row by half a brick; the other patterns use a plain grid.
+    row = torch.floor(v / cell_v)  # (N,)
+    shift = torch.where(pattern == PATTERNS["bricks"], 0.5 * torch.remainder(row, 2.0), torch.zeros_like(row))
+    uc = u / cell_u + shift  # (N,)
+    col = torch.floor(uc)  # (N,)
+    fu, fv = uc - col, v / cell_v - row  # (N,) position inside the cell, [0, 1)
+    cell_rand = hash01(col.to(torch.int32), row.to(torch.int32), seed * 31 + 7)  # (N,)
+
+    # Line mask (mortar, grout) with its width in cell fractions on both axes.
+    line_v = line * cell_u / cell_v
+    in_line = (fu < line) | (fv < line_v)  # (N,)
+    window = (fu > 0.2) & (fu < 0.8) & (fv > 0.25) & (fv < 0.8)  # (N,)
+    stripe = (fu < 0.5).to(torch.float32)  # (N,)
+    blotch = _smoothstep(0.4, 0.6, coarse)  # (N,)
+
+    cell_mix = jitter * cell_rand + (1 - jitter) * n1  # (N,)
+    mix = torch.stack(
+        [n1, cell_mix, n1, cell_mix, 0.7 * stripe + 0.3 * n1, 0.75 * blotch + 0.25 * fine], dim=-1
+    ).gather(1, pattern[:, None])  # (N, 1)
+    # Pattern detail (cells, lines) fades with the footprint relative to the cell size.
+    is_noise = pattern == PATTERNS["noise"]
+    pattern_scale = torch.minimum(cell_u, cell_v) * torch.where(is_noise, 1.0, line.clamp_min(0.1))  # (N,)
+    keep_pattern = 1.0 / (1.0 + (2.0 * footprint / pattern_scale) ** 2)  # (N,)
+    keep_noise = 1.0 / (1.0 + (2.0 * footprint * freq) ** 2)  # (N,)
+    mix = 0.5 + (mix.squeeze(1) - 0.5) * torch.where(is_noise, keep_noise, keep_pattern)  # (N,)
+    albedo = a + (b - a) * mix[:, None]  # (N, 3)
+
+    is_line = in_line & ((pattern == PATTERNS["bricks"]) | (pattern == PATTERNS["tiles"]))  # (N,)
+    is_glass = window & (pattern == PATTERNS["windows"])  # (N,)
+    glass = c * (0.55 + 0.9 * cell_rand[:, None])  # (N, 3) lit and unlit windows
+    albedo = torch.where(is_line[:, None], albedo + (c - albedo) * keep_pattern[:, None], albedo)
+    albedo = torch.where(is_glass[:, None], albedo + (glass - albedo) * keep_pattern[:, None], albedo)
+
+    grain_amp = grain / (1.0 + (8.0 * footprint * freq) ** 2)  # (N,)
+    return (albedo * (1.0 + grain_amp[:, None] * (2.0 * fine[:, None] - 1.0))).clamp(0.0, 1.0)  # (N, 3)
