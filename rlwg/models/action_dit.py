@@ -189,6 +189,12 @@ class ActionDiT(nn.Module):
         temporal_compression: int = 1,
     ):
         super().__init__()
+        # The constructor arguments, so that exported weights can rebuild the model (pretrained.py).
+        self.config = dict(
+            latent_channels=latent_channels, patch_size=patch_size, dim=dim, depth=depth, heads=heads,
+            mlp_ratio=mlp_ratio, attention=attention, adaln_rank=adaln_rank, action_dim=action_dim,
+            spatial_compression=spatial_compression, temporal_compression=temporal_compression,
+        )  # fmt: skip
         if attention not in ATTENTION_AXES:
             raise ValueError(f"attention must be one of {sorted(ATTENTION_AXES)}, got {attention!r}")
         self.latent_channels = latent_channels

@@ -1,8 +1,8 @@
-"""Shipped world-model weights: ``safetensors`` for the tensors, a JSON beside it for the preset.
+"""Shipped world-model weights: ``safetensors`` for the tensors, a JSON beside it for the architecture.
 
 ``rlwg/weights/<name>.safetensors`` holds the (EMA) weights, stored in half precision to keep the
-package small; ``<name>.json`` holds ``{"preset", "model_kwargs", ...}`` plus whatever the
-exporter recorded (sampling defaults, training command, metrics).
+package small; ``<name>.json`` holds ``{"architecture", "model_kwargs", "dtype", ...}`` plus
+whatever the exporter recorded (preset, sampling defaults, training command, metrics).
 """
 
 from __future__ import annotations
@@ -14,12 +14,14 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from rlwg.models.action_dit import ACTIONDIT_PRESETS
+from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+ARCHITECTURES = {"ActionDiT": ActionDiT}
 
 
 def build_world_model(preset: str, model_kwargs: dict | None = None) -> nn.Module:
+    """A freshly initialised world model of a named preset (``ACTIONDIT_PRESETS``)."""
     if preset not in ACTIONDIT_PRESETS:
         raise ValueError(f"unknown world-model preset {preset!r}; choose one of {sorted(ACTIONDIT_PRESETS)}")
     return ACTIONDIT_PRESETS[preset](**(model_kwargs or {}))
@@ -29,7 +31,7 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, Path]:
     path = Path(name_or_path)
     if path.suffix in (".safetensors", ".json"):
         stem = path.with_suffix("")
-    elif path.parent != Path(".") or path.with_suffix(".safetensors").exists():
+    elif len(path.parts) > 1 or path.with_suffix(".safetensors").exists():
         stem = path
     else:
         stem = WEIGHTS_DIR / str(name_or_path)
@@ -44,24 +46,17 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, Path]:
 
 
 def save_pretrained(
-    model: nn.Module,
-    path: str | Path,
-    *,
-    preset: str,
-    model_kwargs: dict | None = None,
-    metadata: dict | None = None,
-    dtype: torch.dtype = torch.float16,
+    model: nn.Module, path: str | Path, *, metadata: dict | None = None, dtype: torch.dtype = torch.float16
 ) -> tuple[Path, Path]:
     """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json``; returns both paths."""
+    name = type(model).__name__
+    if name not in ARCHITECTURES or not hasattr(model, "config"):
+        raise TypeError(f"save_pretrained exports {sorted(ARCHITECTURES)} models, got {name}")
     stem = Path(path).with_suffix("")
     stem.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in model.state_dict().items()}
     save_file(tensors, str(stem.with_suffix(".safetensors")))
-    config = {
-        "preset": preset,
-        "model_kwargs": model_kwargs or {},
-        "dtype": str(dtype).removeprefix("torch."),
-    }
+    config = {"architecture": name, "model_kwargs": model.config, "dtype": str(dtype).removeprefix("torch.")}
     config.update(metadata or {})
     stem.with_suffix(".json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
@@ -77,7 +72,6 @@ def load_pretrained(
     """The world model of a shipped name (``"sft_default"``) or an exported path, in eval mode."""
     weights, config_path = _resolve(name_or_path)
     config = json.loads(config_path.read_text())
-    model = build_world_model(config["preset"], config.get("model_kwargs"))
-    state = {k: v.to(dtype) for k, v in load_file(str(weights)).items()}
-    model.load_state_dict(state)
+    model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
+    model.load_state_dict({k: v.to(dtype) for k, v in load_file(str(weights)).items()})
     return model.to(device=device, dtype=dtype).eval()

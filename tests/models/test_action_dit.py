@@ -139,11 +139,11 @@ def test_pixel_autoencoder_round_trip_and_range():
 
 def test_save_and_load_pretrained_round_trip(tmp_path):
     model = _randomise(ActionDiT_CPU(dim=48, depth=1, heads=2))
-    kwargs = dict(dim=48, depth=1, heads=2)
-    save_pretrained(model, tmp_path / "m", preset="ActionDiT_CPU", model_kwargs=kwargs, metadata={"note": 1})
+    save_pretrained(model, tmp_path / "m", metadata={"note": 1})
     loaded = load_pretrained(tmp_path / "m.safetensors")
     assert read_pretrained_config(tmp_path / "m")["note"] == 1
     for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         torch.testing.assert_close(b, a.half().float(), msg=k)
+    assert loaded.config == model.config and loaded.config["dim"] == 48
     with pytest.raises(FileNotFoundError, match="shipped names"):
         load_pretrained("no_such_model")

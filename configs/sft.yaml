@@ -1,0 +1,36 @@
+# Supervised fine-tuning of the embedded world model (ActionDiT_CPU, pixel space) on the synthetic
+# world's `seen` regime. Defaults live in rlwg.training.SFTModule (paper hyperparameters: AdamW
+# 1e-4 / 0.1 / (0.9, 0.99) / 1e-8, constant LR, EDM loss scale 10, sigma_data 1); this file only
+# says what the run needs.
+#   python -m rlwg.fit --config configs/sft.yaml
+# GPU (the shipped weights; see benchmarks/results/sft.md for the exact command):
+#   --trainer.accelerator gpu --trainer.precision bf16-mixed --data.init_args.batch_size 64 ...
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  precision: 32-true
+  max_steps: 20000
+  val_check_interval: 500
+  check_val_every_n_epoch: null
+  limit_val_batches: 4
+  log_every_n_steps: 25
+  gradient_clip_val: 1.0
+  default_root_dir: runs/sft
+model:
+  class_path: rlwg.training.SFTModule
+  init_args:
+    world_model: ActionDiT_CPU
+    action_dropout: 0.1
+    ema_decay: 0.999
+    val_num_rollouts: 4
+    val_num_steps: 10
+data:
+  class_path: rlwg.data.synthetic.SyntheticDataModule
+  init_args:
+    regime: seen
+    num_train: 2000
+    num_val: 16
+    batch_size: 8
+    num_workers: 2
+    cache_dir: runs/cache

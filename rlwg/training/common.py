@@ -1,0 +1,95 @@
+"""Helpers shared by the SFT and GRPO stages: the paper's AdamW, EMA weights, loading a world model."""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+from torch import nn
+
+# Paper appendix, hyperparameter table (SFT and GRPO): fused AdamW, constant learning rate.
+ADAMW_DEFAULTS = {"lr": 1e-4, "weight_decay": 0.1, "betas": (0.9, 0.99), "eps": 1e-8}
+
+
+def build_adamw(
+    modules: Iterable[nn.Module],
+    *,
+    lr: float = ADAMW_DEFAULTS["lr"],
+    weight_decay: float = ADAMW_DEFAULTS["weight_decay"],
+    betas: tuple[float, float] = ADAMW_DEFAULTS["betas"],
+    eps: float = ADAMW_DEFAULTS["eps"],
+) -> torch.optim.AdamW:
+    """AdamW over the trainable parameters of ``modules``; fused when they all live on CUDA.
+
+    Weight decay applies to matrices only: decaying biases and the learned null-action embedding
+    would pull them toward 0 for no regularising benefit.
+    """
+    params = [p for m in modules for p in m.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("build_adamw: no trainable parameters in the given modules")
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    fused = all(p.is_cuda for p in params)
+    return torch.optim.AdamW(groups, lr=lr, betas=betas, eps=eps, fused=fused)
+
+
+def frozen_copy(model: nn.Module) -> nn.Module:
+    """A deep copy with gradients off, in eval mode (a reference policy, an EMA shadow)."""
+    clone = copy.deepcopy(model)
+    clone.requires_grad_(False)
+    return clone.eval()
+
+
+class EMA(nn.Module):
+    """Exponential moving average ``theta_ema <- decay theta_ema + (1 - decay) theta`` of a model.
+
+    A submodule, so its weights travel in the LightningModule's checkpoint.
+    """
+
+    def __init__(self, model: nn.Module, decay: float = 0.999):
+        super().__init__()
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"EMA decay must be in (0, 1), got {decay}")
+        self.decay = decay
+        self.module = frozen_copy(model)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module, step: int | None = None) -> None:
+        """One EMA step; with ``step``, the decay warms up as ``min(decay, (1 + step) / (10 + step))`` so
+        that a short run is not dominated by the initial weights."""
+        decay = self.decay if step is None else min(self.decay, (1 + step) / (10 + step))
+        ema = list(self.module.parameters())
+        src = [p.detach().to(e.dtype) for p, e in zip(model.parameters(), ema)]
+        torch._foreach_lerp_(ema, src, 1.0 - decay)
+        for b_ema, b in zip(self.module.buffers(), model.buffers()):
+            b_ema.copy_(b)
+
+    def train(self, mode: bool = True) -> EMA:
+        # The shadow never trains (no dropout or batch statistics of its own).
+        super().train(mode)
+        self.module.eval()
+        return self
+
+
+def load_world_model(source: str | Path, *, use_ema: bool = True, device="cpu") -> nn.Module:
+    """A world model from shipped weights (``"sft_default"``), exported ``.safetensors`` or an SFT ``.ckpt``.
+
+    From a checkpoint the EMA weights are taken when the run kept them and ``use_ema`` is set.
+    """
+    from rlwg.models.pretrained import ARCHITECTURES, load_pretrained
+
+    if not str(source).endswith(".ckpt"):
+        return load_pretrained(source, device=device)
+    ckpt = torch.load(str(source), map_location="cpu", weights_only=False)
+    if "world_model_config" not in ckpt:
+        raise ValueError(f"{source} is not an SFT checkpoint of rlwg (no 'world_model_config' entry)")
+    config = ckpt["world_model_config"]
+    model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
+    state = ckpt["state_dict"]
+    prefix = "ema.module." if use_ema and any(k.startswith("ema.module.") for k in state) else "world_model."
+    model.load_state_dict({k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)})
+    model.requires_grad_(False)
+    return model.to(device).eval()

@@ -1,0 +1,225 @@
+"""Supervised fine-tuning (SFT) of the world model: the baseline GRPO starts from (paper appendix SFT).
+
+The denoising loss lives in the autoencoder's latent space (frozen autoencoder), the context frame
+enters by frame replacement and is left out of the loss, and actions are dropped with a configured
+probability so that classifier-free guidance works at sampling time. Validation samples a few ODE
+rollouts and logs their PSNR against the true frames and against the copy-x_0 baseline (a video
+that repeats x_0). ``python -m rlwg.fit --config configs/sft.yaml`` runs it.
+"""
+
+from __future__ import annotations
+
+import lightning as L
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.utilities import rank_zero_only
+from torch import nn
+from torchmetrics.functional.image import peak_signal_noise_ratio
+
+from rlwg.diffusion import add_noise, rollout, velocity_target
+from rlwg.diffusion.rollout import CONTEXT_T, DEFAULT_SHIFT, NUM_CONTEXT_FRAMES
+from rlwg.diffusion.schedule import CPU_NUM_STEPS
+from rlwg.models import (
+    ACTIONDIT_PRESETS,
+    PixelAutoencoder,
+    build_world_model,
+    load_pretrained,
+    save_pretrained,
+)
+from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw
+
+WEIGHTINGS = ("edm", "uniform")
+
+
+def edm_velocity_weight(t: torch.Tensor, sigma_data: float = 1.0) -> torch.Tensor:
+    """EDM's loss weight carried onto the velocity error of rectified flow, ``(B,)``.
+
+    ``x_t / (1 - t) = x_0 + sigma eps`` with ``sigma = t / (1 - t)``, and the denoised estimate
+    ``x_0 - t v_hat`` errs by ``t (v - v_hat)``, so EDM's ``lambda(sigma) ||D - x_0||^2`` with
+    ``lambda = (sigma^2 + sigma_data^2) / (sigma sigma_data)^2`` equals
+    ``(t^2 + sigma_data^2 (1 - t)^2) / sigma_data^2 * ||v_hat - v||^2``.
+    """
+    return (t**2 + sigma_data**2 * (1 - t) ** 2) / sigma_data**2
+
+
+class FlowMatchingLoss:
+    """Per-sample rectified-flow velocity MSE over the generated latent frames, ``(B,)``.
+
+    ``t = sigmoid(P_mean + P_std n)`` is logit-normal, which is EDM's log-normal ``sigma = t / (1 - t)``
+    with the same ``P_mean``, ``P_std``. ``weighting="edm"`` multiplies by ``edm_velocity_weight``;
+    ``loss_scale`` is the paper's EDM loss scale (10).
+    """
+
+    def __init__(
+        self,
+        weighting: str = "edm",
+        loss_scale: float = 10.0,
+        sigma_data: float = 1.0,
+        p_mean: float = 0.0,
+        p_std: float = 1.0,
+    ):
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        self.weighting, self.loss_scale, self.sigma_data = weighting, loss_scale, sigma_data
+        self.p_mean, self.p_std = p_mean, p_std
+
+    def __call__(self, model, x_0, actions, action_mask=None, generator=None) -> torch.Tensor:
+        B, _, Tl = x_0.shape[:3]
+        n = torch.randn(B, device=x_0.device, generator=generator)  # (B,)
+        t = torch.sigmoid(self.p_mean + self.p_std * n)  # (B,)
+        eps = torch.randn(x_0.shape, device=x_0.device, generator=generator, dtype=x_0.dtype)
+        sigma = t[:, None].repeat(1, Tl)  # (B, T')
+        sigma[:, :NUM_CONTEXT_FRAMES] = CONTEXT_T
+        x_t = add_noise(x_0, eps, sigma)  # (B, C, T', h, w), the context frame stays clean
+        v = model(x_t, sigma, x_0[:, :, :NUM_CONTEXT_FRAMES], actions, action_mask=action_mask)
+        err = (v.float() - velocity_target(x_0, eps).float())[:, :, NUM_CONTEXT_FRAMES:]  # (B, C, T'-1, h, w)
+        mse = err.square().mean(dim=(1, 2, 3, 4))  # (B,)
+        weight = edm_velocity_weight(t, self.sigma_data) if self.weighting == "edm" else torch.ones_like(t)
+        return self.loss_scale * weight * mse  # (B,)
+
+
+def video_psnr(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-video PSNR ``(B,)`` in dB of videos ``(B, T, 3, H, W)`` in [0, 1] (MSE over the whole video)."""
+    return peak_signal_noise_ratio(
+        pred.float(), target.float(), data_range=1.0, reduction="none", dim=(1, 2, 3, 4)
+    )
+
+
+def video_grid(*videos: torch.Tensor) -> torch.Tensor:
+    """Rows of frames ``(3, rows * H, T * W)``: one row per video ``(T, 3, H, W)``."""
+    rows = [torch.cat(list(v.float().clamp(0, 1)), dim=-1) for v in videos]  # each (3, H, T*W)
+    return torch.cat(rows, dim=-2)  # (3, rows*H, T*W)
+
+
+class SFTModule(L.LightningModule):
+    """SFT of ``world_model`` on sequence batches (``frames (B, T, 3, H, W)``, ``actions (B, T-1, 6)``).
+
+    Args:
+        world_model: a ``WorldModel``, a preset name of ``ACTIONDIT_PRESETS`` (fresh weights), or the
+            name or path of exported weights to fine-tune (``rlwg.models.load_pretrained``).
+        autoencoder: frozen; default ``PixelAutoencoder``.
+        lr, weight_decay, betas, eps: AdamW (paper defaults), constant learning rate after
+            ``warmup_steps`` of linear warm-up (0: none, the paper).
+        weighting, loss_scale, sigma_data, p_mean, p_std: ``FlowMatchingLoss``.
+        action_dropout: probability that a sample's actions are dropped (classifier-free guidance).
+        ema_decay: EMA of the weights for validation and export (``None``: off).
+        val_num_rollouts, val_num_steps, val_shift, val_cfg_scale: the validation ODE rollouts.
+        export_path: at the end of ``fit``, write the sampling weights (EMA when kept) there as
+            ``.safetensors`` + ``.json`` (``rlwg.models.save_pretrained``).
+    """
+
+    def __init__(
+        self,
+        world_model: nn.Module | str = "ActionDiT_CPU",
+        autoencoder: nn.Module | None = None,
+        lr: float = ADAMW_DEFAULTS["lr"],
+        weight_decay: float = ADAMW_DEFAULTS["weight_decay"],
+        betas: tuple[float, float] = ADAMW_DEFAULTS["betas"],
+        eps: float = ADAMW_DEFAULTS["eps"],
+        warmup_steps: int = 0,
+        weighting: str = "edm",
+        loss_scale: float = 10.0,
+        sigma_data: float = 1.0,
+        p_mean: float = 0.0,
+        p_std: float = 1.0,
+        action_dropout: float = 0.1,
+        ema_decay: float | None = 0.999,
+        val_num_rollouts: int = 4,
+        val_num_steps: int = CPU_NUM_STEPS,
+        val_shift: float = DEFAULT_SHIFT,
+        val_cfg_scale: float = 0.0,
+        export_path: str | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters(ignore=["world_model", "autoencoder"])
+        if not 0.0 <= action_dropout < 1.0:
+            raise ValueError(f"action_dropout must be in [0, 1), got {action_dropout}")
+        if isinstance(world_model, str):
+            self.hparams["world_model"] = world_model
+            if world_model in ACTIONDIT_PRESETS:
+                world_model = build_world_model(world_model)
+            else:
+                world_model = load_pretrained(world_model).train()
+        self.world_model = world_model
+        self.autoencoder = (autoencoder or PixelAutoencoder()).requires_grad_(False)
+        self.loss_fn = FlowMatchingLoss(weighting, loss_scale, sigma_data, p_mean, p_std)
+        self.ema = EMA(world_model, ema_decay) if ema_decay is not None else None
+
+    @property
+    def sampling_model(self) -> nn.Module:
+        return self.ema.module if self.ema is not None else self.world_model
+
+    def configure_optimizers(self):
+        hp = self.hparams
+        opt = build_adamw(
+            self.world_model.trainable_modules(),
+            lr=hp.lr,
+            weight_decay=hp.weight_decay,
+            betas=hp.betas,
+            eps=hp.eps,
+        )
+        if hp.warmup_steps <= 0:
+            return opt
+        warmup = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: min(1.0, (step + 1) / hp.warmup_steps))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": warmup, "interval": "step"}}
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
+        with torch.no_grad():
+            x_0 = self.autoencoder.encode(frames)  # (B, C, T', h, w)
+        keep = torch.rand(frames.shape[0], device=frames.device) >= self.hparams.action_dropout  # (B,)
+        loss = self.loss_fn(self.world_model, x_0, actions, action_mask=keep).mean()
+        self.log("train/loss", loss, prog_bar=True, batch_size=frames.shape[0])
+        return loss
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        if self.ema is not None:
+            self.ema.update(self.world_model, step=self.global_step)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        hp = self.hparams
+        frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
+        B = frames.shape[0]
+        x_0 = self.autoencoder.encode(frames)  # (B, C, T', h, w)
+        gen = torch.Generator(device=frames.device).manual_seed(batch_idx)
+        loss = self.loss_fn(self.sampling_model, x_0, actions, generator=gen).mean()
+        self.log("val/loss", loss, batch_size=B)
+        n = min(B, hp.val_num_rollouts - batch_idx * B)
+        if n <= 0:
+            return
+        traj = rollout(
+            self.sampling_model, self.autoencoder, frames[:n, 0], actions[:n], 1,
+            num_steps=hp.val_num_steps, shift=hp.val_shift, eta=0.0, cfg_scale=hp.val_cfg_scale,
+            seed=batch_idx,
+        )  # fmt: skip
+        target = frames[:n, 1:]  # (n, T-1, 3, H, W)
+        psnr = video_psnr(traj.video[:, 1:], target)  # (n,)
+        copy = video_psnr(frames[:n, :1].expand_as(target), target)  # (n,)
+        self.log("val/psnr", psnr.mean(), batch_size=n)
+        self.log("val/psnr_copy_x0", copy.mean(), batch_size=n)
+        self.log("val/psnr_gain", (psnr - copy).mean(), prog_bar=True, batch_size=n)
+        if batch_idx == 0 and isinstance(self.logger, TensorBoardLogger):
+            grid = video_grid(*(v for i in range(min(n, 2)) for v in (frames[i], traj.video[i])))
+            self.logger.experiment.add_image("val/true_vs_rollout", grid, self.global_step)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # Lets rlwg.training.common.load_world_model rebuild the model from the .ckpt alone.
+        model = self.world_model
+        checkpoint["world_model_config"] = {
+            "architecture": type(model).__name__,
+            "model_kwargs": model.config,
+        }
+
+    @rank_zero_only
+    def on_fit_end(self) -> None:
+        if self.hparams.export_path is None:
+            return
+        hp = self.hparams
+        metadata = {
+            "stage": "sft",
+            "global_step": int(self.global_step),
+            "source": hp.get("world_model", type(self.world_model).__name__),
+            "ema": self.ema is not None,
+            "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
+        }
+        save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
