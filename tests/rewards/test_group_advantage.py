@@ -3,6 +3,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rlwg.rewards import group_advantages
 
@@ -174,3 +176,29 @@ def test_integer_rewards_give_float_advantages():
 def test_bad_inputs_raise_clear_errors(rewards, group_size, weights, match):
     with pytest.raises((ValueError, TypeError), match=match):
         group_advantages(rewards, group_size, weights)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    data=st.data(),
+    groups=st.integers(1, 4),
+    G=st.integers(2, 6),
+    K=st.integers(1, 4),
+)
+def test_property_affine_invariance_and_unit_groups(data, groups, G, K):
+    # Integer rewards: a group std is either 0 or at least ~1/G, far from the 1e-8 threshold.
+    values = data.draw(st.lists(st.integers(-50, 50), min_size=groups * G * K, max_size=groups * G * K))
+    r = torch.tensor(values, dtype=torch.float64).reshape(groups * G, K)
+    f64 = torch.float64
+    scale = torch.tensor(data.draw(st.lists(st.floats(0.1, 10.0), min_size=K, max_size=K)), dtype=f64)
+    shift = torch.tensor(data.draw(st.lists(st.floats(-1e3, 1e3), min_size=K, max_size=K)), dtype=f64)
+    adv, _ = group_advantages(r, G)
+    moved, _ = group_advantages(r * scale + shift, G)
+    torch.testing.assert_close(moved, adv, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(adv.numpy(), numpy_advantages(r.numpy(), G, np.ones(K)), rtol=1e-9, atol=1e-9)
+    per_group = adv.reshape(groups, G)
+    live = per_group.abs().sum(1) > 0
+    n_live = int(live.sum())
+    if n_live:
+        torch.testing.assert_close(per_group[live].mean(1), torch.zeros(n_live, dtype=f64), atol=1e-9, rtol=0)
+        torch.testing.assert_close(per_group[live].std(1, correction=0), torch.ones(n_live, dtype=f64))
