@@ -96,6 +96,30 @@ def _masked_mean_std(x: Tensor, mask: Tensor, count: Tensor) -> tuple[Tensor, Te
     return mean, std
 
 
+def _batch_stats(
+    r: Tensor, valid: Tensor, std_k: Tensor, live_s: Tensor, names: list[str], dtype: torch.dtype
+) -> AdvantageStats:
+    """Stats of rewards ``r (groups, G, K)`` with ``valid (groups, G)``, group stds ``std_k (groups, K)``
+    and ``live_s (groups,)`` (the combined score varies)."""
+    groups, G, K = r.shape
+    flat_valid = valid.reshape(1, groups * G, 1)  # (1, N, 1)
+    all_mean, all_std = _masked_mean_std(
+        r.reshape(1, groups * G, K), flat_valid.expand(1, groups * G, K), flat_valid.sum(dim=1, keepdim=True)
+    )  # (1, 1, K)
+    nonempty = valid.any(dim=1)  # (groups,)
+    group_std = (std_k * nonempty.unsqueeze(-1)).sum(dim=0) / nonempty.sum().clamp_min(1)  # (K,)
+    dead_k = (std_k < STD_EPS).to(torch.float64).mean(dim=0)  # (K,)
+    per_reward = lambda x: {n: x[k].to(dtype) for k, n in enumerate(names)}
+    return AdvantageStats(
+        reward_mean=per_reward(all_mean[0, 0]),
+        reward_std=per_reward(all_std[0, 0]),
+        group_std=per_reward(group_std),
+        reward_zero_std_ratio=per_reward(dead_k),
+        zero_std_ratio=(~live_s).to(dtype).mean(),
+        invalid_ratio=(~valid).to(dtype).mean(),
+    )
+
+
 def group_advantages(
     rewards: Tensor | Mapping[str, Tensor],
     group_size: int,
@@ -120,7 +144,7 @@ def group_advantages(
     out_dtype = r.dtype if r.is_floating_point() else torch.float32
     w = _as_weights(weights, names).to(r.device)  # (K,)
     G = group_size
-    r = r.to(torch.float64).reshape(N // G, G, K)  # (groups, G, K)
+    r = r.detach().to(torch.float64).reshape(N // G, G, K)  # (groups, G, K)
 
     valid = torch.isfinite(r).all(dim=-1)  # (groups, G)
     count = valid.sum(dim=1, keepdim=True)  # (groups, 1)
@@ -133,22 +157,5 @@ def group_advantages(
     live_s = std_s >= STD_EPS  # (groups, 1)
     adv = torch.where(valid & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 9
 
-    flat_r = r.reshape(N, K)
-    flat_valid = valid.reshape(N)
-    n_valid = flat_valid.sum()
-    all_mean, all_std = _masked_mean_std(
-        flat_r.unsqueeze(0), flat_valid.view(1, N, 1).expand(1, N, K), n_valid.view(1, 1, 1)
-    )  # (1, 1, K)
-    nonempty = count.squeeze(1) > 0  # (groups,)
-    n_nonempty = nonempty.sum().clamp_min(1)
-    group_std = (std_k.squeeze(1) * nonempty.unsqueeze(-1)).sum(dim=0) / n_nonempty  # (K,)
-    dead_k = (~live_k.squeeze(1)).to(torch.float64).mean(dim=0)  # (K,)
-    stats = AdvantageStats(
-        reward_mean={n: all_mean[0, 0, k].to(out_dtype) for k, n in enumerate(names)},
-        reward_std={n: all_std[0, 0, k].to(out_dtype) for k, n in enumerate(names)},
-        group_std={n: group_std[k].to(out_dtype) for k, n in enumerate(names)},
-        reward_zero_std_ratio={n: dead_k[k].to(out_dtype) for k, n in enumerate(names)},
-        zero_std_ratio=(~live_s).to(out_dtype).mean(),
-        invalid_ratio=(~flat_valid).to(out_dtype).mean(),
-    )
+    stats = _batch_stats(r, valid, std_k.squeeze(1), live_s.squeeze(1), names, out_dtype)
     return adv.reshape(N).to(out_dtype), stats
