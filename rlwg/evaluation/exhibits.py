@@ -59,6 +59,11 @@ def save_rollouts(
     )
 
 
+def exists(folder: Path, regime: str, indices: list[int], method: str) -> bool:
+    """Whether the truth and ``method``'s rollouts of every exhibit sequence in ``indices`` are saved."""
+    return all(_file(folder, regime, i, m).exists() for i in indices for m in (TRUTH, method))
+
+
 @dataclass
 class Exhibit:
     regime: str

@@ -189,6 +189,22 @@ def metric_table(
     return md, csv_rows, js
 
 
+def _unreadable_note(summary: dict, methods: Sequence[str] | None, regimes: Sequence[str] | None) -> str:
+    """Rollouts the 3D evaluator could not read get no T/R/DTRI (as in training); say how many."""
+    methods, regimes = _order(summary, methods, regimes)
+    parts = []
+    for method in methods:
+        for regime in regimes:
+            s = summary.get((method, regime, "T"))
+            if s is not None and s.n_invalid:
+                parts.append(f"{method} / {regime}: {s.n_invalid} of {s.n + s.n_invalid}")
+    if not parts:
+        return ""
+    return (
+        "\nRollouts the 3D evaluator flagged unreadable (left out of T, R, DTRI): " + "; ".join(parts) + ".\n"
+    )
+
+
 def write_tables(
     records: Iterable[dict[str, Any]],
     out_dir: str | Path,
@@ -210,6 +226,8 @@ def write_tables(
         if not any(k[2] in {m.name for m in kw["metrics"]} for k in summary):
             continue
         md, csv_rows, js = metric_table(summary, methods=methods, regimes=regimes, **kw)
+        if name == "table1":
+            md += _unreadable_note(summary, methods, regimes)
         (out_dir / f"{name}.md").write_text(md, encoding="utf-8")
         with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
             csv.writer(f).writerows(csv_rows)

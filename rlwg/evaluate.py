@@ -1,0 +1,211 @@
+"""``python -m rlwg.evaluate``: checkpoints in the paper's regimes (section 4.4), Tables 1-2, figures, report.
+
+Example (the shipped SFT model against the two pseudo-checkpoints, on the synthetic world)::
+
+    python -m rlwg.evaluate --checkpoints sft=sft_default copy-x0 oracle \\
+        --regimes seen counterfactual unseen --num-sequences 16 --rollouts 2 --out runs/eval
+
+A checkpoint is ``NAME=SPEC`` or a bare ``SPEC`` (named after itself): a shipped weights name
+(``sft_default``), an exported ``.safetensors``, a Lightning ``.ckpt`` of SFTModule/GRPOModule, or the
+pseudo-checkpoints ``copy-x0`` (repeat x_0) and ``oracle`` (the true render; its T and R are the
+evaluator's own error). Results go to ``OUT/results.jsonl``, one record per (checkpoint, regime,
+sequence, rollout); ``--resume`` continues an interrupted run (adding checkpoints, regimes or sequences
+is allowed; changing what the records mean is refused), and the outcome is the same as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from rlwg.evaluation.methods import COPY_X0, ORACLE, build_method
+from rlwg.evaluation.regimes import COUNTERFACTUAL_NAMES, REGIMES, build_sources
+from rlwg.evaluation.report import select, write_outputs
+from rlwg.evaluation.runner import RunSettings, run_evaluation
+from rlwg.evaluation.scoring import default_rewards
+from rlwg.evaluation.store import ResultStore
+
+# Settings that change what a stored record means: a resumed run must agree on all of them.
+FROZEN_SETTINGS = (
+    "data", "unseen_data", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale", "seed",
+    "evaluator", "dtri_gamma",
+)  # fmt: skip
+
+
+def _name_spec(text: str) -> tuple[str, str]:
+    name, sep, spec = text.partition("=")
+    if not sep:
+        name, spec = Path(text).stem if text not in (COPY_X0, ORACLE) else text, text
+    if not name or not spec:
+        raise argparse.ArgumentTypeError(f"expected NAME=SPEC or SPEC, got {text!r}")
+    if name == "truth":
+        raise argparse.ArgumentTypeError("'truth' names the true render in the figures; pick another name")
+    return name, spec
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m rlwg.evaluate",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--checkpoints",
+        nargs="+",
+        type=_name_spec,
+        default=[("sft", "sft_default"), (COPY_X0, COPY_X0), (ORACLE, ORACLE)],
+        metavar="NAME=SPEC",
+        help="methods to evaluate, in table order",
+    )
+    p.add_argument("--data", default="synthetic", help="'synthetic' or a folder of rlwg.data.sequences")
+    p.add_argument("--unseen-data", default=None, help="folder of the unseen regime's sequences (real data)")
+    p.add_argument("--regimes", nargs="+", choices=REGIMES, default=list(REGIMES))
+    p.add_argument("--counterfactual", choices=COUNTERFACTUAL_NAMES, default="mirror")
+    p.add_argument("--num-sequences", type=int, default=200, help="sequences per regime (the paper: 200)")
+    p.add_argument("--rollouts", type=int, default=4, help="K stochastic rollouts per sequence")
+    p.add_argument("--eta", type=float, default=1.0, help="sampler stochasticity (0 = ODE)")
+    p.add_argument("--steps", type=int, default=35, help="sampler steps (the paper: 35)")
+    p.add_argument("--shift", type=float, default=3.0, help="timestep shift of the sampler's schedule")
+    p.add_argument("--cfg-scale", type=float, default=0.0, help="classifier-free guidance over the actions")
+    p.add_argument("--batch-size", type=int, default=4, help="sequences scored per evaluator call")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--evaluator",
+        default="tiny_geometry",
+        help="3D evaluator: shipped TinyGeometryNet weights by name, or 'package.module.Class' "
+        "(built without arguments) for an adapter",
+    )
+    p.add_argument(
+        "--dtri-gamma", type=float, default=0.03, help="DTRI inlier threshold (the paper prints 0.0103)"
+    )
+    p.add_argument("--num-exhibits", type=int, default=4, help="sequences per regime drawn in the figures")
+    p.add_argument(
+        "--train-logs", nargs="*", type=_name_spec, default=[], metavar="NAME=metrics.csv",
+        help="Lightning CSVLogger logs for the reward curves",
+    )  # fmt: skip
+    p.add_argument("--out", type=Path, default=Path("runs/evaluate"))
+    p.add_argument("--resume", action="store_true", help="continue the run already in --out")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-figures", action="store_true", help="write the tables and report only")
+    return p
+
+
+def _settings_record(args: argparse.Namespace) -> dict:
+    d = {k: getattr(args, k) for k in FROZEN_SETTINGS}
+    d["checkpoints"] = dict(args.checkpoints)
+    return d
+
+
+def _check_resume(args: argparse.Namespace, run_file: Path) -> None:
+    now = _settings_record(args)
+    if not run_file.exists():
+        if (args.out / "results.jsonl").exists() and not args.resume:
+            raise SystemExit(f"{args.out} already holds results: pass --resume to continue, or another --out")
+        run_file.parent.mkdir(parents=True, exist_ok=True)
+        run_file.write_text(json.dumps(now, indent=2, sort_keys=True) + "\n")
+        return
+    if not args.resume:
+        raise SystemExit(
+            f"{args.out} already holds a run ({run_file}): pass --resume to continue, or another --out"
+        )
+    before = json.loads(run_file.read_text())
+    diff = [k for k in FROZEN_SETTINGS if before.get(k) != now[k]]
+    clash = [n for n, s in now["checkpoints"].items() if before["checkpoints"].get(n, s) != s]
+    if diff or clash:
+        raise SystemExit(
+            "--resume with settings that change the stored results: "
+            f"{diff + [f'checkpoint {c}' for c in clash]} "
+            f"(stored: {[before.get(k) for k in diff]}); use the same values or another --out"
+        )
+    before["checkpoints"].update(now["checkpoints"])
+    run_file.write_text(json.dumps(before, indent=2, sort_keys=True) + "\n")
+
+
+def _geometry_evaluator(spec: str, device: str):
+    """The frozen 3D evaluator that reads the rollouts (the oracle one would ignore their pixels)."""
+    module, _, cls = spec.rpartition(".")
+    if module:
+        evaluator = getattr(importlib.import_module(module), cls)()
+        return evaluator.to(device) if hasattr(evaluator, "to") else evaluator
+    from rlwg.evaluators.tiny_geometry import load_pretrained
+
+    return load_pretrained(spec, device=device)
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    args = build_parser().parse_args(argv)
+    names = [n for n, _ in args.checkpoints]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"checkpoint names must be unique, got {names}")
+    settings = RunSettings(args.num_sequences, args.rollouts, args.batch_size, args.seed, args.num_exhibits)
+    run_file = args.out / "run.json"
+    _check_resume(args, run_file)
+    started = time.perf_counter()
+
+    from rlwg.evaluators.proxy_video import ProxyVideoQuality
+
+    sources = build_sources(args.data, args.regimes, args.counterfactual, unseen_data=args.unseen_data)
+    methods = [
+        build_method(
+            n,
+            s,
+            num_steps=args.steps,
+            eta=args.eta,
+            shift=args.shift,
+            cfg_scale=args.cfg_scale,
+            device=args.device,
+        )
+        for n, s in args.checkpoints
+    ]
+    store = ResultStore(args.out / "results.jsonl")
+    generated = run_evaluation(
+        methods,
+        sources,
+        store,
+        settings,
+        _geometry_evaluator(args.evaluator, args.device),
+        ProxyVideoQuality(),
+        default_rewards({"dtri": {"gamma": args.dtri_gamma}}),
+        exhibits_dir=args.out / "exhibits",
+        progress=not args.no_progress,
+        log=lambda msg: print(msg, file=sys.stderr),
+    )
+    wall = time.perf_counter() - started
+    records = select(store.records(), names, args.regimes, args.num_sequences)
+    header = {
+        "command": "python -m rlwg.evaluate " + shlex.join(argv if argv is not None else sys.argv[1:]),
+        "checkpoints": ", ".join(f"`{n}` = `{s}`" for n, s in args.checkpoints),
+        "data": f"{args.data}, regimes {', '.join(args.regimes)}, counterfactual = {args.counterfactual}",
+        "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
+        f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
+        "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}",
+        "this call": f"{generated} rollouts generated in {wall:.1f} s on {args.device} "
+        f"({platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads)",
+    }
+    report = write_outputs(
+        records,
+        args.out,
+        names,
+        args.regimes,
+        train_logs=dict(args.train_logs),
+        exhibits_dir=args.out / "exhibits",
+        header=header,
+        draw_figures=not args.no_figures,
+    )
+    print(f"[rlwg.evaluate] {len(records)} records, report at {report}", file=sys.stderr)
+    return report
+
+
+if __name__ == "__main__":
+    main()

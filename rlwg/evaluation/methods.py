@@ -1,0 +1,178 @@
+"""The rows of the tables: world-model checkpoints and two pseudo-checkpoints that need no model.
+
+A :class:`Method` turns a batch of ``B`` sequences into ``K`` rollouts each, laid out as the sampler does
+(``(B * K, T, 3, H, W)``, the rollouts of one context contiguous). Rollout noise comes from one seed per
+sequence (not per batch), so a sequence's rollouts do not depend on the batch it was drawn in: results
+are the same for any ``--batch-size`` and a resumed run repeats an uninterrupted one.
+
+- :class:`ModelMethod`: a world model sampled by ``rlwg.diffusion.rollout`` (SDE with ``eta > 0``).
+- :class:`CopyX0`: the video that repeats the context frame ``x_0`` (a model that never moves).
+- :class:`Oracle`: the true render of the commanded trajectory (the synthetic world only); its T and R
+  are the 3D evaluator's own error, the floor under every other row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+from torch import nn
+
+COPY_X0 = "copy-x0"
+ORACLE = "oracle"
+PSEUDO_METHODS = (COPY_X0, ORACLE)
+
+
+@runtime_checkable
+class Method(Protocol):
+    """``__call__(batch, rollouts, seeds) -> video (B * rollouts, T, 3, H, W)`` in [0, 1]."""
+
+    name: str
+    needs_truth: bool  # True when the method can only run where the true render is known
+
+    def __call__(self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int]) -> torch.Tensor: ...
+
+
+class CopyX0:
+    """Every generated frame is the context frame: zero motion, perfect image quality where nothing moves."""
+
+    needs_truth = False
+
+    def __init__(self, name: str = COPY_X0) -> None:
+        self.name = name
+
+    def __call__(self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int]) -> torch.Tensor:
+        frames = batch["frames"]  # (B, T, 3, H, W)
+        x0 = frames[:, :1].expand_as(frames)  # (B, T, 3, H, W)
+        return x0.repeat_interleave(rollouts, dim=0).contiguous()  # (B*K, T, 3, H, W)
+
+
+class Oracle:
+    """The true render of the commanded (also counterfactual) trajectory, repeated for every rollout."""
+
+    needs_truth = True
+
+    def __init__(self, name: str = ORACLE) -> None:
+        self.name = name
+
+    def __call__(self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int]) -> torch.Tensor:
+        if not bool(torch.as_tensor(batch["has_truth"]).all()):
+            raise ValueError("the oracle method needs the true render of every sequence in the batch")
+        return batch["frames"].repeat_interleave(rollouts, dim=0).contiguous()  # (B*K, T, 3, H, W)
+
+
+class ModelMethod:
+    """A world model's stochastic rollouts: ``K`` per sequence from the sequence's own seed."""
+
+    needs_truth = False
+
+    def __init__(
+        self,
+        name: str,
+        model: nn.Module,
+        autoencoder: nn.Module | None = None,
+        *,
+        num_steps: int = 35,
+        eta: float = 1.0,
+        shift: float = 3.0,
+        cfg_scale: float = 0.0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        if eta < 0:
+            raise ValueError(f"eta must be >= 0 (0 = deterministic ODE sampling), got {eta}")
+        if autoencoder is None:
+            from rlwg.models import PixelAutoencoder
+
+            autoencoder = PixelAutoencoder()
+        self.name, self.device = name, torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.autoencoder = autoencoder.to(self.device) if isinstance(autoencoder, nn.Module) else autoencoder
+        self.num_steps, self.eta, self.shift, self.cfg_scale = num_steps, eta, shift, cfg_scale
+
+    @torch.no_grad()
+    def __call__(self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int]) -> torch.Tensor:
+        from rlwg.diffusion.rollout import rollout
+
+        frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
+        videos = []
+        for b, seed in enumerate(seeds):
+            traj = rollout(
+                self.model,
+                self.autoencoder,
+                frames[b : b + 1, 0].to(self.device),  # (1, 3, H, W)
+                actions[b : b + 1].to(self.device),  # (1, T-1, 6)
+                rollouts,
+                num_steps=self.num_steps,
+                shift=self.shift,
+                eta=self.eta,
+                cfg_scale=self.cfg_scale,
+                seed=int(seed),
+            )
+            videos.append(traj.video.float().cpu())  # (K, T, 3, H, W)
+        return torch.cat(videos)  # (B*K, T, 3, H, W)
+
+
+def _state_from_lightning(ckpt: dict[str, Any], path: Path) -> list[dict[str, torch.Tensor]]:
+    """Candidate world-model state dicts of a Lightning checkpoint, one per top-level submodule prefix."""
+    state = ckpt.get("state_dict")
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
+    prefixes = sorted({k.split(".", 1)[0] for k in state if "." in k})
+    # the policy comes first: GRPO holds it as `world_model`, beside a frozen `reference` copy
+    prefixes.sort(key=lambda p: (p != "world_model", p != "model", p))
+    return [{k[len(p) + 1 :]: v for k, v in state.items() if k.startswith(p + ".")} for p in prefixes]
+
+
+def load_world_model(spec: str, device: str | torch.device = "cpu") -> nn.Module:
+    """A world model from a shipped name (``sft_default``), an exported ``.safetensors`` or a ``.ckpt``.
+
+    A Lightning checkpoint (SFTModule / GRPOModule) does not record the model's preset, so every preset of
+    ``ACTIONDIT_PRESETS`` is tried against its weights and the one that loads strictly is used.
+    """
+    from rlwg.models import ACTIONDIT_PRESETS, load_pretrained
+
+    path = Path(spec)
+    if path.suffix != ".ckpt":
+        return load_pretrained(spec, device=device)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} not found")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    hp = ckpt.get("hyper_parameters", {}) or {}
+    presets = [hp["preset"]] if hp.get("preset") in ACTIONDIT_PRESETS else list(ACTIONDIT_PRESETS)
+    for state in _state_from_lightning(ckpt, path):
+        for preset in presets:
+            model = ACTIONDIT_PRESETS[preset](**(hp.get("model_kwargs") or {}))
+            try:
+                model.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
+            except RuntimeError:
+                continue
+            return model.to(device).eval()
+    raise ValueError(
+        f"no ActionDiT preset of {sorted(ACTIONDIT_PRESETS)} matches the weights in {path}; export the model "
+        "with rlwg.models.save_pretrained (which records preset and model_kwargs) and pass the .safetensors"
+    )
+
+
+def build_method(
+    name: str,
+    spec: str,
+    *,
+    num_steps: int,
+    eta: float,
+    shift: float,
+    cfg_scale: float,
+    device: str | torch.device,
+) -> Method:
+    """``copy-x0`` / ``oracle`` pseudo-checkpoints, or a world model for :func:`load_world_model`."""
+    if spec == COPY_X0:
+        return CopyX0(name)
+    if spec == ORACLE:
+        return Oracle(name)
+    model = load_world_model(spec, device=device)
+    return ModelMethod(
+        name, model, num_steps=num_steps, eta=eta, shift=shift, cfg_scale=cfg_scale, device=device
+    )

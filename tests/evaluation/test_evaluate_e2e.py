@@ -1,0 +1,191 @@
+"""End to end: ``python -m rlwg.evaluate`` on a tiny world and a tiny model writes every file, resumes to
+the same outcome as an uninterrupted run, and is deterministic in its seed."""
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+
+import rlwg.evaluate as evaluate_cli
+from rlwg.data.synthetic.render import default_intrinsics, render
+from rlwg.data.synthetic.scene import Scene
+from rlwg.evaluation.regimes import RegimeSource, command_poses
+from rlwg.evaluation.store import ResultStore
+from rlwg.evaluators.tiny_geometry import TinyGeometryNet
+from rlwg.models import ActionDiT_CPU, save_pretrained
+
+H = W = 32
+FRAMES = 5
+
+
+def _mirror(actions):
+    """Stand-in for rlwg.data.counterfactual's 'mirror' (reflect mode of CONVENTIONS.md)."""
+    return actions * torch.tensor([-1.0, 1, 1, -1, 1, -1])
+
+
+class _World(list):
+    """A few rendered sequences of the synthetic world with the fields of the ARCHITECTURE sequence dict."""
+
+    def __init__(self, family, seeds):
+        super().__init__()
+        K = default_intrinsics(H, W)
+        for i, seed in enumerate(seeds):
+            steps = torch.arange(1, FRAMES, dtype=torch.float32)
+            actions = torch.zeros(FRAMES - 1, 6)
+            actions[:, 0] = 0.05 * steps * (1 if i % 2 else -1)
+            actions[:, 2] = 0.25 * steps
+            actions[:, 5] = 0.06 * steps * (1 if i % 2 else -1)
+            R, t = command_poses(actions)
+            frames, depth = render(Scene.sample(seed, family), R, t, K, H, W)
+            self.append(dict(frames=frames, depth=depth, R=R, t=t, K=K, actions=actions, scene_seed=seed))
+
+
+def _render_again(seq, R, t):
+    return render(Scene.sample(seq["scene_seed"], seq["family"]), R, t, seq["K"], H, W)
+
+
+@pytest.fixture(scope="module")
+def world():
+    seen, unseen = _World("campus", [1, 2]), _World("industrial", [3, 4])
+    for s in seen:
+        s["family"] = "campus"
+    return [
+        RegimeSource("seen", seen),
+        RegimeSource("counterfactual", seen, transform=_mirror, renderer=_render_again),
+        RegimeSource("unseen", unseen),
+    ]
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    kwargs = dict(dim=32, depth=1, heads=2, adaln_rank=8, patch_size=8)
+    model = ActionDiT_CPU(**kwargs)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # away from the zero init, so the tiny model's rollouts move and differ
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=gen))
+    path, _ = save_pretrained(model, tmp_path_factory.mktemp("w") / "tiny")
+    return path
+
+
+def _evaluator():
+    """A small randomly initialised TinyGeometryNet: it reads pixels, so copy-x0 and the truth differ."""
+    torch.manual_seed(3)
+    net = TinyGeometryNet(
+        dim=32, depth=2, heads=2, widths=(8, 16, 32), image_size=H, valid_ratio=10.0, valid_min_contrast=0.0
+    )
+    with torch.no_grad():
+        net.pose_head[-1].weight.normal_(0, 0.05)
+    return net.eval()
+
+
+@pytest.fixture(scope="module")
+def cli(world, tiny_model, tmp_path_factory):
+    log = tmp_path_factory.mktemp("logs") / "metrics.csv"
+    log.write_text(
+        "epoch,step,train/reward_trans,train/reward_rot,train/loss\n0,0,-1.0,,0.5\n0,1,,-0.4,\n0,2,-0.5,-0.3,0.4\n"
+    )
+
+    def run(out, *extra, seed=0, n=2, figures=False):
+        argv = ["--checkpoints", f"tiny={tiny_model}", "copy-x0", "oracle", "--num-sequences", str(n)]
+        argv += ["--rollouts", "2", "--steps", "3", "--batch-size", "2", "--seed", str(seed)]
+        argv += ["--out", str(out), "--no-progress", "--num-exhibits", "1", "--train-logs", f"grpo={log}"]
+        argv += [] if figures else ["--no-figures"]
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(evaluate_cli, "build_sources", lambda *a, **k: world)
+            mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: _evaluator())
+            return evaluate_cli.main(argv + list(extra))
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def full_run(cli, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    cli(out, figures=True)
+    return out
+
+
+TABLES = [f"{t}.{e}" for t in ("table1", "table2", "table_gt") for e in ("md", "csv", "json")]
+
+
+def _outputs(out):
+    return {f: (out / f).read_text() for f in TABLES}, ResultStore(out / "results.jsonl").records()
+
+
+def test_tiny_run_writes_every_file(full_run, world):
+    out = full_run
+    records = ResultStore(out / "results.jsonl").records()
+    assert len(records) == 3 * 3 * 2 * 2  # methods x regimes x sequences x rollouts
+    for name in ["run.json", "report.md", *TABLES]:
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    expected = ["bars.png", "distributions.png", "reward_curves.png"]
+    for regime in ("seen", "counterfactual", "unseen"):
+        expected += [f"trajectories_{regime}.png", f"film_{regime}_00000.png", f"clip_{regime}_00000.gif"]
+    for name in expected:
+        assert (out / "figures" / name).stat().st_size > 0, name
+        assert f"figures/{name}" in report
+    # the oracle method is the true render: PSNR at its cap, SSIM 1, and its T is the evaluator's own error
+    oracle = [r for r in records if r["checkpoint"] == "oracle"]
+    assert all(r["ssim"] == pytest.approx(1.0) and r["psnr"] == pytest.approx(100.0) for r in oracle)
+    # T of copy-x0 and of the truth against the command (counterfactual: the mirrored command), by hand
+    checked = [r for r in records if r["checkpoint"] != "tiny" and r["rollout"] == 0]
+    seqs = [world[("seen", "counterfactual", "unseen").index(r["regime"])][r["index"]] for r in checked]
+    videos = [
+        s["frames"] if r["checkpoint"] == "oracle" else s["frames"][:1].expand_as(s["frames"])
+        for r, s in zip(checked, seqs)
+    ]
+    t_est = _evaluator()(torch.stack(videos)).t[:, 1:].double()  # (n, T-1, 3)
+    for r, s, te in zip(checked, seqs, t_est):
+        sq = (te - s["t"][1:].double()).square().sum(-1)
+        assert r["T"] == pytest.approx((sq.mean() + sq[-1]).item(), rel=1e-4, abs=1e-6)
+        if r["checkpoint"] == "copy-x0":
+            assert r["ssim"] < 1.0 and r["psnr"] < 100.0
+    t1 = (out / "table1.md").read_text().splitlines()
+    assert [line.split("|")[1].strip() for line in t1[2:5]] == ["tiny", "copy-x0", "oracle"]
+    rows = {r[0]: r for r in csv.reader(open(out / "table2.csv"))}
+    floor = [r["T"] for r in oracle if r["regime"] == "seen"]
+    assert float(rows["oracle"][1]) == pytest.approx(sum(floor) / len(floor), rel=1e-6)
+    js = json.loads((out / "table1.json").read_text())
+    assert js["copy-x0"]["counterfactual"]["DTRI"]["n"] == 4
+
+
+def test_resume_matches_uninterrupted_run(cli, full_run, tmp_path):
+    tables, records = _outputs(full_run)
+
+    part = tmp_path / "part"
+    cli(part, n=1)  # a shorter run, then extended
+    with pytest.raises(SystemExit, match="--resume"):
+        cli(part)
+    cli(part, "--resume")
+    assert _outputs(part) == (tables, records)
+
+    # a run killed mid-write: keep the first records and half of the next line, then resume
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    (killed / "run.json").write_text((full_run / "run.json").read_text())
+    lines = (full_run / "results.jsonl").read_text().splitlines(keepends=True)
+    (killed / "results.jsonl").write_text("".join(lines[:7]) + lines[7][:20])
+    cli(killed, "--resume")
+    assert _outputs(killed) == (tables, records)
+
+    with pytest.raises(SystemExit, match="seed"):
+        cli(killed, "--resume", seed=1)
+
+
+def test_same_seed_same_results_other_seed_other_rollouts(cli, full_run, tmp_path):
+    _, a = _outputs(full_run)
+    cli(tmp_path / "b")
+    cli(tmp_path / "c", seed=1)
+    _, b = _outputs(tmp_path / "b")
+    _, c = _outputs(tmp_path / "c")
+    assert a == b
+    tiny = lambda rs: [r["T"] for r in rs if r["checkpoint"] == "tiny"]  # noqa: E731
+    assert tiny(a) != tiny(c)
+    other = lambda rs: [r for r in rs if r["checkpoint"] != "tiny"]  # noqa: E731
+    assert other(a) == other(c)  # the pseudo-checkpoints draw no noise
+    # the two rollouts of one context differ (SDE noise), so Table 2 has a within-sequence spread
+    assert all(not math.isclose(x, y) for x, y in zip(tiny(a)[0::2], tiny(a)[1::2]))
