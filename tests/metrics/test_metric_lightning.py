@@ -1,6 +1,7 @@
 """The metrics log straight from a LightningModule: ``self.log("val/dtri", self.dtri)``."""
 
 import lightning as L
+import pytest
 import torch
 from _references import random_pairs
 from torch.utils.data import DataLoader, TensorDataset
@@ -24,6 +25,7 @@ class Logs(L.LightningModule):
         self.log("val/video", self.video)
 
 
+@pytest.mark.filterwarnings("ignore:`isinstance\\(treespec, LeafSpec\\)` is deprecated")  # inside lightning
 def test_logged_epoch_value_is_the_whole_set():
     d_src, d_tgt, R, t, K = random_pairs(10, seed=4)
     s_vis, s_mot = torch.rand(10), torch.rand(10)
