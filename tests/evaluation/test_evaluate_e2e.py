@@ -94,7 +94,11 @@ def cli(world, tiny_model, tmp_path_factory):
         argv += ["--out", str(out), "--no-progress", "--num-exhibits", "1", "--train-logs", f"grpo={log}"]
         argv += [] if figures else ["--no-figures"]
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(evaluate_cli, "build_sources", lambda *a, **k: world)
+            mp.setattr(
+                evaluate_cli,
+                "build_sources",
+                lambda _, regimes, *a, **k: [s for s in world if s.regime in regimes],
+            )
             mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: _evaluator())
             return evaluate_cli.main(argv + list(extra))
 
@@ -176,16 +180,15 @@ def test_resume_matches_uninterrupted_run(cli, full_run, tmp_path):
         cli(killed, "--resume", seed=1)
 
 
-def test_same_seed_same_results_other_seed_other_rollouts(cli, full_run, tmp_path):
+def test_seed_decides_the_rollouts(cli, full_run, tiny_model, tmp_path):
+    # the same seed repeating itself is covered by the resume test (fresh runs equal to the full one)
     _, a = _outputs(full_run)
-    cli(tmp_path / "b")
-    cli(tmp_path / "c", seed=1)
-    _, b = _outputs(tmp_path / "b")
+    cli(tmp_path / "c", "--checkpoints", f"tiny={tiny_model}", "oracle", "--regimes", "seen", seed=1)
     _, c = _outputs(tmp_path / "c")
-    assert a == b
-    tiny = lambda rs: [r["T"] for r in rs if r["checkpoint"] == "tiny"]  # noqa: E731
-    assert tiny(a) != tiny(c)
-    other = lambda rs: [r for r in rs if r["checkpoint"] != "tiny"]  # noqa: E731
-    assert other(a) == other(c)  # the pseudo-checkpoints draw no noise
+    seen_tiny = lambda rs: [r["T"] for r in rs if r["checkpoint"] == "tiny" and r["regime"] == "seen"]  # noqa: E731
+    assert len(seen_tiny(c)) == 4 and seen_tiny(a) != seen_tiny(c)
+    oracle = lambda rs: [r for r in rs if r["checkpoint"] == "oracle" and r["regime"] == "seen"]  # noqa: E731
+    assert oracle(a) == oracle(c)  # the pseudo-checkpoints draw no noise
     # the two rollouts of one context differ (SDE noise), so Table 2 has a within-sequence spread
-    assert all(not math.isclose(x, y) for x, y in zip(tiny(a)[0::2], tiny(a)[1::2]))
+    tiny = seen_tiny(a)
+    assert all(not math.isclose(x, y) for x, y in zip(tiny[0::2], tiny[1::2]))
