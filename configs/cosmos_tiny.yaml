@@ -1,5 +1,6 @@
 # GRPO with the Cosmos-Predict2 world model at diffusers' tiny test size (CPU smoke run, issue 10):
 #   python -m rlwg.fit --config configs/cosmos_tiny.yaml
+# SFT of the same model and data: add --model=rlwg.training.SFTModule (world_model / autoencoder carry over).
 # The paper's model: world_model.init_args {path: /path/to/diffusers-folder} (or preset:
 # cosmos_predict2_2b for random weights), autoencoder.init_args {path: same folder}, 480 x 640 data.
 seed_everything: 0

@@ -35,3 +35,20 @@ def test_grpo_two_iterations_through_the_cli(tmp_path):
     # The frozen reference is the model before post-training: the policy has moved away from it.
     assert _moved(policy.action_embedder, cli.model.reference.action_embedder)
     assert _moved(policy.transformer, cli.model.reference.transformer)
+
+
+def test_sft_two_iterations_through_the_cli(tmp_path):
+    """The same config with the SFT module swapped in (the world model and VAE init_args carry over)."""
+    pytest.importorskip("rlwg.training.sft")
+    from rlwg.fit import main
+    from rlwg.models.cosmos import CosmosActionWorldModel, WanAutoencoder
+
+    swap = ["--model=rlwg.training.SFTModule", "--model.init_args.val_num_rollouts=1"]
+    cli = main(["--config", CONFIG, *SHORT, *swap, f"--trainer.default_root_dir={tmp_path}"])
+    assert cli.trainer.global_step == 2
+    assert isinstance(cli.model.world_model, CosmosActionWorldModel)
+    assert isinstance(cli.model.autoencoder, WanAutoencoder)
+    assert all(torch.isfinite(p).all() for p in cli.model.world_model.parameters())
+    # The EMA trails the trained weights: they differ only if the optimizer moved them.
+    assert _moved(cli.model.world_model.transformer, cli.model.ema.module.transformer)
+    assert _moved(cli.model.world_model.action_embedder, cli.model.ema.module.action_embedder)
