@@ -36,8 +36,8 @@ from rlwg.evaluation.store import ResultStore
 
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
-    "data", "unseen_data", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale", "seed",
-    "evaluator", "dtri_gamma",
+    "data", "unseen_data", "split", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale",
+    "seed", "evaluator", "dtri_gamma",
 )  # fmt: skip
 
 
@@ -68,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", default="synthetic", help="'synthetic' or a folder of rlwg.data.sequences")
     p.add_argument("--unseen-data", default=None, help="folder of the unseen regime's sequences (real data)")
+    p.add_argument(
+        "--split",
+        choices=("train", "val", "eval"),
+        default="eval",
+        help="synthetic world: 'eval' = held-out scenes of the training families (the data module's test "
+        "sets), 'train' = the start frames SFT saw (the paper's seen regime)",
+    )
     p.add_argument("--regimes", nargs="+", choices=REGIMES, default=list(REGIMES))
     p.add_argument("--counterfactual", choices=COUNTERFACTUAL_NAMES, default="mirror")
     p.add_argument("--num-sequences", type=int, default=200, help="sequences per regime (the paper: 200)")
@@ -154,7 +161,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
     from rlwg.evaluators.proxy_video import ProxyVideoQuality
 
-    sources = build_sources(args.data, args.regimes, args.counterfactual, unseen_data=args.unseen_data)
+    sources = build_sources(
+        args.data,
+        args.regimes,
+        args.counterfactual,
+        num_sequences=args.num_sequences,
+        split=args.split,
+        unseen_data=args.unseen_data,
+    )
     methods = [
         build_method(
             n,

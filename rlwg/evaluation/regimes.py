@@ -21,10 +21,11 @@ from typing import Any
 
 import torch
 
+from rlwg.data.counterfactual import COUNTERFACTUALS
 from rlwg.geometry import actions_to_poses
 
 REGIMES = ("seen", "counterfactual", "unseen")
-COUNTERFACTUAL_NAMES = ("mirror", "mirror_paper", "reverse_turns")
+COUNTERFACTUAL_NAMES = tuple(COUNTERFACTUALS)
 
 # (sequence, R (T, 3, 3), t (T, 3)) -> (rgb (T, 3, H, W), depth (T, H, W)): the true render of new poses
 Renderer = Callable[[dict[str, Any], torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -39,8 +40,6 @@ def command_poses(actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def counterfactual_transform(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
-    from rlwg.data.counterfactual import COUNTERFACTUALS
-
     if name not in COUNTERFACTUALS:
         raise ValueError(f"unknown counterfactual {name!r}; choose one of {sorted(COUNTERFACTUALS)}")
     return COUNTERFACTUALS[name]
@@ -99,21 +98,46 @@ class RegimeSource:
         return seq
 
 
+def synthetic_sources(
+    regimes: Sequence[str], counterfactual: str, num_sequences: int, *, split: str = "eval", **options: Any
+) -> list[RegimeSource]:
+    """The synthetic world's regimes; the counterfactual one is rendered along the transformed command.
+
+    ``split="eval"`` (the data module's test sets) holds scenes no SFT run trained on, of the training
+    families; ``split="train"`` evaluates on the very start frames SFT saw, as the paper's seen regime.
+    ``options`` go to ``SyntheticSequenceDataset`` (resolution, frames, ``cache_dir``, ...).
+    """
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    counterfactual_transform(counterfactual)  # a clear error for a bad name before any rendering
+    sources = []
+    for regime in regimes:
+        cf = counterfactual if regime == "counterfactual" else None
+        dataset = SyntheticSequenceDataset(regime, split, num_sequences, counterfactual=cf, **options)
+        sources.append(RegimeSource(regime, dataset))
+    return sources
+
+
 def build_sources(
     data: str,
     regimes: Sequence[str],
     counterfactual: str = "mirror",
     *,
+    num_sequences: int = 200,
+    split: str = "eval",
     unseen_data: str | None = None,
 ) -> list[RegimeSource]:
     """The sources of ``regimes`` for the synthetic world (``data="synthetic"``) or a sequence folder."""
-    transform = counterfactual_transform(counterfactual) if "counterfactual" in regimes else None
     if data == "synthetic":
-        from rlwg.evaluation.synthetic import synthetic_sources
-
-        return synthetic_sources(regimes, transform)
-    from rlwg.data.sequences import SequenceDataset
-
+        return synthetic_sources(regimes, counterfactual, num_sequences, split=split)
+    try:
+        from rlwg.data.sequences import SequenceDataset
+    except ImportError as err:
+        raise ValueError(
+            f"--data {data!r}: real datasets are read by rlwg.data.sequences, which this install lacks "
+            f"({err}); use --data synthetic"
+        ) from err
+    transform = counterfactual_transform(counterfactual)
     seen = SequenceDataset(data)
     sources = []
     for regime in regimes:
