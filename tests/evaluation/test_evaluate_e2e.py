@@ -9,9 +9,7 @@ import pytest
 import torch
 
 import rlwg.evaluate as evaluate_cli
-from rlwg.data.synthetic.render import default_intrinsics, render
-from rlwg.data.synthetic.scene import Scene
-from rlwg.evaluation.regimes import RegimeSource, command_poses
+from rlwg.evaluation.regimes import REGIMES, synthetic_sources
 from rlwg.evaluation.store import ResultStore
 from rlwg.evaluators.tiny_geometry import TinyGeometryNet
 from rlwg.models import ActionDiT_CPU, save_pretrained
@@ -20,42 +18,11 @@ H = W = 32
 FRAMES = 5
 
 
-def _mirror(actions):
-    """Stand-in for rlwg.data.counterfactual's 'mirror' (reflect mode of CONVENTIONS.md)."""
-    return actions * torch.tensor([-1.0, 1, 1, -1, 1, -1])
-
-
-class _World(list):
-    """A few rendered sequences of the synthetic world with the fields of the ARCHITECTURE sequence dict."""
-
-    def __init__(self, family, seeds):
-        super().__init__()
-        K = default_intrinsics(H, W)
-        for i, seed in enumerate(seeds):
-            steps = torch.arange(1, FRAMES, dtype=torch.float32)
-            actions = torch.zeros(FRAMES - 1, 6)
-            actions[:, 0] = 0.05 * steps * (1 if i % 2 else -1)
-            actions[:, 2] = 0.25 * steps
-            actions[:, 5] = 0.06 * steps * (1 if i % 2 else -1)
-            R, t = command_poses(actions)
-            frames, depth = render(Scene.sample(seed, family), R, t, K, H, W)
-            self.append(dict(frames=frames, depth=depth, R=R, t=t, K=K, actions=actions, scene_seed=seed))
-
-
-def _render_again(seq, R, t):
-    return render(Scene.sample(seq["scene_seed"], seq["family"]), R, t, seq["K"], H, W)
-
-
 @pytest.fixture(scope="module")
-def world():
-    seen, unseen = _World("campus", [1, 2]), _World("industrial", [3, 4])
-    for s in seen:
-        s["family"] = "campus"
-    return [
-        RegimeSource("seen", seen),
-        RegimeSource("counterfactual", seen, transform=_mirror, renderer=_render_again),
-        RegimeSource("unseen", unseen),
-    ]
+def world(tmp_path_factory):
+    """The synthetic world's three regimes, small (the CLI's sources, shrunk and cached for speed)."""
+    cache = tmp_path_factory.mktemp("renders")
+    return synthetic_sources(REGIMES, "mirror", 2, height=H, width=W, num_frames=FRAMES, cache_dir=cache)
 
 
 @pytest.fixture(scope="module")
