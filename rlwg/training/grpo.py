@@ -27,9 +27,11 @@ from typing import Any
 import lightning as L
 import torch
 from torch import nn
+from torch.utils.data import default_collate
 
 from rlwg.diffusion import Trajectory, predict, rollout, sde_transition, transition_log_prob
 from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
+from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.training.grpo_loss import (
@@ -51,11 +53,13 @@ class GRPOModule(L.LightningModule):
     """GRPO post-training (GrndCtrl) of ``world_model`` against verifiable rewards.
 
     Args:
-        world_model: the policy ``W_theta`` (a ``WorldModel``), or the name of shipped weights for
-            ``rlwg.models.load_pretrained`` (``"sft_default"``).
+        world_model: the policy ``W_theta`` (a ``WorldModel``); a string names shipped weights for
+            ``rlwg.models.load_pretrained`` (``"sft_default"``) or, if it is a key of
+            ``ACTIONDIT_PRESETS``, a randomly initialised preset.
         autoencoder: frozen pixel <-> latent map; default ``PixelAutoencoder``.
         geometry_evaluator, video_evaluator: the frozen evaluators ``E`` and ``V``; either may be
-            ``None`` when no configured reward reads it.
+            ``None`` when no configured reward reads it. A string names shipped ``TinyGeometryNet``
+            weights (``"tiny_geometry"``).
         rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
         group_size: ``G`` rollouts per context.
         num_steps, eta, shift, noise_form, cfg_scale, same_noise: the SDE sampler (``rlwg.diffusion``;
@@ -76,15 +80,14 @@ class GRPOModule(L.LightningModule):
         seed: base seed of the rollout noise; iteration ``k`` on rank ``r`` draws from ``(seed, k, r)``,
             so a resumed run repeats an uninterrupted one without saving generator states.
         val_group_size: rollouts per context in validation and the held-out tables.
-        heldout_size, heldout_seed: size and seed of the held-out sets of ``heldout_metrics``.
     """
 
     def __init__(
         self,
         world_model: nn.Module | str = "sft_default",
         autoencoder: nn.Module | None = None,
-        geometry_evaluator: nn.Module | None = None,
-        video_evaluator: nn.Module | None = None,
+        geometry_evaluator: GeometryEvaluator | str | None = "tiny_geometry",
+        video_evaluator: VideoEvaluator | None = None,
         rewards: Sequence[RewardSpec] = ("trans", "rot", "dtri", "video"),
         group_size: int = 8,
         num_steps: int = 35,
@@ -110,8 +113,6 @@ class GRPOModule(L.LightningModule):
         activation_checkpointing: bool = False,
         seed: int = 0,
         val_group_size: int = 2,
-        heldout_size: int = 4,
-        heldout_seed: int = 10_000,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(
@@ -120,17 +121,19 @@ class GRPOModule(L.LightningModule):
         self.automatic_optimization = False
         _check_options(locals())
         if isinstance(world_model, str):
-            from rlwg.models import load_pretrained
+            world_model = _load_world_model(world_model)
+        if isinstance(geometry_evaluator, str):
+            from rlwg.evaluators.tiny_geometry import load_pretrained
 
-            world_model = load_pretrained(world_model)
+            geometry_evaluator = load_pretrained(geometry_evaluator)
         if autoencoder is None:
             from rlwg.models import PixelAutoencoder
 
             autoencoder = PixelAutoencoder()
-        self.world_model = world_model
+        self.world_model = world_model.train()
         self.autoencoder = _frozen(autoencoder)
-        self.geometry_evaluator = _frozen(geometry_evaluator) if geometry_evaluator is not None else None
-        self.video_evaluator = _frozen(video_evaluator) if video_evaluator is not None else None
+        self.geometry_evaluator = _frozen(geometry_evaluator)
+        self.video_evaluator = _frozen(video_evaluator)
         # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3)
         self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 else None
         self.rewards = build_rewards(list(rewards))
@@ -269,7 +272,7 @@ class GRPOModule(L.LightningModule):
             video=self._run_evaluator(self.video_evaluator, video),
         )
 
-    def _run_evaluator(self, evaluator: nn.Module | None, video: torch.Tensor):
+    def _run_evaluator(self, evaluator, video: torch.Tensor):
         if evaluator is None:
             return None
         if not self.hparams.offload_evaluators:
@@ -443,9 +446,14 @@ class GRPOModule(L.LightningModule):
         out = self.score_contexts(batch, self.hparams.val_group_size, stream=2)
         n = out["reward"].shape[0]
         for key, value in out.items():
-            finite = value[torch.isfinite(value)]
-            if finite.numel():
-                self.log(f"val/{key}", finite.mean(), batch_size=n, sync_dist=True, prog_bar=key == "reward")
+            # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN, which checkpoint
+            # selection ranks last
+            value = (
+                value.float().nanmean()
+                if torch.isfinite(value).any()
+                else value.float().new_tensor(torch.nan)
+            )
+            self.log(f"val/{key}", value, batch_size=n, sync_dist=True, prog_bar=key == "reward")
 
     def heldout_metrics(self, regime: str, num_sequences: int) -> dict[str, float]:
         """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``."""
@@ -458,22 +466,38 @@ class GRPOModule(L.LightningModule):
             result[key] = finite.mean().item() if finite.numel() else float("nan")
         return result
 
-    def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, torch.Tensor]:
+    def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, Any]:
         key = f"{regime}:{num_sequences}"
         if key not in self._heldout:
-            from rlwg.data.synthetic import heldout_batch
-
-            self._heldout[key] = heldout_batch(regime, num_sequences, seed=self.hparams.heldout_seed)
+            datamodule = self.trainer.datamodule if self._trainer is not None else None
+            if datamodule is None or not hasattr(datamodule, "dataset"):
+                raise ValueError(
+                    "heldout_metrics needs the fit's datamodule to provide dataset(regime, split) "
+                    "(as rlwg.data.synthetic.SyntheticDataModule does)"
+                )
+            dataset = datamodule.dataset(regime, "eval")
+            n = min(num_sequences, len(dataset))
+            self._heldout[key] = default_collate([dataset[i] for i in range(n)])
         return {
             k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
         }
 
 
-def _frozen(module: nn.Module) -> nn.Module:
-    module.eval()
-    for p in module.parameters():
-        p.requires_grad_(False)
+def _frozen(module):
+    """Eval mode and no gradients for an ``nn.Module``; other evaluator objects pass unchanged."""
+    if isinstance(module, nn.Module):
+        module.eval()
+        for p in module.parameters():
+            p.requires_grad_(False)
     return module
+
+
+def _load_world_model(name: str) -> nn.Module:
+    from rlwg.models import ACTIONDIT_PRESETS, load_pretrained
+
+    if name in ACTIONDIT_PRESETS:
+        return ACTIONDIT_PRESETS[name]()
+    return load_pretrained(name)
 
 
 def _blocks(net: nn.Module) -> nn.ModuleList:

@@ -15,6 +15,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from rlwg.diffusion import predict, sde_transition
 from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.rewards.registry import register_reward
 from rlwg.training.grpo import GRPOModule
 
 LIGHT, DARK = 0.8, 0.2
@@ -45,10 +46,11 @@ class ToyFlow(nn.Module):
         return [self.net]
 
 
+@register_reward("toy_light", overwrite=True)
 class LightReward:
     """Higher for a brighter generated frame: ``-(mean(frame 1) - LIGHT)^2``."""
 
-    name = "light"
+    name = "toy_light"
     higher_is_better = True
 
     def __call__(self, rollout, context, evaluation):
@@ -109,7 +111,8 @@ def _module(world_model, **overrides) -> GRPOModule:
     kwargs = dict(
         world_model=world_model,
         autoencoder=PixelAutoencoder(),
-        rewards=[LightReward()],
+        geometry_evaluator=None,
+        rewards=["toy_light"],
         group_size=8,
         num_steps=8,
         eta=1.0,
@@ -279,3 +282,51 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
 def test_bad_options_raise(toy_flow, kwargs, match):
     with pytest.raises(ValueError, match=match):
         _module(toy_flow, **kwargs)
+
+
+class _RewardLog(L.Callback):
+    def __init__(self):
+        self.rewards = {}
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.rewards[trainer.global_step] = (
+            float(trainer.callback_metrics["reward/sum/mean"]),
+            batch["index"].tolist(),
+        )
+
+
+def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from rlwg.training.resumable import ResumableDataLoader
+
+    def run(max_steps, ckpt_path=None, save=False):
+        module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, num_steps=4, group_size=4)
+        log = _RewardLog()
+        callbacks = [log]
+        if save:
+            callbacks.append(ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=3, save_top_k=-1))
+        trainer = L.Trainer(
+            accelerator="cpu",
+            max_steps=max_steps,
+            logger=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            callbacks=callbacks,
+            default_root_dir=tmp_path,
+        )
+        # 5 contexts in batches of 2: the resumed run crosses an epoch boundary
+        loader = ResumableDataLoader(Contexts(5), batch_size=2, shuffle=True, seed=7)
+        trainer.fit(module, loader, ckpt_path=ckpt_path)
+        return module, log.rewards
+
+    full, full_log = run(6, save=True)
+    ckpt = next(p for p in tmp_path.iterdir() if p.name.endswith("step=3.ckpt"))
+    resumed, resumed_log = run(6, ckpt_path=str(ckpt))
+    assert sorted(resumed_log) == [4, 5, 6]
+    for step in (4, 5, 6):
+        assert resumed_log[step] == full_log[step]
+    for a, b in zip(full.world_model.parameters(), resumed.world_model.parameters()):
+        assert torch.equal(a, b)
+    for a, b in zip(full.reference.parameters(), resumed.reference.parameters()):
+        assert torch.equal(a, b)

@@ -1,0 +1,87 @@
+"""A DataLoader whose position inside an epoch is part of the checkpoint.
+
+Lightning saves and restores the ``state_dict`` of every train loader that has one. This loader
+draws epoch ``e``'s order from ``(seed, e)`` alone and counts the batches it has handed out, so a
+run resumed from a mid-epoch checkpoint continues with exactly the batches an uninterrupted run
+would have seen next (issue 8: "data position saved").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sized
+
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+__all__ = ["ResumableDataLoader", "SeededEpochSampler"]
+
+
+class SeededEpochSampler(Sampler[int]):
+    """Indices of epoch ``epoch`` (a permutation from ``(seed, epoch)``, or in order), from ``start`` on."""
+
+    def __init__(self, data_source: Sized, *, shuffle: bool = True, seed: int = 0) -> None:
+        self.n, self.shuffle, self.seed = len(data_source), shuffle, seed
+        self.epoch = 0
+        self.start = 0
+
+    def order(self, epoch: int) -> list[int]:
+        if not self.shuffle:
+            return list(range(self.n))
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        return torch.randperm(self.n, generator=g).tolist()
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.order(self.epoch)[self.start :])
+
+    def __len__(self) -> int:
+        return self.n - self.start
+
+
+class ResumableDataLoader(DataLoader):
+    """``DataLoader`` with ``state_dict`` / ``load_state_dict``: (epoch, batches handed out this epoch).
+
+    Batches are whole (``drop_last`` is honoured) and the order of epoch ``e`` depends only on
+    ``seed`` and ``e``; a new epoch starts at the next ``__iter__`` after the last batch.
+    """
+
+    def __init__(
+        self,
+        dataset: Dataset,
+        batch_size: int = 1,
+        shuffle: bool = True,
+        seed: int = 0,
+        num_workers: int = 0,
+        drop_last: bool = False,
+        collate_fn=None,
+        persistent_workers: bool = False,
+    ) -> None:
+        self._sampler = SeededEpochSampler(dataset, shuffle=shuffle, seed=seed)
+        super().__init__(
+            dataset,
+            batch_size=batch_size,
+            sampler=self._sampler,
+            num_workers=num_workers,
+            drop_last=drop_last,
+            collate_fn=collate_fn,
+            persistent_workers=persistent_workers,
+        )
+        self._epoch, self._done = 0, 0
+
+    def __iter__(self):
+        if self._done >= self._batches_per_epoch():
+            self._epoch, self._done = self._epoch + 1, 0
+        self._sampler.epoch = self._epoch
+        self._sampler.start = self._done * self.batch_size
+        for batch in super().__iter__():
+            self._done += 1
+            yield batch
+
+    def _batches_per_epoch(self) -> int:
+        n, b = self._sampler.n, self.batch_size
+        return n // b if self.drop_last else -(-n // b)
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self._epoch, "batches": self._done}
+
+    def load_state_dict(self, state_dict: dict[str, int]) -> None:
+        self._epoch, self._done = int(state_dict["epoch"]), int(state_dict["batches"])
