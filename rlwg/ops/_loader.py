@@ -90,7 +90,8 @@ def load_extension() -> ExtensionStatus:
     try:
         return ExtensionStatus("jit", _jit_build())
     except Exception as err:  # a broken toolchain must not break `import rlwg.ops`
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        text = " ".join(str(err).split()) or type(err).__name__
+        first = text if len(text) <= 300 else text[:300] + " ..."
         warnings.warn(
             f"rlwg.ops: {missing}, and building csrc/ failed ({first}). The ops fall back to the (slower) "
             "PyTorch reference. Fix: `pip install --no-build-isolation -e .` with a C++ compiler, or set "

@@ -16,12 +16,20 @@ _OPS = {"dtri_counts": "dtri_counts", "so3_geodesic": "so3_geodesic", "gaussian_
 _DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
 
 
-def _compiled(public_name: str, device: torch.device) -> bool:
-    """True when the ``rlwg::`` op behind ``public_name`` has a kernel for ``device``."""
-    if EXTENSION.source is None or device.type not in _DEVICE_KEYS:
+def _has_kernel(public_name: str, device_type: str) -> bool:
+    if EXTENSION.source is None:
         return False
     op = f"rlwg::{_OPS[public_name]}"
-    return torch._C._dispatch_has_kernel_for_dispatch_key(op, _DEVICE_KEYS[device.type])
+    return torch._C._dispatch_has_kernel_for_dispatch_key(op, _DEVICE_KEYS[device_type])
+
+
+# Decided once at import: a plain dict lookup keeps torch.compile(fullgraph=True) free of graph breaks.
+_KERNELS = {(name, dev): _has_kernel(name, dev) for name in _OPS for dev in _DEVICE_KEYS}
+
+
+def _compiled(public_name: str, device: torch.device) -> bool:
+    """True when the ``rlwg::`` op behind ``public_name`` has a kernel for ``device``."""
+    return _KERNELS.get((public_name, device.type), False)
 
 
 def backend_info() -> dict:

@@ -73,13 +73,13 @@ def dtri_counts(
         uf, vf = torch.floor(u + 0.5), torch.floor(v + 0.5)  # (N, H, W)
         ok &= (uf >= 0) & (uf < W) & (vf >= 0) & (vf < H)
         idx = torch.where(ok, vf * W + uf, torch.zeros_like(uf)).long()  # (N, H, W)
-        s = torch.gather(flat, 1, idx.reshape(N, -1)).reshape(N, H, W)  # (N, H, W) sampled depth
+        s = torch.gather(flat, 1, idx.reshape(N, H * W)).reshape(N, H, W)  # (N, H, W) sampled depth
         ok &= _valid_depth(s)
     else:
         u0, v0 = torch.floor(u), torch.floor(v)  # (N, H, W)
         ok &= (u0 >= 0) & (u0 + 1 < W) & (v0 >= 0) & (v0 + 1 < H)
         au, av = u - u0, v - v0  # (N, H, W) bilinear weights of the +1 neighbours
-        base = torch.where(ok, v0 * W + u0, torch.zeros_like(u0)).long().reshape(N, -1)  # (N, H*W)
+        base = torch.where(ok, v0 * W + u0, torch.zeros_like(u0)).long().reshape(N, H * W)  # (N, H*W)
         taps = [torch.gather(flat, 1, base + o).reshape(N, H, W) for o in (0, 1, W, W + 1)]
         for tap in taps:
             ok &= _valid_depth(tap)
@@ -156,7 +156,7 @@ def sum_sq_diff(x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
     """Per-sample ``sum_e (x - mean)^2`` over the non-batch dims, ``(B, ...) -> (B,)``, in fp32 or fp64."""
     f = _opmath(x, mean)
     d = x.to(f) - mean.to(f)  # (B, ...)
-    return (d * d).reshape(x.shape[0], -1).sum(1)  # (B,)
+    return (d * d).reshape(x.shape[0], math.prod(x.shape[1:])).sum(1)  # (B,)
 
 
 def logprob_from_sum_sq_diff(s2: torch.Tensor, std: torch.Tensor, numel: int, reduction: str) -> torch.Tensor:

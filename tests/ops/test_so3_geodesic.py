@@ -1,0 +1,115 @@
+"""so3_geodesic: float32 accuracy over [0, pi] against float64, broadcasting, gradients, op checks."""
+
+import math
+
+import pytest
+import torch
+from _ops_helpers import needs_ext, random_rotations, rodrigues
+
+
+def angle64(R1, R2):
+    """float64 oracle: project R1 R2^T onto SO(3) (SVD; the float32-rounded inputs are orthogonal only
+    to about 1e-7, which a trace-based acos would turn into 4e-4 rad near 0), then the quaternion angle
+    2 atan2(|q_v|, |q_w|) from that exact rotation."""
+    U, _, Vh = torch.linalg.svd(R1.double() @ R2.double().transpose(-1, -2))
+    M = U @ Vh  # (..., 3, 3) nearest rotation
+    tr = M.diagonal(dim1=-2, dim2=-1).sum(-1)
+    v = torch.stack(
+        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
+    )
+    # 4 q_w q_v = v and 4 q_w^2 = 1 + tr; near pi the diagonal gives |q_v| better: 4 |q_v|^2 = 3 - tr
+    near_pi = torch.atan2(torch.sqrt((3 - tr).clamp_min(0)), torch.sqrt((1 + tr).clamp_min(0)))
+    elsewhere = torch.atan2(torch.linalg.vector_norm(v, dim=-1), 1 + tr)
+    return 2 * torch.where(tr < 0, near_pi, elsewhere)
+
+
+def test_accuracy_float32_over_the_whole_range(impl):
+    angles = torch.cat(
+        [
+            torch.tensor(
+                [0.0, 1e-6, 1e-5, 1e-4, 1e-3, math.pi - 1e-2, math.pi - 1e-3, math.pi - 1e-4, math.pi]
+            ),
+            torch.linspace(0, math.pi, 2001, dtype=torch.float64),
+        ]
+    ).double()
+    gen = torch.Generator().manual_seed(11)
+    axes = torch.nn.functional.normalize(
+        torch.randn(angles.shape[0], 3, generator=gen, dtype=torch.float64), dim=-1
+    )
+    R2 = random_rotations(angles.shape[0], gen)
+    R1 = rodrigues(axes * angles[:, None]) @ R2  # angle(R1 R2^T) = angles exactly in float64
+    R1f, R2f = R1.float(), R2.float()
+    got = impl.so3_geodesic(R1f, R2f)
+    assert got.dtype == torch.float32 and got.shape == angles.shape
+    want = angle64(R1f, R2f)  # float64 angle of the float32-rounded matrices actually passed in
+    assert (got.double() - want).abs().max() < 2e-6
+    assert (got.double() - angles).abs().max() < 2e-6
+    assert got.min() >= 0 and got.max() <= math.pi
+
+
+def test_identical_rotations_give_zero_not_acos_noise(impl):
+    R = random_rotations(1000, torch.Generator().manual_seed(2), dtype=torch.float32)
+    assert impl.so3_geodesic(R, R).abs().max() < 1e-6
+
+
+def test_broadcasting_and_dtypes(impl):
+    gen = torch.Generator().manual_seed(4)
+    R1 = random_rotations(4 * 5, gen).reshape(4, 5, 3, 3)
+    R2 = random_rotations(5, gen)
+    got = impl.so3_geodesic(R1.float(), R2.float())
+    assert got.shape == (4, 5)
+    torch.testing.assert_close(got.double(), angle64(R1, R2.expand(4, 5, 3, 3)), atol=2e-6, rtol=0)
+    for dtype, tol in ((torch.bfloat16, 3e-2), (torch.float16, 3e-3)):
+        low = impl.so3_geodesic(R1.to(dtype), R2.to(dtype))
+        assert low.dtype == torch.float32
+        torch.testing.assert_close(
+            low.double(), angle64(R1.to(dtype), R2.to(dtype).expand(4, 5, 3, 3)), atol=tol, rtol=0
+        )
+    assert impl.so3_geodesic(R1[:0].float(), R2.float()).shape == (0, 5)
+
+
+def test_gradcheck_float64(impl):
+    gen = torch.Generator().manual_seed(6)
+    R1 = random_rotations(6, gen).requires_grad_()
+    R2 = random_rotations(6, gen).requires_grad_()
+    torch.autograd.gradcheck(impl.so3_geodesic, (R1, R2))
+    R2b = random_rotations(1, gen)[0].requires_grad_()  # broadcast (3, 3) against (6, 3, 3)
+    torch.autograd.gradcheck(impl.so3_geodesic, (R1, R2b))
+
+
+def test_gradient_finite_at_zero_and_pi(impl):
+    gen = torch.Generator().manual_seed(8)
+    R = random_rotations(2, gen)
+    flip = rodrigues(torch.tensor([[math.pi, 0.0, 0.0], [0.0, 0.0, math.pi]])) @ R  # angle exactly pi
+    for dtype in (torch.float32, torch.float64):
+        R1 = torch.cat([R, flip]).to(dtype).requires_grad_()
+        R2 = torch.cat([R, R]).to(dtype).requires_grad_()
+        impl.so3_geodesic(R1, R2).sum().backward()
+        assert torch.isfinite(R1.grad).all() and torch.isfinite(R2.grad).all()
+
+
+def test_bad_input_raises_clear_error(impl):
+    with pytest.raises(ValueError, match=r"must be \(\.\.\., 3, 3\)"):
+        impl.so3_geodesic(torch.eye(4), torch.eye(4))
+    with pytest.raises(ValueError, match="do not broadcast"):
+        impl.so3_geodesic(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(3, 3, 3))
+
+
+@needs_ext
+def test_opcheck_and_compile(poison):
+    gen = torch.Generator().manual_seed(9)
+    R1, R2 = random_rotations(7, gen, torch.float32), random_rotations(7, gen, torch.float32)
+    torch.library.opcheck(torch.ops.rlwg.so3_geodesic.default, (R1, R2))
+    torch.library.opcheck(
+        torch.ops.rlwg.so3_geodesic.default, (R1.double().requires_grad_(), R2.double().requires_grad_())
+    )
+    import rlwg.ops as ops
+
+    loss = lambda a, b: ops.so3_geodesic(a, b).pow(2).sum()
+    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")
+    a, b = R1.clone().requires_grad_(), R2.clone().requires_grad_()
+    compiled(a, b).backward()
+    a2, b2 = R1.clone().requires_grad_(), R2.clone().requires_grad_()
+    loss(a2, b2).backward()
+    torch.testing.assert_close(a.grad, a2.grad)
+    torch.testing.assert_close(b.grad, b2.grad)
