@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import json
 import platform
 import time
@@ -149,13 +150,15 @@ def step_loss(policy, reference, traj, k: int, rows: torch.Tensor, advantages, s
     return loss.sum() / (N * S_train)
 
 
-def update(policy, reference, traj, advantages, s: Setting, *, keep_graph: bool) -> int:
+def update(policy, reference, traj, advantages, s: Setting, *, keep_graph: bool, progress: list) -> None:
     """Gradients of the trained steps; ``keep_graph`` holds every step's graph for one backward.
 
-    Returns the number of trained steps whose forward completed (all of them unless it ran out of memory).
+    ``progress`` gets the allocated GPU memory (GB) after each trained step's forward (and backward),
+    so a run that runs out of memory still says how far it got and how fast its memory grew.
     """
     N = traj.log_probs.shape[1]
-    total, done = None, 0
+    cuda = advantages.device.type == "cuda"
+    total = None
     for k in range(num_trained_steps(s.num_steps, s.timestep_fraction)):
         for lo in range(0, N, s.micro_batch):
             rows = torch.arange(lo, min(N, lo + s.micro_batch), device=advantages.device)  # (n,)
@@ -164,10 +167,9 @@ def update(policy, reference, traj, advantages, s: Setting, *, keep_graph: bool)
                 total = loss if total is None else total + loss
             else:
                 loss.backward()
-        done += 1
+        progress.append(torch.cuda.memory_allocated(advantages.device) / 1e9 if cuda else 0.0)
     if keep_graph:
         total.backward()
-    return done
 
 
 def profile_table(fn, device: torch.device, rows: int = 12) -> str:
@@ -195,7 +197,10 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
     if cuda:
         from torch.nn.attention import SDPBackend, sdpa_kernel
 
-        attention = sdpa_kernel([SDPBackend.FLASH_ATTENTION, SDPBackend.CUDNN_ATTENTION])
+        # Fused kernels only: the math fallback would materialise the 4800 x 4800 score matrices.
+        attention = sdpa_kernel(
+            [SDPBackend.FLASH_ATTENTION, SDPBackend.CUDNN_ATTENTION, SDPBackend.EFFICIENT_ATTENTION]
+        )
 
     policy = CosmosActionWorldModel(s.preset, gradient_checkpointing=True).to(device)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()
@@ -228,27 +233,39 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
     context = torch.rand(1, 3, s.H, s.W, generator=g).to(device)
     actions = (torch.randn(1, s.T - 1, 6, generator=g) * 0.1).cumsum(1).to(device)
 
-    def do_rollout():
+    def do_rollout(setting: Setting):
         with amp, attention:
-            return rollout(policy, timed_ae, context, actions, N, num_steps=s.num_steps, eta=s.eta, seed=seed)
+            return rollout(
+                policy, timed_ae, context, actions, N, num_steps=setting.num_steps, eta=s.eta, seed=seed
+            )
 
-    do_rollout()  # warm-up: kernels, allocator, cuDNN plans
+    # Warm-ups (kernels, allocator, cuDNN plans, AdamW states) on a 2-step schedule: same shapes, less time.
+    warm = dataclasses.replace(s, num_steps=2)
+    warm_traj = do_rollout(warm)
     timed_ae.seconds = 0.0
     with clock(out, "rollout"):
-        traj = do_rollout()
+        traj = do_rollout(s)
     out["rollout_vae_s"] = timed_ae.seconds
     advantages, _ = group_advantages(stand_in_rewards(traj.video), N)  # (N,) eq. 9
 
-    def do_update(keep_graph=False):
+    def do_update(trajectory, setting: Setting, keep_graph=False, progress=None):
         with amp, attention:
-            done = update(policy, reference, traj, advantages.to(device), s, keep_graph=keep_graph)
+            update(
+                policy,
+                reference,
+                trajectory,
+                advantages.to(device),
+                setting,
+                keep_graph=keep_graph,
+                progress=progress if progress is not None else [],
+            )
         opt.step()
         opt.zero_grad(set_to_none=True)
-        return done
 
-    do_update()  # warm-up, and the optimizer states exist from here on
+    do_update(warm_traj, warm)
+    del warm_traj
     with clock(out, "update"):
-        do_update()
+        do_update(traj, s)
     out["iteration_s"] = out["rollout_s"] + out["update_s"]
     rate = out["matmul_tflops"] * 1e12
     out["mfu_rollout"] = out["flops_rollout"] / (out["rollout_s"] - out["rollout_vae_s"]) / rate
@@ -256,16 +273,25 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
     out["mfu_update"] = out["flops_update"] / out["update_s"] / rate
 
     if naive:
-        naive_out: dict = {}
+        naive_out: dict = {"oom": False}
+        progress: list[float] = []
         try:
             with clock(naive_out, "update"):
-                naive_out["steps_done"] = do_update(keep_graph=True)
+                do_update(traj, s, keep_graph=True, progress=progress)
         except torch.OutOfMemoryError:
             naive_out["oom"] = True
-            naive_out["peak_gb"] = torch.cuda.max_memory_allocated(device) / 1e9 if cuda else float("nan")
-            opt.zero_grad(set_to_none=True)
-            if cuda:
-                torch.cuda.empty_cache()
+        # After the except block, so the failed step's frames (and their graphs) are released.
+        naive_out["steps_done"] = len(progress)
+        naive_out["allocated_gb_per_step"] = [round(x, 2) for x in progress]
+        if cuda:
+            naive_out["peak_gb"] = torch.cuda.max_memory_allocated(device) / 1e9
+            if len(progress) > 1:
+                growth = (progress[-1] - progress[0]) / (len(progress) - 1)
+                naive_out["graph_gb_per_step"] = round(growth, 2)
+                naive_out["needed_gb_estimate"] = round(progress[0] + growth * (S_train - 1), 1)
+        opt.zero_grad(set_to_none=True)
+        if cuda:
+            torch.cuda.empty_cache()
         out["naive_keep_all_graphs"] = naive_out
 
     if profile:
@@ -291,7 +317,8 @@ def markdown(r: dict) -> str:
         (
             f"rollout phase ({s['num_steps']} steps x G = {s['group_size']}, + VAE)",
             f"{r['rollout_s']:.1f} s",
-            f"{r['mfu_rollout']:.1%} (excl. VAE {r['rollout_vae_s']:.1f} s)",
+            f"{r['mfu_rollout']:.1%} without its {r['rollout_vae_s']:.1f} s of VAE, "
+            f"{r['mfu_rollout_incl_vae']:.1%} with",
         ),
         (
             f"update phase ({r['trained_steps']} trained steps + AdamW)",
@@ -301,7 +328,7 @@ def markdown(r: dict) -> str:
         ("one GRPO iteration", f"{r['iteration_s']:.1f} s", ""),
     ]
     lines = [
-        f"device: {r['device']}; measured matmul rate {r['matmul_tflops']:.0f} TFLOP/s; "
+        f"device: {r['device']}; measured matmul rate {r['matmul_tflops']:.3g} TFLOP/s; "
         f"{r['parameters'] / 1e6:.1f} M trained parameters; setting {json.dumps(s)}",
         "",
         "| phase | time | MFU |",

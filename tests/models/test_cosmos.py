@@ -264,15 +264,27 @@ def test_save_load_round_trip_and_new_action_mlps(model, tmp_path):
         CosmosActionWorldModel.from_pretrained(tmp_path / "ckpt", action_dim=7)
 
 
-def test_transformer_flops_of_the_2b_model():
-    """Independent count for the paper's setting: 480x640, 13 frames -> 4 x 60 x 80 latent, 4800 tokens."""
-    D, L, layers, r = 2048, 4 * 30 * 40, 28, 4.0
-    attn_proj = 4 * 2 * L * D * D
-    mlp = 2 * 2 * L * D * int(r * D)
-    scores = 2 * 2 * L * L * D
-    io = 2 * L * 18 * 4 * D + 2 * L * D * 64
-    expected = layers * (attn_proj + mlp + scores) + io
-    assert transformer_flops(COSMOS_PRESETS["cosmos_predict2_2b"], 4, 60, 80) == pytest.approx(expected)
+def test_2b_preset_size_and_flops_match_torch_flop_counter():
+    """On meta tensors: the 2B architecture (1.96 B transformer parameters, issue 10) and its FLOPs at
+    480 x 640, 13 frames (latent 4 x 60 x 80) as torch's own FLOP counter sees the whole forward."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.device("meta"):
+        big = CosmosActionWorldModel("cosmos_predict2_2b")
+        inputs = (
+            torch.randn(1, 16, 4, 60, 80),
+            torch.rand(1, 4),
+            torch.randn(1, 16, 1, 60, 80),
+            torch.randn(1, 12, 6),
+        )
+        counter = FlopCounterMode(display=False)
+        with counter, torch.no_grad():
+            big(*inputs)
+    assert sum(p.numel() for p in big.transformer.parameters()) == pytest.approx(1.956e9, rel=1e-3)
+    expected = counter.get_total_flops()  # includes the action MLPs and per-frame modulation (< 0.1 %)
+    assert transformer_flops(COSMOS_PRESETS["cosmos_predict2_2b"], 4, 60, 80) == pytest.approx(
+        expected, rel=1e-3
+    )
 
 
 # ---- WanAutoencoder ---------------------------------------------------------------------------------
