@@ -2,7 +2,8 @@
 
 Per clip: the geodesic rotation error of the last frame (degrees), the last frame's position error
 as a fraction of the path length (sum of the true per-frame displacements), the depth AbsRel over
-pixels with valid true depth (mean ``|D_e - D| / D``), and DTRI of the evaluator's own depths and
+pixels where both depths are valid (mean ``|D_e - D| / D``) with the coverage (fraction of truly valid
+pixels the evaluator also calls valid), and DTRI of the evaluator's own depths and
 poses over all consecutive pairs (CONVENTIONS.md, gamma 0.03): the inlier fraction its geometry
 predicts for itself, which is only high when its depths and poses agree with each other.
 """
@@ -51,7 +52,8 @@ def geometry_errors(
     d_est = est.depth.float()
     if d_est.shape[-2:] != depth.shape[-2:]:
         d_est = F.interpolate(d_est, size=depth.shape[-2:], mode="nearest")  # (B, T, H, W)
-    ok = depth.isfinite() & (depth > 0) & d_est.isfinite()  # (B, T, H, W)
+    gt_ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
+    ok = gt_ok & d_est.isfinite() & (d_est > 0)  # (B, T, H, W)
     rel = torch.where(
         ok, (d_est - depth).abs() / depth.clamp_min(1e-6), torch.zeros_like(depth)
     )  # (B, T, H, W)
@@ -60,6 +62,7 @@ def geometry_errors(
         "rot_err_last_deg": rot,
         "trans_err_last_frac": trans,
         "depth_absrel": absrel,
+        "depth_coverage": ok.sum((1, 2, 3)) / gt_ok.sum((1, 2, 3)).clamp_min(1),
         "dtri_self": self_dtri(est, gamma),
         "valid": est.valid.float(),
     }

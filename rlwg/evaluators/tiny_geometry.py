@@ -4,7 +4,9 @@ A shared per-frame CNN encoder turns each 64 x 64 frame into an 8 x 8 grid of to
 token; a transformer alternates attention within each frame and across all frames (frame 0 carries a
 reference embedding, so every pose is read relative to it); the camera tokens regress each frame's
 pose ``T_0t`` (6D rotation + metric translation) and a U-Net decoder over the tokens and the encoder's
-skip features regresses log z-depth at input resolution. Intrinsics are not estimated: the net reads
+skip features regresses log z-depth at input resolution and a
+validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by CONVENTIONS.md).
+Intrinsics are not estimated: the net reads
 videos of the synthetic world's pinhole camera (``hfov_deg``), so ``K`` is that camera's.
 
 ``valid`` (see :func:`photometric_consistency`): a clip is readable when the net's own depth and
@@ -109,7 +111,7 @@ class Block(nn.Module):
 
 
 class DepthDecoder(nn.Module):
-    """U-Net decoder: tokens at 1/8 plus encoder skips -> log-depth ``(N, 1, S, S)``."""
+    """U-Net decoder: tokens at 1/8 plus encoder skips -> log-depth and validity logit ``(N, 2, S, S)``."""
 
     def __init__(self, widths: tuple[int, int, int], dim: int):
         super().__init__()
@@ -118,7 +120,7 @@ class DepthDecoder(nn.Module):
         self.u3 = _conv_block(2 * w3, w3)
         self.u2 = _conv_block(w3 + w2, w2)
         self.u1 = _conv_block(w2 + w1, w1)
-        self.out = nn.Conv2d(w1, 1, 3, 1, 1)
+        self.out = nn.Conv2d(w1, 2, 3, 1, 1)  # log-depth, validity logit
 
     def forward(self, grid: Tensor, skips: list[Tensor]) -> Tensor:
         f1, f2, f3 = skips
@@ -128,7 +130,8 @@ class DepthDecoder(nn.Module):
         x = self.u2(torch.cat([x, f2], 1))  # (N, w2, S/2, S/2)
         x = F.interpolate(x, scale_factor=2, mode="bilinear")  # (N, w2, S, S)
         x = self.u1(torch.cat([x, f1], 1))  # (N, w1, S, S)
-        return self.out(x)  # (N, 1, S, S)
+        with torch.autocast(x.device.type, enabled=False):  # bf16 would quantise log-depth to ~1%
+            return self.out(x.float())  # (N, 2, S, S)
 
 
 class TinyGeometryNet(nn.Module):
@@ -168,9 +171,11 @@ class TinyGeometryNet(nn.Module):
         nn.init.zeros_(self.pose_head[-1].weight)
         nn.init.zeros_(self.pose_head[-1].bias)
         nn.init.constant_(self.depth_head.out.bias, self.config.log_depth_bias)
+        nn.init.constant_(self.depth_head.out.bias[1:], 2.0)  # most pixels have a depth
 
-    def forward(self, video: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``video (B, T, 3, S, S)`` in [0, 1] -> ``R (B, T, 3, 3), t (B, T, 3), log_depth (B, T, S, S)``."""
+    def forward(self, video: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``video (B, T, 3, S, S)`` in [0, 1] -> ``R (B, T, 3, 3), t (B, T, 3)``, ``log_depth`` and
+        ``valid_logit``, each ``(B, T, S, S)``."""
         B, T, _, S, _ = video.shape
         x = (video.flatten(0, 1) - 0.5) / 0.25  # (BT, 3, S, S)
         skips, tokens = self.encoder(x)  # tokens (BT, n, D)
@@ -188,7 +193,8 @@ class TinyGeometryNet(nn.Module):
             else:
                 h = block(h.view(B, T * L, D)).view(B, T, L, D)  # global attention
         h = self.norm(h)  # (B, T, n+1, D)
-        pose = self.pose_head(h[:, :, 0]).float()  # (B, T, 9)
+        with torch.autocast(video.device.type, enabled=False):  # bf16 would quantise rotations to ~0.3 deg
+            pose = self.pose_head(h[:, :, 0].float())  # (B, T, 9)
         eye6 = pose.new_tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
         R = rotation_6d_to_matrix(pose[..., :6] + eye6)  # (B, T, 3, 3)
         t = pose[..., 6:]  # (B, T, 3)
@@ -196,8 +202,8 @@ class TinyGeometryNet(nn.Module):
         R = torch.where(first.view(1, T, 1, 1), torch.eye(3, device=video.device), R)  # (B, T, 3, 3)
         t = torch.where(first.view(1, T, 1), torch.zeros_like(t), t)  # (B, T, 3)
         grid = h[:, :, 1:].transpose(2, 3).reshape(B * T, D, S // 8, S // 8)  # (BT, D, S/8, S/8)
-        log_depth = self.depth_head(grid, skips).float().view(B, T, S, S)  # (B, T, S, S)
-        return R, t, log_depth
+        dense = self.depth_head(grid, skips).float().view(B, T, 2, S, S)  # (B, T, 2, S, S)
+        return R, t, dense[:, :, 0], dense[:, :, 1]
 
     @torch.no_grad()
     def __call__(self, video: Tensor) -> GeometryEstimate:
@@ -209,8 +215,8 @@ class TinyGeometryNet(nn.Module):
         frames = video.to(self.K_net.device, torch.float32).clamp(0, 1)
         if frames.shape[-2:] != (S, S):
             frames = F.interpolate(frames.flatten(0, 1), size=(S, S), mode="area").view(B, T, 3, S, S)
-        R, t, log_depth = self.forward(frames)
-        depth = log_depth.exp()  # (B, T, S, S)
+        R, t, log_depth, valid_logit = self.forward(frames)
+        depth = torch.where(valid_logit > 0, log_depth.exp(), torch.full_like(log_depth, float("inf")))
         K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
         ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
         valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
@@ -249,11 +255,14 @@ def photometric_consistency(
     return ratio.median(1).values, contrast.mean(1)
 
 
-def load_pretrained(name: str = "tiny_geometry", device: torch.device | str = "cpu") -> TinyGeometryNet:
-    """The shipped, frozen evaluator from ``rlwg/weights/{name}.safetensors`` (+ ``{name}.json``)."""
+def load_pretrained(
+    name: str = "tiny_geometry", device: torch.device | str = "cpu", directory: Path | str = WEIGHTS_DIR
+) -> TinyGeometryNet:
+    """The frozen evaluator from ``{directory}/{name}.safetensors`` (+ ``{name}.json``), by default the
+    weights shipped in ``rlwg/weights/``."""
     from safetensors.torch import load_file
 
-    weights, meta = WEIGHTS_DIR / f"{name}.safetensors", WEIGHTS_DIR / f"{name}.json"
+    weights, meta = Path(directory) / f"{name}.safetensors", Path(directory) / f"{name}.json"
     for path in (weights, meta):
         if not path.is_file():
             raise FileNotFoundError(

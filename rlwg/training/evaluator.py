@@ -20,8 +20,11 @@ from pathlib import Path
 
 import lightning as L
 import torch
+import torch.nn.functional as F
 from torch import Tensor
+from torch.utils.data import ConcatDataset, DataLoader
 
+from rlwg.data.synthetic import SyntheticDataModule
 from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
 from rlwg.evaluators.tiny_geometry import TinyGeometryConfig, TinyGeometryNet, save_pretrained
@@ -79,6 +82,25 @@ def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) ->
     return frames, depth, R, t
 
 
+class EvaluatorDataModule(SyntheticDataModule):
+    """The synthetic world's ``train`` splits of several ``regimes`` at once (default: seen and unseen
+    scene families and motion styles, so the evaluator, like MapAnything, has seen the whole world it
+    scores), with one validation loader per regime. Their ``eval`` splits stay untouched for the
+    acceptance figures (``python -m rlwg.evaluators.report``).
+    """
+
+    def __init__(self, regimes: tuple[str, ...] = ("seen", "unseen"), **kwargs):
+        super().__init__(regime=regimes[0], **kwargs)
+        self.regimes = tuple(regimes)
+
+    def train_dataloader(self) -> DataLoader:
+        data = ConcatDataset([self.dataset(r, "train") for r in self.regimes])
+        return self._loader(data, shuffle=True)
+
+    def val_dataloader(self) -> list[DataLoader]:
+        return [self._loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]
+
+
 class EvaluatorModule(L.LightningModule):
     """Trains :class:`TinyGeometryNet` with exact supervision; see the module docstring."""
 
@@ -96,7 +118,7 @@ class EvaluatorModule(L.LightningModule):
         mirror_p: float = 0.5,
         augment: dict | None = None,
         replay_size: int = 0,
-        replay_batches: int = 0,
+        replay_batch: int = 0,
         export_dir: str | None = None,
         export_name: str = "tiny_geometry",
     ):
@@ -112,26 +134,36 @@ class EvaluatorModule(L.LightningModule):
 
     # ----------------------------------------------------------------- data
     def _remember(self, batch: dict[str, Tensor]) -> None:
-        """Write the batch into the device-side ring buffer of ``replay_size`` clips."""
-        keys = ("frames", "depth", "R", "t")
-        B = batch["frames"].shape[0]
+        """Write the batch into the device-side ring buffer of ``replay_size`` clips (frames in fp16)."""
+        size, B = self.hparams.replay_size, batch["frames"].shape[0]
         if self._replay is None:
+            dtypes = {"frames": torch.float16}
             self._replay = {
-                k: batch[k].new_empty((self.hparams.replay_size, *batch[k].shape[1:])) for k in keys
+                k: v.new_empty((size, *v.shape[1:]), dtype=dtypes.get(k, v.dtype)) for k, v in batch.items()
             }
             self._replay_next = 0
-        idx = (torch.arange(B, device=self.device) + self._replay_next) % self.hparams.replay_size
-        for k in keys:
-            self._replay[k][idx] = batch[k]
-        self._replay_next = (self._replay_next + B) % self.hparams.replay_size
-        self._replay_fill = min(self._replay_fill + B, self.hparams.replay_size)
+        idx = (torch.arange(B, device=self.device) + self._replay_next) % size
+        for k, v in batch.items():
+            self._replay[k][idx] = v.to(self._replay[k].dtype)
+        self._replay_next = (self._replay_next + B) % size
+        self._replay_fill = min(self._replay_fill + B, size)
 
     def _recall(self, B: int) -> dict[str, Tensor]:
         idx = torch.randint(0, self._replay_fill, (B,), device=self.device)
-        return {k: v[idx] for k, v in self._replay.items()}
+        return {k: v[idx].float() for k, v in self._replay.items()}
+
+    def _jpeg_some(self, frames: Tensor) -> Tensor:
+        """JPEG a ``jpeg_p`` fraction of the fresh clips, once, on the CPU (replays reuse the result)."""
+        a = self.augment
+        pick = (torch.rand(frames.shape[0]) < a.jpeg_p).nonzero().flatten()
+        if len(pick) == 0:
+            return frames
+        q = torch.randint(a.jpeg_quality[0], a.jpeg_quality[1] + 1, (len(pick),))
+        pick = pick.to(frames.device)
+        return frames.index_copy(0, pick, jpeg(frames[pick], q))
 
     def corrupt(self, frames: Tensor) -> Tensor:
-        """Per-clip random colour jitter, blur, JPEG and noise (strengths from :class:`Augment`)."""
+        """Per-clip random colour jitter, blur and noise (strengths from :class:`Augment`)."""
         a, B, dev = self.augment, frames.shape[0], frames.device
         u = lambda: torch.rand(B, device=dev)
         on = (u() < a.p).float()  # (B,) clips left clean get zero strengths
@@ -144,21 +176,20 @@ class EvaluatorModule(L.LightningModule):
         )
         blur = on * a.blur_sigma * u() * (u() < 0.5)  # (B,) half of the corrupted clips are blurred
         frames = torch.where((blur > 0.05).view(-1, 1, 1, 1, 1), gaussian_blur(frames, blur), frames)
-        if a.jpeg_p > 0:
-            pick = ((u() < a.jpeg_p) & (on > 0)).nonzero().flatten()
-            if len(pick):
-                lo, hi = a.jpeg_quality
-                q = torch.randint(lo, hi + 1, (len(pick),))
-                frames = frames.index_copy(0, pick, jpeg(frames[pick], q))
         return gaussian_noise(frames, on * a.noise_sigma * u() * (u() < 0.5))
 
     # ------------------------------------------------------------- training
     def losses(self, frames: Tensor, depth: Tensor, R: Tensor, t: Tensor) -> dict[str, Tensor]:
-        R_hat, t_hat, log_depth = self.net.forward(frames)  # (B, T, 3, 3), (B, T, 3), (B, T, H, W)
+        R_hat, t_hat, log_depth, valid_logit = self.net.forward(frames)  # (B,T,3,3), (B,T,3), 2x (B,T,H,W)
+        with torch.autocast(frames.device.type, enabled=False):  # pose algebra in fp32, not bf16
+            return self._losses(R_hat, t_hat, log_depth, valid_logit, depth, R, t)
+
+    def _losses(self, R_hat, t_hat, log_depth, valid_logit, depth, R, t) -> dict[str, Tensor]:
         Rr_hat, tr_hat = consecutive_relative_poses(R_hat, t_hat)  # (B, T-1, 3, 3), (B, T-1, 3)
         Rr, tr = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
         out = {
             "depth": log_depth_loss(log_depth, depth),
+            "sky": F.binary_cross_entropy_with_logits(valid_logit, (depth.isfinite() & (depth > 0)).float()),
             "rot": geodesic_loss(R_hat[:, 1:], R[:, 1:]).mean(),
             "trans": (t_hat[:, 1:] - t[:, 1:]).abs().mean(),
             "rot_rel": geodesic_loss(Rr_hat, Rr).mean(),
@@ -166,7 +197,7 @@ class EvaluatorModule(L.LightningModule):
         }
         h = self.hparams
         out["loss"] = (
-            h.w_depth * out["depth"]
+            h.w_depth * (out["depth"] + 0.1 * out["sky"])
             + h.w_rot * (out["rot"] + h.w_rel * out["rot_rel"])
             + h.w_trans * (out["trans"] + h.w_rel * out["trans_rel"])
         )
@@ -174,11 +205,14 @@ class EvaluatorModule(L.LightningModule):
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         self._schedule()
-        parts = [{k: batch[k].float() for k in ("frames", "depth", "R", "t")}]
+        fresh = {k: batch[k].float() for k in ("frames", "depth", "R", "t")}
+        with torch.no_grad():
+            fresh["frames"] = self._jpeg_some(fresh["frames"])
+        parts = [fresh]
         if self.hparams.replay_size > 0:
-            self._remember(parts[0])
-            parts += [self._recall(parts[0]["frames"].shape[0]) for _ in range(self.hparams.replay_batches)]
-        data = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+            self._remember(fresh)
+            parts.append(self._recall(self.hparams.replay_batch))
+        data = {k: torch.cat([p[k] for p in parts]) for k in fresh}
         flip = torch.rand(data["frames"].shape[0], device=self.device) < self.hparams.mirror_p
         frames, depth, R, t = mirror(data["frames"], data["depth"], data["R"], data["t"], flip)
         with torch.no_grad():
@@ -219,6 +253,9 @@ class EvaluatorModule(L.LightningModule):
         for group in self.trainer.optimizers[0].param_groups:
             group["lr"] = h.lr * scale
         self.log("train/lr", h.lr * scale)
+
+    def on_fit_start(self) -> None:
+        torch.set_float32_matmul_precision("high")  # TF32 for the fp32 parts (pose and depth heads)
 
     def on_fit_end(self) -> None:
         if self.hparams.export_dir and self.trainer.is_global_zero:

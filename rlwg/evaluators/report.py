@@ -1,0 +1,85 @@
+"""``python -m rlwg.evaluators.report``: the issue-7 acceptance figures of a 3D evaluator.
+
+Scores TinyGeometryNet (shipped weights, or ``--weights DIR/NAME``) on fresh clips of the synthetic
+world's ``eval`` split (seeds disjoint from every training split) per regime, clean and under blur and
+noise of growing strength, plus the fraction of pure-noise videos it calls valid; prints a table and
+writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader
+
+from rlwg.data.synthetic import SyntheticSequenceDataset
+from rlwg.evaluators.accuracy import geometry_errors, summarize
+from rlwg.evaluators.corruptions import gaussian_blur, gaussian_noise
+from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, load_pretrained
+
+CORRUPTIONS = {
+    "clean": lambda v, s: v,
+    "blur": gaussian_blur,
+    "noise": lambda v, s: gaussian_noise(v, s, generator=torch.Generator(v.device).manual_seed(0)),
+}
+LEVELS = {"clean": [0.0], "blur": [0.5, 1.0, 1.5, 2.0], "noise": [0.02, 0.05, 0.1, 0.2]}
+
+
+def load_clips(regime: str, num: int, device, workers: int = 0) -> dict[str, torch.Tensor]:
+    """The first ``num`` clips of ``regime``'s ``eval`` split, stacked on ``device``."""
+    loader = DataLoader(SyntheticSequenceDataset(regime, "eval", num), batch_size=8, num_workers=workers)
+    batches = list(loader)
+    return {k: torch.cat([b[k] for b in batches]).to(device) for k in ("frames", "depth", "R", "t", "K")}
+
+
+@torch.no_grad()
+def evaluate(net, batch: dict[str, torch.Tensor], chunk: int = 64) -> dict[str, dict[str, float]]:
+    rows = {}
+    for name, fn in CORRUPTIONS.items():
+        for level in LEVELS[name]:
+            errs = []
+            for i in range(0, batch["frames"].shape[0], chunk):
+                part = {k: v[i : i + chunk] for k, v in batch.items()}
+                errs.append(geometry_errors(net(fn(part["frames"], level)), part))
+            merged = {k: torch.cat([e[k] for e in errs]) for k in errs[0]}
+            rows[f"{name}_{level:g}" if name != "clean" else "clean"] = summarize(merged)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m rlwg.evaluators.report", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--weights", default=str(WEIGHTS_DIR / "tiny_geometry"), help="DIR/NAME of NAME.safetensors"
+    )
+    p.add_argument("--regimes", nargs="+", default=["seen", "unseen"])
+    p.add_argument("--num", type=int, default=64, help="fresh eval clips per regime")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader workers rendering the clips")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = p.parse_args(argv)
+    weights = Path(args.weights)
+    net = load_pretrained(weights.name, device=args.device, directory=weights.parent)
+    result = {"weights": str(weights), "num_clips": args.num, "device": args.device, "regimes": {}}
+    for regime in args.regimes:
+        start = time.time()
+        result["regimes"][regime] = evaluate(net, load_clips(regime, args.num, args.device, args.workers))
+        print(f"{regime}: {args.num} clips in {time.time() - start:.1f} s")
+    noise = torch.rand(args.num, 13, 3, 64, 64, generator=torch.Generator().manual_seed(1)).to(args.device)
+    result["pure_noise_valid_fraction"] = float(net(noise).valid.float().mean())
+    cols = ["rot_err_last_deg", "trans_err_last_frac", "depth_absrel", "depth_coverage", "dtri_self", "valid"]
+    print(f"{'regime':8s} {'condition':10s} " + " ".join(f"{c:>19s}" for c in cols))
+    for regime, rows in result["regimes"].items():
+        for cond, row in rows.items():
+            print(f"{regime:8s} {cond:10s} " + " ".join(f"{row[c]:19.4f}" for c in cols))
+    print(f"pure noise: valid fraction {result['pure_noise_valid_fraction']:.3f}")
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
