@@ -274,8 +274,8 @@ def _campus(b: _Builder):
         jitter=0.2,
     )
     paving = b.add_material(
-        b.jitter((0.62, 0.60, 0.56)),
-        b.jitter((0.48, 0.47, 0.45)),
+        b.jitter((0.68, 0.64, 0.58)),
+        b.jitter((0.40, 0.39, 0.38)),
         (0.30, 0.30, 0.30),
         "tiles",
         cell=(0.6, 0.6),
@@ -367,7 +367,7 @@ def _industrial(b: _Builder):
         fog=0.025,
     )
     asphalt = b.add_material(
-        b.jitter((0.22, 0.22, 0.23)), b.jitter((0.32, 0.31, 0.30)), (0, 0, 0), "noise", freq=2.5, grain=0.4
+        b.jitter((0.17, 0.17, 0.18)), b.jitter((0.36, 0.35, 0.33)), (0, 0, 0), "noise", freq=2.5, grain=0.4
     )
     container = [
         b.add_material(
@@ -389,17 +389,15 @@ def _industrial(b: _Builder):
     b.env["ground_mat"] = asphalt
     # warehouses far to both sides, rows of containers, and pillars of an overhead structure
     b.street((6.0, 10.0), (-5.0, 45.0), [metal], gap=0.15)
-    for _ in range(7):
+    for _ in range(6):
         side = 1 if b.rng.uniform() < 0.5 else -1
-        b.box(
+        x, z, stacked = (
             side * float(b.rng.uniform(1.8, 5.5)),
             float(b.rng.uniform(2.0, 30.0)),
-            2.4,
-            6.0,
-            2.6,
-            int(b.rng.choice(container)),
-            lift=float(b.rng.choice([0.0, 0.0, 2.6])),
+            b.rng.uniform() < 0.4,
         )
+        for level in range(2 if stacked else 1):
+            b.box(x, z, 2.4, 6.0, 2.6, int(b.rng.choice(container)), lift=2.6 * level)
     for z in np.arange(float(b.rng.uniform(2.0, 5.0)), 32.0, float(b.rng.uniform(5.0, 8.0))):
         for side in (-1, 1):
             b.pole(

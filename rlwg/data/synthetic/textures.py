@@ -25,7 +25,7 @@ PATTERNS = {"noise": 0, "bricks": 1, "windows": 2, "tiles": 3, "stripes": 4, "bl
 NUM_FIELDS = len(MATERIAL_FIELDS)
 
 
-def material(a, b, c, pattern: str, cell=(1.0, 1.0), line=0.06, freq=2.0, jitter=0.5, grain=0.15) -> list:
+def material(a, b, c, pattern: str, cell=(1.0, 1.0), line=0.06, freq=2.0, jitter=0.5, grain=0.25) -> list:
     """One material row (a list of :data:`NUM_FIELDS` floats); colours are RGB in [0, 1]."""
     return [*a, *b, *c, float(PATTERNS[pattern]), *cell, line, freq, jitter, grain]
 
@@ -78,7 +78,6 @@ def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Te
     u, v = uv[:, 0], uv[:, 1]  # (N,)
     coarse = value_noise(uv * freq[:, None], seed)  # (N,)
     fine = value_noise(uv * (4.1 * freq[:, None]) + 17.0, seed + 1)  # (N,)
-    n1 = 0.75 * coarse + 0.25 * fine  # (N,) colour noise
 
     # Cells: bricks offset every other row by half a brick; the other patterns use a plain grid.
     row = torch.floor(v / cell_v)  # (N,)
@@ -95,23 +94,34 @@ def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Te
     stripe = (fu < 0.5).to(torch.float32)  # (N,)
     blotch = _smoothstep(0.4, 0.6, coarse)  # (N,)
 
-    cell_mix = jitter * cell_rand + (1 - jitter) * n1  # (N,)
-    mix = torch.stack(
-        [n1, cell_mix, n1, cell_mix, 0.7 * stripe + 0.3 * n1, 0.75 * blotch + 0.25 * fine], dim=-1
-    ).gather(1, pattern[:, None])  # (N, 1)
-    # Pattern detail (cells, lines) fades with the footprint relative to the cell size.
-    is_noise = pattern == PATTERNS["noise"]
-    pattern_scale = torch.minimum(cell_u, cell_v) * torch.where(is_noise, 1.0, line.clamp_min(0.1))  # (N,)
-    keep_pattern = 1.0 / (1.0 + (2.0 * footprint / pattern_scale) ** 2)  # (N,)
-    keep_noise = 1.0 / (1.0 + (2.0 * footprint * freq) ** 2)  # (N,)
-    mix = 0.5 + (mix.squeeze(1) - 0.5) * torch.where(is_noise, keep_noise, keep_pattern)  # (N,)
+    # Filtering: a feature smaller than the pixel footprint fades towards its mean over the pixel,
+    # so distant surfaces keep their average colour instead of aliasing into flicker between frames.
+    fade = lambda size: 1.0 / (1.0 + (1.5 * footprint / size) ** 2)  # (N,) 1 = fully resolved
+    keep_cell = fade(torch.minimum(cell_u, cell_v))  # (N,)
+    keep_line = fade(line * torch.minimum(cell_u, cell_v))  # (N,)
+    keep_noise = fade(1.0 / freq)  # (N,)
+    keep_fine = fade(0.25 / freq)  # (N,)
+
+    n1 = 0.5 + (coarse - 0.5) * keep_noise + 0.35 * (fine - 0.5) * keep_fine  # (N,)
+    cell_mix = 0.5 + jitter * (cell_rand - 0.5) * keep_cell + (1 - jitter) * (n1 - 0.5)  # (N,)
+    stripe_mix = 0.5 + 0.7 * (stripe - 0.5) * keep_cell + 0.3 * (n1 - 0.5)  # (N,)
+    blotch_mix = 0.5 + 0.75 * (blotch - 0.5) * keep_noise + 0.25 * (fine - 0.5) * keep_fine  # (N,)
+    mix = torch.stack([n1, cell_mix, n1, cell_mix, stripe_mix, blotch_mix], dim=-1).gather(
+        1, pattern[:, None]
+    )
+    mix = (0.5 + 2.0 * (mix.squeeze(1) - 0.5)).clamp(0.0, 1.0)  # (N,) stretched: A and B at the extremes
     albedo = a + (b - a) * mix[:, None]  # (N, 3)
 
-    is_line = in_line & ((pattern == PATTERNS["bricks"]) | (pattern == PATTERNS["tiles"]))  # (N,)
-    is_glass = window & (pattern == PATTERNS["windows"])  # (N,)
-    glass = c * (0.55 + 0.9 * cell_rand[:, None])  # (N, 3) lit and unlit windows
-    albedo = torch.where(is_line[:, None], albedo + (c - albedo) * keep_pattern[:, None], albedo)
-    albedo = torch.where(is_glass[:, None], albedo + (glass - albedo) * keep_pattern[:, None], albedo)
+    # Mortar / grout lines and windows, blended with their area fraction once they are sub-pixel.
+    line_cover = line + line_v - line * line_v  # (N,)
+    line_w = in_line.float() * keep_line + (1 - keep_line) * line_cover  # (N,)
+    line_w = line_w * ((pattern == PATTERNS["bricks"]) | (pattern == PATTERNS["tiles"]))  # (N,)
+    win_w = (window.float() * keep_cell + (1 - keep_cell) * 0.33) * (pattern == PATTERNS["windows"])  # (N,)
+    glass = c * (
+        0.55 + 0.9 * (0.5 + (cell_rand[:, None] - 0.5) * keep_cell[:, None])
+    )  # (N, 3) lit and dark panes
+    albedo = albedo + (c - albedo) * line_w[:, None]
+    albedo = albedo + (glass - albedo) * win_w[:, None]
 
-    grain_amp = grain / (1.0 + (8.0 * footprint * freq) ** 2)  # (N,)
+    grain_amp = grain * keep_fine  # (N,)
     return (albedo * (1.0 + grain_amp[:, None] * (2.0 * fine[:, None] - 1.0))).clamp(0.0, 1.0)  # (N, 3)
