@@ -34,6 +34,7 @@ from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
+from rlwg.training.common import build_adamw, load_world_model
 from rlwg.training.grpo_loss import (
     approx_kl,
     clip_fraction,
@@ -121,6 +122,7 @@ class GRPOModule(L.LightningModule):
         self.automatic_optimization = False
         _check_options(locals())
         if isinstance(world_model, str):
+            self.hparams["world_model"] = world_model
             world_model = _load_world_model(world_model)
         if isinstance(geometry_evaluator, str):
             from rlwg.evaluators.tiny_geometry import load_pretrained
@@ -178,25 +180,19 @@ class GRPOModule(L.LightningModule):
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         h = self.hparams
-        fused = {"fused": True} if self.device.type == "cuda" else {}
-        return torch.optim.AdamW(
-            self.policy_parameters(),
-            lr=h.lr,
-            weight_decay=h.weight_decay,
-            betas=tuple(h.betas),
-            eps=h.eps,
-            **fused,
+        return build_adamw(
+            self._policy_modules(), lr=h.lr, weight_decay=h.weight_decay, betas=tuple(h.betas), eps=h.eps
         )
+
+    def _policy_modules(self) -> list[nn.Module]:
+        if hasattr(self.world_model, "trainable_modules"):
+            return list(self.world_model.trainable_modules())
+        return [self.world_model]
 
     def policy_parameters(self) -> list[nn.Parameter]:
         """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""
-        modules = (
-            self.world_model.trainable_modules()
-            if hasattr(self.world_model, "trainable_modules")
-            else [self.world_model]
-        )
         seen, params = set(), []
-        for module in modules:
+        for module in self._policy_modules():
             for p in module.parameters():
                 if p.requires_grad and id(p) not in seen:
                     seen.add(id(p))
@@ -401,6 +397,7 @@ class GRPOModule(L.LightningModule):
             logger=False,
             batch_size=batch["frames"].shape[0],
         )
+        self.last_scores = {name: r.detach().cpu() for name, r in scores.items()}
         G = h.group_size
         self.last_rollout = {
             "video": traj.video[:G].detach().cpu(),
@@ -493,11 +490,13 @@ def _frozen(module):
 
 
 def _load_world_model(name: str) -> nn.Module:
-    from rlwg.models import ACTIONDIT_PRESETS, load_pretrained
+    """A preset name builds fresh weights; anything else goes through ``load_world_model`` (shipped
+    names, exported ``.safetensors``, SFT ``.ckpt``), which returns it frozen, so it is thawed here."""
+    from rlwg.models import ACTIONDIT_PRESETS, build_world_model
 
     if name in ACTIONDIT_PRESETS:
-        return ACTIONDIT_PRESETS[name]()
-    return load_pretrained(name)
+        return build_world_model(name)
+    return load_world_model(name).requires_grad_(True)
 
 
 def _blocks(net: nn.Module) -> nn.ModuleList:
