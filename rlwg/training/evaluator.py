@@ -121,6 +121,7 @@ class EvaluatorModule(L.LightningModule):
         replay_batch: int = 0,
         export_dir: str | None = None,
         export_name: str = "tiny_geometry",
+        print_every: int = 0,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -131,6 +132,7 @@ class EvaluatorModule(L.LightningModule):
         self._replay: dict[str, Tensor] | None = None
         self._replay_fill = 0
         self._start: float | None = None
+        self._clips_seen = 0
 
     # ----------------------------------------------------------------- data
     def _remember(self, batch: dict[str, Tensor]) -> None:
@@ -219,6 +221,12 @@ class EvaluatorModule(L.LightningModule):
             frames = self.corrupt(frames)
         out = self.losses(frames, depth, R, t)
         self.log_dict({f"train/{k}": v.detach() for k, v in out.items()}, prog_bar=True)
+        self._clips_seen += frames.shape[0]
+        if self.hparams.print_every and self.global_step % self.hparams.print_every == 0:
+            elapsed = time.monotonic() - self._start
+            parts = " ".join(f"{k}={v.item():.4f}" for k, v in out.items())
+            rate = self.global_step / max(elapsed, 1e-6)
+            self.print(f"step {self.global_step} {elapsed:.0f}s {rate:.2f} it/s {parts}")
         return out["loss"]
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
@@ -260,7 +268,10 @@ class EvaluatorModule(L.LightningModule):
     def on_fit_end(self) -> None:
         if self.hparams.export_dir and self.trainer.is_global_zero:
             extra = {
+                "train_seconds": time.monotonic() - (self._start or time.monotonic()),
+                "clips_seen": self._clips_seen,
                 "trained_steps": int(self.global_step),
+                "command": "python -m rlwg.fit --config configs/evaluator.yaml",
                 "hparams": {k: v for k, v in self.hparams.items() if k != "net"},
             }
             path = save_pretrained(self.net, self.hparams.export_name, Path(self.hparams.export_dir), extra)
