@@ -2,7 +2,15 @@
 z-depth), navigation trajectories, the seen / counterfactual / unseen regimes and their data module."""
 
 from rlwg.data.synthetic.dataset import EVAL_REGIMES, SyntheticDataModule, SyntheticSequenceDataset
-from rlwg.data.synthetic.regimes import REGIMES, Regime, get_regime, sample_sequence, scene_seed
+from rlwg.data.synthetic.regimes import (
+    REGIMES,
+    Regime,
+    SequenceSpec,
+    build_sequence,
+    get_regime,
+    sample_sequence,
+    scene_seed,
+)
 from rlwg.data.synthetic.render import default_intrinsics, render
 from rlwg.data.synthetic.scene import FAMILIES, SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
 from rlwg.data.synthetic.trajectory import (
@@ -26,9 +34,11 @@ __all__ = [
     "MotionStyle",
     "Regime",
     "Scene",
+    "SequenceSpec",
     "SyntheticDataModule",
     "SyntheticSequenceDataset",
     "Trajectory",
+    "build_sequence",
     "default_intrinsics",
     "get_regime",
     "render",

@@ -17,9 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from rlwg.data.synthetic.regimes import REGIMES, SPLITS, get_regime, sample_sequence, scene_seed  # noqa: E402
+from rlwg.data.synthetic.regimes import REGIMES, SPLITS, build_sequence, sample_sequence, scene_seed  # noqa: E402
 from rlwg.data.synthetic.scene import Scene  # noqa: E402
-from rlwg.data.synthetic.trajectory import MOTION_STYLES, sample_trajectory  # noqa: E402
 
 
 def depth_to_rgb(depth: torch.Tensor, max_depth: float = 30.0) -> np.ndarray:
@@ -35,15 +34,6 @@ def depth_to_rgb(depth: torch.Tensor, max_depth: float = 30.0) -> np.ndarray:
 def frames_to_uint8(frames: torch.Tensor) -> np.ndarray:
     """``(T, 3, H, W)`` in [0, 1] -> ``(T, H, W, 3)`` uint8."""
     return (frames.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-
-
-def _scene_of(sample: dict) -> Scene:
-    spec = get_regime(sample["regime"])
-    seed = sample["scene_seed"]
-    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, num_frames=sample["R"].shape[0])
-    path = torch.cat([traj.ground_path, traj.ground_path * torch.tensor([-1.0, 1.0])])
-    family = spec.families[seed % len(spec.families)]
-    return Scene.sample(seed, family, camera_height=traj.camera_height, keep_clear=path)
 
 
 def plot_topdown(ax, scene: Scene, sample: dict) -> None:
@@ -124,7 +114,10 @@ def main(argv=None) -> None:
 
     fig, axes = plt.subplots(1, args.num, figsize=(3.2 * args.num, 3.4), squeeze=False)
     for ax, sample in zip(axes[0], samples):
-        plot_topdown(ax, _scene_of(sample), sample)
+        scene = build_sequence(
+            args.regime, args.split, sample["index"], num_frames=args.num_frames, fps=args.fps
+        ).scene
+        plot_topdown(ax, scene, sample)
     fig.tight_layout()
     top_path = out.with_name(out.stem + "_topdown.png")
     fig.savefig(top_path, dpi=110)

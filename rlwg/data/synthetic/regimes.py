@@ -58,6 +58,45 @@ def scene_seed(regime: str, split: str, index: int) -> int:
     return (group * len(SPLITS) + SPLITS.index(split) + 1) * SEED_BLOCK + index
 
 
+@dataclass(frozen=True)
+class SequenceSpec:
+    """Everything that defines one sequence before rendering."""
+
+    scene: Scene
+    R: torch.Tensor  # (T, 3, 3)
+    t: torch.Tensor  # (T, 3)
+    actions: torch.Tensor  # (T-1, 6)
+    seed: int
+
+
+def build_sequence(
+    regime: str,
+    split: str,
+    index: int,
+    *,
+    num_frames: int = 13,
+    fps: float = 4.0,
+    counterfactual: str | None = None,
+) -> SequenceSpec:
+    """Scene, poses and actions of sample ``index`` of ``split`` in ``regime``.
+
+    ``counterfactual`` overrides the regime's counterfactual (a key of ``COUNTERFACTUALS``).
+    """
+    spec = get_regime(regime)
+    seed = scene_seed(regime, split, index)
+    cf = counterfactual if counterfactual is not None else spec.counterfactual
+    if cf is not None and cf not in COUNTERFACTUALS:
+        raise ValueError(f"unknown counterfactual {cf!r}; choose one of {tuple(COUNTERFACTUALS)}")
+    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, num_frames=num_frames, fps=fps)
+    actions = traj.actions if cf is None else COUNTERFACTUALS[cf](traj.actions)
+    R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
+    # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.
+    path = torch.cat([traj.ground_path, traj.ground_path * torch.tensor([-1.0, 1.0])])
+    family = spec.families[seed % len(spec.families)]
+    scene = Scene.sample(seed, family, camera_height=traj.camera_height, keep_clear=path)
+    return SequenceSpec(scene=scene, R=R, t=t, actions=actions, seed=seed)
+
+
 def sample_sequence(
     regime: str,
     split: str,
@@ -72,34 +111,20 @@ def sample_sequence(
     counterfactual: str | None = None,
     device: str | torch.device = "cpu",
 ) -> dict:
-    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU.
-
-    ``counterfactual`` overrides the regime's counterfactual (a key of ``COUNTERFACTUALS``).
-    """
-    spec = get_regime(regime)
-    seed = scene_seed(regime, split, index)
-    cf = counterfactual if counterfactual is not None else spec.counterfactual
-    if cf is not None and cf not in COUNTERFACTUALS:
-        raise ValueError(f"unknown counterfactual {cf!r}; choose one of {tuple(COUNTERFACTUALS)}")
-    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, num_frames=num_frames, fps=fps)
-    actions = traj.actions
-    if cf is not None:
-        actions = COUNTERFACTUALS[cf](actions)
-    R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
-    # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.
-    path = torch.cat([traj.ground_path, traj.ground_path * torch.tensor([-1.0, 1.0])])
-    family = spec.families[seed % len(spec.families)]
-    scene = Scene.sample(seed, family, camera_height=traj.camera_height, keep_clear=path)
+    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU."""
+    seq = build_sequence(regime, split, index, num_frames=num_frames, fps=fps, counterfactual=counterfactual)
     K = default_intrinsics(height, width, hfov_deg)
-    frames, depth = render(scene, R.to(device), t.to(device), K.to(device), height, width, ssaa=ssaa)
+    frames, depth = render(
+        seq.scene, seq.R.to(device), seq.t.to(device), K.to(device), height, width, ssaa=ssaa
+    )
     return {
         "frames": frames.cpu(),  # (T, 3, H, W)
         "depth": depth.cpu(),  # (T, H, W)
-        "R": R,  # (T, 3, 3)
-        "t": t,  # (T, 3)
+        "R": seq.R,  # (T, 3, 3)
+        "t": seq.t,  # (T, 3)
         "K": K,  # (3, 3)
-        "actions": actions,  # (T-1, 6)
+        "actions": seq.actions,  # (T-1, 6)
         "index": index,
-        "scene_seed": seed,
+        "scene_seed": seq.seed,
         "regime": regime,
     }
