@@ -184,7 +184,8 @@ def profile_table(fn, device: torch.device, rows: int = 12) -> str:
     return prof.key_averages().table(sort_by=sort, row_limit=rows, max_name_column_width=60)
 
 
-def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: int = 0) -> dict:
+def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, save, seed: int = 0) -> dict:
+    """The measurements; ``save(out)`` runs after each phase, so a later failure keeps the earlier ones."""
     cuda = device.type == "cuda"
     torch.manual_seed(seed)
     clock = Clock(device)
@@ -202,11 +203,13 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
             [SDPBackend.FLASH_ATTENTION, SDPBackend.CUDNN_ATTENTION, SDPBackend.EFFICIENT_ATTENTION]
         )
 
-    policy = CosmosActionWorldModel(s.preset, gradient_checkpointing=True).to(device)
+    with torch.device(device):  # initialise the 2B weights on the GPU, not on the host's cores
+        policy = CosmosActionWorldModel(s.preset, gradient_checkpointing=True)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()
     if cuda:
         reference.to(torch.bfloat16)
-    ae = WanAutoencoder(s.vae, torch_dtype="bfloat16" if cuda else None).to(device)
+    with torch.device(device):
+        ae = WanAutoencoder(s.vae, torch_dtype="bfloat16" if cuda else None)
     ae.vae.enable_slicing()  # decode the G rollouts one at a time: the 480p decoder's activations are large
     timed_ae = TimedAutoencoder(ae, clock)
     params = [p for m in policy.trainable_modules() for p in m.parameters() if p.requires_grad]
@@ -271,6 +274,7 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
     out["mfu_rollout"] = out["flops_rollout"] / (out["rollout_s"] - out["rollout_vae_s"]) / rate
     out["mfu_rollout_incl_vae"] = out["flops_rollout"] / out["rollout_s"] / rate
     out["mfu_update"] = out["flops_update"] / out["update_s"] / rate
+    save(out)
 
     if naive:
         naive_out: dict = {"oom": False}
@@ -293,6 +297,7 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
         if cuda:
             torch.cuda.empty_cache()
         out["naive_keep_all_graphs"] = naive_out
+        save(out)
 
     if profile:
 
@@ -308,6 +313,7 @@ def run(s: Setting, device: torch.device, *, naive: bool, profile: bool, seed: i
 
         out["profile_rollout_step"] = profile_table(one_rollout_step, device)
         out["profile_trained_step"] = profile_table(one_trained_step, device)
+        save(out)
     return out
 
 
@@ -359,13 +365,19 @@ def main(argv: list[str] | None = None) -> dict:
         if not torch.cuda.is_available():
             raise SystemExit("the paper-scale benchmark needs a CUDA device; use --tiny on the CPU")
         setting, device = PAPER, torch.device("cuda")
-    result = run(setting, device, naive=not args.no_naive, profile=not args.no_profile)
-    text = markdown(result)
-    print(text)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "grpo_step.json").write_text(json.dumps(result, indent=2, default=str))
-        (args.out / "grpo_step.md").write_text(text)
+
+    def save(result: dict) -> None:
+        print(
+            json.dumps({k: v for k, v in result.items() if not k.startswith("profile")}, default=str),
+            flush=True,
+        )
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / "grpo_step.json").write_text(json.dumps(result, indent=2, default=str))
+            (args.out / "grpo_step.md").write_text(markdown(result))
+
+    result = run(setting, device, naive=not args.no_naive, profile=not args.no_profile, save=save)
+    print(markdown(result))
     return result
 
 
