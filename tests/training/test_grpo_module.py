@@ -22,15 +22,24 @@ LIGHT, DARK = 0.8, 0.2
 
 
 class ToyFlow(nn.Module):
-    """A velocity MLP on the generated frame's 3 channels; the context frame's velocity is 0."""
+    """A velocity MLP on the generated frame's 3 channels; the context frame's velocity is 0.
+
+    Its hidden layers sit in ``blocks`` (a ModuleList), where FSDP2 and checkpointing wrap them.
+    """
 
     prediction_type = "velocity"
 
     def __init__(self, hidden: int = 64) -> None:
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(4, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, 3)
-        )
+        self.inp = nn.Linear(4, hidden)
+        self.blocks = nn.ModuleList([nn.Sequential(nn.SiLU(), nn.Linear(hidden, hidden))])
+        self.out = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 3))
+
+    def net(self, x):
+        h = self.inp(x)  # (B, hidden)
+        for block in self.blocks:
+            h = block(h)  # (B, hidden)
+        return self.out(h)  # (B, 3)
 
     def forward(self, x_t, sigma, context_latent, actions, *, action_mask=None):
         x1 = x_t[:, :, 1, 0, 0]  # (B, 3)
@@ -43,7 +52,7 @@ class ToyFlow(nn.Module):
         return (3, T, H, W)
 
     def trainable_modules(self):
-        return [self.net]
+        return [self]
 
 
 @register_reward("toy_light", overwrite=True)
@@ -82,7 +91,7 @@ def _fit_toy_flow(seed: int = 0, iters: int = 400) -> ToyFlow:
         eps = torch.randn(256, 3, generator=g)
         t = torch.rand(256, 1, generator=g)
         xt = (1 - t) * x0 + t * eps
-        v = model.net(torch.cat([xt, t], dim=1))
+        v = model.net(torch.cat([xt, t], dim=1))  # (256, 3)
         loss = ((v - (eps - x0)) ** 2).mean()
         opt.zero_grad()
         loss.backward()
@@ -330,3 +339,25 @@ def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
         assert torch.equal(a, b)
     for a, b in zip(full.reference.parameters(), resumed.reference.parameters()):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("activation_checkpointing", [False, True])
+def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpointing):
+    from lightning.pytorch.strategies import ModelParallelStrategy
+
+    def run(strategy):
+        module = _module(
+            copy.deepcopy(toy_flow),
+            kl_beta=0.1,
+            num_steps=4,
+            activation_checkpointing=activation_checkpointing,
+        )
+        _trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(4), batch_size=2))
+        return module
+
+    plain = run("auto")
+    sharded = run(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
+    assert type(sharded.world_model).__name__.startswith("FSDP")
+    for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
+        b = b.full_tensor() if hasattr(b, "full_tensor") else b
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
