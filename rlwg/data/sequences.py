@@ -1,0 +1,328 @@
+"""The on-disk sequence format for real datasets (CODa, SCAND, CityWalk, any video with a trajectory)
+and a ``Dataset`` of 13-frame windows that yields the same dict as the synthetic world.
+
+Layout, one folder per sequence::
+
+    <sequence>/
+      meta.json     {"format": "rlwg-sequence", "version": 1, "num_frames": N, "height": H, "width": W,
+                     "frames": "png" | "mp4" | "npz", "pose_frame": "first" | "world",
+                     "fps": float (optional), "source": str (optional), ...free-form keys}
+      frames/       000000.png ... (N images, RGB)            if "frames" == "png"
+      frames.mp4    N frames                                   if "frames" == "mp4" (lossy)
+      frames.npz    key "frames": (N, H, W, 3) uint8           if "frames" == "npz"
+      poses.npz     R (N, 3, 3), t (N, 3): camera -> frame 0 ("first") or camera -> world ("world",
+                    re-expressed relative to each window's first frame on load);
+                    K (3, 3) or (N, 3, 3) in pixels of the stored frames; timestamps (N,) seconds
+      depth.npz     optional, key "depth": (N, H, W) float32 z-depth in metres (<= 0 / NaN / inf invalid)
+
+Poses follow CONVENTIONS.md (OpenCV camera axes, ``X_ref = R X_cam + t``). Sequences without depth
+yield NaN depth maps (invalid everywhere).
+"""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from rlwg.geometry import compose, invert, poses_to_actions
+
+FORMAT, VERSION = "rlwg-sequence", 1
+FRAME_FORMATS = ("png", "mp4", "npz")
+POSE_FRAMES = ("first", "world")
+
+
+class SequenceFormatError(ValueError):
+    """A sequence folder that does not follow the documented layout."""
+
+
+def write_sequence(
+    folder: str | Path,
+    frames: Tensor | np.ndarray,
+    R: Tensor | np.ndarray,
+    t: Tensor | np.ndarray,
+    K: Tensor | np.ndarray,
+    *,
+    timestamps: Tensor | np.ndarray | None = None,
+    depth: Tensor | np.ndarray | None = None,
+    fps: float | None = None,
+    frames_format: str = "png",
+    pose_frame: str = "first",
+    meta: dict | None = None,
+) -> Path:
+    """Write one sequence folder. ``frames``: ``(N, 3, H, W)`` float in [0, 1] or ``(N, H, W, 3)`` uint8."""
+    if frames_format not in FRAME_FORMATS:
+        raise ValueError(f"frames_format must be one of {FRAME_FORMATS}, got {frames_format!r}")
+    if pose_frame not in POSE_FRAMES:
+        raise ValueError(f"pose_frame must be one of {POSE_FRAMES}, got {pose_frame!r}")
+    images = _to_uint8_hwc(frames)  # (N, H, W, 3)
+    N, H, W, _ = images.shape
+    R, t, K = (np.asarray(x.cpu() if isinstance(x, Tensor) else x, dtype=np.float64) for x in (R, t, K))
+    if timestamps is None:
+        timestamps = np.arange(N) / (fps if fps else 1.0)
+    timestamps = np.asarray(timestamps, dtype=np.float64)
+    _check_poses(R, t, K, timestamps, N, "arguments")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if frames_format == "png":
+        (folder / "frames").mkdir(exist_ok=True)
+        for k, img in enumerate(images):
+            cv2.imwrite(str(folder / "frames" / f"{k:06d}.png"), img[..., ::-1])
+    elif frames_format == "npz":
+        np.savez_compressed(folder / "frames.npz", frames=images)
+    else:
+        writer = cv2.VideoWriter(
+            str(folder / "frames.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps or 4.0, (W, H)
+        )
+        if not writer.isOpened():
+            raise RuntimeError(
+                "OpenCV could not open an MP4 writer (no FFmpeg backend?); use frames_format='png'"
+            )
+        for img in images:
+            writer.write(np.ascontiguousarray(img[..., ::-1]))
+        writer.release()
+    np.savez(folder / "poses.npz", R=R, t=t, K=K, timestamps=timestamps)
+    if depth is not None:
+        depth = np.asarray(depth.cpu() if isinstance(depth, Tensor) else depth, dtype=np.float32)
+        if depth.shape != (N, H, W):
+            raise ValueError(f"depth must have shape (N, H, W) = {(N, H, W)}, got {depth.shape}")
+        np.savez_compressed(folder / "depth.npz", depth=depth)
+    info = {"format": FORMAT, "version": VERSION, "num_frames": N, "height": H, "width": W}
+    info |= {
+        "frames": frames_format,
+        "pose_frame": pose_frame,
+        **({"fps": fps} if fps else {}),
+        **(meta or {}),
+    }
+    (folder / "meta.json").write_text(json.dumps(info, indent=2))
+    return folder
+
+
+def _to_uint8_hwc(frames) -> np.ndarray:
+    x = frames.detach().cpu().numpy() if isinstance(frames, Tensor) else np.asarray(frames)
+    if x.ndim == 4 and x.shape[1] == 3 and x.dtype != np.uint8:
+        return (np.clip(x, 0.0, 1.0).transpose(0, 2, 3, 1) * 255 + 0.5).astype(np.uint8)
+    if x.ndim == 4 and x.shape[-1] == 3 and x.dtype == np.uint8:
+        return x
+    raise ValueError(
+        f"frames must be (N, 3, H, W) float in [0, 1] or (N, H, W, 3) uint8, got {x.shape} {x.dtype}"
+    )
+
+
+def _check_poses(R, t, K, timestamps, N: int, where) -> None:
+    if R.shape != (N, 3, 3) or t.shape != (N, 3):
+        raise SequenceFormatError(
+            f"{where}: R must be ({N}, 3, 3) and t ({N}, 3), got {R.shape} and {t.shape}"
+        )
+    if K.shape not in ((3, 3), (N, 3, 3)):
+        raise SequenceFormatError(f"{where}: K must be (3, 3) or ({N}, 3, 3), got {K.shape}")
+    orth = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() if N else 0.0
+    if not np.isfinite(R).all() or orth > 1e-4 or (np.linalg.det(R) < 0).any():
+        raise SequenceFormatError(f"{where}: R must hold proper rotation matrices (R R^T = I, det +1)")
+    if timestamps.shape != (N,) or (np.diff(timestamps) <= 0).any():
+        raise SequenceFormatError(f"{where}: timestamps must be ({N},) and strictly increasing")
+
+
+class _SequenceFolder:
+    """One validated sequence folder; frames are decoded on demand."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        meta_path = folder / "meta.json"
+        if not meta_path.is_file():
+            raise SequenceFormatError(f"{folder}: missing meta.json (see rlwg.data.sequences for the layout)")
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as err:
+            raise SequenceFormatError(f"{meta_path}: not valid JSON ({err})") from err
+        missing = {"format", "num_frames", "height", "width", "frames", "pose_frame"} - set(self.meta)
+        if missing:
+            raise SequenceFormatError(f"{meta_path}: missing keys {sorted(missing)}")
+        if self.meta["format"] != FORMAT or self.meta.get("version", VERSION) > VERSION:
+            raise SequenceFormatError(f"{meta_path}: format must be {FORMAT!r} version <= {VERSION}")
+        if self.meta["frames"] not in FRAME_FORMATS or self.meta["pose_frame"] not in POSE_FRAMES:
+            raise SequenceFormatError(
+                f"{meta_path}: 'frames' must be one of {FRAME_FORMATS} and 'pose_frame' one of {POSE_FRAMES}"
+            )
+        self.N, self.H, self.W = (
+            int(self.meta["num_frames"]),
+            int(self.meta["height"]),
+            int(self.meta["width"]),
+        )
+        poses_path = folder / "poses.npz"
+        if not poses_path.is_file():
+            raise SequenceFormatError(f"{folder}: missing poses.npz (R, t, K, timestamps)")
+        with np.load(poses_path) as poses:
+            absent = {"R", "t", "K"} - set(poses.files)
+            if absent:
+                raise SequenceFormatError(f"{poses_path}: missing arrays {sorted(absent)}")
+            self.R, self.t, self.K = (poses[k].astype(np.float64) for k in ("R", "t", "K"))
+            fps = self.meta.get("fps") or 1.0
+            self.timestamps = (
+                poses["timestamps"].astype(np.float64)
+                if "timestamps" in poses.files
+                else np.arange(self.N) / fps
+            )
+        _check_poses(self.R, self.t, self.K, self.timestamps, self.N, poses_path)
+        self.frame_source = {
+            "png": folder / "frames",
+            "mp4": folder / "frames.mp4",
+            "npz": folder / "frames.npz",
+        }[self.meta["frames"]]
+        if not self.frame_source.exists():
+            raise SequenceFormatError(
+                f"{folder}: meta.json frames={self.meta['frames']!r}, but {self.frame_source.name} is absent"
+            )
+        if self.meta["frames"] == "png":
+            found = len(list(self.frame_source.glob("*.png")))
+            if found != self.N:
+                raise SequenceFormatError(
+                    f"{self.frame_source}: {found} PNGs, meta.json says num_frames = {self.N}"
+                )
+        self.depth_path = folder / "depth.npz" if (folder / "depth.npz").is_file() else None
+        self._video: np.ndarray | None = None
+
+    def frames(self, idx: list[int]) -> np.ndarray:
+        """``(len(idx), H, W, 3)`` uint8 RGB."""
+        kind = self.meta["frames"]
+        if kind == "png":
+            out = []
+            for k in idx:
+                img = cv2.imread(str(self.frame_source / f"{k:06d}.png"), cv2.IMREAD_COLOR)
+                if img is None:
+                    raise SequenceFormatError(f"{self.frame_source}: cannot read {k:06d}.png")
+                out.append(img[..., ::-1])
+            video = np.stack(out)
+        else:
+            if self._video is None:
+                self._video = self._decode_all()
+            video = self._video[idx]
+        if video.shape[1:] != (self.H, self.W, 3):
+            raise SequenceFormatError(
+                f"{self.folder}: frames are {video.shape[1:]}, meta.json says {(self.H, self.W, 3)}"
+            )
+        return video
+
+    def _decode_all(self) -> np.ndarray:
+        if self.meta["frames"] == "npz":
+            with np.load(self.frame_source) as z:
+                if "frames" not in z.files:
+                    raise SequenceFormatError(f"{self.frame_source}: missing array 'frames'")
+                video = z["frames"]
+        else:
+            cap = cv2.VideoCapture(str(self.frame_source))
+            out = []
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    break
+                out.append(img[..., ::-1])
+            cap.release()
+            video = np.stack(out) if out else np.zeros((0, self.H, self.W, 3), np.uint8)
+        if len(video) != self.N or video.dtype != np.uint8:
+            raise SequenceFormatError(
+                f"{self.frame_source}: {len(video)} frames of {video.dtype}, meta.json says {self.N} of uint8"
+            )
+        return video
+
+    def depth(self, idx: list[int]) -> np.ndarray:
+        if self.depth_path is None:
+            return np.full((len(idx), self.H, self.W), np.nan, np.float32)
+        with np.load(self.depth_path) as z:
+            if "depth" not in z.files or z["depth"].shape != (self.N, self.H, self.W):
+                raise SequenceFormatError(
+                    f"{self.depth_path}: needs array 'depth' of shape {(self.N, self.H, self.W)}"
+                )
+            return z["depth"][idx].astype(np.float32)
+
+
+class SequenceFolderDataset(Dataset):
+    """Windows of ``num_frames`` frames (``frame_step`` apart, starting every ``window_step`` frames) over
+    one or more sequence folders, as the sequence dict of ARCHITECTURE.md.
+
+    Poses are re-expressed relative to each window's first frame and turned into actions with
+    ``rlwg.geometry``; ``height`` / ``width`` resize frames (anti-aliased bilinear) and depth (nearest)
+    and rescale ``K`` to match. ``root`` is a sequence folder, a folder of sequence folders, or a list.
+    """
+
+    def __init__(
+        self,
+        root: str | Path | list[str | Path],
+        *,
+        num_frames: int = 13,
+        frame_step: int = 1,
+        window_step: int | None = None,
+        height: int | None = None,
+        width: int | None = None,
+        regime: str = "real",
+    ):
+        if num_frames < 2 or frame_step < 1:
+            raise ValueError(f"need num_frames >= 2 and frame_step >= 1, got {num_frames}, {frame_step}")
+        if (height is None) != (width is None):
+            raise ValueError("give both height and width to resize, or neither")
+        folders = [Path(p) for p in root] if isinstance(root, list) else self._discover(Path(root))
+        self.sequences = [_SequenceFolder(f) for f in folders]
+        self.num_frames, self.frame_step = num_frames, frame_step
+        self.window_step = window_step or (num_frames - 1) * frame_step
+        self.size = (height, width) if height is not None else None
+        self.regime = regime
+        span = (num_frames - 1) * frame_step + 1
+        self.windows = [
+            (s, start)
+            for s, seq in enumerate(self.sequences)
+            for start in range(0, seq.N - span + 1, self.window_step)
+        ]
+        if not self.windows:
+            raise ValueError(f"no sequence under {root} has the {span} frames a window of {num_frames} needs")
+
+    @staticmethod
+    def _discover(root: Path) -> list[Path]:
+        if (root / "meta.json").is_file():
+            return [root]
+        found = sorted(p.parent for p in root.glob("*/meta.json"))
+        if not found:
+            raise SequenceFormatError(
+                f"{root}: neither a sequence folder nor a folder of them (no meta.json found)"
+            )
+        return found
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self.windows):
+            raise IndexError(f"index {index} out of range for {len(self.windows)} windows")
+        s, start = self.windows[index]
+        seq = self.sequences[s]
+        idx = list(range(start, start + (self.num_frames - 1) * self.frame_step + 1, self.frame_step))
+        frames = torch.from_numpy(seq.frames(idx)).permute(0, 3, 1, 2).float() / 255.0  # (T, 3, H, W)
+        depth = torch.from_numpy(seq.depth(idx))  # (T, H, W)
+        K = torch.from_numpy(seq.K if seq.K.ndim == 2 else seq.K[start]).float()  # (3, 3)
+        R_abs, t_abs = torch.from_numpy(seq.R[idx]), torch.from_numpy(seq.t[idx])  # (T, 3, 3), (T, 3)
+        # Relative to the window's first frame: T_0k = T_ref0^-1 T_refk (also right for pose_frame "first").
+        R, t = compose(*invert(R_abs[:1], t_abs[:1]), R_abs, t_abs)  # (T, 3, 3), (T, 3)
+        if self.size is not None and self.size != (seq.H, seq.W):
+            H, W = self.size
+            frames = F.interpolate(frames, size=(H, W), mode="bilinear", antialias=True, align_corners=False)
+            depth = F.interpolate(depth[:, None], size=(H, W), mode="nearest-exact")[:, 0]
+            sx, sy = W / seq.W, H / seq.H
+            K = K.clone()
+            # pixel centres: u' + 0.5 = sx (u + 0.5)
+            K[0, 0], K[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
+            K[1, 1], K[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+        return {
+            "frames": frames.clamp(0.0, 1.0).contiguous(),  # (T, 3, H, W)
+            "depth": depth,  # (T, H, W)
+            "R": R.float(),  # (T, 3, 3)
+            "t": t.float(),  # (T, 3)
+            "K": K,  # (3, 3)
+            "actions": poses_to_actions(R[1:], t[1:]).float(),  # (T-1, 6)
+            "timestamps": torch.from_numpy(seq.timestamps[idx] - seq.timestamps[start]).float(),  # (T,)
+            "index": index,
+            "scene_seed": -1,
+            "regime": self.regime,
+        }
