@@ -159,7 +159,8 @@ def _check_transformer_config(config) -> None:
         )
     if config.patch_size[0] != 1:
         problems.append(f"patch_size[0]={config.patch_size[0]} must be 1 (one timestep per latent frame)")
-    if config.use_crossattn_projection or config.img_context_dim_in or config.controlnet_block_every_n:
+    later = ("use_crossattn_projection", "img_context_dim_in", "controlnet_block_every_n")  # newer diffusers
+    if any(getattr(config, name, None) for name in later):
         problems.append(
             "use_crossattn_projection / img_context_dim_in / controlnet_block_every_n are Cosmos-Predict2.5 "
             "/ Transfer features: their text path is not zero for zero text, so it cannot be dropped"
@@ -187,7 +188,8 @@ class CosmosActionWorldModel(nn.Module):
 
     Build from a named preset with random weights (``preset="cosmos_predict2_2b"``) or load a local
     diffusers folder (``path=...`` with ``transformer/`` and optionally ``action_embedder/``; the action
-    MLPs are created when absent). ``fps`` scales Cosmos' temporal RoPE (the 2B checkpoint is 16 fps).
+    MLPs are created when absent). ``fps`` is the video frame rate Cosmos' temporal RoPE is scaled by
+    (the 2B Video2World checkpoint was trained on 16 fps clips).
     """
 
     prediction_type = "velocity"
@@ -290,7 +292,11 @@ class CosmosActionWorldModel(nn.Module):
         *,
         action_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Velocity ``eps - x_0`` at rectified-flow time ``sigma``; zero on the context frame (kept fixed)."""
+        """Velocity ``eps - x_0`` at rectified-flow time ``sigma``; zero on the context frame (kept fixed).
+
+        ``action_mask`` ``(B,)`` (or per action ``(B, T-1)``), False where the actions are dropped for
+        classifier-free guidance: those actions enter the MLPs as zeros (Cosmos has no null embedding).
+        """
         self._check_inputs(x_t, sigma, context_latent, actions, action_mask)
         tr = self.transformer
         cfg = tr.config

@@ -387,3 +387,20 @@ def test_sde_rollout_log_probs_are_reproduced(model, autoencoder):
     for k in range(3):
         log_prob, _ = rollout_mod.step_log_prob(model, traj, k)
         torch.testing.assert_close(log_prob, traj.log_probs[k], rtol=1e-4, atol=1e-4)
+
+
+def test_one_diffusers_folder_holds_both_and_mismatched_vae_config_is_named(model, autoencoder, tmp_path):
+    model.save_pretrained(tmp_path / "pipe")
+    autoencoder.save_pretrained(tmp_path / "pipe")
+    assert {p.name for p in (tmp_path / "pipe").iterdir()} == {"transformer", "vae", "action_embedder"}
+    ae = WanAutoencoder(path=str(tmp_path / "pipe"))
+    wm = CosmosActionWorldModel(path=str(tmp_path / "pipe"))
+    assert ae.latent_shape(T, H, W) == wm.latent_shape(T, H, W)
+
+    from diffusers import AutoencoderKLWan
+
+    AutoencoderKLWan(
+        base_dim=3, z_dim=16, dim_mult=[1, 1, 1, 1], num_res_blocks=1, latents_mean=[0.0] * 4
+    ).save_pretrained(tmp_path / "bad" / "vae")
+    with pytest.raises(ValueError, match="z_dim=16"):
+        WanAutoencoder.from_pretrained(tmp_path / "bad")
