@@ -404,3 +404,18 @@ def test_one_diffusers_folder_holds_both_and_mismatched_vae_config_is_named(mode
     ).save_pretrained(tmp_path / "bad" / "vae")
     with pytest.raises(ValueError, match="z_dim=16"):
         WanAutoencoder.from_pretrained(tmp_path / "bad")
+
+
+def test_bfloat16_weights_track_float32(model):
+    """``torch_dtype="bfloat16"`` (the checkpoint's dtype): same architecture and output to bf16 precision."""
+    half = CosmosActionWorldModel("cosmos_tiny", torch_dtype="bfloat16").eval()
+    half.load_state_dict({k: v.to(torch.bfloat16) for k, v in model.state_dict().items()})
+    assert all(p.dtype == torch.bfloat16 for p in half.parameters() if p.is_floating_point())
+    x_t, sigma, context, actions = _inputs(14)
+    with torch.no_grad():
+        ref = model(x_t, sigma, context, actions)
+        out = half(x_t, sigma, context, actions)
+    err = (out.float() - ref).norm() / ref.norm()
+    assert err < 0.05, float(err)
+    with pytest.raises(ValueError, match="torch_dtype must be one of"):
+        CosmosActionWorldModel("cosmos_tiny", torch_dtype="fp8")
