@@ -15,7 +15,6 @@ trainer:
   check_val_every_n_epoch: null
   limit_val_batches: 4
   log_every_n_steps: 25
-  gradient_clip_val: 1.0
   default_root_dir: runs/sft
 model:
   class_path: rlwg.training.SFTModule
