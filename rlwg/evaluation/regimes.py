@@ -126,19 +126,19 @@ def build_sources(
     num_sequences: int = 200,
     split: str = "eval",
     unseen_data: str | None = None,
+    options: dict[str, Any] | None = None,
 ) -> list[RegimeSource]:
-    """The sources of ``regimes`` for the synthetic world (``data="synthetic"``) or a sequence folder."""
+    """The sources of ``regimes`` for the synthetic world (``data="synthetic"``) or a sequence folder.
+
+    A folder is read by ``rlwg.data.sequences.SequenceFolderDataset`` (a sequence folder or a folder of
+    them, cut into windows of ``num_frames``); ``options`` go to the dataset of either kind.
+    """
     if data == "synthetic":
-        return synthetic_sources(regimes, counterfactual, num_sequences, split=split)
-    try:
-        from rlwg.data.sequences import SequenceDataset
-    except ImportError as err:
-        raise ValueError(
-            f"--data {data!r}: real datasets are read by rlwg.data.sequences, which this install lacks "
-            f"({err}); use --data synthetic"
-        ) from err
+        return synthetic_sources(regimes, counterfactual, num_sequences, split=split, **(options or {}))
+    from rlwg.data.sequences import SequenceFolderDataset
+
     transform = counterfactual_transform(counterfactual)
-    seen = SequenceDataset(data)
+    seen = SequenceFolderDataset(data, regime="seen", **(options or {}))
     sources = []
     for regime in regimes:
         if regime == "seen":
@@ -148,5 +148,7 @@ def build_sources(
         else:
             if unseen_data is None:
                 raise ValueError("the unseen regime of a real dataset needs --unseen-data FOLDER")
-            sources.append(RegimeSource("unseen", SequenceDataset(unseen_data)))
+            sources.append(
+                RegimeSource("unseen", SequenceFolderDataset(unseen_data, regime="unseen", **(options or {})))
+            )
     return sources

@@ -9,7 +9,14 @@ from rlwg.data.synthetic.scene import Scene
 from rlwg.evaluation import figures
 from rlwg.evaluation.exhibits import Exhibit, load_exhibits, save_rollouts, save_truth, to_uint8
 from rlwg.evaluation.methods import CopyX0, Oracle, build_method, load_world_model
-from rlwg.evaluation.regimes import RegimeSource, command_poses, counterfactual_transform, synthetic_sources
+from rlwg.evaluation.regimes import (
+    REGIMES,
+    RegimeSource,
+    build_sources,
+    command_poses,
+    counterfactual_transform,
+    synthetic_sources,
+)
 from rlwg.evaluation.runner import collate, sequence_seed
 from rlwg.geometry import euler_to_matrix
 from rlwg.models import ActionDiT_CPU
@@ -158,3 +165,24 @@ def test_metrics_csv_reader(tmp_path):
     (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="step"):
         figures.read_metrics_csv(tmp_path / "bad.csv")
+
+
+def test_real_dataset_regimes(sources, tmp_path):
+    """A sequence folder: the recorded command has its video as truth, its counterfactual has none."""
+    from rlwg.data.sequences import write_sequence
+
+    rec = sources[0][0]
+    folder = write_sequence(
+        tmp_path / "seq0", rec["frames"], rec["R"], rec["t"], rec["K"], depth=rec["depth"]
+    )
+    with pytest.raises(ValueError, match="--unseen-data"):
+        build_sources(str(folder), ["unseen"], options=dict(num_frames=FRAMES))
+    seen, cf, unseen = build_sources(
+        str(folder), REGIMES, unseen_data=str(folder), options=dict(num_frames=FRAMES)
+    )
+    a, b = seen[0], cf[0]
+    assert a["has_truth"] and not b["has_truth"] and unseen[0]["has_truth"]
+    torch.testing.assert_close(a["actions"], rec["actions"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(b["actions"], counterfactual_transform("mirror")(a["actions"]))
+    torch.testing.assert_close(b["t"], command_poses(b["actions"])[1])
+    torch.testing.assert_close(b["frames"][0], a["frames"][0])
