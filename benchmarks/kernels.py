@@ -3,8 +3,9 @@
 For each op and size: median milliseconds of eager / compiled / extension, the extension's speed-ups,
 and achieved GB/s against the minimal bytes (DTRI: two depth reads per pixel; so3: two 3x3 reads and
 one angle write per pair; log-prob forward+backward: x and mean read once, the gradient written
-once), next to the device-to-device copy bandwidth measured in the same run. Prints a Markdown table
-and writes JSON.
+once), next to the device-to-device copy bandwidth measured in the same run. On CUDA each variant is timed
+twice: ``launch`` (plain calls from Python, launch overhead included: what a caller pays) and
+``graph`` (CUDA-graph replays: the GPU work alone). Prints a Markdown table and writes JSON.
 
     python benchmarks/kernels.py --device cuda --json kernels_cuda.json
     python benchmarks/kernels.py --device cpu --no-compile --json kernels_cpu.json
@@ -33,9 +34,8 @@ class Case:
     op: str
     label: str
     min_bytes: int
-    eager: object  # () -> None, one call on the next input set
-    compiled: object | None
-    extension: object
+    sets: list  # input sets, used in rotation
+    variants: dict  # "eager" / "compile" / "ext" -> fn(*inputs), or None when skipped
     tags: tuple = ()
 
 
@@ -109,6 +109,31 @@ class Rotating:
         return self.sets[self.k]
 
 
+def launched(fn, sets):
+    """Plain calls from Python: what a caller pays, launch overhead included."""
+    rot = Rotating(sets)
+    return lambda: fn(*rot.next())
+
+
+def graphed(fn, sets):
+    """One CUDA graph per input set, replayed in rotation: the GPU work without launch overhead."""
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        for inputs in sets:
+            for _ in range(2):
+                fn(*inputs)
+    torch.cuda.current_stream().wait_stream(side)
+    graphs = []
+    for inputs in sets:
+        g = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(g):
+            fn(*inputs)
+        graphs.append(g)
+    rot = Rotating(graphs)
+    return lambda: rot.next().replay()
+
+
 def dtri_case(device, N, H, W, n_sets, compile_, tag=()):
     g = torch.Generator(device="cpu").manual_seed(0)
     sets = []
@@ -126,17 +151,9 @@ def dtri_case(device, N, H, W, n_sets, compile_, tag=()):
     want = reference.dtri_counts(*sets[0])
     got = ops.dtri_counts(*sets[0])
     assert all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)), "extension and reference disagree"
-    rot = Rotating(sets)
     comp = torch.compile(reference.dtri_counts, dynamic=False) if compile_ else None
-    return Case(
-        "dtri_counts",
-        f"{N}x{H}x{W} fp32 nearest",
-        2 * N * H * W * 4,
-        lambda: reference.dtri_counts(*rot.next()),
-        (lambda: comp(*rot.next())) if comp else None,
-        lambda: ops.dtri_counts(*rot.next()),
-        tag,
-    )
+    variants = {"eager": reference.dtri_counts, "compile": comp, "ext": ops.dtri_counts}
+    return Case("dtri_counts", f"{N}x{H}x{W} fp32 nearest", 2 * N * H * W * 4, sets, variants, tag)
 
 
 def so3_case(device, P, n_sets, compile_, tag=()):
@@ -151,17 +168,9 @@ def so3_case(device, P, n_sets, compile_, tag=()):
     torch.testing.assert_close(
         ops.so3_geodesic(*sets[0]), reference.so3_geodesic(*sets[0]), atol=1e-5, rtol=0
     )
-    rot = Rotating(sets)
     comp = torch.compile(reference.so3_geodesic, dynamic=False) if compile_ else None
-    return Case(
-        "so3_geodesic",
-        f"{P} pairs fp32",
-        P * (2 * 9 * 4 + 4),
-        lambda: reference.so3_geodesic(*rot.next()),
-        (lambda: comp(*rot.next())) if comp else None,
-        lambda: ops.so3_geodesic(*rot.next()),
-        tag,
-    )
+    variants = {"eager": reference.so3_geodesic, "compile": comp, "ext": ops.so3_geodesic}
+    return Case("so3_geodesic", f"{P} pairs fp32", P * (2 * 9 * 4 + 4), sets, variants, tag)
 
 
 def logprob_case(device, shape, dtype, n_sets, compile_, tag=()):
@@ -171,12 +180,10 @@ def logprob_case(device, shape, dtype, n_sets, compile_, tag=()):
         x = torch.randn(shape, generator=g).to(device, dtype)
         mean = (x.float() + 0.3 * torch.randn(shape, generator=g).to(device)).to(dtype).requires_grad_()
         sets.append((x, mean))
-    rot = Rotating(sets)
     comp = torch.compile(reference.gaussian_logprob, dynamic=False) if compile_ else None
 
     def step(fn):
-        def run():
-            x, mean = rot.next()
+        def run(x, mean):
             (grad,) = torch.autograd.grad(fn(x, mean, 0.3).sum(), mean)  # the GRPO case: d/d mean only
             return grad
 
@@ -188,15 +195,10 @@ def logprob_case(device, shape, dtype, n_sets, compile_, tag=()):
     torch.testing.assert_close(
         ops.gaussian_logprob(x0, m0, 0.3), reference.gaussian_logprob(x0, m0, 0.3), rtol=1e-5, atol=1e-4
     )
-    return Case(
-        "gaussian_logprob fwd+bwd",
-        f"{'x'.join(map(str, shape))} {str(dtype).replace('torch.', '')}",
-        3 * numel * elem,
-        step(reference.gaussian_logprob),
-        step(comp) if comp else None,
-        step(ops.gaussian_logprob),
-        tag,
-    )
+    variants = {"eager": step(reference.gaussian_logprob), "compile": step(comp) if comp else None}
+    variants["ext"] = step(ops.gaussian_logprob)
+    label = f"{'x'.join(map(str, shape))} {str(dtype).replace('torch.', '')}"
+    return Case("gaussian_logprob fwd+bwd", label, 3 * numel * elem, sets, variants, tag)
 
 
 def cases(device, compile_):
@@ -246,42 +248,53 @@ def main(argv=None) -> int:
         f"# {result['hardware'].get('gpu', result['hardware']['cpu'])}: copy {result['copy_gbs']:.0f} GB/s",
         flush=True,
     )
+    modes = ["launch", "graph"] if dev == "cuda" else ["launch"]
     for make in cases(dev, not args.no_compile):
-        over = time.perf_counter() - t_start > args.budget_s
-        case = make() if not over else None
-        if case is None:
-            continue
+        if time.perf_counter() - t_start > args.budget_s:
+            print("# time budget spent: remaining sizes skipped", flush=True)
+            break
+        case = make()
         row = {
             "op": case.op,
             "size": case.label,
             "paper_size": PAPER in case.tags,
             "min_bytes": case.min_bytes,
         }
-        row["eager_ms"] = median_ms(case.eager, dev, max(reps // 3, 3), 1)
-        row["compile_ms"] = median_ms(case.compiled, dev, reps, inner) if case.compiled else None
-        row["ext_ms"] = median_ms(case.extension, dev, reps, inner)
-        row["x_eager"] = row["eager_ms"] / row["ext_ms"]
-        row["x_compile"] = row["compile_ms"] / row["ext_ms"] if row["compile_ms"] else None
-        row["ext_gbs"] = case.min_bytes / row["ext_ms"] / 1e6
-        row["copy_frac"] = row["ext_gbs"] / result["copy_gbs"]
+        for mode in modes:
+            ms = {}
+            for name, fn in case.variants.items():
+                if fn is None:
+                    ms[name] = None
+                    continue
+                try:
+                    call = launched(fn, case.sets) if mode == "launch" else graphed(fn, case.sets)
+                    slow = name == "eager" and mode == "launch"
+                    ms[name] = median_ms(call, dev, max(reps // 3, 3) if slow else reps, 1 if slow else inner)
+                except Exception as err:  # a variant that can't be captured in a graph is reported, not fatal
+                    ms[name] = None
+                    row.setdefault("errors", []).append(f"{mode}/{name}: {type(err).__name__}: {err}"[:300])
+            r = {f"{k}_ms": v for k, v in ms.items()}
+            r["x_eager"] = ms["eager"] / ms["ext"] if ms["eager"] and ms["ext"] else None
+            r["x_compile"] = ms["compile"] / ms["ext"] if ms["compile"] and ms["ext"] else None
+            r["ext_gbs"] = case.min_bytes / ms["ext"] / 1e6 if ms["ext"] else None
+            r["copy_frac"] = r["ext_gbs"] / result["copy_gbs"] if r["ext_gbs"] else None
+            row[mode] = r
         result["rows"].append(row)
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
-        print(f"{row['op']:26s} {row['size']:28s} ext {row['ext_ms']:.3f} ms", flush=True)
+        print(
+            f"{row['op']:26s} {row['size']:28s} " + " ".join(f"{m}: ext {row[m]['ext_ms']} ms" for m in modes)
+        )
     result["targets"] = []
     for op, key, want in TARGETS[dev]:
-        rows = [r for r in result["rows"] if r["op"] == op and r["paper_size"] and r[key] is not None]
-        for r in rows:
-            result["targets"].append(
-                {
-                    "op": op,
-                    "size": r["size"],
-                    "metric": key,
-                    "target": want,
-                    "got": r[key],
-                    "met": r[key] >= want,
-                }
-            )
+        for r in result["rows"]:
+            for mode in modes:
+                got = r[mode][key]
+                if r["op"] == op and r["paper_size"] and got is not None:
+                    met = got >= want
+                    result["targets"].append(
+                        dict(op=op, size=r["size"], mode=mode, metric=key, target=want, got=got, met=met)
+                    )
     with open(args.json, "w") as f:
         json.dump(result, f, indent=1)
     print(markdown(result))
@@ -295,22 +308,28 @@ def markdown(result) -> str:
     lines = [
         f"{name}, torch {hw['torch']}; copy bandwidth {result['copy_gbs']:.0f} GB/s (read + write)",
         "",
-        "| op | size | eager ms | compile ms | ext ms | x eager | x compile | ext GB/s | of copy |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| op | size | timing | eager ms | compile ms | ext ms | x eager | x compile | ext GB/s | of copy |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
-        lines.append(
-            f"| {r['op']} | {r['size']}{' (paper)' if r['paper_size'] else ''} | {r['eager_ms']:.3f} | "
-            f"{fmt(r['compile_ms'], '.3f')} | {r['ext_ms']:.3f} | {r['x_eager']:.1f} | "
-            f"{fmt(r['x_compile'], '.2f')} | {r['ext_gbs']:.0f} | {100 * r['copy_frac']:.0f}% |"
-        )
-    lines += ["", "| target | size | wanted | got | met |", "|---|---|---:|---:|---|"]
+        for mode in ("launch", "graph"):
+            if mode not in r:
+                continue
+            m = r[mode]
+            lines.append(
+                f"| {r['op']} | {r['size']}{' (paper)' if r['paper_size'] else ''} | {mode} | "
+                f"{fmt(m['eager_ms'], '.3f')} | {fmt(m['compile_ms'], '.3f')} | {fmt(m['ext_ms'], '.3f')} | "
+                f"{fmt(m['x_eager'], '.1f')} | {fmt(m['x_compile'], '.2f')} | {fmt(m['ext_gbs'], '.0f')} | "
+                f"{fmt(m['copy_frac'] and 100 * m['copy_frac'], '.0f')}% |"
+            )
+    lines += ["", "| target | size | timing | wanted | got | met |", "|---|---|---|---:|---:|---|"]
     for t in result.get("targets", []):
         lines.append(
-            f"| {t['op']} {t['metric']} | {t['size']} | {t['target']} | {t['got']:.2f} | "
+            f"| {t['op']} {t['metric']} | {t['size']} | {t['mode']} | {t['target']} | {t['got']:.2f} | "
             f"{'yes' if t['met'] else 'NO'} |"
         )
-    return "\n".join(lines)
+    errors = [e for r in result["rows"] for e in r.get("errors", [])]
+    return "\n".join(lines + ([""] + [f"- {e}" for e in errors] if errors else []))
 
 
 if __name__ == "__main__":

@@ -56,18 +56,25 @@ inline void check_so3_args(const at::Tensor& A, const at::Tensor& B) {
   TORCH_CHECK(A.device() == B.device(), "rlwg::so3_geodesic: R1 and R2 are on different devices");
 }
 
-inline void check_sq_args(const at::Tensor& x, const at::Tensor& mean) {
-  TORCH_CHECK(x.dim() >= 1, "rlwg::sum_sq_diff: x must be (B, ...)");
-  TORCH_CHECK(x.sizes() == mean.sizes(), "rlwg::sum_sq_diff: x ", x.sizes(), " and mean ", mean.sizes(),
-              " must have the same shape");
-  TORCH_CHECK(x.scalar_type() == mean.scalar_type() && x.is_floating_point(),
-              "rlwg::sum_sq_diff: x and mean must share one floating dtype, got ", x.scalar_type(), ", ",
-              mean.scalar_type());
-  TORCH_CHECK(x.device() == mean.device(), "rlwg::sum_sq_diff: x and mean are on different devices");
-}
-
 inline at::ScalarType opmath_dtype(at::ScalarType t) {
   return t == at::kDouble ? at::kDouble : at::kFloat;
 }
+
+inline void check_logprob_args(const at::Tensor& x, const at::Tensor& mean, const at::Tensor& std) {
+  TORCH_CHECK(x.dim() >= 1, "rlwg::gaussian_logprob: x must be (B, ...)");
+  TORCH_CHECK(x.sizes() == mean.sizes(), "rlwg::gaussian_logprob: x ", x.sizes(), " and mean ", mean.sizes(),
+              " must have the same shape");
+  TORCH_CHECK(x.scalar_type() == mean.scalar_type() && x.is_floating_point(),
+              "rlwg::gaussian_logprob: x and mean must share one floating dtype, got ", x.scalar_type(), ", ",
+              mean.scalar_type());
+  TORCH_CHECK(std.dim() == 1 && std.size(0) == x.size(0) && std.scalar_type() == opmath_dtype(x.scalar_type()),
+              "rlwg::gaussian_logprob: std must be (", x.size(0), ",) of ", opmath_dtype(x.scalar_type()), ", got ",
+              std.sizes(), " ", std.scalar_type());
+  TORCH_CHECK(x.device() == mean.device() && x.device() == std.device(),
+              "rlwg::gaussian_logprob: x, mean and std must be on one device");
+}
+
+// log(2 pi) / 2
+constexpr double kHalfLog2Pi = 0.91893853320467274178;
 
 }  // namespace rlwg

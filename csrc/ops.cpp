@@ -22,8 +22,13 @@ TORCH_LIBRARY(rlwg, m) {
       "float gamma, float min_depth, str sampling) -> (Tensor inliers, Tensor valid)");
   // Geodesic angle of R1 @ R2^T: (P, 3, 3) twice -> (P,), fp32 (fp64 for fp64 inputs).
   m.def("so3_geodesic(Tensor R1, Tensor R2) -> Tensor");
-  // Per-row sum of (x - mean)^2 over all non-batch dims: (B, ...) twice -> (B,), fp32 accumulation.
-  m.def("sum_sq_diff(Tensor x, Tensor mean) -> Tensor");
-  // scale * 2 (x - mean) * grad[b], in x's dtype: the fused gradient of sum_sq_diff.
-  m.def("sum_sq_diff_backward(Tensor grad, Tensor x, Tensor mean, float scale) -> Tensor");
+  // Per-row Gaussian log-density over all non-batch dims, x and mean (B, ...), std (B,) in the
+  // accumulation dtype -> log p (B,) (averaged over the M elements when `average`) and the row's
+  // sum of (x - mean)^2 (B,), both fp32 (fp64 for fp64), accumulated in fp32.
+  m.def("gaussian_logprob(Tensor x, Tensor mean, Tensor std, bool average) -> (Tensor logp, Tensor sq)");
+  // sign * grad[b] * (x - mean) / (std[b]^2 (M if average else 1)), in x's dtype: d log p / d mean
+  // for sign = 1, d log p / d x for sign = -1, in one pass.
+  m.def(
+      "gaussian_logprob_backward(Tensor grad, Tensor x, Tensor mean, Tensor std, bool average, float sign) "
+      "-> Tensor");
 }

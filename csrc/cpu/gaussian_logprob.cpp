@@ -1,11 +1,15 @@
-// Fused per-row sum of (x - mean)^2 and its gradient on the CPU. Rows are cut into fixed-size
+// Fused Gaussian log-density per row and its gradient on the CPU. Rows are cut into fixed-size
 // chunks (independent of the thread count), each summed with 16 fp32 lanes, and the chunk partials
-// are added in chunk order: the result is bitwise the same for any number of threads.
+// are added in chunk order: the result is bitwise the same for any number of threads. No
+// (x - mean)^2 tensor is formed, forward or backward.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 #include <torch/library.h>
+
+#include <cmath>
+#include <vector>
 
 #include "../checks.h"
 
@@ -35,15 +39,16 @@ T chunk_sum_sq(const scalar_t* x, const scalar_t* m, int64_t n) {
   return acc[0];
 }
 
-at::Tensor sum_sq_diff_cpu(const at::Tensor& x_, const at::Tensor& mean_) {
-  check_sq_args(x_, mean_);
-  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+std::tuple<at::Tensor, at::Tensor> gaussian_logprob_cpu(const at::Tensor& x_, const at::Tensor& mean_,
+                                                        const at::Tensor& std_, bool average) {
+  check_logprob_args(x_, mean_, std_);
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t B = x.size(0);
   const int64_t M = B > 0 ? x.numel() / B : 0;
-  const auto acc = opmath_dtype(x.scalar_type());
-  at::Tensor out = at::empty({B}, x.options().dtype(acc));  // (B,)
+  at::Tensor logp = at::empty({B}, sd.options());  // (B,)
+  at::Tensor sq = at::empty({B}, sd.options());    // (B,)
   const int64_t chunks = std::max<int64_t>(1, (M + kChunk - 1) / kChunk);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_cpu", [&] {
     using T = at::opmath_type<scalar_t>;
     const scalar_t* px = x.const_data_ptr<scalar_t>();
     const scalar_t* pm = mean.const_data_ptr<scalar_t>();
@@ -54,39 +59,46 @@ at::Tensor sum_sq_diff_cpu(const at::Tensor& x_, const at::Tensor& mean_) {
         partial[c] = lo < hi ? chunk_sum_sq<scalar_t, T>(px + b * M + lo, pm + b * M + lo, hi - lo) : T(0);
       }
     });
-    T* o = out.data_ptr<T>();
+    const T* ps = sd.const_data_ptr<T>();
+    T* pl = logp.data_ptr<T>();
+    T* pq = sq.data_ptr<T>();
     for (int64_t b = 0; b < B; ++b) {
-      double total = 0.0;
-      for (int64_t k = 0; k < chunks; ++k) total += partial[b * chunks + k];
-      o[b] = static_cast<T>(total);
+      double s2 = 0.0;
+      for (int64_t k = 0; k < chunks; ++k) s2 += partial[b * chunks + k];
+      const double s = ps[b];
+      const double lp = -s2 / (2.0 * s * s) - double(M) * (std::log(s) + kHalfLog2Pi);
+      pl[b] = static_cast<T>(average ? lp / double(M) : lp);
+      pq[b] = static_cast<T>(s2);
     }
   });
-  return out;
+  return {logp, sq};
 }
 
-at::Tensor sum_sq_diff_backward_cpu(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
-                                    double scale) {
-  check_sq_args(x_, mean_);
+at::Tensor gaussian_logprob_backward_cpu(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
+                                         const at::Tensor& std_, bool average, double sign) {
+  check_logprob_args(x_, mean_, std_);
   const int64_t B = x_.size(0);
-  TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::sum_sq_diff_backward: grad must be (", B, ",), got ",
-              grad_.sizes());
-  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+  TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::gaussian_logprob_backward: grad must be (", B,
+              ",), got ", grad_.sizes());
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t M = B > 0 ? x.numel() / B : 0;
   at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);  // (B, ...)
-  const at::Tensor grad = grad_.to(opmath_dtype(x.scalar_type())).contiguous();  // (B,)
+  const at::Tensor grad = grad_.to(sd.scalar_type()).contiguous();   // (B,)
   const int64_t chunks = std::max<int64_t>(1, (M + kChunk - 1) / kChunk);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_backward_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_backward_cpu", [&] {
     using T = at::opmath_type<scalar_t>;
     const scalar_t* px = x.const_data_ptr<scalar_t>();
     const scalar_t* pm = mean.const_data_ptr<scalar_t>();
     const T* pg = grad.const_data_ptr<T>();
+    const T* ps = sd.const_data_ptr<T>();
     scalar_t* po = out.data_ptr<scalar_t>();
     at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / chunks, lo = b * M + (c % chunks) * kChunk, hi = std::min(b * M + M, lo + kChunk);
-        const T g = T(2) * T(scale) * pg[b];  // d/dx of (x - mean)^2, times the upstream gradient
+        // d log p / d mean = (x - mean) / std^2, over M when averaged
+        const T k = T(sign) * pg[b] / (ps[b] * ps[b] * (average ? T(M) : T(1)));
         for (int64_t e = lo; e < hi; ++e) {
-          po[e] = static_cast<scalar_t>(g * (static_cast<T>(px[e]) - static_cast<T>(pm[e])));
+          po[e] = static_cast<scalar_t>(k * (static_cast<T>(px[e]) - static_cast<T>(pm[e])));
         }
       }
     });
@@ -97,8 +109,8 @@ at::Tensor sum_sq_diff_backward_cpu(const at::Tensor& grad_, const at::Tensor& x
 }  // namespace
 
 TORCH_LIBRARY_IMPL(rlwg, CPU, m) {
-  m.impl("sum_sq_diff", &sum_sq_diff_cpu);
-  m.impl("sum_sq_diff_backward", &sum_sq_diff_backward_cpu);
+  m.impl("gaussian_logprob", &gaussian_logprob_cpu);
+  m.impl("gaussian_logprob_backward", &gaussian_logprob_backward_cpu);
 }
 
 }  // namespace rlwg

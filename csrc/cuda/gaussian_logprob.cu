@@ -1,7 +1,8 @@
-// Fused per-row sum of (x - mean)^2 and its gradient on the GPU. Forward: each block sums a fixed
-// segment of one row (16-byte loads, fp32 lanes, fixed-order block reduction) into a partial; a
-// second kernel adds a row's partials in order. The segmentation depends only on the shape, so the
-// result is deterministic, with no float atomics. Backward: one pass, 16-byte loads and stores.
+// Fused Gaussian log-density per row and its gradient on the GPU. Forward: each block sums
+// (x - mean)^2 over a fixed segment of one row (16-byte loads, fp32 lanes, fixed-order block
+// reduction) into a partial; a second kernel adds a row's partials in order and applies the
+// log-density formula. The segmentation depends only on the shape, so the result is deterministic,
+// with no float atomics. Backward: one pass, 16-byte loads and stores.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -48,23 +49,31 @@ __global__ void __launch_bounds__(kThreads)
 }
 
 template <typename T>
-__global__ void sq_final_kernel(const T* __restrict__ partial, int64_t parts, T* __restrict__ out) {
+__global__ void logprob_final_kernel(const T* __restrict__ partial, int64_t parts, const T* __restrict__ sd,
+                                     int64_t M, bool average, T* __restrict__ logp, T* __restrict__ sq) {
   const int64_t b = blockIdx.x;
   T acc = T(0);
   for (int64_t k = threadIdx.x; k < parts; k += 32) acc += partial[b * parts + k];
   for (int o = 16; o > 0; o >>= 1) acc += __shfl_down_sync(0xffffffffu, acc, o);
-  if (threadIdx.x == 0) out[b] = acc;
+  if (threadIdx.x == 0) {
+    const T s = sd[b];
+    const T lp = -acc / (T(2) * s * s) - T(M) * (log(s) + T(kHalfLog2Pi));
+    logp[b] = average ? lp / T(M) : lp;
+    sq[b] = acc;
+  }
 }
 
 template <typename scalar_t, int V>
 __global__ void __launch_bounds__(kThreads)
-    sq_backward_kernel(const at::opmath_type<scalar_t>* __restrict__ grad, const scalar_t* __restrict__ x,
-                       const scalar_t* __restrict__ m, scalar_t* __restrict__ out, int64_t B, int64_t M,
-                       at::opmath_type<scalar_t> scale) {
+    logprob_backward_kernel(const at::opmath_type<scalar_t>* __restrict__ grad,
+                            const at::opmath_type<scalar_t>* __restrict__ sd, const scalar_t* __restrict__ x,
+                            const scalar_t* __restrict__ m, scalar_t* __restrict__ out, int64_t B, int64_t M,
+                            bool average, at::opmath_type<scalar_t> sign) {
   using T = at::opmath_type<scalar_t>;
   using P = Pack<scalar_t, V>;
   for (int64_t b = blockIdx.y; b < B; b += gridDim.y) {
-    const T g = T(2) * scale * grad[b];  // d/dx of (x - mean)^2, times the upstream gradient
+    // d log p / d mean = (x - mean) / std^2, over M when averaged
+    const T g = sign * grad[b] / (sd[b] * sd[b] * (average ? T(M) : T(1)));
     const int64_t row = b * M;
     for (int64_t e = (int64_t(blockIdx.x) * kThreads + threadIdx.x) * V; e < M; e += int64_t(gridDim.x) * kThreads * V) {
       const P px = *reinterpret_cast<const P*>(x + row + e);
@@ -79,30 +88,33 @@ __global__ void __launch_bounds__(kThreads)
 
 bool aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
 
-at::Tensor sum_sq_diff_cuda(const at::Tensor& x_, const at::Tensor& mean_) {
-  check_sq_args(x_, mean_);
+std::tuple<at::Tensor, at::Tensor> gaussian_logprob_cuda(const at::Tensor& x_, const at::Tensor& mean_,
+                                                         const at::Tensor& std_, bool average) {
+  check_logprob_args(x_, mean_, std_);
   const c10::cuda::CUDAGuard guard(x_.device());
-  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t B = x.size(0);
   const int64_t M = B > 0 ? x.numel() / B : 0;
-  at::Tensor out = at::empty({B}, x.options().dtype(opmath_dtype(x.scalar_type())));  // (B,)
-  if (B == 0) return out;
-  if (M == 0) return out.zero_();
+  at::Tensor logp = at::empty({B}, sd.options());  // (B,)
+  at::Tensor sq = at::empty({B}, sd.options());    // (B,)
+  if (B == 0) return {logp, sq};
   const auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_cuda", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_cuda", [&] {
     using T = at::opmath_type<scalar_t>;
     constexpr int kV = 16 / sizeof(scalar_t);
     auto launch = [&](auto vec) {
       constexpr int V = decltype(vec)::value;
       const int64_t seg = kThreads * V * kUnroll;  // elements per block, fixed by the dtype alone
-      const int64_t parts = ceil_div(M, seg);
-      at::Tensor partial = at::empty({B, parts}, out.options());  // (B, parts)
+      const int64_t parts = std::max<int64_t>(1, ceil_div(M, seg));
+      at::Tensor partial = at::empty({B, parts}, sd.options());  // (B, parts)
       const dim3 grid(unsigned(parts), unsigned(std::min<int64_t>(B, 65535)));
       sq_partial_kernel<scalar_t, V><<<grid, kThreads, 0, stream>>>(x.const_data_ptr<scalar_t>(),
                                                                      mean.const_data_ptr<scalar_t>(), B, M, seg,
                                                                      partial.data_ptr<T>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
-      sq_final_kernel<T><<<unsigned(B), 32, 0, stream>>>(partial.const_data_ptr<T>(), parts, out.data_ptr<T>());
+      logprob_final_kernel<T><<<unsigned(B), 32, 0, stream>>>(partial.const_data_ptr<T>(), parts,
+                                                               sd.const_data_ptr<T>(), M, average,
+                                                               logp.data_ptr<T>(), sq.data_ptr<T>());
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if (M % kV == 0 && aligned16(x.const_data_ptr()) && aligned16(mean.const_data_ptr())) {
@@ -111,32 +123,32 @@ at::Tensor sum_sq_diff_cuda(const at::Tensor& x_, const at::Tensor& mean_) {
       launch(std::integral_constant<int, 1>{});
     }
   });
-  return out;
+  return {logp, sq};
 }
 
-at::Tensor sum_sq_diff_backward_cuda(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
-                                     double scale) {
-  check_sq_args(x_, mean_);
+at::Tensor gaussian_logprob_backward_cuda(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
+                                          const at::Tensor& std_, bool average, double sign) {
+  check_logprob_args(x_, mean_, std_);
   const int64_t B = x_.size(0);
-  TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::sum_sq_diff_backward: grad must be (", B, ",), got ",
-              grad_.sizes());
+  TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::gaussian_logprob_backward: grad must be (", B,
+              ",), got ", grad_.sizes());
   const c10::cuda::CUDAGuard guard(x_.device());
-  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous();
+  const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t M = B > 0 ? x.numel() / B : 0;
   at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);  // (B, ...)
   if (B * M == 0) return out;
-  const at::Tensor grad = grad_.to(opmath_dtype(x.scalar_type())).contiguous();  // (B,)
+  const at::Tensor grad = grad_.to(sd.scalar_type()).contiguous();  // (B,)
   const auto stream = c10::cuda::getCurrentCUDAStream();
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "sum_sq_diff_backward_cuda", [&] {
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_backward_cuda", [&] {
     using T = at::opmath_type<scalar_t>;
     constexpr int kV = 16 / sizeof(scalar_t);
     auto launch = [&](auto vec) {
       constexpr int V = decltype(vec)::value;
       const int64_t blocks = std::min<int64_t>(ceil_div(M, int64_t(kThreads) * V), 65535);
       const dim3 grid(unsigned(blocks), unsigned(std::min<int64_t>(B, 65535)));
-      sq_backward_kernel<scalar_t, V><<<grid, kThreads, 0, stream>>>(
-          grad.const_data_ptr<T>(), x.const_data_ptr<scalar_t>(), mean.const_data_ptr<scalar_t>(),
-          out.data_ptr<scalar_t>(), B, M, T(scale));
+      logprob_backward_kernel<scalar_t, V><<<grid, kThreads, 0, stream>>>(
+          grad.const_data_ptr<T>(), sd.const_data_ptr<T>(), x.const_data_ptr<scalar_t>(),
+          mean.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), B, M, average, T(sign));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
     if (M % kV == 0 && aligned16(x.const_data_ptr()) && aligned16(mean.const_data_ptr()) &&
@@ -152,8 +164,8 @@ at::Tensor sum_sq_diff_backward_cuda(const at::Tensor& grad_, const at::Tensor& 
 }  // namespace
 
 TORCH_LIBRARY_IMPL(rlwg, CUDA, m) {
-  m.impl("sum_sq_diff", &sum_sq_diff_cuda);
-  m.impl("sum_sq_diff_backward", &sum_sq_diff_backward_cuda);
+  m.impl("gaussian_logprob", &gaussian_logprob_cuda);
+  m.impl("gaussian_logprob_backward", &gaussian_logprob_backward_cuda);
 }
 
 }  // namespace rlwg

@@ -1,6 +1,8 @@
 """Fake-tensor kernels and autograd formulas of the ``rlwg::`` ops, so they work under meta tensors,
 ``torch.compile(fullgraph=True)`` and ``torch.autograd``. Imported only once the library is loaded."""
 
+import math
+
 import torch
 
 
@@ -19,35 +21,44 @@ def _so3_geodesic_fake(R1, R2):
     return R1.new_empty(R1.shape[:-2], dtype=_acc(R1.dtype))
 
 
-@torch.library.register_fake("rlwg::sum_sq_diff")
-def _sum_sq_diff_fake(x, mean):
-    return x.new_empty((x.shape[0],), dtype=_acc(x.dtype))
+@torch.library.register_fake("rlwg::gaussian_logprob")
+def _gaussian_logprob_fake(x, mean, std, average):
+    return std.new_empty((x.shape[0],)), std.new_empty((x.shape[0],))
 
 
-@torch.library.register_fake("rlwg::sum_sq_diff_backward")
-def _sum_sq_diff_backward_fake(grad, x, mean, scale):
+@torch.library.register_fake("rlwg::gaussian_logprob_backward")
+def _gaussian_logprob_backward_fake(grad, x, mean, std, average, sign):
     return x.new_empty(x.shape)
 
 
-def _sum_sq_diff_setup(ctx, inputs, output):
-    x, mean = inputs
-    ctx.save_for_backward(x, mean)
+def _logprob_setup(ctx, inputs, output):
+    x, mean, std, average = inputs
+    _, sq = output
+    ctx.mark_non_differentiable(sq)  # a by-product for the std gradient, not part of the density
+    ctx.save_for_backward(x, mean, std, sq)
+    ctx.average = average
 
 
-def _sum_sq_diff_backward(ctx, grad):
-    """d/dx sum (x - mean)^2 = 2 (x - mean) = -d/dmean, one fused pass per needed gradient."""
-    x, mean = ctx.saved_tensors
-    grad_x = grad_mean = None
-    if ctx.needs_input_grad[0]:
-        grad_x = torch.ops.rlwg.sum_sq_diff_backward(grad, x, mean, 1.0)  # (B, ...)
+def _logprob_backward(ctx, grad, _grad_sq):
+    """log p = -sq / (2 std^2) - M (log std + log(2 pi) / 2) (over M when averaged), so
+    d/dmean = (x - mean) / std^2 = -d/dx (one fused pass each) and d/dstd = sq / std^3 - M / std."""
+    x, mean, std, sq = ctx.saved_tensors
+    grad_x = grad_mean = grad_std = None
     if ctx.needs_input_grad[1]:
-        grad_mean = (
-            -grad_x if grad_x is not None else torch.ops.rlwg.sum_sq_diff_backward(grad, x, mean, -1.0)
+        grad_mean = torch.ops.rlwg.gaussian_logprob_backward(grad, x, mean, std, ctx.average, 1.0)  # (B, ...)
+    if ctx.needs_input_grad[0]:
+        grad_x = (
+            -grad_mean
+            if grad_mean is not None
+            else torch.ops.rlwg.gaussian_logprob_backward(grad, x, mean, std, ctx.average, -1.0)
         )
-    return grad_x, grad_mean
+    if ctx.needs_input_grad[2]:
+        M = math.prod(x.shape[1:])
+        grad_std = grad * (sq / std**3 - M / std) / (M if ctx.average else 1)  # (B,)
+    return grad_x, grad_mean, grad_std, None
 
 
-torch.library.register_autograd("rlwg::sum_sq_diff", _sum_sq_diff_backward, setup_context=_sum_sq_diff_setup)
+torch.library.register_autograd("rlwg::gaussian_logprob", _logprob_backward, setup_context=_logprob_setup)
 
 
 def _so3_setup(ctx, inputs, output):

@@ -1,8 +1,6 @@
 """Public entry points of ``rlwg.ops``: validate inputs, then run the compiled ``rlwg::`` op for the
 input's device when one is registered, else the PyTorch reference."""
 
-import math
-
 import torch
 
 from rlwg.ops import reference
@@ -12,7 +10,7 @@ EXTENSION = load_extension()
 if EXTENSION.source is not None:
     from rlwg.ops import _meta  # noqa: F401  (register_fake / register_autograd for the rlwg:: ops)
 
-_OPS = {"dtri_counts": "dtri_counts", "so3_geodesic": "so3_geodesic", "gaussian_logprob": "sum_sq_diff"}
+_OPS = {"dtri_counts": "dtri_counts", "so3_geodesic": "so3_geodesic", "gaussian_logprob": "gaussian_logprob"}
 _DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
 
 
@@ -96,6 +94,7 @@ def gaussian_logprob(x: torch.Tensor, mean: torch.Tensor, std, *, reduction: str
         return reference.gaussian_logprob(x, mean, std, reduction=reduction)
     reference.check_logprob_inputs(x, mean, reduction)
     dtype = torch.promote_types(x.dtype, mean.dtype)
-    s2 = torch.ops.rlwg.sum_sq_diff(x.to(dtype), mean.to(dtype))  # (B,) fp32 (fp64 for fp64)
-    std_b = reference.std_as_batch(std, x.shape[0], s2.dtype, x.device)  # (B,)
-    return reference.logprob_from_sum_sq_diff(s2, std_b, math.prod(x.shape[1:]), reduction)
+    acc = torch.float64 if dtype == torch.float64 else torch.float32
+    std_b = reference.std_as_batch(std, x.shape[0], acc, x.device)  # (B,)
+    logp, _ = torch.ops.rlwg.gaussian_logprob(x.to(dtype), mean.to(dtype), std_b, reduction == "mean")  # (B,)
+    return logp

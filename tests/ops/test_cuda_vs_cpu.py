@@ -68,12 +68,11 @@ def test_gaussian_logprob_gradcheck_and_opcheck():
     m = torch.randn(2, 3, 5, generator=gen, dtype=torch.float64).cuda().requires_grad_()
     s = (torch.rand(2, generator=gen, dtype=torch.float64) + 0.5).cuda().requires_grad_()
     torch.autograd.gradcheck(lambda a, b, c: ops.gaussian_logprob(a, b, c), (x, m, s))
+    sf = s.detach().float()
+    op, bwd = torch.ops.rlwg.gaussian_logprob.default, torch.ops.rlwg.gaussian_logprob_backward.default
+    torch.library.opcheck(op, (x.float().detach(), m.float().detach().requires_grad_(), sf, True))
     torch.library.opcheck(
-        torch.ops.rlwg.sum_sq_diff.default, (x.float().detach(), m.float().detach().requires_grad_())
-    )
-    torch.library.opcheck(
-        torch.ops.rlwg.sum_sq_diff_backward.default,
-        (torch.randn(2).cuda(), x.bfloat16().detach(), m.bfloat16().detach(), 1.0),
+        bwd, (torch.randn(2).cuda(), x.bfloat16().detach(), m.bfloat16().detach(), sf, False, 1.0)
     )
 
 

@@ -117,11 +117,15 @@ def test_bad_input_raises_clear_error(impl, args, kwargs, message):
 def test_opcheck_and_compile(poison):
     gen = torch.Generator().manual_seed(6)
     x, mean = torch.randn(3, 50, generator=gen), torch.randn(3, 50, generator=gen)
-    op, bwd = torch.ops.rlwg.sum_sq_diff.default, torch.ops.rlwg.sum_sq_diff_backward.default
-    torch.library.opcheck(op, (x, mean))
-    torch.library.opcheck(op, (x.double().requires_grad_(), mean.double().requires_grad_()))
-    torch.library.opcheck(op, (x.bfloat16(), mean.bfloat16().requires_grad_()))
-    torch.library.opcheck(bwd, (torch.randn(3, generator=gen), x, mean, -1.0))
+    op, bwd = torch.ops.rlwg.gaussian_logprob.default, torch.ops.rlwg.gaussian_logprob_backward.default
+    std = torch.rand(3, generator=gen) + 0.5
+    torch.library.opcheck(op, (x, mean, std, True))
+    torch.library.opcheck(
+        op,
+        (x.double().requires_grad_(), mean.double().requires_grad_(), std.double().requires_grad_(), False),
+    )
+    torch.library.opcheck(op, (x.bfloat16(), mean.bfloat16().requires_grad_(), std, True))
+    torch.library.opcheck(bwd, (torch.randn(3, generator=gen), x, mean, std, True, -1.0))
     import rlwg.ops as ops
 
     def ratio_loss(x, mean, old, adv):
