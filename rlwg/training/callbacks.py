@@ -19,7 +19,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
-__all__ = ["BeforeAfterTable", "CollapseGuard", "format_table"]
+__all__ = ["BeforeAfterTable", "CollapseGuard", "RolloutStrip", "format_table", "rollout_figure"]
 
 
 class CollapseGuard(Callback):
@@ -188,3 +188,77 @@ class BeforeAfterTable(Callback):
 @rank_zero_only
 def _print(text: str) -> None:
     print(text, flush=True)
+
+
+class RolloutStrip(Callback):
+    """Every ``every_n`` iterations, a figure of the first group's rollouts and their evaluated path.
+
+    Left: each rollout's frames side by side (one row per rollout, its summed reward and advantage
+    in the label). Right: the commanded camera path and the 3D evaluator's reading of each rollout,
+    seen from above (x right, z forward, metres). Logged to TensorBoard when a TensorBoardLogger
+    is configured, and written as ``rollouts/iter_XXXXXX.png`` under the trainer's log dir.
+    """
+
+    def __init__(self, every_n: int = 10, max_frames: int = 7) -> None:
+        if every_n < 1 or max_frames < 2:
+            raise ValueError(
+                f"RolloutStrip needs every_n >= 1 and max_frames >= 2, got {every_n}, {max_frames}"
+            )
+        self.every_n, self.max_frames = every_n, max_frames
+
+    def on_train_batch_end(
+        self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
+    ) -> None:
+        step = trainer.global_step
+        last = getattr(pl_module, "last_rollout", None)
+        if last is None or step % self.every_n != 0 or not trainer.is_global_zero:
+            return
+        figure = rollout_figure(last, self.max_frames)
+        for logger in trainer.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                logger.experiment.add_figure("rollouts", figure, global_step=step, close=False)
+        folder = os.path.join(trainer.log_dir or trainer.default_root_dir, "rollouts")
+        os.makedirs(folder, exist_ok=True)
+        figure.savefig(os.path.join(folder, f"iter_{step:06d}.png"), dpi=80)
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
+
+
+def rollout_figure(last: dict, max_frames: int = 7):
+    """The figure of :class:`RolloutStrip` from a module's ``last_rollout`` record."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rlwg.geometry import actions_to_poses
+
+    video = last["video"]  # (G, T, 3, H, W)
+    G, T = video.shape[:2]
+    frames = torch.linspace(0, T - 1, min(T, max_frames)).round().long()
+    strip = video[:, frames].permute(0, 3, 1, 4, 2)  # (G, H, F, W, 3)
+    strip = strip.reshape(G * video.shape[3], len(frames) * video.shape[4], 3).clamp(0, 1).numpy()
+    fig, (ax_img, ax_path) = plt.subplots(
+        1, 2, figsize=(12, 1.2 * G + 1), gridspec_kw={"width_ratios": [3, 1]}
+    )
+    ax_img.imshow(strip)
+    ax_img.set_xticks(
+        [(i + 0.5) * video.shape[4] for i in range(len(frames))], [f"t={int(f)}" for f in frames]
+    )
+    summed = sum(last["rewards"].values())  # (G,)
+    ax_img.set_yticks(
+        [(g + 0.5) * video.shape[3] for g in range(G)],
+        [f"R={float(summed[g]):.3f}  A={float(last['advantages'][g]):+.2f}" for g in range(G)],
+    )
+    _, t_cmd = actions_to_poses(last["actions"][0])  # (T-1, 3)
+    ax_path.plot([0, *t_cmd[:, 0].tolist()], [0, *t_cmd[:, 2].tolist()], "k-", lw=2, label="commanded")
+    if last.get("evaluated_t") is not None:
+        for g, t_est in enumerate(last["evaluated_t"]):  # (T, 3)
+            ax_path.plot(t_est[:, 0].tolist(), t_est[:, 2].tolist(), "-", lw=1, label=f"rollout {g}")
+    ax_path.set_xlabel("x (m)")
+    ax_path.set_ylabel("z (m)")
+    ax_path.set_aspect("equal", adjustable="datalim")
+    ax_path.legend(fontsize=6)
+    fig.tight_layout()
+    return fig

@@ -357,7 +357,8 @@ class GRPOModule(L.LightningModule):
         opt = self.optimizers()
         iteration = self.global_step // h.inner_epochs
         traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, iteration))
-        scores = self.rewards(traj, batch, self.evaluate(traj.video))  # name -> (N,)
+        evaluation = self.evaluate(traj.video)
+        scores = self.rewards(traj, batch, evaluation)  # name -> (N,)
         advantages, stats = group_advantages(scores, h.group_size, self.rewards.weights)  # (N,), eq. 9
         valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
         N = advantages.shape[0]
@@ -404,6 +405,9 @@ class GRPOModule(L.LightningModule):
             "actions": traj.actions[:G].detach().cpu(),
             "rewards": {name: r[:G].detach().cpu() for name, r in scores.items()},
             "advantages": advantages[:G].detach().cpu(),
+            "evaluated_t": evaluation.geometry.t[:G].detach().cpu()
+            if evaluation.geometry is not None
+            else None,
         }
 
     def _summed(self, scores: Mapping[str, torch.Tensor]) -> torch.Tensor:

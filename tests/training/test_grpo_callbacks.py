@@ -1,0 +1,98 @@
+"""The collapse guard, the before/after table and the rollout strip."""
+
+import copy
+
+import lightning as L
+import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from test_grpo_module import Contexts, _module
+from test_grpo_module import toy_flow as toy_flow  # noqa: F401  (the fitted toy world model fixture)
+from torch.utils.data import DataLoader
+
+from rlwg.training.callbacks import (
+    BeforeAfterTable,
+    CollapseGuard,
+    RolloutStrip,
+    format_table,
+    rollout_figure,
+)
+
+
+def test_guard_limits():
+    guard = CollapseGuard(max_invalid_ratio=0.5, max_video_drop=0.1, max_kl=0.2, baseline_iterations=2)
+    assert guard.violations({"invalid_ratio": 0.5, "kl_ref": 0.2, "reward/video/mean": 0.8}) == []
+    assert guard.violations({"reward/video/mean": 0.6}) == []  # baseline (0.8 + 0.6) / 2 = 0.7 set now
+    assert guard.violations({"reward/video/mean": 0.61}) == []
+    reasons = guard.violations({"invalid_ratio": 0.75, "kl_ref": 0.3, "reward/video/mean": 0.55})
+    assert len(reasons) == 3
+    assert "invalid_ratio" in reasons[0] and "kl_ref" in reasons[1] and "fell 0.150" in reasons[2]
+    off = CollapseGuard(max_invalid_ratio=None, max_video_drop=None, max_kl=None)
+    assert off.violations({"invalid_ratio": 1.0, "kl_ref": 1e9, "reward/video/mean": -1.0}) == []
+
+
+def test_guard_stops_and_keeps_last_good_checkpoint(tmp_path, toy_flow):
+    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, num_steps=3)
+    # the first update has KL 0 (policy = reference), every later one is positive
+    guard = CollapseGuard(
+        max_invalid_ratio=None, max_video_drop=None, max_kl=1e-12, patience=2, save_every_n=1
+    )
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=10,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[ModelCheckpoint(dirpath=tmp_path, save_top_k=0), guard],
+    )
+    with pytest.warns(UserWarning, match="CollapseGuard"):
+        trainer.fit(module, DataLoader(Contexts(16), batch_size=1))
+    assert trainer.global_step == 3
+    assert guard.tripped and "kl_ref" in guard.tripped
+    assert guard.last_good_path == str(tmp_path / "last_good.ckpt")
+    assert torch.load(guard.last_good_path, weights_only=False)["global_step"] == 1
+
+
+def test_format_table_and_before_after_output(capsys):
+    before = {"seen": {"T": 0.5, "R": 0.2, "V": 0.7, "DTRI": 0.81}}
+    after = {"seen": {"T": 0.25, "R": 0.1, "V": 0.72, "DTRI": 0.9}}
+    table = format_table(before, after)
+    assert "0.5000 -> 0.2500" in table and "81.0000 -> 90.0000" in table
+
+    class Fake:
+        calls = 0
+
+        def heldout_metrics(self, regime, n):
+            Fake.calls += 1
+            return before["seen"] if Fake.calls == 1 else after["seen"]
+
+    class FakeTrainer:
+        checkpoint_callback = None
+        loggers = []
+
+    cb = BeforeAfterTable(regimes=["seen"], num_sequences=3)
+    cb.on_fit_start(FakeTrainer(), Fake())
+    cb.on_fit_end(FakeTrainer(), Fake())
+    out = capsys.readouterr().out
+    assert "3 held-out sequences" in out and "0.5000 -> 0.2500" in out
+    assert cb.state_dict() == {"before": before}
+
+
+def test_rollout_strip_writes_figures(tmp_path, toy_flow):
+    module = _module(copy.deepcopy(toy_flow), num_steps=2, group_size=2)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=2,
+        logger=CSVLogger(tmp_path),
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[RolloutStrip(every_n=2)],
+    )
+    trainer.fit(module, DataLoader(Contexts(4), batch_size=1))
+    pngs = sorted(p.name for p in tmp_path.rglob("*.png"))
+    assert pngs == ["iter_000002.png"]
+    last = dict(module.last_rollout, evaluated_t=torch.zeros(2, 2, 3))
+    fig = rollout_figure(last)
+    assert len(fig.axes) == 2
