@@ -63,14 +63,16 @@ def render(
         if s % 2 == 1:
             depth = depth_s[:, s // 2 :: s, s // 2 :: s]  # (T, H, W) the centre sub-pixel is the pixel centre
         else:
-            depth = _trace(scene, *_rays(scene, R, t, K, H, W))[0].reshape(-1, H, W)  # (T, H, W)
+            o, d, R_l = _rays(scene, R, t, K, H, W)
+            depth = _trace(scene, o, d, _visible(scene, o, R_l, K, H, W))[0].reshape(-1, H, W)  # (T, H, W)
     if single:
         return rgb[0], depth[0]
     return rgb, depth
 
 
-def _rays(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
-    """Ray origins ``(T, 3)`` and directions ``(T, HW, 3)`` in the layout frame, unit z in camera frame."""
+def _rays(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Ray origins ``(T, 3)``, directions ``(T, HW, 3)`` (unit z in the camera frame) and the
+    camera -> layout rotations ``(T, 3, 3)``, all in the layout frame."""
     v, u = torch.meshgrid(
         torch.arange(H, device=R.device, dtype=torch.float32),
         torch.arange(W, device=R.device, dtype=torch.float32),
@@ -85,52 +87,99 @@ def _rays(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tupl
     R_l = Ry_t @ R  # (T, 3, 3) camera -> layout
     o = t @ Ry_t.transpose(0, 1)  # (T, 3)
     d = d_cam @ R_l.transpose(1, 2)  # (T, HW, 3)
-    return o, d
+    return o, d, R_l
 
 
-def _trace(scene: Scene, o: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
+def _visible(
+    scene: Scene, o: Tensor, R_l: Tensor, K: Tensor, H: int, W: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Which boxes, cylinders and spheres some frame can see: bounding spheres against the view frusta.
+
+    Conservative (a kept primitive may still be off-screen), so culling never changes a pixel; it only
+    spares the ray-primitive tests of everything behind or beside every camera.
+    """
+    h = scene.ground_y
+    cyl_mid = torch.stack(
+        [scene.cyl_center[:, 0], (scene.cyl_top + h) / 2, scene.cyl_center[:, 2]], dim=-1
+    )  # (C, 3)
+    centers = torch.cat([scene.box_center, cyl_mid, scene.sph_center])  # (P', 3)
+    radii = torch.cat(
+        [
+            scene.box_half.norm(dim=-1),
+            torch.hypot(scene.cyl_radius, (h - scene.cyl_top) / 2),
+            scene.sph_radius,
+        ]
+    )  # (P',)
+    pc = (centers[None] - o[:, None]) @ R_l  # (T, P', 3) camera frame
+    K = K.expand(R_l.shape[0], 3, 3)
+    fx, fy, cx, cy = (K[:, i, j, None] for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))  # (T, 1)
+    r = radii[None] + 1e-3  # (1, P')
+    ok = pc[..., 2] > -r  # (T, P')
+    # the four side planes through the image borders, u in [-0.5, W - 0.5] and v in [-0.5, H - 0.5]
+    for axis, f, c, lo, hi in ((0, fx, cx, -0.5, W - 0.5), (1, fy, cy, -0.5, H - 0.5)):
+        for slope, sign in (((lo - c) / f, -1.0), ((hi - c) / f, 1.0)):
+            dist = sign * (pc[..., axis] - slope * pc[..., 2]) / torch.sqrt(1 + slope * slope)  # (T, P')
+            ok &= dist < r
+    ok = ok.any(0)  # (P',)
+    M, C = len(scene.box_mat), len(scene.cyl_mat)
+    return ok[:M], ok[M : M + C], ok[M + C :]
+
+
+def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Tensor]:
     """First hits: ray parameter ``(T, HW)`` (``inf`` = sky) and primitive index ``(T, HW)``.
 
-    Primitive indices: 0 ground, then boxes, cylinders, spheres in the scene's order.
+    Primitive indices: 0 ground, then boxes, cylinders, spheres in the scene's order. ``visible``:
+    masks from :func:`_visible`; primitives outside them are not tested.
     """
     inf = torch.tensor(float("inf"), device=d.device)
     h = scene.ground_y
+    M, C = len(scene.box_mat), len(scene.cyl_mat)
+    keep_box, keep_cyl, keep_sph = visible if visible is not None else (None, None, None)
+    ids = [torch.zeros(1, dtype=torch.int64, device=d.device)]
     dx, dy, dz = d.unbind(-1)  # (T, HW)
-    ox, oy, oz = o[:, None, 0:1], o[:, None, 1:2], o[:, None, 2:3]  # (T, 1, 1)
     hits = [torch.where(dy > 0, (h - o[:, 1:2]) / dy, inf)[..., None]]  # (T, HW, 1) ground (y down)
 
-    if len(scene.box_mat):
-        lo = scene.box_center - scene.box_half  # (M, 3)
-        hi = scene.box_center + scene.box_half  # (M, 3)
-        inv = 1.0 / d[:, :, None, :]  # (T, HW, 1, 3)
-        t0 = (lo[None] - o[:, None]).unsqueeze(1) * inv  # (T, HW, M, 3)
-        t1 = (hi[None] - o[:, None]).unsqueeze(1) * inv  # (T, HW, M, 3)
-        t_near = torch.minimum(t0, t1).amax(-1)  # (T, HW, M)
-        t_far = torch.maximum(t0, t1).amin(-1)  # (T, HW, M)
+    box = torch.arange(M, device=d.device) if keep_box is None else keep_box.nonzero()[:, 0]  # (M',)
+    if len(box):
+        ids.append(1 + box)
+        rel = scene.box_center[box][None] - o[:, None]  # (T, M', 3) centre seen from the camera
+        half = scene.box_half[box]  # (M', 3)
+        t_near = t_far = None
+        for k in range(3):  # slabs, one axis at a time on contiguous (T, HW, M') tensors
+            inv = 1.0 / d[..., k, None]  # (T, HW, 1)
+            mid = rel[:, None, :, k] * inv  # (T, HW, M') ray parameter at the slab centre
+            span = half[:, k] * inv.abs()  # (T, HW, M') half the slab's extent along the ray
+            near, far = mid - span, mid + span
+            t_near = near if t_near is None else torch.maximum(t_near, near)
+            t_far = far if t_far is None else torch.minimum(t_far, far)
         hits.append(torch.where((t_far >= t_near) & (t_near > _EPS), t_near, inf))
 
-    if len(scene.cyl_mat):
-        oc = o[:, None, [0, 2]] - scene.cyl_center[None, :, [0, 2]]  # (T, C, 2)
+    cyl = torch.arange(C, device=d.device) if keep_cyl is None else keep_cyl.nonzero()[:, 0]  # (C',)
+    if len(cyl):
+        ids.append(1 + M + cyl)
+        oc = o[:, None, [0, 2]] - scene.cyl_center[cyl][None, :, [0, 2]]  # (T, C', 2)
         a = (dx * dx + dz * dz)[..., None]  # (T, HW, 1)
-        b = d[..., [0, 2]] @ oc.transpose(1, 2)  # (T, HW, C)
-        c = (oc * oc).sum(-1)[:, None] - scene.cyl_radius**2  # (T, 1, C)
-        disc = b * b - a * c  # (T, HW, C)
-        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, C)
-        y = oy + s * dy[..., None]  # (T, HW, C)
-        ok = (disc > 0) & (s > _EPS) & (y >= scene.cyl_top) & (y <= h)
+        b = d[..., [0, 2]] @ oc.transpose(1, 2)  # (T, HW, C')
+        c = (oc * oc).sum(-1)[:, None] - scene.cyl_radius[cyl] ** 2  # (T, 1, C')
+        disc = b * b - a * c  # (T, HW, C')
+        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, C')
+        y = o[:, None, 1:2] + s * dy[..., None]  # (T, HW, C')
+        ok = (disc > 0) & (s > _EPS) & (y >= scene.cyl_top[cyl]) & (y <= h)
         hits.append(torch.where(ok, s, inf))
 
-    if len(scene.sph_mat):
-        oc = o[:, None] - scene.sph_center[None]  # (T, S, 3)
+    sph = torch.arange(len(scene.sph_mat), device=d.device) if keep_sph is None else keep_sph.nonzero()[:, 0]
+    if len(sph):
+        ids.append(1 + M + C + sph)
+        oc = o[:, None] - scene.sph_center[sph][None]  # (T, S', 3)
         a = (d * d).sum(-1, keepdim=True)  # (T, HW, 1)
-        b = d @ oc.transpose(1, 2)  # (T, HW, S)
-        c = (oc * oc).sum(-1)[:, None] - scene.sph_radius**2  # (T, 1, S)
-        disc = b * b - a * c  # (T, HW, S)
-        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, S)
+        b = d @ oc.transpose(1, 2)  # (T, HW, S')
+        c = (oc * oc).sum(-1)[:, None] - scene.sph_radius[sph] ** 2  # (T, 1, S')
+        disc = b * b - a * c  # (T, HW, S')
+        s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, S')
         hits.append(torch.where((disc > 0) & (s > _EPS) & (c > 0), s, inf))
 
-    del ox, oz
-    return torch.cat(hits, dim=-1).min(dim=-1)  # (T, HW), (T, HW)
+    s, j = torch.cat(hits, dim=-1).min(dim=-1)  # (T, HW)
+    return s, torch.cat(ids)[j]
 
 
 def _primitive_table(scene: Scene) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -157,17 +206,18 @@ def _primitive_table(scene: Scene) -> tuple[Tensor, Tensor, Tensor, Tensor]:
 
 def _render(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
     T = R.shape[0]
-    o, d = _rays(scene, R, t, K, H, W)  # (T, 3), (T, HW, 3)
-    s, idx = _trace(scene, o, d)  # (T, HW)
-    dirs = d.reshape(-1, 3)  # (N, 3)
+    o, d, R_l = _rays(scene, R, t, K, H, W)  # (T, 3), (T, HW, 3), (T, 3, 3)
+    s, idx = _trace(scene, o, d, _visible(scene, o, R_l, K, H, W))  # (T, HW)
+    s, idx, dirs = s.reshape(-1), idx.reshape(-1), d.reshape(-1, 3)  # (N,), (N,), (N, 3)
     unit = dirs / dirs.norm(dim=-1, keepdim=True)  # (N, 3)
-    hit = torch.isfinite(s.reshape(-1))  # (N,)
-    rgb = torch.empty(dirs.shape, device=d.device)  # (N, 3)
-    rgb[~hit] = _sky(scene, unit[~hit])
-    s_hit = s.reshape(-1)[hit]  # (n,)
-    origin = o[:, None].expand(T, H * W, 3).reshape(-1, 3)[hit]  # (n, 3)
-    fx = K[..., 0, 0].reshape(-1, 1).expand(T, H * W).reshape(-1)[hit]  # (n,)
-    rgb[hit] = _shade(scene, origin, dirs[hit], unit[hit], s_hit, idx.reshape(-1)[hit], fx)
+    hit = torch.isfinite(s)  # (N,)
+    # Shade every ray as if it hit (sky rays at s = 0 on the ground, discarded), then paint the sky
+    # on its few rays: cheaper than gathering the hit rays out and scattering them back.
+    origin = o[:, None].expand(T, H * W, 3).reshape(-1, 3)  # (N, 3)
+    fx = K[..., 0, 0].reshape(-1, 1).expand(T, H * W).reshape(-1)  # (N,)
+    rgb = _shade(scene, origin, dirs, unit, torch.where(hit, s, 0.0), idx, fx)  # (N, 3)
+    sky = ~hit
+    rgb[sky] = _sky(scene, unit[sky])
     rgb = rgb.reshape(T, H, W, 3).permute(0, 3, 1, 2).contiguous()  # (T, 3, H, W)
     return rgb, s.reshape(T, H, W)
 
