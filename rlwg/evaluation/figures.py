@@ -162,7 +162,11 @@ def trajectory_plot(exhibits: Sequence[Exhibit], path: Path, methods: Sequence[s
 def _rows(ex: Exhibit, methods: Sequence[str], rollouts_per_method: int) -> list[tuple[str, np.ndarray]]:
     rows = [("truth", ex.truth)] if ex.truth is not None else []
     for method in methods:
-        for k, video in enumerate(ex.rollouts.get(method, [])[:rollouts_per_method]):
+        videos = ex.rollouts.get(method, [])
+        # a deterministic method (copy-x0) repeats itself: one row says it all
+        if len(videos) and all(np.array_equal(videos[0], v) for v in videos[1:]):
+            videos = videos[:1]
+        for k, video in enumerate(videos[:rollouts_per_method]):
             rows.append((f"{method} #{k}", video))
     return rows
 

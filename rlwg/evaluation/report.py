@@ -67,7 +67,8 @@ def write_outputs(
             exs = load_exhibits(exhibits_dir, list(methods), [regime])
             if not exs:
                 continue
-            path = figures.trajectory_plot(exs, fig_dir / f"trajectories_{regime}.png", shown)
+            # the evaluator's reading of the true render (oracle) shows its own error beside the rollouts
+            path = figures.trajectory_plot(exs, fig_dir / f"trajectories_{regime}.png", list(methods))
             made.append((f"Trajectories, {regime} (top-down; commanded vs evaluated)", path))
             for ex in exs:
                 stem = f"{regime}_{ex.index:05d}"
