@@ -223,3 +223,121 @@ class SFTModule(L.LightningModule):
             "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
         }
         save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+
+
+@torch.no_grad()
+def rollout_psnr(
+    model,
+    autoencoder,
+    frames: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    num_steps: int = CPU_NUM_STEPS,
+    shift: float = DEFAULT_SHIFT,
+    cfg_scale: float = 0.0,
+    seed: int = 0,
+) -> dict[str, torch.Tensor]:
+    """ODE rollouts of ``frames[:, 0]`` under ``actions``: per-video PSNR against ``frames`` and copy-x_0's.
+
+    Returns ``{"psnr" (B,), "psnr_copy_x0" (B,), "video" (B, T, 3, H, W)}``.
+    """
+    traj = rollout(
+        model,
+        autoencoder,
+        frames[:, 0],
+        actions,
+        1,
+        num_steps=num_steps,
+        shift=shift,
+        cfg_scale=cfg_scale,
+        seed=seed,
+    )
+    target = frames[:, 1:]  # (B, T-1, 3, H, W)
+    return {
+        "psnr": video_psnr(traj.video[:, 1:], target),
+        "psnr_copy_x0": video_psnr(frames[:, :1].expand_as(target), target),
+        "video": traj.video,
+    }
+
+
+def _stack(dataset, n: int) -> dict[str, torch.Tensor]:
+    samples = [dataset[i] for i in range(n)]
+    return {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions")}
+
+
+def evaluate_regimes(
+    model, *, num: int = 16, split: str = "eval", cache_dir: str | None = "runs/cache", **sampler
+) -> list[dict]:
+    """PSNR of ODE rollouts against the true render, per regime, beside the copy-x_0 baseline.
+
+    Rows: ``seen``, ``counterfactual`` (mirrored actions, true mirrored render), ``unseen``, and
+    ``mirror_control``: the rollouts under the *original* actions scored against the mirrored
+    render, which a model that ignores its actions would match.
+    """
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    ae = PixelAutoencoder()
+    data = {r: _stack(SyntheticSequenceDataset(r, split, num, cache_dir=cache_dir), num) for r in EVAL_ROWS}
+    out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], **sampler) for r, d in data.items()}
+    seen, mirrored = data["seen"], data["counterfactual"]
+    if not torch.equal(seen["frames"][:, 0], mirrored["frames"][:, 0]):
+        raise RuntimeError("the counterfactual regime must share the seen regime's start frames")
+    target = mirrored["frames"][:, 1:]
+    control = video_psnr(out["seen"]["video"][:, 1:], target)
+    change = (out["counterfactual"]["video"] - out["seen"]["video"])[:, 1:].abs().mean(dim=(1, 2, 3, 4))
+    rows = []
+    for r in EVAL_ROWS:
+        o = out[r]
+        rows.append({"regime": r, "psnr": o["psnr"], "psnr_copy_x0": o["psnr_copy_x0"]})
+    rows.append(
+        {"regime": "mirror_control", "psnr": control, "psnr_copy_x0": out["counterfactual"]["psnr_copy_x0"]}
+    )
+    rows.append({"regime": "mirror_vs_original_mean_abs_diff", "value": change})
+    return rows
+
+
+EVAL_ROWS = ("seen", "counterfactual", "unseen")
+
+
+def main(args: list[str] | None = None) -> None:
+    """``python -m rlwg.training.sft --weights sft_default``: print the regime table (markdown)."""
+    import argparse
+
+    from rlwg.training.common import load_world_model
+
+    p = argparse.ArgumentParser(prog="python -m rlwg.training.sft", description=main.__doc__)
+    p.add_argument("--weights", default="sft_default", help="shipped name, .safetensors or SFT .ckpt")
+    p.add_argument("--num", type=int, default=16)
+    p.add_argument("--split", default="eval", choices=("train", "val", "eval"))
+    p.add_argument("--num-steps", type=int, nargs="+", default=[CPU_NUM_STEPS])
+    p.add_argument("--shift", type=float, default=DEFAULT_SHIFT)
+    p.add_argument("--cfg-scale", type=float, nargs="+", default=[0.0])
+    p.add_argument("--cache-dir", default="runs/cache")
+    a = p.parse_args(args)
+    model = load_world_model(a.weights)
+    print("| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |")
+    print("|---|---|---|---|---|---|")
+    for steps in a.num_steps:
+        for cfg in a.cfg_scale:
+            rows = evaluate_regimes(
+                model,
+                num=a.num,
+                split=a.split,
+                cache_dir=a.cache_dir,
+                num_steps=steps,
+                shift=a.shift,
+                cfg_scale=cfg,
+            )
+            for row in rows:
+                if "value" in row:
+                    print(f"| {steps} | {cfg:g} | {row['regime']} | {row['value'].mean():.4f} | | |")
+                    continue
+                gain = row["psnr"] - row["psnr_copy_x0"]
+                print(
+                    f"| {steps} | {cfg:g} | {row['regime']} | {row['psnr'].mean():.2f} | "
+                    f"{row['psnr_copy_x0'].mean():.2f} | {gain.mean():+.2f} ± {gain.std():.2f} |"
+                )
+
+
+if __name__ == "__main__":
+    main()

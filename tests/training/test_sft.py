@@ -1,0 +1,167 @@
+import csv
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from rlwg.models import ActionDiT, PixelAutoencoder, load_pretrained
+from rlwg.training import ADAMW_DEFAULTS, EMA, FlowMatchingLoss, SFTModule, build_adamw, load_world_model
+from rlwg.training.sft import edm_velocity_weight, video_psnr
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_edm_weight_equals_edm_lambda_on_the_denoiser_error():
+    t = torch.linspace(0.01, 0.99, 50, dtype=torch.float64)
+    for sigma_data in (0.5, 1.0):
+        sigma = t / (1 - t)
+        lam = (sigma**2 + sigma_data**2) / (sigma * sigma_data) ** 2
+        # D - x_0 = -t (v_hat - v): EDM's loss on the denoiser is lam * t^2 * ||v_hat - v||^2
+        torch.testing.assert_close(edm_velocity_weight(t, sigma_data), lam * t**2)
+
+
+class _Oracle(torch.nn.Module):
+    """Knows x_0, so it returns the exact velocity on generated frames and garbage on the context."""
+
+    def __init__(self, x_0):
+        super().__init__()
+        self.x_0 = x_0
+
+    def forward(self, x_t, sigma, context_latent, actions, *, action_mask=None):
+        t = sigma[:, None, :, None, None]
+        eps = (x_t - (1 - t) * self.x_0) / t.clamp_min(1e-12)
+        v = eps - self.x_0
+        v[:, :, 0] = 1e3
+        return v
+
+
+@pytest.mark.parametrize("weighting", ["edm", "uniform"])
+def test_loss_is_zero_for_the_exact_velocity_and_ignores_the_context_frame(weighting):
+    x_0 = torch.randn(3, 3, 5, 8, 8, dtype=torch.float64)
+    loss = FlowMatchingLoss(weighting)(_Oracle(x_0), x_0, torch.zeros(3, 4, 6))
+    assert loss.shape == (3,) and loss.abs().max() < 1e-8
+
+
+def test_loss_value_matches_a_naive_reference():
+    torch.manual_seed(0)
+    x_0 = torch.randn(2, 3, 4, 8, 8)
+    zero = lambda x_t, sigma, ctx, a, action_mask=None: torch.zeros_like(x_t)  # noqa: E731
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    loss = FlowMatchingLoss("edm", loss_scale=10.0)(zero, x_0, torch.zeros(2, 3, 6), generator=g1)
+    t = torch.sigmoid(torch.randn(2, generator=g2))
+    eps = torch.randn(x_0.shape, generator=g2)
+    mse = ((eps - x_0)[:, :, 1:] ** 2).mean(dim=(1, 2, 3, 4))
+    torch.testing.assert_close(loss, 10.0 * (t**2 + (1 - t) ** 2) * mse)
+
+
+def test_loss_decreases_on_a_tiny_overfit_set():
+    torch.manual_seed(0)
+    module = SFTModule(ActionDiT(patch_size=4, dim=32, depth=1, heads=2), lr=3e-3, ema_decay=None)
+    module.log = lambda *args, **kwargs: None  # no Trainer attached
+    ramp = torch.linspace(0, 1, 8)
+    colours = [(torch.tensor([1.0, 0.5, 0.2]), 0.1), (torch.tensor([0.2, 0.9, 0.4]), -0.1)]
+    frames = torch.stack(
+        [
+            (ramp * c[:, None, None] + s * torch.arange(3.0)[:, None, None, None] / 3).expand(3, 3, 8, 8)
+            for c, s in colours
+        ]
+    ).clamp(0, 1)  # (2, 3, 3, 8, 8): two smooth videos that drift in brightness
+    actions = torch.randn(2, 2, 6) * 0.2
+    x_0 = PixelAutoencoder().encode(frames)
+
+    def fixed_loss():
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(123)
+            return module.loss_fn(
+                module.world_model, x_0.repeat(16, 1, 1, 1, 1), actions.repeat(16, 1, 1), generator=g
+            ).mean()
+
+    before = fixed_loss()
+    opt = module.configure_optimizers()
+    batch = {"frames": frames.repeat(4, 1, 1, 1, 1), "actions": actions.repeat(4, 1, 1)}
+    for _ in range(60):
+        opt.zero_grad()
+        module.training_step(batch, 0).backward()
+        opt.step()
+    after = fixed_loss()
+    assert after < 0.6 * before, (before, after)
+
+
+def test_adamw_defaults_are_the_papers_and_decay_skips_vectors():
+    assert ADAMW_DEFAULTS == {"lr": 1e-4, "weight_decay": 0.1, "betas": (0.9, 0.99), "eps": 1e-8}
+    model = ActionDiT(patch_size=4, dim=32, depth=1, heads=2)
+    opt = build_adamw([model])
+    decay, no_decay = opt.param_groups
+    assert decay["weight_decay"] == 0.1 and no_decay["weight_decay"] == 0.0
+    assert all(p.ndim >= 2 for p in decay["params"]) and all(p.ndim < 2 for p in no_decay["params"])
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(list(model.parameters()))
+    assert opt.defaults["lr"] == 1e-4 and opt.defaults["betas"] == (0.9, 0.99) and opt.defaults["eps"] == 1e-8
+
+
+def test_ema_update_matches_the_formula_and_warms_up():
+    model = torch.nn.Linear(3, 2)
+    ema = EMA(model, decay=0.9)
+    before = [p.detach().clone() for p in ema.module.parameters()]
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    ema.update(model)
+    for b, e, p in zip(before, ema.module.parameters(), model.parameters()):
+        torch.testing.assert_close(e, 0.9 * b + 0.1 * p)
+    before = [p.detach().clone() for p in ema.module.parameters()]
+    ema.update(model, step=0)  # warm-up decay min(0.9, 1/10) = 0.1
+    for b, e, p in zip(before, ema.module.parameters(), model.parameters()):
+        torch.testing.assert_close(e, 0.1 * b + 0.9 * p)
+        assert not e.requires_grad
+    with pytest.raises(ValueError, match="decay"):
+        EMA(model, decay=1.0)
+
+
+def test_video_psnr_against_numpy():
+    a, b = torch.rand(2, 3, 3, 4, 4), torch.rand(2, 3, 3, 4, 4)
+    mse = ((a - b) ** 2).reshape(2, -1).mean(1)
+    torch.testing.assert_close(video_psnr(a, b), 10 * torch.log10(1 / mse))
+    assert math.isclose(video_psnr(a, a.clone() + 0.1)[0].item(), 20.0, rel_tol=1e-4)
+
+
+def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path):
+    from rlwg.fit import main
+
+    export = tmp_path / "export" / "sft"
+    main([
+        "--config", str(REPO / "configs" / "sft.yaml"),
+        "--trainer.max_steps", "2", "--trainer.val_check_interval", "2", "--trainer.limit_val_batches", "1",
+        "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",
+        "--trainer.default_root_dir", str(tmp_path / "run"),
+        "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
+        "--trainer.logger.init_args.save_dir", str(tmp_path / "logs"),
+        "--data.init_args.height", "16", "--data.init_args.width", "16", "--data.init_args.num_frames", "5",
+        "--data.init_args.num_train", "4", "--data.init_args.num_val", "2",
+        "--data.init_args.batch_size", "2",
+        "--data.init_args.num_workers", "0", "--data.init_args.cache_dir", "null",
+        "--model.init_args.val_num_rollouts", "2", "--model.init_args.val_num_steps", "2",
+        "--model.init_args.export_path", str(export),
+    ])  # fmt: skip
+    rows = list(csv.DictReader(open(next((tmp_path / "logs").rglob("metrics.csv")))))
+    val = [r for r in rows if r.get("val/psnr_gain")]
+    assert (
+        val
+        and math.isfinite(float(val[-1]["val/psnr"]))
+        and math.isfinite(float(val[-1]["val/psnr_copy_x0"]))
+    )
+    exported = load_pretrained(export.with_suffix(".safetensors"))
+    from_ckpt = load_world_model(next((tmp_path / "logs").rglob("*.ckpt")))
+    for a, b in zip(exported.state_dict().values(), from_ckpt.state_dict().values()):
+        torch.testing.assert_close(a, b.half().float())
+
+
+def test_shipped_weights_load_and_roll_out():
+    from rlwg.diffusion import rollout
+
+    model = load_pretrained("sft_default")
+    assert sum(p.numel() for p in model.parameters()) < 10_000_000
+    traj = rollout(
+        model, PixelAutoencoder(), torch.rand(1, 3, 64, 64), torch.zeros(1, 12, 6), num_steps=2, seed=0
+    )
+    assert traj.video.shape == (1, 13, 3, 64, 64) and torch.isfinite(traj.video).all()
