@@ -135,13 +135,19 @@ def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Te
     h = scene.ground_y
     M, C = len(scene.box_mat), len(scene.cyl_mat)
     keep_box, keep_cyl, keep_sph = visible if visible is not None else (None, None, None)
-    ids = [torch.zeros(1, dtype=torch.int64, device=d.device)]
     dx, dy, dz = d.unbind(-1)  # (T, HW)
-    hits = [torch.where(dy > 0, (h - o[:, 1:2]) / dy, inf)[..., None]]  # (T, HW, 1) ground (y down)
+    best = torch.where(dy > 0, (h - o[:, 1:2]) / dy, inf)  # (T, HW) the ground (y down)
+    best_id = torch.zeros(best.shape, dtype=torch.int64, device=d.device)  # (T, HW)
+
+    def keep_nearest(s_group: Tensor, ok: Tensor, group_ids: Tensor) -> None:
+        """Fold one primitive group's hits ``(T, HW, G)`` into the running nearest hit."""
+        s_min, j = s_group.masked_fill_(~ok, inf).min(dim=-1)  # (T, HW)
+        closer = s_min < best
+        best.copy_(torch.where(closer, s_min, best))
+        best_id.copy_(torch.where(closer, group_ids[j], best_id))
 
     box = torch.arange(M, device=d.device) if keep_box is None else keep_box.nonzero()[:, 0]  # (M',)
     if len(box):
-        ids.append(1 + box)
         rel = scene.box_center[box][None] - o[:, None]  # (T, M', 3) centre seen from the camera
         half = scene.box_half[box]  # (M', 3)
         t_near = t_far = None
@@ -152,11 +158,10 @@ def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Te
             near, far = mid - span, mid + span
             t_near = near if t_near is None else torch.maximum(t_near, near)
             t_far = far if t_far is None else torch.minimum(t_far, far)
-        hits.append(torch.where((t_far >= t_near) & (t_near > _EPS), t_near, inf))
+        keep_nearest(t_near, (t_far >= t_near) & (t_near > _EPS), 1 + box)
 
     cyl = torch.arange(C, device=d.device) if keep_cyl is None else keep_cyl.nonzero()[:, 0]  # (C',)
     if len(cyl):
-        ids.append(1 + M + cyl)
         oc = o[:, None, [0, 2]] - scene.cyl_center[cyl][None, :, [0, 2]]  # (T, C', 2)
         a = (dx * dx + dz * dz)[..., None]  # (T, HW, 1)
         b = d[..., [0, 2]] @ oc.transpose(1, 2)  # (T, HW, C')
@@ -164,22 +169,19 @@ def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Te
         disc = b * b - a * c  # (T, HW, C')
         s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, C')
         y = o[:, None, 1:2] + s * dy[..., None]  # (T, HW, C')
-        ok = (disc > 0) & (s > _EPS) & (y >= scene.cyl_top[cyl]) & (y <= h)
-        hits.append(torch.where(ok, s, inf))
+        keep_nearest(s, (disc > 0) & (s > _EPS) & (y >= scene.cyl_top[cyl]) & (y <= h), 1 + M + cyl)
 
     sph = torch.arange(len(scene.sph_mat), device=d.device) if keep_sph is None else keep_sph.nonzero()[:, 0]
     if len(sph):
-        ids.append(1 + M + C + sph)
         oc = o[:, None] - scene.sph_center[sph][None]  # (T, S', 3)
         a = (d * d).sum(-1, keepdim=True)  # (T, HW, 1)
         b = d @ oc.transpose(1, 2)  # (T, HW, S')
         c = (oc * oc).sum(-1)[:, None] - scene.sph_radius[sph] ** 2  # (T, 1, S')
         disc = b * b - a * c  # (T, HW, S')
         s = (-b - disc.clamp_min(0).sqrt()) / a  # (T, HW, S')
-        hits.append(torch.where((disc > 0) & (s > _EPS) & (c > 0), s, inf))
+        keep_nearest(s, (disc > 0) & (s > _EPS) & (c > 0), 1 + M + C + sph)
 
-    s, j = torch.cat(hits, dim=-1).min(dim=-1)  # (T, HW)
-    return s, torch.cat(ids)[j]
+    return best, best_id
 
 
 def _primitive_table(scene: Scene) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -282,7 +284,7 @@ def _shade(
 
     cos = (normal * unit).sum(-1).abs().clamp_min(0.2)  # (n,) obliquity
     footprint = s / (fx * cos)  # (n,) metres per pixel on the surface
-    albedo = shade_albedo(uv, scene.materials[mat_t[idx]], face_seed, footprint)  # (n, 3)
+    albedo = shade_albedo(uv, scene.materials.T[:, mat_t[idx]], face_seed, footprint)  # (n, 3)
 
     ndl = normal @ scene.light  # (n,)
     ndl = torch.where(kind == 3, (ndl + 0.5) / 1.5, ndl).clamp_min(0.0)  # foliage scatters light round

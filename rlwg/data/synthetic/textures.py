@@ -67,14 +67,14 @@ def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Te
     """Albedo ``(N, 3)`` of surface points.
 
     ``uv (N, 2)``: surface coordinates in metres (``u`` along the surface, ``v`` up or across).
-    ``mat (N, NUM_FIELDS)``: each point's material row. ``seed (N,)`` int decorrelates primitives and
-    faces that share a material. ``footprint (N,)``: the pixel's size on the surface in metres; detail
-    finer than a pixel fades to its mean, so distant surfaces do not alias into flicker between frames.
+    ``mat (NUM_FIELDS, N)``: each point's material, one field per row (so each field is contiguous).
+    ``seed (N,)`` int decorrelates primitives and faces that share a material. ``footprint (N,)``: the
+    pixel's size on the surface in metres; detail finer than a pixel fades to its mean, so distant
+    surfaces do not alias into flicker between frames.
     """
-    a, b, c = mat[:, 0:3], mat[:, 3:6], mat[:, 6:9]  # (N, 3)
-    pattern = mat[:, 9].round().to(torch.int64)  # (N,)
-    cell_u, cell_v, line = mat[:, 10], mat[:, 11], mat[:, 12]  # (N,)
-    freq, jitter, grain = mat[:, 13], mat[:, 14], mat[:, 15]  # (N,)
+    a, b, c = mat[0:3].T, mat[3:6].T, mat[6:9].T  # (N, 3)
+    pattern = mat[9].round().to(torch.int64)  # (N,)
+    cell_u, cell_v, line, freq, jitter, grain = mat[10:16]  # (N,) each
     u, v = uv[:, 0], uv[:, 1]  # (N,)
     coarse = value_noise(uv * freq[:, None], seed)  # (N,)
     fine = value_noise(uv * (4.1 * freq[:, None]) + 17.0, seed + 1)  # (N,)
