@@ -30,18 +30,27 @@ def material(a, b, c, pattern: str, cell=(1.0, 1.0), line=0.06, freq=2.0, jitter
     return [*a, *b, *c, float(PATTERNS[pattern]), *cell, line, freq, jitter, grain]
 
 
-def hash01(ix: Tensor, iy: Tensor, seed: Tensor | int = 0) -> Tensor:
-    """Integer lattice hash of ``int32`` coordinates to [0, 1): wrapping integer arithmetic only, so it
-    gives the same bits on every device."""
+_PRIME_X, _PRIME_Y, _PRIME_SEED = 73856093, 19349663, 83492791
+
+
+def _seed_term(seed: Tensor | int, device) -> Tensor:
     if isinstance(seed, Tensor):
-        seed = (seed % 2**31).to(torch.int32)
-    else:
-        seed = torch.tensor(seed % 2**31, dtype=torch.int32, device=ix.device)
-    h = (ix * 73856093) ^ (iy * 19349663) ^ (seed * 83492791)
+        return (seed % 2**31).to(torch.int32) * _PRIME_SEED
+    return torch.tensor(seed % 2**31, dtype=torch.int32, device=device) * _PRIME_SEED
+
+
+def _finalize(h: Tensor) -> Tensor:
+    """Avalanche an ``int32`` lattice key to [0, 1)."""
     h = h & 0x7FFFFFFF
     h = ((h ^ (h >> 13)) * 1274126177) & 0x7FFFFFFF
     h = h ^ (h >> 16)
     return (h & 0xFFFF).to(torch.float32) * (1.0 / 65536.0)
+
+
+def hash01(ix: Tensor, iy: Tensor, seed: Tensor | int = 0) -> Tensor:
+    """Integer lattice hash of ``int32`` coordinates to [0, 1): wrapping integer arithmetic only, so it
+    gives the same bits on every device."""
+    return _finalize((ix * _PRIME_X) ^ (iy * _PRIME_Y) ^ _seed_term(seed, ix.device))
 
 
 def value_noise(p: Tensor, seed: Tensor | int = 0) -> Tensor:
@@ -51,8 +60,13 @@ def value_noise(p: Tensor, seed: Tensor | int = 0) -> Tensor:
     w = f * f * (3.0 - 2.0 * f)  # (..., 2) smoothstep weights
     ix, iy = cell.to(torch.int32).unbind(-1)  # (...)
     wx, wy = w.unbind(-1)  # (...)
-    h00, h10 = hash01(ix, iy, seed), hash01(ix + 1, iy, seed)  # (...)
-    h01, h11 = hash01(ix, iy + 1, seed), hash01(ix + 1, iy + 1, seed)  # (...)
+    # the keys of the four corners share their per-axis terms (wrapping: (i + 1) P = i P + P)
+    kx0 = ix * _PRIME_X
+    kx1 = kx0 + _PRIME_X
+    ky0 = (iy * _PRIME_Y) ^ _seed_term(seed, p.device)
+    ky1 = ((iy + 1) * _PRIME_Y) ^ _seed_term(seed, p.device)
+    h00, h10 = _finalize(kx0 ^ ky0), _finalize(kx1 ^ ky0)  # (...)
+    h01, h11 = _finalize(kx0 ^ ky1), _finalize(kx1 ^ ky1)  # (...)
     top = h00 + wx * (h10 - h00)
     bottom = h01 + wx * (h11 - h01)
     return top + wy * (bottom - top)  # (...)
