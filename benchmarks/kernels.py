@@ -158,13 +158,10 @@ def dtri_case(device, N, H, W, n_sets, compile_, tag=()):
 
 def so3_case(device, P, n_sets, compile_, tag=()):
     g = torch.Generator(device="cpu").manual_seed(1)
-    sets = [
-        (
-            torch.linalg.qr(torch.randn(P, 3, 3, generator=g))[0].to(device),
-            torch.linalg.qr(torch.randn(P, 3, 3, generator=g))[0].to(device),
-        )
-        for _ in range(n_sets)
-    ]
+    # QR's Q comes back column-major; .contiguous() gives the row-major layout poses have in the pipeline
+    # (the 2026-12-12 H100 run still had column-major inputs: its so3 times include that copy).
+    rot3 = lambda: torch.linalg.qr(torch.randn(P, 3, 3, generator=g))[0].contiguous().to(device)
+    sets = [(rot3(), rot3()) for _ in range(n_sets)]
     torch.testing.assert_close(
         ops.so3_geodesic(*sets[0]), reference.so3_geodesic(*sets[0]), atol=1e-5, rtol=0
     )

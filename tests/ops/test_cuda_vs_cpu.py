@@ -51,7 +51,7 @@ def test_gaussian_logprob(dtype, shape, poison):
     want = ops.gaussian_logprob(x, mean, std, reduction="sum")
     xc, mc = x.cuda(), mean.cuda().requires_grad_()
     got = ops.gaussian_logprob(xc, mc, std.cuda(), reduction="sum")
-    torch.testing.assert_close(got.cpu(), want, rtol=2e-6, atol=1e-3)
+    torch.testing.assert_close(got.cpu(), want, rtol=3e-5, atol=1e-3)  # fp32 sums of 1e6 terms, two orders
     again = ops.gaussian_logprob(xc, mc, std.cuda(), reduction="sum")
     assert torch.equal(got, again)  # deterministic: fixed-order partials, no float atomics
     got.sum().backward()
