@@ -113,14 +113,13 @@ def _settings_record(args: argparse.Namespace) -> dict:
     return d
 
 
-def _check_resume(args: argparse.Namespace, run_file: Path) -> None:
+def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
+    """The run's settings record to store in ``run.json``, after checking them against a stored run."""
     now = _settings_record(args)
     if not run_file.exists():
         if (args.out / "results.jsonl").exists() and not args.resume:
             raise SystemExit(f"{args.out} already holds results: pass --resume to continue, or another --out")
-        run_file.parent.mkdir(parents=True, exist_ok=True)
-        run_file.write_text(json.dumps(now, indent=2, sort_keys=True) + "\n")
-        return
+        return now
     if not args.resume:
         raise SystemExit(
             f"{args.out} already holds a run ({run_file}): pass --resume to continue, or another --out"
@@ -135,7 +134,7 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> None:
             f"(stored: {[before.get(k) for k in diff]}); use the same values or another --out"
         )
     before["checkpoints"].update(now["checkpoints"])
-    run_file.write_text(json.dumps(before, indent=2, sort_keys=True) + "\n")
+    return before
 
 
 def _geometry_evaluator(spec: str, device: str):
@@ -156,7 +155,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         raise SystemExit(f"checkpoint names must be unique, got {names}")
     settings = RunSettings(args.num_sequences, args.rollouts, args.batch_size, args.seed, args.num_exhibits)
     run_file = args.out / "run.json"
-    _check_resume(args, run_file)
+    run_record = _check_resume(args, run_file)
     started = time.perf_counter()
 
     from rlwg.evaluators.proxy_video import ProxyVideoQuality
@@ -181,6 +180,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
         for n, s in args.checkpoints
     ]
+    # written once everything loaded, so a typo in a checkpoint path leaves no run behind
+    args.out.mkdir(parents=True, exist_ok=True)
+    run_file.write_text(json.dumps(run_record, indent=2, sort_keys=True) + "\n")
     store = ResultStore(args.out / "results.jsonl")
     generated = run_evaluation(
         methods,
@@ -199,7 +201,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     header = {
         "command": "python -m rlwg.evaluate " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "checkpoints": ", ".join(f"`{n}` = `{s}`" for n, s in args.checkpoints),
-        "data": f"{args.data}, regimes {', '.join(args.regimes)}, counterfactual = {args.counterfactual}",
+        "data": f"{args.data} (split {args.split}), regimes {', '.join(args.regimes)}, "
+        f"counterfactual = {args.counterfactual}",
         "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
         f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
         "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}",

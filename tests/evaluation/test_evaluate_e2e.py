@@ -159,3 +159,15 @@ def test_seed_decides_the_rollouts(cli, full_run, tiny_model, tmp_path):
     # the two rollouts of one context differ (SDE noise), so Table 2 has a within-sequence spread
     tiny = seen_tiny(a)
     assert all(not math.isclose(x, y) for x, y in zip(tiny[0::2], tiny[1::2]))
+
+
+def test_bad_arguments_fail_early_and_leave_no_run(cli, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no pretrained world model"):
+        cli(tmp_path / "bad", "--checkpoints", f"x={tmp_path / 'missing.safetensors'}")
+    assert not (tmp_path / "bad" / "run.json").exists()
+    with pytest.raises(SystemExit):
+        evaluate_cli.main(["--checkpoints", "truth=copy-x0", "--out", str(tmp_path / "t")])
+    with pytest.raises(SystemExit):
+        evaluate_cli.main(["--counterfactual", "sideways", "--out", str(tmp_path / "t")])
+    with pytest.raises(SystemExit, match="unique"):
+        evaluate_cli.main(["--checkpoints", "a=copy-x0", "a=oracle", "--out", str(tmp_path / "t")])
