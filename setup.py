@@ -32,7 +32,6 @@ def _extensions():
         # operations as the CPU kernels and the PyTorch reference (DTRI counts agree exactly,
         # so3 keeps its accuracy near 0 and pi); the kernels are bound by memory, not arithmetic.
         extra["nvcc"] = ["-O3", "--fmad=false", "-lineinfo"]
-        macros.append(("RLWG_WITH_CUDA", None))
         return [
             CUDAExtension(
                 "rlwg._C",

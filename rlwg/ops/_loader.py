@@ -63,7 +63,7 @@ def _jit_build() -> str:
     cpp_extension.load(
         name=name,
         sources=_sources(with_cuda),
-        extra_cflags=["-O3", "-fopenmp"] + (["-DRLWG_WITH_CUDA"] if with_cuda else []),
+        extra_cflags=["-O3", "-fopenmp"],
         extra_cuda_cflags=["-O3", "--fmad=false", "-lineinfo"],
         extra_ldflags=["-fopenmp"],
         build_directory=build_dir,
