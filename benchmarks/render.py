@@ -35,17 +35,18 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def _time(fn, args: tuple, device: str, repeats: int) -> list[float]:
-    """Wall-clock milliseconds of ``fn(*args)``, ``repeats`` times (CUDA synchronised around each call)."""
+def _time(fn, args: tuple, device: str, repeats: int) -> list[tuple[float, float]]:
+    """``(wall, process CPU)`` milliseconds of ``fn(*args)``, ``repeats`` times (CUDA synchronised around
+    each call). On a shared machine the process CPU time is the steadier figure of the two."""
     out = []
     for _ in range(repeats):
         if device == "cuda":
             torch.cuda.synchronize()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn(*args)
         if device == "cuda":
             torch.cuda.synchronize()
-        out.append((time.perf_counter() - t0) * 1e3)
+        out.append(((time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3))
     return out
 
 
@@ -109,21 +110,27 @@ def main() -> None:
         "python": platform.python_version(),
     }
     print(f"hardware: {hardware}")
-    print("| device | variant | size | clips | median ms | p90 ms | ms / clip | target (1 clip, CPU) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(f"load average: {os.getloadavg()}")
+    print("| device | variant | size | clips | median ms | p90 ms | median CPU ms | ms / clip | target |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        r["median_ms"] = statistics.median(r["ms"])
-        r["p90_ms"] = statistics.quantiles(r["ms"], n=10)[-1] if len(r["ms"]) > 1 else r["median_ms"]
+        wall, cpu = [m[0] for m in r["ms"]], [m[1] for m in r["ms"]]
+        r["median_ms"], r["median_cpu_ms"] = statistics.median(wall), statistics.median(cpu)
+        r["p90_ms"] = statistics.quantiles(wall, n=10)[-1] if len(wall) > 1 else r["median_ms"]
         cpu_target = r["device"].startswith("cpu") and r["size"] in TARGET_MS
         target = f"< {TARGET_MS[r['size']]:.0f} ms" if cpu_target else ""
         size = f"{r['size']}x{r['size']}"
         print(
             f"| {r['device']} | {r['variant']} | {size} | {r['clips']} | {r['median_ms']:.1f} "
-            f"| {r['p90_ms']:.1f} | {r['median_ms'] / r['clips']:.2f} | {target} |"
+            f"| {r['p90_ms']:.1f} | {r['median_cpu_ms']:.1f} | {r['median_ms'] / r['clips']:.2f} | {target} |"
         )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"hardware": hardware, "frames": 13, "rows": rows}, f, indent=1)
+            json.dump(
+                {"hardware": hardware, "load_average": os.getloadavg(), "frames": 13, "rows": rows},
+                f,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

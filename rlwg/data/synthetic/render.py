@@ -141,7 +141,7 @@ def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Te
 
     def keep_nearest(s_group: Tensor, ok: Tensor, group_ids: Tensor) -> None:
         """Fold one primitive group's hits ``(T, HW, G)`` into the running nearest hit."""
-        s_min, j = s_group.masked_fill_(~ok, inf).min(dim=-1)  # (T, HW)
+        s_min, j = s_group.masked_fill_(ok.logical_not_(), inf).min(dim=-1)  # (T, HW)
         closer = s_min < best
         best.copy_(torch.where(closer, s_min, best))
         best_id.copy_(torch.where(closer, group_ids[j], best_id))
@@ -151,13 +151,17 @@ def _trace(scene: Scene, o: Tensor, d: Tensor, visible=None) -> tuple[Tensor, Te
         rel = scene.box_center[box][None] - o[:, None]  # (T, M', 3) centre seen from the camera
         half = scene.box_half[box]  # (M', 3)
         t_near = t_far = None
-        for k in range(3):  # slabs, one axis at a time on contiguous (T, HW, M') tensors
+        for k in range(3):  # slabs, one axis at a time on contiguous (T, HW, M') tensors, few allocations
             inv = 1.0 / d[..., k, None]  # (T, HW, 1)
-            mid = rel[:, None, :, k] * inv  # (T, HW, M') ray parameter at the slab centre
-            span = half[:, k] * inv.abs()  # (T, HW, M') half the slab's extent along the ray
-            near, far = mid - span, mid + span
-            t_near = near if t_near is None else torch.maximum(t_near, near)
-            t_far = far if t_far is None else torch.minimum(t_far, far)
+            near = rel[:, None, :, k] * inv  # (T, HW, M') ray parameter at the slab centre
+            span = half[:, k] * inv.abs_()  # (T, HW, M') half the slab's extent along the ray
+            far = torch.add(near, span)
+            near.sub_(span)
+            if t_near is None:
+                t_near, t_far = near, far
+            else:
+                torch.maximum(t_near, near, out=t_near)
+                torch.minimum(t_far, far, out=t_far)
         keep_nearest(t_near, (t_far >= t_near) & (t_near > _EPS), 1 + box)
 
     cyl = torch.arange(C, device=d.device) if keep_cyl is None else keep_cyl.nonzero()[:, 0]  # (C',)

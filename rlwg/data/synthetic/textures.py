@@ -86,7 +86,7 @@ def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Te
     pixel's size on the surface in metres; detail finer than a pixel fades to its mean, so distant
     surfaces do not alias into flicker between frames.
     """
-    a, b, c = mat[0:3].T, mat[3:6].T, mat[6:9].T  # (N, 3)
+    a, b, c = mat[0:3], mat[3:6], mat[6:9]  # (3, N) colour-major: every op below runs on contiguous rows
     pattern = mat[9].round().to(torch.int64)  # (N,)
     cell_u, cell_v, line, freq, jitter, grain = mat[10:16]  # (N,) each
     u, v = uv[:, 0], uv[:, 1]  # (N,)
@@ -124,18 +124,16 @@ def shade_albedo(uv: Tensor, mat: Tensor, seed: Tensor, footprint: Tensor) -> Te
         1, pattern[:, None]
     )
     mix = (0.5 + 2.0 * (mix.squeeze(1) - 0.5)).clamp(0.0, 1.0)  # (N,) stretched: A and B at the extremes
-    albedo = a + (b - a) * mix[:, None]  # (N, 3)
+    albedo = a + (b - a) * mix  # (3, N)
 
     # Mortar / grout lines and windows, blended with their area fraction once they are sub-pixel.
     line_cover = line + line_v - line * line_v  # (N,)
     line_w = in_line.float() * keep_line + (1 - keep_line) * line_cover  # (N,)
     line_w = line_w * ((pattern == PATTERNS["bricks"]) | (pattern == PATTERNS["tiles"]))  # (N,)
     win_w = (window.float() * keep_cell + (1 - keep_cell) * 0.33) * (pattern == PATTERNS["windows"])  # (N,)
-    glass = c * (
-        0.55 + 0.9 * (0.5 + (cell_rand[:, None] - 0.5) * keep_cell[:, None])
-    )  # (N, 3) lit and dark panes
-    albedo = albedo + (c - albedo) * line_w[:, None]
-    albedo = albedo + (glass - albedo) * win_w[:, None]
+    glass = c * (0.55 + 0.9 * (0.5 + (cell_rand - 0.5) * keep_cell))  # (3, N) lit and dark panes
+    albedo = albedo + (c - albedo) * line_w  # (3, N)
+    albedo = albedo + (glass - albedo) * win_w  # (3, N)
 
     grain_amp = grain * keep_fine  # (N,)
-    return (albedo * (1.0 + grain_amp[:, None] * (2.0 * fine[:, None] - 1.0))).clamp(0.0, 1.0)  # (N, 3)
+    return (albedo * (1.0 + grain_amp * (2.0 * fine - 1.0))).clamp_(0.0, 1.0).T  # (N, 3)
