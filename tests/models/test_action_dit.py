@@ -147,3 +147,56 @@ def test_save_and_load_pretrained_round_trip(tmp_path):
     assert loaded.config == model.config and loaded.config["dim"] == 48
     with pytest.raises(FileNotFoundError, match="shipped names"):
         load_pretrained("no_such_model")
+
+
+def _naive_attention(attn, x):
+    # x (L, D) float64: per-head softmax(q k^T / sqrt(d)) v with explicit loops over heads
+    L, D = x.shape
+    h = attn.heads
+    d = D // h
+    qkv = x @ attn.qkv.weight.T + attn.qkv.bias
+    q, k, v = qkv[:, :D], qkv[:, D : 2 * D], qkv[:, 2 * D :]
+    out = torch.zeros(L, D, dtype=x.dtype)
+    for i in range(h):
+        s = slice(i * d, (i + 1) * d)
+        w = torch.softmax(q[:, s] @ k[:, s].T / d**0.5, dim=-1)
+        out[:, s] = w @ v[:, s]
+    return out @ attn.proj.weight.T + attn.proj.bias
+
+
+def test_factorised_block_matches_a_naive_space_then_time_reference():
+    from rlwg.models.action_dit import ActionDiTBlock
+
+    torch.manual_seed(0)
+    B, Tl, N, D = 2, 3, 4, 8
+    block = ActionDiTBlock(D, heads=2, mlp_ratio=2.0, axes=("space", "time"), adaln_rank=4).double()
+    with torch.no_grad():
+        for p in block.parameters():
+            p.normal_(0, 0.3)
+    x = torch.randn(B, Tl, N, D, dtype=torch.float64)
+    c = torch.randn(B, Tl, D, dtype=torch.float64)
+    a_mod = torch.randn(B, Tl, 9 * D, dtype=torch.float64)
+    got = block(x, c, a_mod)
+
+    def ln(z):
+        return (z - z.mean(-1, keepdim=True)) / torch.sqrt(z.var(-1, unbiased=False, keepdim=True) + 1e-6)
+
+    lin1, lin2 = block.adaLN_modulation[1], block.adaLN_modulation[2]
+    silu = c * torch.sigmoid(c)
+    mod = (silu @ lin1.weight.T) @ lin2.weight.T + lin2.bias + a_mod  # (B, T', 9D)
+    m = [mod[..., i * D : (i + 1) * D] for i in range(9)]
+    ref = x.clone()
+    for b in range(B):
+        h = ln(ref[b]) * (1 + m[1][b][:, None]) + m[0][b][:, None]  # space: each frame on its own
+        out = torch.stack([_naive_attention(block.attns[0], h[f]) for f in range(Tl)])
+        ref[b] = ref[b] + m[2][b][:, None] * out
+        h = ln(ref[b]) * (1 + m[4][b][:, None]) + m[3][b][:, None]  # time: each position on its own
+        out = torch.stack([_naive_attention(block.attns[1], h[:, n]) for n in range(N)], dim=1)
+        ref[b] = ref[b] + m[5][b][:, None] * out
+        h = ln(ref[b]) * (1 + m[7][b][:, None]) + m[6][b][:, None]
+        fc1, fc2 = block.mlp[0], block.mlp[2]
+        ref[b] = ref[b] + m[8][b][:, None] * (
+            torch.nn.functional.gelu(h @ fc1.weight.T + fc1.bias, approximate="tanh") @ fc2.weight.T
+            + fc2.bias
+        )
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)

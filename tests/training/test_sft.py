@@ -136,7 +136,7 @@ def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path):
         "--trainer.default_root_dir", str(tmp_path / "run"),
         "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
         "--trainer.logger.init_args.save_dir", str(tmp_path / "logs"),
-        "--data.init_args.height", "16", "--data.init_args.width", "16", "--data.init_args.num_frames", "5",
+        "--data.init_args.height", "8", "--data.init_args.width", "8", "--data.init_args.num_frames", "3",
         "--data.init_args.num_train", "4", "--data.init_args.num_val", "2",
         "--data.init_args.batch_size", "2",
         "--data.init_args.num_workers", "0", "--data.init_args.cache_dir", "null",
