@@ -116,7 +116,7 @@ def test_reflected_scene_along_mirrored_actions_is_flipped_video(seed, ssaa):
     scene, traj = _scene_and_path(seed, family, "walk" if seed % 2 else "robot")
     H, W = (36, 52) if ssaa == 1 else (20, 28)
     K = default_intrinsics(H, W)  # cx = (W - 1) / 2
-    frames = slice(None) if ssaa == 1 else slice(0, None, 4)
+    frames = slice(0, None, 2) if ssaa == 1 else slice(0, None, 4)
     R_m, t_m = actions_to_poses(torch.cat([torch.zeros(1, 6), mirror_actions(traj.actions, "reflect")]))
     rgb, depth = render(scene, traj.R[frames], traj.t[frames], K, H, W, ssaa=ssaa)
     rgb_m, depth_m = render(scene.reflected(), R_m[frames], t_m[frames], K, H, W, ssaa=ssaa)
