@@ -11,10 +11,10 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 48
-  max_time: "00:00:08:30"
+  max_steps: 40
+  max_time: "00:00:07:30"
   log_every_n_steps: 1
-  val_check_interval: 16
+  val_check_interval: 20
   check_val_every_n_epoch: null
   limit_val_batches: 1
   num_sanity_val_steps: 0
@@ -39,29 +39,35 @@ trainer:
         save_last: true
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:
-        save_every_n: 16
+        # the small SFT model's rollouts already fail the evaluator's check often; guard a rise
+        max_invalid_ratio: 0.9
+        patience: 3
+        save_every_n: 20
+    - class_path: rlwg.training.callbacks.RolloutStrip
+      init_args:
+        every_n: 10
     - class_path: rlwg.training.callbacks.BeforeAfterTable
       init_args:
         num_sequences: 4
 model:
   class_path: rlwg.training.grpo.GRPOModule
   init_args:
-    # randomly initialised until the shipped weights land (then: sft_default / tiny_geometry)
-    world_model: ActionDiT_CPU
-    geometry_evaluator:
-      class_path: rlwg.evaluators.tiny_geometry.TinyGeometryNet
+    world_model: sft_default
+    geometry_evaluator: tiny_geometry
     video_evaluator:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
     rewards: [trans, rot, dtri, video]
     group_size: 4
     num_steps: 10
-    lr: 1.0e-4
+    lr: 2.0e-4
+    kl_beta: 0.01
     val_group_size: 2
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:
     regime: seen
-    num_train: 2000
+    # 4 training contexts, 10 passes: the first and the last 10 % of iterations see the same contexts
+    num_train: 4
     num_val: 4
     num_eval: 4
     batch_size: 1

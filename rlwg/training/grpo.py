@@ -41,7 +41,6 @@ from rlwg.training.grpo_loss import (
     clipped_surrogate,
     gaussian_mean_kl,
     likelihood_ratio,
-    num_trained_steps,
     trained_steps,
 )
 
@@ -69,7 +68,9 @@ class GRPOModule(L.LightningModule):
             ``round(fraction * num_steps)`` (``"first"``, the paper: 21 of 35) or a random subset of that
             size per rollout (``"random"``).
         inner_epochs: optimizer steps per batch of rollouts, all against the stored old log-probs.
-        clip_range, adv_clip_max: ``epsilon`` of eq. 10 and the bound on ``|A|``.
+        clip_range, adv_clip_max: ``epsilon`` of eq. 10 and the bound on ``|A|``. The log-probs are
+            per-element means, so per-step ratios stay within ~1e-3 of 1 and the clip range is small
+            (Flow-GRPO's 1e-4); with one inner epoch the ratio is exactly 1 and clipping is inert.
         kl_beta: weight of the KL to the reference policy (0: no reference is kept).
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
@@ -140,7 +141,6 @@ class GRPOModule(L.LightningModule):
         self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 else None
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
-        self.num_trained = num_trained_steps(num_steps, timestep_fraction)
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
 
     # ------------------------------------------------------------------ setup
