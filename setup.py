@@ -1,7 +1,9 @@
 """Builds the compiled extension ``rlwg._C`` from ``csrc/``.
 
 A CPU build always; a CUDA build when a CUDA toolkit is found and either a GPU is visible or
-``FORCE_CUDA=1`` is set. ``MAX_JOBS`` is honoured by torch's ninja build.
+``FORCE_CUDA=1`` is set (``TORCH_CUDA_ARCH_LIST`` picks the targets, e.g. ``9.0`` for the H100).
+``MAX_JOBS`` is honoured by torch's ninja build. Without a build, ``rlwg.ops`` compiles ``csrc/``
+on first import (see ``rlwg/ops/_loader.py``) or falls back to the PyTorch reference.
 """
 
 import glob
@@ -9,23 +11,19 @@ import os
 
 from setuptools import setup
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
-
 
 def _extensions():
+    import torch
     from torch.utils.cpp_extension import CUDA_HOME, CppExtension, CUDAExtension
 
-    import torch
-
-    csrc = os.path.join("csrc")
-    cpp = sorted(glob.glob(os.path.join(csrc, "*.cpp")) + glob.glob(os.path.join(csrc, "cpu", "*.cpp")))
-    cu = sorted(glob.glob(os.path.join(csrc, "cuda", "*.cu")))
+    cpp = sorted(glob.glob(os.path.join("csrc", "*.cpp")) + glob.glob(os.path.join("csrc", "cpu", "*.cpp")))
+    cu = sorted(glob.glob(os.path.join("csrc", "cuda", "*.cu")))
     if not cpp:
         return []
     force_cuda = os.environ.get("FORCE_CUDA", "0") == "1"
     use_cuda = bool(cu) and CUDA_HOME is not None and (torch.cuda.is_available() or force_cuda)
-    cxx = ["-O3", "-fopenmp"]
-    extra = {"cxx": cxx}
+    # torch picks the C++ standard its headers need (C++17 or C++20, by version)
+    extra = {"cxx": ["-O3", "-fopenmp"]}
     macros = [("TORCH_EXTENSION_NAME", "_C")]
     if use_cuda:
         # No fast math and no FMA contraction: the CUDA kernels then do the same IEEE float
