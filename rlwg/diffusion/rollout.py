@@ -75,8 +75,8 @@ def _derived_seed(seed: int, stream: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, stream, index]).generate_state(1, np.uint64)[0] >> 1)
 
 
-def _generators(seed: int, stream: int, count: int, device) -> list[torch.Generator]:
-    return [torch.Generator(device=device).manual_seed(_derived_seed(seed, stream, i)) for i in range(count)]
+def _generators(seed: int, stream: int, indices, device) -> list[torch.Generator]:
+    return [torch.Generator(device=device).manual_seed(_derived_seed(seed, stream, i)) for i in indices]
 
 
 @torch.no_grad()
@@ -119,14 +119,13 @@ def rollout(
     context_latent = context_latent.repeat_interleave(group_size, dim=0)  # (N, C, 1, h, w)
     actions = actions.repeat_interleave(group_size, dim=0)  # (N, T-1, 6)
 
-    if same_noise:
-        init = _generators(seed, 0, B, device)
-        init = [g for g in init for _ in range(group_size)]
-        # Every member of a group re-seeds the group's generator, so the draws are identical.
-        init = [torch.Generator(device=device).manual_seed(g.initial_seed()) for g in init]
-    else:
-        init = _generators(seed, 1, N, device)
-    step_gens = _generators(seed, 2, N, device)
+    # Same noise: every member of group g draws its initial noise from a generator seeded by g.
+    init = (
+        _generators(seed, 0, (n // group_size for n in range(N)), device)
+        if same_noise
+        else _generators(seed, 1, range(N), device)
+    )
+    step_gens = _generators(seed, 2, range(N), device)
     x = torch.stack([torch.randn(latent_shape, generator=g, device=device) for g in init])  # (N, C, T', h, w)
     x = torch.cat([context_latent.to(x.dtype), x[:, :, NUM_CONTEXT_FRAMES:]], dim=2)  # (N, C, T', h, w)
 

@@ -260,6 +260,9 @@ def rollout_psnr(
     }
 
 
+EVAL_ROWS = ("seen", "counterfactual", "unseen")
+
+
 def _stack(dataset, n: int) -> dict[str, torch.Tensor]:
     samples = [dataset[i] for i in range(n)]
     return {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions")}
@@ -294,9 +297,6 @@ def evaluate_regimes(
     )
     rows.append({"regime": "mirror_vs_original_mean_abs_diff", "value": change})
     return rows
-
-
-EVAL_ROWS = ("seen", "counterfactual", "unseen")
 
 
 def main(args: list[str] | None = None) -> None:
