@@ -10,36 +10,34 @@ EXTENSION = load_extension()
 if EXTENSION.source is not None:
     from rlwg.ops import _meta  # noqa: F401  (register_fake / register_autograd for the rlwg:: ops)
 
-_OPS = {"dtri_counts": "dtri_counts", "so3_geodesic": "so3_geodesic", "gaussian_logprob": "gaussian_logprob"}
+_OPS = ("dtri_counts", "so3_geodesic", "gaussian_logprob")  # each public name is also its rlwg:: op
 _DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
 
 
-def _has_kernel(public_name: str, device_type: str) -> bool:
+def _has_kernel(name: str, device_type: str) -> bool:
     if EXTENSION.source is None:
         return False
-    op = f"rlwg::{_OPS[public_name]}"
-    return torch._C._dispatch_has_kernel_for_dispatch_key(op, _DEVICE_KEYS[device_type])
+    return torch._C._dispatch_has_kernel_for_dispatch_key(f"rlwg::{name}", _DEVICE_KEYS[device_type])
 
 
 # Decided once at import: a plain dict lookup keeps torch.compile(fullgraph=True) free of graph breaks.
 _KERNELS = {(name, dev): _has_kernel(name, dev) for name in _OPS for dev in _DEVICE_KEYS}
 
 
-def _compiled(public_name: str, device: torch.device) -> bool:
-    """True when the ``rlwg::`` op behind ``public_name`` has a kernel for ``device``."""
-    return _KERNELS.get((public_name, device.type), False)
+def _compiled(name: str, device: torch.device) -> bool:
+    """True when the ``rlwg::`` op ``name`` has a kernel for ``device``."""
+    return _KERNELS.get((name, device.type), False)
 
 
 def backend_info() -> dict:
     """Per op and device type, the implementation that runs and why, e.g.
     ``{"dtri_counts": {"cpu": "rlwg._C (compiled, cpu)", "cuda": ...}, ..., "extension": "..."}``."""
     info: dict = {}
-    label = {"rlwg._C": "rlwg._C", "jit": "jit"}.get(EXTENSION.source)
     for name in _OPS:
         per_device = {}
         for dev in _DEVICE_KEYS:
             if _compiled(name, torch.device(dev)):
-                per_device[dev] = f"{label} (compiled, {dev})"
+                per_device[dev] = f"{EXTENSION.source} (compiled, {dev})"
             elif EXTENSION.source is None:
                 per_device[dev] = f"pytorch reference ({EXTENSION.detail})"
             else:
