@@ -37,10 +37,14 @@ def load_clips(regime: str, num: int, device, workers: int = 0) -> dict[str, tor
 
 
 @torch.no_grad()
-def evaluate(net, batch: dict[str, torch.Tensor], chunk: int = 64) -> dict[str, dict[str, float]]:
+def evaluate(
+    net, batch: dict[str, torch.Tensor], levels=None, chunk: int = 64
+) -> dict[str, dict[str, float]]:
+    """Summaries per condition; ``levels`` maps a corruption name to its strengths (default ``LEVELS``)."""
     rows = {}
-    for name, fn in CORRUPTIONS.items():
-        for level in LEVELS[name]:
+    for name, strengths in (levels or LEVELS).items():
+        fn = CORRUPTIONS[name]
+        for level in strengths:
             errs = []
             for i in range(0, batch["frames"].shape[0], chunk):
                 part = {k: v[i : i + chunk] for k, v in batch.items()}
@@ -59,6 +63,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--num", type=int, default=64, help="fresh eval clips per regime")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers rendering the clips")
+    p.add_argument("--blur", type=float, nargs="*", default=LEVELS["blur"], help="blur sigmas, pixels")
+    p.add_argument("--noise", type=float, nargs="*", default=LEVELS["noise"], help="noise sigmas")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
     weights = Path(args.weights)
@@ -66,7 +72,10 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"weights": str(weights), "num_clips": args.num, "device": args.device, "regimes": {}}
     for regime in args.regimes:
         start = time.time()
-        result["regimes"][regime] = evaluate(net, load_clips(regime, args.num, args.device, args.workers))
+        clips = load_clips(regime, args.num, args.device, args.workers)
+        result["regimes"][regime] = evaluate(
+            net, clips, {"clean": [0.0], "blur": args.blur, "noise": args.noise}
+        )
         print(f"{regime}: {args.num} clips in {time.time() - start:.1f} s")
     noise = torch.rand(args.num, 13, 3, 64, 64, generator=torch.Generator().manual_seed(1)).to(args.device)
     result["pure_noise_valid_fraction"] = float(net(noise).valid.float().mean())

@@ -6,7 +6,10 @@ reference embedding, so every pose is read relative to it); the camera tokens re
 pose ``T_0t`` (6D rotation + metric translation) and a U-Net decoder over the tokens and the encoder's
 skip features regresses log z-depth at input resolution and a
 validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by CONVENTIONS.md).
-Intrinsics are not estimated: the net reads
+At evaluation the regressed geometry is refined without weights (``rlwg.evaluators.refine``): each
+consecutive relative pose by direct photometric alignment with the predicted depth, and each depth map
+rescaled to agree with the previous one; poses relative to frame 0 are chained from the refined
+relative poses. Intrinsics are not estimated: the net reads
 videos of the synthetic world's pinhole camera (``hfov_deg``), so ``K`` is that camera's.
 
 ``valid`` (see :func:`photometric_consistency`): a clip is readable when the net's own depth and
@@ -18,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -26,6 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from rlwg.evaluators.protocols import GeometryEstimate, check_video
+from rlwg.evaluators.refine import chain, refine_clip
 from rlwg.geometry import backproject, consecutive_relative_poses, project
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -40,6 +44,7 @@ class TinyGeometryConfig:
     image_size: int = 64
     hfov_deg: float = 70.0
     log_depth_bias: float = math.log(6.0)  # typical depth of the synthetic world, metres
+    refine_iters: tuple[int, ...] = (8, 8)  # Gauss-Newton iterations per stage of refine_clip; () = off
     valid_ratio: float = 0.6  # photometric_consistency threshold for valid=True
     valid_min_contrast: float = 0.01  # mean |I - unrelated I| below this: a flat video, nothing to read
 
@@ -147,6 +152,7 @@ class TinyGeometryNet(nn.Module):
     def __init__(self, config: TinyGeometryConfig | None = None, **overrides):
         super().__init__()
         cfg = TinyGeometryConfig(**{**asdict(config or TinyGeometryConfig()), **overrides})
+        cfg = replace(cfg, widths=tuple(cfg.widths), refine_iters=tuple(cfg.refine_iters))
         if cfg.image_size % 8 or cfg.dim % cfg.heads:
             raise ValueError(f"image_size must be a multiple of 8 and dim of heads, got {cfg}")
         self.config = cfg
@@ -217,6 +223,12 @@ class TinyGeometryNet(nn.Module):
             frames = F.interpolate(frames.flatten(0, 1), size=(S, S), mode="area").view(B, T, 3, S, S)
         R, t, log_depth, valid_logit = self.forward(frames)
         depth = torch.where(valid_logit > 0, log_depth.exp(), torch.full_like(log_depth, float("inf")))
+        if self.config.refine_iters:
+            R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
+            R_rel, t_rel, depth = refine_clip(
+                frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters
+            )
+            R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
         K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
         ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
         valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
@@ -269,9 +281,7 @@ def load_pretrained(
                 f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
                 "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
             )
-    config = json.loads(meta.read_text())["config"]
-    config["widths"] = tuple(config["widths"])
-    net = TinyGeometryNet(TinyGeometryConfig(**config))
+    net = TinyGeometryNet(**json.loads(meta.read_text())["config"])
     state = {k: v.float() for k, v in load_file(str(weights)).items()}
     net.load_state_dict(state)
     return net.eval().requires_grad_(False).to(device)
