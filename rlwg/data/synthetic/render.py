@@ -17,6 +17,8 @@ from rlwg.data.synthetic.textures import shade_albedo, value_noise
 from rlwg.geometry import euler_to_matrix
 
 _EPS = 1e-4  # nearest admissible hit, metres along the ray's z
+_MAX_RAYS_CPU = 1 << 16
+_MAX_RAYS_CUDA = 1 << 23
 
 
 def default_intrinsics(H: int, W: int, hfov_deg: float = 70.0) -> Tensor:
@@ -49,25 +51,42 @@ def render(
     device = R.device
     scene = scene.to(device)
     R, t, K = R.float(), t.float(), K.to(device=device, dtype=torch.float32)
-    if ssaa == 1:
-        rgb, depth = _render(scene, R, t, K, H, W)
-    else:
-        s = int(ssaa)
-        # Sub-pixel k of pixel j sits at j + (k + 0.5) / s - 0.5: scale K about the pixel-corner origin.
-        Ks = K.clone()
-        Ks[..., :2, :] *= s
-        Ks[..., 0, 2] += (s - 1) / 2
-        Ks[..., 1, 2] += (s - 1) / 2
-        rgb_s, depth_s = _render(scene, R, t, Ks, H * s, W * s)
-        rgb = F.avg_pool2d(rgb_s, s)  # (T, 3, H, W)
-        if s % 2 == 1:
-            depth = depth_s[:, s // 2 :: s, s // 2 :: s]  # (T, H, W) the centre sub-pixel is the pixel centre
-        else:
-            o, d, R_l = _rays(scene, R, t, K, H, W)
-            depth = _trace(scene, o, d, _visible(scene, o, R_l, K, H, W))[0].reshape(-1, H, W)  # (T, H, W)
+    K = K.expand(R.shape[0], 3, 3)
+    # Frames are rendered in chunks of at most ~max_rays rays: on a CPU, intermediates of that size
+    # stay in cache (a 128 x 128 clip renders ~15 % faster in 4-frame chunks than in one piece); on
+    # CUDA the bound only caps memory.
+    max_rays = _MAX_RAYS_CUDA if device.type == "cuda" else _MAX_RAYS_CPU
+    T, rays = R.shape[0], H * W * int(ssaa) ** 2
+    n_chunks = max(1, math.ceil(T * rays / max_rays))
+    step = math.ceil(T / n_chunks)
+    parts = [
+        _render_ssaa(scene, R[i : i + step], t[i : i + step], K[i : i + step], H, W, int(ssaa))
+        for i in range(0, T, step)
+    ]
+    rgb = torch.cat([p[0] for p in parts])  # (T, 3, H, W)
+    depth = torch.cat([p[1] for p in parts])  # (T, H, W)
     if single:
         return rgb[0], depth[0]
     return rgb, depth
+
+
+def _render_ssaa(
+    scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int, s: int
+) -> tuple[Tensor, Tensor]:
+    """Colour averaged over ``s x s`` sub-pixels, depth exactly at the pixel centres."""
+    if s == 1:
+        return _render(scene, R, t, K, H, W)
+    # Sub-pixel k of pixel j sits at j + (k + 0.5) / s - 0.5: scale K about the pixel-corner origin.
+    Ks = K.clone()
+    Ks[..., :2, :] *= s
+    Ks[..., 0, 2] += (s - 1) / 2
+    Ks[..., 1, 2] += (s - 1) / 2
+    rgb_s, depth_s = _render(scene, R, t, Ks, H * s, W * s)
+    rgb = F.avg_pool2d(rgb_s, s)  # (T, 3, H, W)
+    if s % 2 == 1:
+        return rgb, depth_s[:, s // 2 :: s, s // 2 :: s]  # (T, H, W) the centre sub-pixel is the pixel centre
+    o, d, R_l = _rays(scene, R, t, K, H, W)
+    return rgb, _trace(scene, o, d, _visible(scene, o, R_l, K, H, W))[0].reshape(-1, H, W)  # (T, H, W)
 
 
 def _rays(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor, Tensor]:
