@@ -141,3 +141,5 @@ def test_bad_arguments_raise():
         sample_trajectory("fly", 0)
     with pytest.raises(ValueError, match="unknown regime"):
         SyntheticDataModule(eval_regimes=("seen", "moon"))
+    with pytest.raises(ValueError, match="num_workers=0"):
+        SyntheticDataModule(render_device="cuda", num_workers=2)

@@ -80,7 +80,8 @@ class SyntheticDataModule(L.LightningDataModule):
     """Train / val loaders of ``regime`` and test loaders of every evaluation regime.
 
     ``train`` and ``val`` draw from disjoint scene seeds of ``regime``; the test loaders (``eval`` split,
-    ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both.
+    ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both. ``render_device="cuda"``
+    renders on the GPU (then keep ``num_workers=0``: CUDA does not survive forked workers).
     """
 
     def __init__(
@@ -99,11 +100,16 @@ class SyntheticDataModule(L.LightningDataModule):
         num_workers: int = 0,
         cache_dir: str | None = None,
         eval_regimes: tuple[str, ...] = EVAL_REGIMES,
+        render_device: str = "cpu",
     ):
         super().__init__()
         for name in (regime, *eval_regimes):
             if name not in REGIMES:
                 raise ValueError(f"unknown regime {name!r}; choose one of {tuple(REGIMES)}")
+        if render_device.startswith("cuda") and num_workers > 0:
+            raise ValueError(
+                "render_device='cuda' needs num_workers=0 (CUDA cannot be used in forked workers)"
+            )
         self.save_hyperparameters()
         self.regime, self.eval_regimes = regime, tuple(eval_regimes)
         self.batch_size, self.num_workers = batch_size, num_workers
@@ -116,6 +122,7 @@ class SyntheticDataModule(L.LightningDataModule):
             hfov_deg=hfov_deg,
             ssaa=ssaa,
             cache_dir=cache_dir,
+            device=render_device,
         )
 
     def dataset(self, regime: str, split: str) -> SyntheticSequenceDataset:
