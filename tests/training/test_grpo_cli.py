@@ -1,0 +1,79 @@
+"""``python -m rlwg.fit --config configs/grpo.yaml`` end to end, shrunk to two tiny iterations."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rlwg.fit import main
+
+CONFIG = str(Path(__file__).resolve().parents[2] / "configs" / "grpo.yaml")
+
+
+def _shrunk_config(tmp_path) -> str:
+    """configs/grpo.yaml with one held-out sequence per regime (the list entries cannot be overridden
+    from the command line)."""
+    config = yaml.safe_load(Path(CONFIG).read_text())
+    for cb in config["trainer"]["callbacks"]:
+        if cb["class_path"].endswith("BeforeAfterTable"):
+            cb["init_args"]["num_sequences"] = 1
+    path = tmp_path / "grpo_small.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return str(path)
+
+
+def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the config writes under runs/grpo, relative to the working directory
+    root = tmp_path / "runs" / "grpo"
+    cli = main(
+        [
+            "--config",
+            _shrunk_config(tmp_path),
+            "--trainer.max_steps=2",
+            "--trainer.val_check_interval=2",
+            "--trainer.enable_progress_bar=false",
+            "--model.init_args.group_size=2",
+            "--model.init_args.num_steps=2",
+            "--model.init_args.val_group_size=1",
+            "--data.init_args.height=32",
+            "--data.init_args.width=32",
+            "--data.init_args.num_val=1",
+            "--data.init_args.num_eval=1",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert "GRPO before -> after, 1 held-out sequences per regime" in out
+    assert "seen" in out and "counterfactual" in out
+    assert "runs/grpo/checkpoints (last: " in out
+    assert "CSV logs:" in out and "TensorBoard logs:" in out
+    assert (root / "checkpoints" / "last.ckpt").is_file()
+    metrics = next(root.rglob("metrics.csv")).read_text().splitlines()[0].split(",")
+    for key in (
+        "reward/sum/mean",
+        "kl_ref",
+        "ratio_mean",
+        "clip_frac",
+        "approx_kl",
+        "zero_std_ratio",
+        "invalid_ratio",
+        "grad_norm",
+        "sec_per_iter",
+        "adv/std",
+        "reward/trans/mean",
+        "val/reward",
+    ):
+        assert key in metrics, key
+    assert cli.trainer.global_step == 2
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("--model.init_args.no_such_option=1", "no_such_option"),
+        ("--model.init_args.group_size=four", "group_size"),
+    ],
+)
+def test_grpo_config_rejects_bad_keys_by_name(override, key, capsys):
+    with pytest.raises(SystemExit):
+        main(["--config", CONFIG, override])
+    assert key in capsys.readouterr().err
