@@ -234,13 +234,14 @@ def _render(scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int) -> tu
     o, d, R_l = _rays(scene, R, t, K, H, W)  # (T, 3), (T, HW, 3), (T, 3, 3)
     s, idx = _trace(scene, o, d, _visible(scene, o, R_l, K, H, W))  # (T, HW)
     s, idx, dirs = s.reshape(-1), idx.reshape(-1), d.reshape(-1, 3)  # (N,), (N,), (N, 3)
-    unit = dirs / dirs.norm(dim=-1, keepdim=True)  # (N, 3)
+    dist = dirs.norm(dim=-1)  # (N,)
+    unit = dirs / dist[:, None]  # (N, 3)
     hit = torch.isfinite(s)  # (N,)
     # Shade every ray as if it hit (sky rays at s = 0 on the ground, discarded), then paint the sky
     # on its few rays: cheaper than gathering the hit rays out and scattering them back.
     origin = o[:, None].expand(T, H * W, 3).reshape(-1, 3)  # (N, 3)
     fx = K[..., 0, 0].reshape(-1, 1).expand(T, H * W).reshape(-1)  # (N,)
-    rgb = _shade(scene, origin, dirs, unit, torch.where(hit, s, 0.0), idx, fx)  # (N, 3)
+    rgb = _shade(scene, origin, dirs, unit, dist, torch.where(hit, s, 0.0), idx, fx)  # (N, 3)
     sky = ~hit
     rgb[sky] = _sky(scene, unit[sky])
     rgb = rgb.reshape(T, H, W, 3).permute(0, 3, 1, 2).contiguous()  # (T, 3, H, W)
@@ -265,45 +266,70 @@ def _sky(scene: Scene, unit: Tensor) -> Tensor:
     return (sky + 0.6 * glow[:, None] * scene.sun).clamp(0.0, 1.0)
 
 
-def _shade(
-    scene: Scene, origin: Tensor, dirs: Tensor, unit: Tensor, s: Tensor, idx: Tensor, fx: Tensor
-) -> Tensor:
-    """Colour ``(n, 3)`` of hit rays: procedural albedo, sun + sky light, contact darkening, fog."""
-    kind_t, center_t, extent_t, mat_t = _primitive_table(scene)
-    kind, center, extent = kind_t[idx], center_t[idx], extent_t[idx]  # (n,), (n, 3), (n, 3)
-    p = origin + s[:, None] * dirs  # (n, 3) layout frame
-    q = p - center  # (n, 3) relative to the primitive
-    height = scene.ground_y - p[:, 1]  # (n,) above the ground
-
-    axis = (q / extent).abs().argmax(-1)  # (n,) box face: the slab the point lies on
-    n_box = F.one_hot(axis, 3).to(q.dtype) * torch.sign(q)  # (n, 3)
-    n_cyl = q * torch.tensor([1.0, 0.0, 1.0], device=q.device) / extent[:, :1]  # (n, 3)
-    n_sph = q / extent[:, :1]  # (n, 3)
-    n_gnd = torch.tensor([0.0, -1.0, 0.0], device=q.device).expand_as(q)  # (n, 3)
-    k = kind[:, None]
-    normal = torch.where(
-        k == 0, n_gnd, torch.where(k == 1, n_box, torch.where(k == 2, n_cyl, n_sph))
-    )  # (n, 3)
-
-    # Surface coordinates, read at the un-mirrored point so a reflected scene shows mirrored texels.
-    qm, pm = _mirror(scene, q), _mirror(scene, p)  # (n, 3)
-    e = extent
-    uv_gnd = pm[:, [0, 2]]  # (n, 2)
-    uv_box = torch.where(
+def _box_surface(scene: Scene, q: Tensor, e: Tensor, height: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Normals ``(m, 3)``, surface coordinates ``(m, 2)`` and face index ``(m,)`` of box hits."""
+    axis = (q / e).abs().argmax(-1)  # (m,) the slab the point lies on
+    normal = F.one_hot(axis, 3).to(q.dtype) * torch.sign(q)  # (m, 3)
+    qm = _mirror(scene, q)  # (m, 3)
+    uv = torch.where(
         (axis == 0)[:, None],
         torch.stack([qm[:, 2] + e[:, 2], height], -1),
         torch.where(
             (axis == 2)[:, None],
             torch.stack([qm[:, 0] + e[:, 0], height], -1),
-            torch.stack([qm[:, 0] + e[:, 0], qm[:, 2] + e[:, 2]], -1),
+            torch.stack([qm[:, 0] + e[:, 0], qm[:, 2] + e[:, 2]], -1),  # the top face
         ),
-    )  # (n, 2)
-    uv_cyl = torch.stack([e[:, 0] * torch.atan2(qm[:, 2], qm[:, 0]), height], -1)  # (n, 2)
-    uv_sph = torch.stack([qm[:, 0] + 0.6 * qm[:, 1], qm[:, 2] - 0.6 * qm[:, 1]], -1)  # (n, 2)
-    uv = torch.where(
-        k == 0, uv_gnd, torch.where(k == 1, uv_box, torch.where(k == 2, uv_cyl, uv_sph))
-    )  # (n, 2)
-    face_seed = idx * 3 + torch.where(kind == 1, axis, 0) + 7919 * scene.seed  # (n,) faces of a box differ
+    )  # (m, 2) walls: along the face and up from the ground
+    return normal, uv, axis
+
+
+def _cylinder_surface(scene: Scene, q: Tensor, e: Tensor, height: Tensor) -> tuple[Tensor, Tensor, None]:
+    normal = q * torch.tensor([1.0, 0.0, 1.0], device=q.device) / e[:, :1]  # (m, 3)
+    qm = _mirror(scene, q)  # (m, 3)
+    return (
+        normal,
+        torch.stack([e[:, 0] * torch.atan2(qm[:, 2], qm[:, 0]), height], -1),
+        None,
+    )  # arc length, up
+
+
+def _sphere_surface(scene: Scene, q: Tensor, e: Tensor, height: Tensor) -> tuple[Tensor, Tensor, None]:
+    qm = _mirror(scene, q)  # (m, 3)
+    return q / e[:, :1], torch.stack([qm[:, 0] + 0.6 * qm[:, 1], qm[:, 2] - 0.6 * qm[:, 1]], -1), None
+
+
+_SURFACES = ((1, _box_surface), (2, _cylinder_surface), (3, _sphere_surface))
+
+
+def _shade(
+    scene: Scene, origin: Tensor, dirs: Tensor, unit: Tensor, dist: Tensor, s: Tensor, idx: Tensor, fx: Tensor
+) -> Tensor:
+    """Colour ``(n, 3)`` of hit rays: procedural albedo, sun + sky light, contact darkening, fog.
+
+    ``dist (n,)``: length of each ray's direction (its unit-z scaling), for the Euclidean fog distance.
+    """
+    kind_t, center_t, extent_t, mat_t = _primitive_table(scene)
+    kind = kind_t[idx]  # (n,)
+    p = origin + s[:, None] * dirs  # (n, 3) layout frame
+    height = scene.ground_y - p[:, 1]  # (n,) above the ground
+
+    # The ground everywhere first (the commonest surface), then each other kind on its own rays only.
+    # Surface coordinates are read at the un-mirrored point, so a reflected scene shows mirrored texels.
+    normal = torch.zeros_like(p)  # (n, 3)
+    normal[:, 1] = -1.0
+    uv = _mirror(scene, p)[:, [0, 2]]  # (n, 2)
+    face = torch.zeros_like(idx)  # (n,) faces of a box get their own texture seed
+    for k, surface in _SURFACES:
+        sel = (kind == k).nonzero()[:, 0]  # (m,)
+        if len(sel) == 0:
+            continue
+        i = idx[sel]  # (m,)
+        n_k, uv_k, face_k = surface(scene, p[sel] - center_t[i], extent_t[i], height[sel])
+        normal[sel] = n_k
+        uv[sel] = uv_k
+        if face_k is not None:
+            face[sel] = face_k
+    face_seed = idx * 3 + face + 7919 * scene.seed  # (n,)
 
     cos = (normal * unit).sum(-1).abs().clamp_min(0.2)  # (n,) obliquity
     footprint = s / (fx * cos)  # (n,) metres per pixel on the surface
@@ -316,5 +342,5 @@ def _shade(
     light = scene.ambient * sky_light[:, None] + scene.sun * ndl[:, None]  # (n, 3)
     colour = albedo * light * contact[:, None]  # (n, 3)
 
-    fog = torch.exp(-scene.fog_density * s * dirs.norm(dim=-1))  # (n,)
-    return (colour * fog[:, None] + scene.sky_horizon * (1.0 - fog[:, None])).clamp(0.0, 1.0)
+    fog = torch.exp(-scene.fog_density * s * dist)[:, None]  # (n, 1)
+    return (colour * fog + scene.sky_horizon * (1.0 - fog)).clamp_(0.0, 1.0)
