@@ -315,35 +315,39 @@ class GRPOModule(L.LightningModule):
         scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 10 over every rollout of this rank
         n = NUM_CONTEXT_FRAMES
         sums = dict.fromkeys(("loss", "ratio_mean", "clip_frac", "approx_kl", "kl_ref"), 0.0)
-        for j in range(S_train):
-            for lo in range(0, N, chunk):
-                rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
-                k = steps[rows, j]  # (c,)
-                mean, std = self.transition(self.world_model, traj, k, rows)  # (c, C, T', h, w), (c,)
-                x_next = traj.states[k + 1, rows]  # (c, C, T', h, w)
-                log_prob = transition_log_prob(x_next, mean, std, num_context_frames=n)  # (c,)
-                old = traj.log_probs[k, rows]  # (c,)
-                ratio = likelihood_ratio(log_prob, old)  # (c,)
-                loss_i = clipped_surrogate(
-                    ratio, advantages[rows], clip_range=h.clip_range, adv_clip_max=h.adv_clip_max
-                )  # (c,) eq. 10
-                kl = torch.zeros_like(loss_i)  # (c,)
-                if self.reference is not None:
-                    with torch.no_grad():
-                        ref_mean, _ = self.transition(self.reference, traj, k, rows)  # (c, C, T', h, w)
-                    kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
-                    loss_i = loss_i + h.kl_beta * kl
-                mask = valid[rows]  # (c,)
-                loss = torch.where(mask, loss_i, torch.zeros_like(loss_i)).sum() * scale
-                self.manual_backward(loss)
+        chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
+        # under FSDP2 the gradients are reduce-scattered once, after the last backward, not after each
+        sync = getattr(self.world_model, "set_requires_gradient_sync", None)
+        for i_chunk, (j, lo) in enumerate(chunks):
+            if sync is not None:
+                sync(i_chunk == len(chunks) - 1)
+            rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
+            k = steps[rows, j]  # (c,)
+            mean, std = self.transition(self.world_model, traj, k, rows)  # (c, C, T', h, w), (c,)
+            x_next = traj.states[k + 1, rows]  # (c, C, T', h, w)
+            log_prob = transition_log_prob(x_next, mean, std, num_context_frames=n)  # (c,)
+            old = traj.log_probs[k, rows]  # (c,)
+            ratio = likelihood_ratio(log_prob, old)  # (c,)
+            loss_i = clipped_surrogate(
+                ratio, advantages[rows], clip_range=h.clip_range, adv_clip_max=h.adv_clip_max
+            )  # (c,) eq. 10
+            kl = torch.zeros_like(loss_i)  # (c,)
+            if self.reference is not None:
                 with torch.no_grad():
-                    sums["loss"] += loss.item()
-                    if mask.any():
-                        w = int(mask.sum())
-                        sums["ratio_mean"] += ratio[mask].sum().item()
-                        sums["clip_frac"] += clip_fraction(ratio[mask], h.clip_range).item() * w
-                        sums["approx_kl"] += approx_kl(log_prob[mask], old[mask]).item() * w
-                        sums["kl_ref"] += kl[mask].sum().item()
+                    ref_mean, _ = self.transition(self.reference, traj, k, rows)  # (c, C, T', h, w)
+                kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
+                loss_i = loss_i + h.kl_beta * kl
+            mask = valid[rows]  # (c,)
+            loss = torch.where(mask, loss_i, torch.zeros_like(loss_i)).sum() * scale
+            self.manual_backward(loss)
+            with torch.no_grad():
+                sums["loss"] += loss.item()
+                if mask.any():
+                    w = int(mask.sum())
+                    sums["ratio_mean"] += ratio[mask].sum().item()
+                    sums["clip_frac"] += clip_fraction(ratio[mask], h.clip_range).item() * w
+                    sums["approx_kl"] += approx_kl(log_prob[mask], old[mask]).item() * w
+                    sums["kl_ref"] += kl[mask].sum().item()
         denom = max(1, int(valid.sum()) * S_train)
         return {key: value if key == "loss" else value / denom for key, value in sums.items()}
 
