@@ -10,7 +10,9 @@ trainer:
   accelerator: gpu
   devices: 8
   num_nodes: 1
-  precision: bf16-true
+  # bfloat16 compute: FSDP2's MixedPrecisionPolicy (configure_model) all-gathers bf16 parameters and
+  # reduces gradients in fp32, while the sharded master weights and AdamW state stay fp32
+  precision: 32-true
   strategy:
     class_path: lightning.pytorch.strategies.ModelParallelStrategy
     init_args:
