@@ -3,7 +3,7 @@
 # of which the first 21 (60 %) are trained, cfg 0, AdamW 1e-4 / 0.1 / (0.9, 0.99) / 1e-8 constant,
 # bfloat16, FSDP (FSDP2 `fully_shard` over the transformer blocks and the root), 100 iterations.
 #   python -m rlwg.fit --config configs/grpo_paper.yaml
-# The world model here is the embedded one (ActionDiT_B); for Cosmos-Predict2 set model.init_args
+# The world model here is the shipped SFT one (sft_default, ActionDiT_CPU); for Cosmos-Predict2 set model.init_args
 # world_model / autoencoder as configs/cosmos_tiny.yaml shows, with the diffusers folder's path.
 seed_everything: 0
 trainer:
