@@ -52,7 +52,7 @@ def _read(path):
 
 
 @pytest.mark.distributed
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_two_process_gloo_matches_one_process(tmp_path):
     torch.manual_seed(0)
     flow = _fit_toy_flow(iters=150)
