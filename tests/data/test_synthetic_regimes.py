@@ -143,3 +143,20 @@ def test_bad_arguments_raise():
         SyntheticDataModule(eval_regimes=("seen", "moon"))
     with pytest.raises(ValueError, match="num_workers=0"):
         SyntheticDataModule(render_device="cuda", num_workers=2)
+
+
+@pytest.mark.parametrize("regime", ["seen", "counterfactual", "unseen"])
+def test_scenes_keep_clear_of_the_camera_path(regime):
+    """No camera position comes within the clearance of a primitive's footprint (path and its mirror)."""
+    for i in range(12):
+        seq = build_sequence(regime, "eval", i)
+        sc = seq.scene
+        c, s = math.cos(sc.layout_yaw), math.sin(sc.layout_yaw)
+        x, z = seq.t[:, 0].double().numpy(), seq.t[:, 2].double().numpy()
+        lx, lz = c * x - s * z, s * x + c * z  # layout frame
+        for (bx, _, bz), (hx, _, hz) in zip(sc.box_center.tolist(), sc.box_half.tolist()):
+            gap = np.hypot(np.maximum(np.abs(lx - bx) - hx, 0), np.maximum(np.abs(lz - bz) - hz, 0))
+            assert gap.min() > 0.85
+        for centers, radii in ((sc.cyl_center, sc.cyl_radius), (sc.sph_center, sc.sph_radius)):
+            for (cx, _, cz), r in zip(centers.tolist(), radii.tolist()):
+                assert (np.hypot(lx - cx, lz - cz) - r).min() > 0.85
