@@ -1,9 +1,10 @@
 """Batched analytic ray casting of a :class:`Scene`: RGB and exact z-depth for any poses and intrinsics.
 
 Every pixel of every frame is one ray ``o + s d`` with ``d = R K^-1 (u, v, 1)``; since ``d`` has unit
-z in the camera frame, the ray parameter ``s`` of the first hit *is* the z-depth. Intersections with
-all primitives are computed at once as ``(T, HW, P)`` tensors (no loops over pixels or primitives),
-so the same code runs on CPU or CUDA. Sky pixels get depth ``inf`` (invalid, CONVENTIONS.md).
+z in the camera frame, the ray parameter ``s`` of the first hit *is* the z-depth. Each primitive kind
+(boxes, cylinders, spheres) is intersected with every ray at once as a ``(T, HW, P_kind)`` tensor, no
+loops over pixels or primitives, so the same code runs on CPU or CUDA. Sky pixels get depth ``inf``
+(invalid, CONVENTIONS.md).
 """
 
 import math
@@ -17,8 +18,8 @@ from rlwg.data.synthetic.textures import shade_albedo, value_noise
 from rlwg.geometry import euler_to_matrix
 
 _EPS = 1e-4  # nearest admissible hit, metres along the ray's z
-_MAX_RAYS_CPU = 1 << 16
-_MAX_RAYS_CUDA = 1 << 23
+_MAX_RAYS_CPU = 1 << 16  # rays per chunk on a CPU (see render)
+_MAX_RAYS_CUDA = 1 << 23  # on CUDA: only a memory cap
 
 
 def default_intrinsics(H: int, W: int, hfov_deg: float = 70.0) -> Tensor:
