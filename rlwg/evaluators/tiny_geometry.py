@@ -223,14 +223,15 @@ class TinyGeometryNet(nn.Module):
             frames = F.interpolate(frames.flatten(0, 1), size=(S, S), mode="area").view(B, T, 3, S, S)
         R, t, log_depth, valid_logit = self.forward(frames)
         depth = torch.where(valid_logit > 0, log_depth.exp(), torch.full_like(log_depth, float("inf")))
-        if self.config.refine_iters:
-            R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
-            R_rel, t_rel, depth = refine_clip(
-                frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters
-            )
-            R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
+        with torch.autocast(frames.device.type, enabled=False):  # geometry in fp32 even under AMP
+            if self.config.refine_iters:
+                R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
+                R_rel, t_rel, depth = refine_clip(
+                    frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters
+                )
+                R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
+            ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
         K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
-        ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
         valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
         return GeometryEstimate(R=R, t=t, depth=depth, K=K.clone(), metric_scale=None, valid=valid)
 
