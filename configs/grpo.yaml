@@ -39,8 +39,8 @@ trainer:
         save_last: true
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:
-        # the small SFT model's rollouts already fail the evaluator's check often; guard a rise
-        max_invalid_ratio: 0.9
+        # the small SFT model's rollouts often fail the evaluator's check already (about half)
+        max_invalid_ratio: 0.95
         patience: 3
         save_every_n: 20
     - class_path: rlwg.training.callbacks.RolloutStrip

@@ -25,58 +25,69 @@ __all__ = ["BeforeAfterTable", "CollapseGuard", "RolloutStrip", "format_table", 
 class CollapseGuard(Callback):
     """Stop GRPO before it collapses, keeping the last checkpoint saved while every limit held.
 
-    Limits (``None`` disables one): ``max_invalid_ratio`` on the share of rollouts the evaluators
-    could not score; ``max_video_drop`` on how far ``reward/video/mean`` may fall below its mean over
-    the first ``baseline_iterations`` iterations; ``max_kl`` on the KL to the reference policy.
-    A limit crossed for ``patience`` consecutive iterations logs a warning and, with ``stop``, ends
-    fit. While healthy, ``last_good.ckpt`` is written every ``save_every_n`` iterations (0: never)
-    next to the ModelCheckpoint's files.
+    Each limit reads the mean over the last ``window`` iterations (one iteration's batch may be a
+    single context, whose rollouts can all be unreadable while the model is fine). Limits (``None``
+    disables one): ``max_invalid_ratio`` on the share of rollouts the evaluators could not score;
+    ``max_video_drop`` on how far ``reward/video/mean`` may fall below its mean over the first
+    ``baseline_iterations`` iterations; ``max_kl`` on the KL to the reference policy. A limit crossed
+    for ``patience`` consecutive iterations logs a warning and, with ``stop``, ends fit. While
+    healthy, ``last_good.ckpt`` is written every ``save_every_n`` iterations (0: never) next to the
+    ModelCheckpoint's files.
     """
 
     def __init__(
         self,
-        max_invalid_ratio: float | None = 0.5,
+        max_invalid_ratio: float | None = 0.9,
         max_video_drop: float | None = 0.25,
         max_kl: float | None = None,
+        window: int = 5,
         baseline_iterations: int = 5,
         patience: int = 2,
         stop: bool = True,
         save_every_n: int = 0,
     ) -> None:
-        if baseline_iterations < 1 or patience < 1 or save_every_n < 0:
+        if window < 1 or baseline_iterations < 1 or patience < 1 or save_every_n < 0:
             raise ValueError(
-                "CollapseGuard needs baseline_iterations >= 1, patience >= 1 and save_every_n >= 0, got "
-                f"{baseline_iterations}, {patience}, {save_every_n}"
+                "CollapseGuard needs window, baseline_iterations, patience >= 1 and save_every_n >= 0, "
+                f"got {window}, {baseline_iterations}, {patience}, {save_every_n}"
             )
         self.max_invalid_ratio = max_invalid_ratio
         self.max_video_drop = max_video_drop
         self.max_kl = max_kl
+        self.window = window
         self.baseline_iterations = baseline_iterations
         self.patience = patience
         self.stop = stop
         self.save_every_n = save_every_n
-        self._video_history: list[float] = []
+        self._history: dict[str, list[float]] = {"invalid_ratio": [], "kl_ref": [], "reward/video/mean": []}
         self._strikes = 0
         self.tripped: str | None = None
         self.last_good_path: str | None = None
 
+    def _recent(self, key: str) -> float | None:
+        values = self._history[key][-self.window :]
+        return sum(values) / len(values) if values else None
+
     def violations(self, metrics: dict[str, float]) -> list[str]:
-        """Which limits ``metrics`` (one iteration's logged scalars) crosses, as readable reasons."""
+        """Which limits the recent iterations cross, as readable reasons.
+
+        ``metrics`` is the newest iteration's logged scalars; non-finite values are skipped.
+        """
+        for key, history in self._history.items():
+            value = metrics.get(key)
+            if value is not None and math.isfinite(value):
+                history.append(value)
         out = []
-        invalid = metrics.get("invalid_ratio")
+        invalid, kl, video = (self._recent(k) for k in ("invalid_ratio", "kl_ref", "reward/video/mean"))
         if self.max_invalid_ratio is not None and invalid is not None and invalid > self.max_invalid_ratio:
-            out.append(f"invalid_ratio {invalid:.3f} > {self.max_invalid_ratio}")
-        kl = metrics.get("kl_ref")
+            out.append(f"invalid_ratio {invalid:.3f} > {self.max_invalid_ratio} (mean of {self.window})")
         if self.max_kl is not None and kl is not None and kl > self.max_kl:
-            out.append(f"kl_ref {kl:.4g} > {self.max_kl}")
-        video = metrics.get("reward/video/mean")
-        if self.max_video_drop is not None and video is not None:
-            if len(self._video_history) >= self.baseline_iterations:
-                base = sum(self._video_history[: self.baseline_iterations]) / self.baseline_iterations
-                if base - video > self.max_video_drop:
-                    out.append(f"reward/video/mean {video:.3f} fell {base - video:.3f} below {base:.3f}")
-            if math.isfinite(video):
-                self._video_history.append(video)
+            out.append(f"kl_ref {kl:.4g} > {self.max_kl} (mean of {self.window})")
+        videos = self._history["reward/video/mean"]
+        if self.max_video_drop is not None and len(videos) > self.baseline_iterations:
+            base = sum(videos[: self.baseline_iterations]) / self.baseline_iterations
+            if base - video > self.max_video_drop:
+                out.append(f"reward/video/mean {video:.3f} fell {base - video:.3f} below {base:.3f}")
         return out
 
     def on_train_batch_end(
@@ -102,13 +113,13 @@ class CollapseGuard(Callback):
 
     def state_dict(self) -> dict:
         return {
-            "video_history": list(self._video_history),
+            "history": {k: list(v) for k, v in self._history.items()},
             "strikes": self._strikes,
             "last_good_path": self.last_good_path,
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self._video_history = list(state_dict["video_history"])
+        self._history = {k: list(v) for k, v in state_dict["history"].items()}
         self._strikes = int(state_dict["strikes"])
         self.last_good_path = state_dict["last_good_path"]
 

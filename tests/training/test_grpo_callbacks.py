@@ -20,16 +20,25 @@ from rlwg.training.callbacks import (
 )
 
 
-def test_guard_limits():
-    guard = CollapseGuard(max_invalid_ratio=0.5, max_video_drop=0.1, max_kl=0.2, baseline_iterations=2)
-    assert guard.violations({"invalid_ratio": 0.5, "kl_ref": 0.2, "reward/video/mean": 0.8}) == []
-    assert guard.violations({"reward/video/mean": 0.6}) == []  # baseline (0.8 + 0.6) / 2 = 0.7 set now
-    assert guard.violations({"reward/video/mean": 0.61}) == []
-    reasons = guard.violations({"invalid_ratio": 0.75, "kl_ref": 0.3, "reward/video/mean": 0.55})
+def test_guard_limits_on_window_means():
+    guard = CollapseGuard(
+        max_invalid_ratio=0.5, max_video_drop=0.1, max_kl=0.2, window=2, baseline_iterations=2
+    )
+    first = guard.violations({"invalid_ratio": 1.0, "kl_ref": 0.0, "reward/video/mean": 0.8})
+    assert first == ["invalid_ratio 1.000 > 0.5 (mean of 2)"]
+    assert guard.violations({"invalid_ratio": 0.0, "kl_ref": 0.4, "reward/video/mean": 0.6}) == []  # 0.5, 0.2
+    assert guard.violations({"invalid_ratio": 0.5, "kl_ref": 0.0, "reward/video/mean": float("nan")}) == []
+    # video baseline (0.8 + 0.6) / 2 = 0.7; the window mean of (0.6, 0.5) is 0.55: it fell 0.15
+    reasons = guard.violations({"invalid_ratio": 0.75, "kl_ref": 0.45, "reward/video/mean": 0.5})
     assert len(reasons) == 3
-    assert "invalid_ratio" in reasons[0] and "kl_ref" in reasons[1] and "fell 0.150" in reasons[2]
+    assert "invalid_ratio 0.625" in reasons[0] and "kl_ref 0.225" in reasons[1] and "fell 0.150" in reasons[2]
     off = CollapseGuard(max_invalid_ratio=None, max_video_drop=None, max_kl=None)
     assert off.violations({"invalid_ratio": 1.0, "kl_ref": 1e9, "reward/video/mean": -1.0}) == []
+    restored = CollapseGuard(
+        max_invalid_ratio=0.5, max_video_drop=0.1, max_kl=0.2, window=2, baseline_iterations=2
+    )
+    restored.load_state_dict(guard.state_dict())
+    assert restored.violations({}) == guard.violations({})
 
 
 def test_guard_stops_and_keeps_last_good_checkpoint(tmp_path, toy_flow):
