@@ -16,6 +16,7 @@ is allowed; changing what the records mean is refused), and the outcome is the s
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import json
 import platform
@@ -137,6 +138,19 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
     return before
 
 
+def fingerprint(evaluator) -> str:
+    """A hash of the evaluator's code and weights: records scored by another evaluator must not mix."""
+    h = hashlib.sha1()
+    source = getattr(sys.modules.get(type(evaluator).__module__), "__file__", None)
+    if source is not None:
+        h.update(Path(source).read_bytes())
+    if isinstance(evaluator, torch.nn.Module):
+        for name, tensor in sorted(evaluator.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def _geometry_evaluator(spec: str, device: str):
     """The frozen 3D evaluator that reads the rollouts (the oracle one would ignore their pixels)."""
     module, _, cls = spec.rpartition(".")
@@ -180,6 +194,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
         for n, s in args.checkpoints
     ]
+    geometry_evaluator = _geometry_evaluator(args.evaluator, args.device)
+    stamp = fingerprint(geometry_evaluator)
+    if run_record.setdefault("evaluator_fingerprint", stamp) != stamp:
+        raise SystemExit(
+            f"the 3D evaluator's code or weights changed since {args.out} was started "
+            f"({run_record['evaluator_fingerprint']} -> {stamp}): its records would mix two evaluators; "
+            "use another --out"
+        )
     # written once everything loaded, so a typo in a checkpoint path leaves no run behind
     args.out.mkdir(parents=True, exist_ok=True)
     run_file.write_text(json.dumps(run_record, indent=2, sort_keys=True) + "\n")
@@ -189,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         sources,
         store,
         settings,
-        _geometry_evaluator(args.evaluator, args.device),
+        geometry_evaluator,
         ProxyVideoQuality(),
         default_rewards({"dtri": {"gamma": args.dtri_gamma}}),
         exhibits_dir=args.out / "exhibits",

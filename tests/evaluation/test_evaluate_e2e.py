@@ -55,7 +55,7 @@ def cli(world, tiny_model, tmp_path_factory):
         "epoch,step,train/reward_trans,train/reward_rot,train/loss\n0,0,-1.0,,0.5\n0,1,,-0.4,\n0,2,-0.5,-0.3,0.4\n"
     )
 
-    def run(out, *extra, seed=0, n=2, figures=False):
+    def run(out, *extra, seed=0, n=2, figures=False, evaluator=_evaluator):
         argv = ["--checkpoints", f"tiny={tiny_model}", "copy-x0", "oracle", "--num-sequences", str(n)]
         argv += ["--rollouts", "2", "--steps", "3", "--batch-size", "2", "--seed", str(seed)]
         argv += ["--out", str(out), "--no-progress", "--num-exhibits", "1", "--train-logs", f"grpo={log}"]
@@ -66,7 +66,7 @@ def cli(world, tiny_model, tmp_path_factory):
                 "build_sources",
                 lambda _, regimes, *a, **k: [s for s in world if s.regime in regimes],
             )
-            mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: _evaluator())
+            mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: evaluator())
             return evaluate_cli.main(argv + list(extra))
 
     return run
@@ -171,3 +171,18 @@ def test_bad_arguments_fail_early_and_leave_no_run(cli, tmp_path):
         evaluate_cli.main(["--counterfactual", "sideways", "--out", str(tmp_path / "t")])
     with pytest.raises(SystemExit, match="unique"):
         evaluate_cli.main(["--checkpoints", "a=copy-x0", "a=oracle", "--out", str(tmp_path / "t")])
+
+
+def test_resume_refuses_a_changed_evaluator(cli, tmp_path):
+    out = tmp_path / "run"
+    cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", n=1)
+
+    def retrained():
+        net = _evaluator()
+        with torch.no_grad():
+            net.pose_head[-1].bias.add_(0.01)
+        return net
+
+    with pytest.raises(SystemExit, match="evaluator's code or weights changed"):
+        cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1, evaluator=retrained)
+    cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1)  # the same one resumes
