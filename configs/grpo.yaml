@@ -59,8 +59,9 @@ model:
     rewards: [trans, rot, dtri, video]
     group_size: 4
     num_steps: 10
-    lr: 2.0e-4
-    kl_beta: 0.01
+    # below the paper's 1e-4: with one context per iteration the first AdamW steps move this small
+    # model far (at 2e-4, three iterations turned every held-out rollout's reading around)
+    lr: 5.0e-5
     val_group_size: 2
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
