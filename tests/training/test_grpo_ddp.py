@@ -2,6 +2,7 @@
 
 import copy
 import json
+import socket
 
 import lightning as L
 import pytest
@@ -53,7 +54,11 @@ def _read(path):
 
 @pytest.mark.distributed
 @pytest.mark.timeout(300)
-def test_two_process_gloo_matches_one_process(tmp_path):
+def test_two_process_gloo_matches_one_process(tmp_path, monkeypatch):
+    with socket.socket() as s:  # a free port: an earlier test's process group may hold the default one
+        s.bind(("127.0.0.1", 0))
+        monkeypatch.setenv("MASTER_PORT", str(s.getsockname()[1]))
+    monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
     torch.manual_seed(0)
     flow = _fit_toy_flow(iters=150)
     kwargs = dict(kl_beta=0.1, num_steps=4, group_size=4, lr=1e-3)

@@ -342,8 +342,12 @@ def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
 
 
 @pytest.mark.parametrize("activation_checkpointing", [False, True])
-def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpointing):
+def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpointing, monkeypatch):
     from lightning.pytorch.strategies import ModelParallelStrategy
+
+    # the strategy starts a one-process group; the environment it leaves must not reach later tests
+    for key in ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK"):
+        monkeypatch.delenv(key, raising=False)
 
     def run(strategy):
         module = _module(
@@ -356,7 +360,11 @@ def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpoint
         return module
 
     plain = run("auto")
-    sharded = run(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
+    try:
+        sharded = run(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     assert type(sharded.world_model).__name__.startswith("FSDP")
     for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
         b = b.full_tensor() if hasattr(b, "full_tensor") else b
