@@ -307,7 +307,7 @@ class _RewardLog(L.Callback):
 def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
     from lightning.pytorch.callbacks import ModelCheckpoint
 
-    from rlwg.training.resumable import ResumableDataLoader
+    from rlwg.data.loader import ResumableDataLoader
 
     def run(max_steps, ckpt_path=None, save=False):
         module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, num_steps=4, group_size=4)

@@ -8,6 +8,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from rlwg.data.loader import ResumableDataLoader
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
 
 EVAL_REGIMES = ("seen", "counterfactual", "unseen")
@@ -101,6 +102,7 @@ class SyntheticDataModule(L.LightningDataModule):
         cache_dir: str | None = None,
         eval_regimes: tuple[str, ...] = EVAL_REGIMES,
         render_device: str = "cpu",
+        shuffle_seed: int = 0,
     ):
         super().__init__()
         for name in (regime, *eval_regimes):
@@ -112,7 +114,7 @@ class SyntheticDataModule(L.LightningDataModule):
             )
         self.save_hyperparameters()
         self.regime, self.eval_regimes = regime, tuple(eval_regimes)
-        self.batch_size, self.num_workers = batch_size, num_workers
+        self.batch_size, self.num_workers, self.shuffle_seed = batch_size, num_workers, shuffle_seed
         self.num = {"train": num_train, "val": num_val, "eval": num_eval}
         self.options = dict(
             height=height,
@@ -138,7 +140,21 @@ class SyntheticDataModule(L.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.regime, "train"), shuffle=True)
+        dataset = self.dataset(self.regime, "train")
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.world_size > 1:
+            # Lightning shards a plain loader with its DistributedSampler
+            return self._loader(dataset, shuffle=True)
+        # the epoch order comes from shuffle_seed alone and the position inside the epoch is saved
+        # in the checkpoint, so a resumed run sees the batches an uninterrupted run would have seen
+        return ResumableDataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=True,
+            seed=self.shuffle_seed,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
 
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.dataset(self.regime, "val"), shuffle=False)
