@@ -207,7 +207,7 @@ class RolloutStrip(Callback):
     Left: each rollout's frames side by side (one row per rollout, its summed reward and advantage
     in the label). Right: the commanded camera path and the 3D evaluator's reading of each rollout,
     seen from above (x right, z forward, metres). Logged to TensorBoard when a TensorBoardLogger
-    is configured, and written as ``rollouts/iter_XXXXXX.png`` under the trainer's log dir.
+    is configured, and written as ``rollouts/iter_<iteration>.png`` under the trainer's log dir.
     """
 
     def __init__(self, every_n: int = 10, max_frames: int = 7) -> None:
