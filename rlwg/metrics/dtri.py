@@ -8,8 +8,9 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
-from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_pair_ratios, _dtri_update
+from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update
 from rlwg.ops.reference import SAMPLING_MODES
+from rlwg.rewards.functional import dtri_ratio
 
 
 class DTRI(Metric):
@@ -58,7 +59,7 @@ class DTRI(Metric):
             depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling
         )  # (N,), (N,)
         if self.per_pair:
-            self.ratios.append(_dtri_pair_ratios(inliers, valid))
+            self.ratios.append(dtri_ratio(inliers, valid))
         else:
             self.inliers += inliers.sum()
             self.valid += valid.sum()

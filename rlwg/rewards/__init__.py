@@ -3,6 +3,7 @@
 from rlwg.rewards.advantage import AdvantageStats, group_advantages
 from rlwg.rewards.functional import (
     dtri_pair_ratios,
+    dtri_ratio,
     dtri_reward,
     rotation_reward,
     translation_reward,
@@ -40,6 +41,7 @@ __all__ = [
     "build_rewards",
     "commanded_poses",
     "dtri_pair_ratios",
+    "dtri_ratio",
     "dtri_reward",
     "group_advantages",
     "register_reward",

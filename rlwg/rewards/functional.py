@@ -81,6 +81,11 @@ def rotation_reward(R_est: Tensor, R_cmd: Tensor) -> Tensor:
     return -so3_geodesic(R_est, R_cmd).sum(dim=1)  # (B,)  r_rot
 
 
+def dtri_ratio(inliers: Tensor, valid: Tensor) -> Tensor:
+    """``DTRI_t = inliers / valid`` of counted pairs, float64, 0 where nothing is valid (CONVENTIONS.md)."""
+    return inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (N,)
+
+
 def dtri_pair_ratios(
     depth: Tensor,
     R_rel: Tensor,
@@ -128,8 +133,7 @@ def dtri_pair_ratios(
         min_depth=min_depth,
         sampling=sampling,
     )  # (B*P,), (B*P,)
-    ratio = inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (B*P,)
-    return ratio.to(dtype).reshape(B, P)  # (B, P)  DTRI_t
+    return dtri_ratio(inliers, valid).to(dtype).reshape(B, P)  # (B, P)  DTRI_t
 
 
 def dtri_reward(

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 from rlwg.ops import dtri_counts
+from rlwg.rewards.functional import dtri_ratio
 
 
 def _pair_intrinsics(K: Tensor, n: int, name: str) -> Tensor:
@@ -45,11 +45,6 @@ def _dtri_update(
     )  # (N,), (N,)
 
 
-def _dtri_pair_ratios(inliers: Tensor, valid: Tensor) -> Tensor:
-    """``DTRI_t = inliers / valid`` per pair, float64, 0 where nothing is valid."""
-    return inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (N,)
-
-
 def _dtri_compute(inliers: Tensor, valid: Tensor) -> Tensor:
     """Pooled ratio ``sum inliers / sum valid`` (0 when nothing is valid), float32."""
     return (inliers.sum().double() / valid.sum().clamp_min(1).double()).float()
@@ -76,5 +71,5 @@ def dtri(
     """
     inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
     if per_pair:
-        return _dtri_pair_ratios(inliers, valid).mean().float()
+        return dtri_ratio(inliers, valid).mean().float()
     return _dtri_compute(inliers, valid)
