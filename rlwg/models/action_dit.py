@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rlwg.models.protocols import check_world_model_inputs
+
 ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
 
 
@@ -268,29 +270,19 @@ class ActionDiT(nn.Module):
         return x.permute(0, 4, 1, 2, 5, 3, 6).reshape(B, C, Tl, h, w)  # (B, C, T', h, w)
 
     def _check_inputs(self, x_t, sigma, context_latent, actions, action_mask) -> None:
-        if x_t.ndim != 5 or x_t.shape[1] != self.latent_channels:
-            raise ValueError(
-                f"x_t must be a latent video (B, {self.latent_channels}, T', h, w), got {tuple(x_t.shape)}"
-            )
-        B, C, Tl, h, w = x_t.shape
-        if h % self.patch_size or w % self.patch_size:
+        if x_t.ndim == 5 and (x_t.shape[3] % self.patch_size or x_t.shape[4] % self.patch_size):
+            h, w = x_t.shape[3:]
             raise ValueError(f"latent size {h}x{w} is not divisible by patch_size {self.patch_size}")
-        if sigma.shape != (B, Tl):
-            raise ValueError(
-                f"sigma must be (B, T') = {(B, Tl)} (one flow time per frame), got {tuple(sigma.shape)}"
-            )
-        if context_latent.ndim != 5 or context_latent.shape[0] != B or context_latent.shape[1] != C:
-            raise ValueError(f"context_latent must be (B, C, 1, h, w), got {tuple(context_latent.shape)}")
-        if context_latent.shape[2] != 1 or context_latent.shape[3:] != (h, w):
-            raise ValueError(
-                f"context_latent must be one latent frame (B, C, 1, {h}, {w}), "
-                f"got {tuple(context_latent.shape)}"
-            )
-        expected = (B, (Tl - 1) * self.temporal_compression, self.action_dim)
-        if actions.shape != expected:
-            raise ValueError(
-                f"actions must be (B, T-1, 6) = {expected} for {Tl} latent frames, got {tuple(actions.shape)}"
-            )
+        B, Tl = x_t.shape[0], x_t.shape[2] if x_t.ndim == 5 else 0
+        check_world_model_inputs(
+            x_t,
+            sigma,
+            context_latent,
+            actions,
+            latent_channels=self.latent_channels,
+            num_actions=(Tl - 1) * self.temporal_compression,
+            action_dim=self.action_dim,
+        )
         if action_mask is not None and (action_mask.shape != (B,) or action_mask.dtype != torch.bool):
             raise ValueError(
                 f"action_mask must be a bool tensor of shape ({B},), "

@@ -37,6 +37,8 @@ import torch
 import torch.nn as nn
 from torch.utils.checkpoint import checkpoint
 
+from rlwg.models.protocols import check_world_model_inputs
+
 try:
     from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
     from diffusers.configuration_utils import ConfigMixin, register_to_config
@@ -342,21 +344,16 @@ class CosmosActionWorldModel(nn.Module):
         return torch.cat([torch.zeros_like(v[:, :, :1]), v[:, :, 1:]], dim=2)  # (B, C, T', h, w)
 
     def _check_inputs(self, x_t, sigma, context_latent, actions, action_mask) -> None:
-        if x_t.ndim != 5 or x_t.shape[1] != self.latent_channels:
-            raise ValueError(f"x_t must be (B, {self.latent_channels}, T', h, w), got {tuple(x_t.shape)}")
-        B, C, Tl, h, w = x_t.shape
-        if tuple(sigma.shape) != (B, Tl):
-            raise ValueError(f"sigma must be (B, T') = {(B, Tl)}, got {tuple(sigma.shape)}")
-        if tuple(context_latent.shape) != (B, C, 1, h, w):
-            raise ValueError(
-                f"context_latent must be (B, C, 1, h, w) = {(B, C, 1, h, w)}, "
-                f"got {tuple(context_latent.shape)}"
-            )
-        if tuple(actions.shape) != (B, self.num_actions, self.action_dim):
-            raise ValueError(
-                f"actions must be (B, {self.num_actions}, {self.action_dim}) (the action MLPs take "
-                f"{self.num_actions} x {self.action_dim}-DoF actions), got {tuple(actions.shape)}"
-            )
+        check_world_model_inputs(
+            x_t,
+            sigma,
+            context_latent,
+            actions,
+            latent_channels=self.latent_channels,
+            num_actions=self.num_actions,
+            action_dim=self.action_dim,
+        )
+        B, _, _, h, w = x_t.shape
         if action_mask is not None and action_mask.shape not in ((B,), (B, self.num_actions)):
             raise ValueError(
                 f"action_mask must be (B,) or (B, {self.num_actions}), got {tuple(action_mask.shape)}"

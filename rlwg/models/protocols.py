@@ -14,6 +14,38 @@ import torch
 from torch import nn
 
 
+def check_world_model_inputs(
+    x_t: torch.Tensor,
+    sigma: torch.Tensor,
+    context_latent: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    latent_channels: int,
+    num_actions: int,
+    action_dim: int,
+) -> None:
+    """The shapes every ``WorldModel.forward`` takes; a model adds its own (patch size, mask) checks."""
+    if x_t.ndim != 5 or x_t.shape[1] != latent_channels:
+        raise ValueError(
+            f"x_t must be a latent video (B, {latent_channels}, T', h, w), got {tuple(x_t.shape)}"
+        )
+    B, C, Tl, h, w = x_t.shape
+    if tuple(sigma.shape) != (B, Tl):
+        raise ValueError(
+            f"sigma must be (B, T') = {(B, Tl)} (one flow time per frame), got {tuple(sigma.shape)}"
+        )
+    if tuple(context_latent.shape) != (B, C, 1, h, w):
+        raise ValueError(
+            f"context_latent must be one latent frame (B, C, 1, h, w) = {(B, C, 1, h, w)}, "
+            f"got {tuple(context_latent.shape)}"
+        )
+    if tuple(actions.shape) != (B, num_actions, action_dim):
+        raise ValueError(
+            f"actions must be (B, T-1, {action_dim}) = {(B, num_actions, action_dim)} for {Tl} latent "
+            f"frames, got {tuple(actions.shape)}"
+        )
+
+
 @runtime_checkable
 class WorldModel(Protocol):
     """Predicts the rectified-flow velocity ``v = eps - x_0`` of a noisy latent video.
