@@ -3,6 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _references import intrinsics, numpy_dtri_ratio
 
 from rlwg.geometry import euler_to_matrix
 from rlwg.rewards import (
@@ -24,38 +25,6 @@ def numpy_translation_reward(t_est, t_cmd, s):
     e = s[:, None, None] * t_est - t_cmd
     sq = (e**2).sum(-1)
     return -(sq.mean(1) + sq[:, -1])
-
-
-def numpy_dtri_pair(d_src, d_tgt, R, t, K_src, K_tgt, gamma, min_depth):
-    """Per-pixel loop over the DTRI rules of CONVENTIONS.md (nearest sampling), float64."""
-    H, W = d_src.shape
-    inl = val = 0
-    for i in range(H):
-        for j in range(W):
-            d = d_src[i, j]
-            if not (np.isfinite(d) and d > 0):
-                continue
-            X = np.array([(j - K_src[0, 2]) / K_src[0, 0] * d, (i - K_src[1, 2]) / K_src[1, 1] * d, d])
-            Xt = R @ X + t
-            z = Xt[2]
-            if not z > min_depth:
-                continue
-            u = K_tgt[0, 0] * Xt[0] / z + K_tgt[0, 2]
-            v = K_tgt[1, 1] * Xt[1] / z + K_tgt[1, 2]
-            uu, vv = math.floor(u + 0.5), math.floor(v + 0.5)
-            if not (0 <= uu < W and 0 <= vv < H):
-                continue
-            s = d_tgt[vv, uu]
-            if not (np.isfinite(s) and s > 0):
-                continue
-            val += 1
-            inl += abs(s - z) / z < gamma
-    return inl / val if val else 0.0
-
-
-def intrinsics(H, W, hfov_deg=70.0):
-    f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
-    return torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
 
 
 # ---- translation -------------------------------------------------------------------------------
@@ -180,7 +149,7 @@ def test_dtri_matches_per_pixel_numpy_loop():
     ref = np.array(
         [
             [
-                numpy_dtri_pair(
+                numpy_dtri_ratio(
                     depth[b, p].numpy(),
                     depth[b, p + 1].numpy(),
                     R_rel[b, p].numpy(),

@@ -1,10 +1,9 @@
 """Rewards and DTRI on the synthetic renderer's exact depths and poses (the oracle evaluator)."""
 
-import math
-
 import numpy as np
 import pytest
 import torch
+from _references import numpy_dtri_ratio
 
 from rlwg.data.synthetic import sample_sequence
 from rlwg.evaluators.oracle import OracleGeometryEvaluator
@@ -13,26 +12,6 @@ from rlwg.metrics import DTRI
 from rlwg.rewards import Evaluation, build_rewards, dtri_pair_ratios, group_advantages
 
 H, W, T, G = 32, 32, 6, 2
-
-
-def numpy_pair_ratio(d_src, d_tgt, R, t, K, gamma):
-    """Per-pixel loop over CONVENTIONS.md's DTRI rules (nearest sampling), float64."""
-    inl = val = 0
-    for i in range(H):
-        for j in range(W):
-            d = d_src[i, j]
-            if not (np.isfinite(d) and d > 0):
-                continue
-            X = R @ np.array([(j - K[0, 2]) / K[0, 0] * d, (i - K[1, 2]) / K[1, 1] * d, d]) + t
-            if not X[2] > 1e-3:
-                continue
-            uu = math.floor(K[0, 0] * X[0] / X[2] + K[0, 2] + 0.5)
-            vv = math.floor(K[1, 1] * X[1] / X[2] + K[1, 2] + 0.5)
-            if not (0 <= uu < W and 0 <= vv < H) or not (np.isfinite(d_tgt[vv, uu]) and d_tgt[vv, uu] > 0):
-                continue
-            val += 1
-            inl += abs(d_tgt[vv, uu] - X[2]) / X[2] < gamma
-    return inl / val if val else 0.0
 
 
 @pytest.fixture(scope="module")
@@ -65,13 +44,13 @@ def test_oracle_dtri_matches_the_per_pixel_reference(batch, scores):
     ref = np.array(
         [
             [
-                numpy_pair_ratio(
+                numpy_dtri_ratio(
                     depth[b, p].numpy(),
                     depth[b, p + 1].numpy(),
                     R_rel[b, p].numpy(),
                     t_rel[b, p].numpy(),
                     K[b].numpy(),
-                    0.03,
+                    K[b].numpy(),
                 )  # fmt: skip
                 for p in range(T - 1)
             ]

@@ -1,4 +1,4 @@
-"""Independent NumPy references and random inputs shared by the metric tests."""
+"""Independent NumPy references and random inputs shared by the metric, reward and ops tests."""
 
 import math
 
@@ -30,6 +30,12 @@ def numpy_dtri_counts(d_src, d_tgt, R, t, K_src, K_tgt, gamma=0.03, min_depth=1e
             val += 1
             inl += abs(s - z) / z < gamma
     return inl, val
+
+
+def numpy_dtri_ratio(d_src, d_tgt, R, t, K_src, K_tgt, gamma=0.03, min_depth=1e-3):
+    """``DTRI_t`` of one pair from the per-pixel loop, 0 when nothing is valid."""
+    inl, val = numpy_dtri_counts(d_src, d_tgt, R, t, K_src, K_tgt, gamma, min_depth)
+    return inl / val if val else 0.0
 
 
 def intrinsics(H, W, hfov_deg=70.0, dtype=torch.float64):
