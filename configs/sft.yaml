@@ -20,6 +20,13 @@ model:
   class_path: rlwg.training.SFTModule
   init_args:
     world_model: ActionDiT_CPU
+    # EDM preconditioning around the context frame (rlwg.models.ActionDiT docstring): the model
+    # starts from "x0 plus a residual of std 0.5", the measured RMS frame change of `seen` clips
+    # in [-1, 1] units; sigma_data = residual_std makes the loss unit-weighted in the raw output.
+    world_model_kwargs:
+      parametrisation: context_edm
+      residual_std: 0.5
+    sigma_data: 0.5
     action_dropout: 0.1
     ema_decay: 0.999
     val_num_rollouts: 4

@@ -130,8 +130,9 @@ def _state_from_lightning(ckpt: dict[str, Any], path: Path) -> list[dict[str, to
 def load_world_model(spec: str, device: str | torch.device = "cpu") -> nn.Module:
     """A world model from a shipped name (``sft_default``), an exported ``.safetensors`` or a ``.ckpt``.
 
-    A Lightning checkpoint (SFTModule / GRPOModule) does not record the model's preset, so every preset of
-    ``ACTIONDIT_PRESETS`` is tried against its weights and the one that loads strictly is used.
+    A Lightning checkpoint that records ``world_model_config`` (SFTModule, GRPOModule) is rebuilt from it;
+    for an older one every preset of ``ACTIONDIT_PRESETS`` is tried against its weights and the one that
+    loads strictly is used (which cannot tell constructor options such as ``parametrisation`` apart).
     """
     from rlwg.models import ACTIONDIT_PRESETS, load_pretrained
 
@@ -141,6 +142,12 @@ def load_world_model(spec: str, device: str | torch.device = "cpu") -> nn.Module
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} not found")
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if "world_model_config" in ckpt:
+        # the module recorded the architecture and its constructor arguments (parametrisation too):
+        # rebuild exactly that rather than guess a preset
+        from rlwg.training.common import load_world_model as load_recorded
+
+        return load_recorded(path, device=device)
     hp = ckpt.get("hyper_parameters", {}) or {}
     presets = [hp["preset"]] if hp.get("preset") in ACTIONDIT_PRESETS else list(ACTIONDIT_PRESETS)
     for state in _state_from_lightning(ckpt, path):

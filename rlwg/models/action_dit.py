@@ -23,6 +23,7 @@ from torch import nn
 from rlwg.models.protocols import check_world_model_inputs
 
 ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
+PARAMETRISATIONS = ("velocity", "context_edm")
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -172,6 +173,21 @@ class ActionDiT(nn.Module):
     ``spatial_compression`` and ``temporal_compression`` describe the autoencoder whose latents the
     model works on (1 and 1 for ``PixelAutoencoder``); they fix ``latent_shape`` and how many
     actions share one latent frame.
+
+    ``parametrisation`` says what the network's raw output ``F`` means; the model always returns a
+    velocity, so samplers and losses are unaffected:
+
+    - ``"velocity"``: ``v = F`` (plain rectified-flow velocity prediction).
+    - ``"context_edm"``: EDM preconditioning around the context frame. Each generated frame is
+      modelled as ``x0 = c + r`` with ``c`` the clean context latent and a residual ``r`` of std
+      ``residual_std``; ``y = x_t - (1 - t) c = (1 - t) r + t eps`` then gives the linear estimate
+      ``x0_skip = c + k y`` with ``k = (1 - t) s^2 / ((1 - t)^2 s^2 + t^2)``, whose error has std
+      ``c_out = s t / sqrt((1 - t)^2 s^2 + t^2)``. The network predicts the normalised rest:
+      ``x0_hat = x0_skip + c_out F`` and ``v = (x_t - x0_hat) / t``. At ``F = 0`` the model
+      already samples "copy x_0" at high noise and keeps ``x_t`` at low noise, so a small patch
+      embedding does not have to carry every pixel of the context through the transformer. With
+      the SFT loss's EDM weighting at ``sigma_data = residual_std``, the velocity loss equals
+      ``||F - F_target||^2`` with a unit-variance target.
     """
 
     prediction_type = "velocity"
@@ -189,6 +205,8 @@ class ActionDiT(nn.Module):
         action_dim: int = 6,
         spatial_compression: int = 1,
         temporal_compression: int = 1,
+        parametrisation: str = "velocity",
+        residual_std: float = 0.5,
     ):
         super().__init__()
         # The constructor arguments, so that exported weights can rebuild the model (pretrained.py).
@@ -196,9 +214,16 @@ class ActionDiT(nn.Module):
             latent_channels=latent_channels, patch_size=patch_size, dim=dim, depth=depth, heads=heads,
             mlp_ratio=mlp_ratio, attention=attention, adaln_rank=adaln_rank, action_dim=action_dim,
             spatial_compression=spatial_compression, temporal_compression=temporal_compression,
+            parametrisation=parametrisation, residual_std=residual_std,
         )  # fmt: skip
         if attention not in ATTENTION_AXES:
             raise ValueError(f"attention must be one of {sorted(ATTENTION_AXES)}, got {attention!r}")
+        if parametrisation not in PARAMETRISATIONS:
+            raise ValueError(f"parametrisation must be one of {PARAMETRISATIONS}, got {parametrisation!r}")
+        if not residual_std > 0:
+            raise ValueError(f"residual_std must be > 0, got {residual_std}")
+        self.parametrisation = parametrisation
+        self.residual_std = float(residual_std)
         self.latent_channels = latent_channels
         self.patch_size = patch_size
         self.dim = dim
@@ -312,8 +337,29 @@ class ActionDiT(nn.Module):
         c = self.t_embedder(sigma) + a  # (B, T', D)
         for block in self.blocks:
             tokens = block(tokens, c, a_mod)  # (B, T', N, D)
-        out = self.final_layer(tokens, c)  # (B, T', N, p*p*C)
-        return self.unpatchify(out, h, w).to(x_t.dtype)  # (B, C, T', h, w)
+        out = self.unpatchify(self.final_layer(tokens, c), h, w)  # (B, C, T', h, w)
+        if self.parametrisation == "context_edm":
+            out = self._context_edm_velocity(out, x_t, sigma, context_latent)
+        return out.to(x_t.dtype)  # (B, C, T', h, w)
+
+    def _context_edm_velocity(
+        self, F_out: torch.Tensor, x_t: torch.Tensor, sigma: torch.Tensor, context: torch.Tensor
+    ) -> torch.Tensor:
+        """Raw output ``F (B, C, T', h, w)`` -> velocity under the ``context_edm`` preconditioning (fp32).
+
+        Frames at ``t = 0`` (the clean context) get ``v = 0``: their velocity is never used.
+        """
+        t = sigma.float()[:, None, :, None, None]  # (B, 1, T', 1, 1)
+        s2 = self.residual_std**2
+        denom = (1 - t).square() * s2 + t.square()  # (B, 1, T', 1, 1)
+        k = (1 - t) * s2 / denom
+        c_out = self.residual_std * t / denom.sqrt()
+        c = context.float()[:, :, :1]  # (B, C, 1, h, w), broadcast over frames
+        x = x_t.float()
+        x0_hat = c + k * (x - (1 - t) * c) + c_out * F_out.float()  # (B, C, T', h, w)
+        positive = t > 0
+        v = (x - x0_hat) / torch.where(positive, t, torch.ones_like(t))
+        return torch.where(positive, v, torch.zeros_like(v))  # (B, C, T', h, w)
 
 
 def ActionDiT_CPU(**overrides) -> ActionDiT:

@@ -97,6 +97,8 @@ class SFTModule(L.LightningModule):
     Args:
         world_model: a ``WorldModel``, a preset name of ``ACTIONDIT_PRESETS`` (fresh weights), or the
             name or path of exported weights to fine-tune (``rlwg.models.load_pretrained``).
+        world_model_kwargs: constructor overrides for a preset (e.g. ``parametrisation``); an
+            error for exported weights, whose architecture is fixed.
         autoencoder: frozen; default ``PixelAutoencoder``.
         lr, weight_decay, betas, eps: AdamW (paper defaults), constant learning rate after
             ``warmup_steps`` of linear warm-up (0: none, the paper).
@@ -111,6 +113,7 @@ class SFTModule(L.LightningModule):
     def __init__(
         self,
         world_model: nn.Module | str = "ActionDiT_CPU",
+        world_model_kwargs: dict | None = None,
         autoencoder: nn.Module | None = None,
         lr: float = ADAMW_DEFAULTS["lr"],
         weight_decay: float = ADAMW_DEFAULTS["weight_decay"],
@@ -137,7 +140,13 @@ class SFTModule(L.LightningModule):
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
-                world_model = build_world_model(world_model)
+                world_model = build_world_model(world_model, world_model_kwargs)
+            elif world_model_kwargs:
+                raise ValueError(
+                    f"world_model_kwargs {sorted(world_model_kwargs)} only apply to a preset "
+                    f"({sorted(ACTIONDIT_PRESETS)}); {world_model!r} names exported weights, whose "
+                    "architecture is fixed"
+                )
             else:
                 world_model = load_pretrained(world_model).train()
         self.world_model = world_model
@@ -269,7 +278,13 @@ def _stack(dataset, n: int) -> dict[str, torch.Tensor]:
 
 
 def evaluate_regimes(
-    model, *, num: int = 16, split: str = "eval", cache_dir: str | None = "runs/cache", **sampler
+    model,
+    *,
+    num: int = 16,
+    split: str = "eval",
+    cache_dir: str | None = "runs/cache",
+    device: str | torch.device = "cpu",
+    **sampler,
 ) -> list[dict]:
     """PSNR of ODE rollouts against the true render, per regime, beside the copy-x_0 baseline.
 
@@ -281,6 +296,8 @@ def evaluate_regimes(
 
     ae = PixelAutoencoder()
     data = {r: _stack(SyntheticSequenceDataset(r, split, num, cache_dir=cache_dir), num) for r in EVAL_ROWS}
+    data = {r: {k: v.to(device) for k, v in d.items()} for r, d in data.items()}
+    model = model.to(device)
     out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], **sampler) for r, d in data.items()}
     seen, mirrored = data["seen"], data["counterfactual"]
     if not torch.equal(seen["frames"][:, 0], mirrored["frames"][:, 0]):
@@ -313,6 +330,7 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--shift", type=float, default=DEFAULT_SHIFT)
     p.add_argument("--cfg-scale", type=float, nargs="+", default=[0.0])
     p.add_argument("--cache-dir", default="runs/cache")
+    p.add_argument("--device", default="cpu", help="where the rollouts run, e.g. cuda")
     a = p.parse_args(args)
     model = load_world_model(a.weights)
     print("| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |")
@@ -324,6 +342,7 @@ def main(args: list[str] | None = None) -> None:
                 num=a.num,
                 split=a.split,
                 cache_dir=a.cache_dir,
+                device=a.device,
                 num_steps=steps,
                 shift=a.shift,
                 cfg_scale=cfg,

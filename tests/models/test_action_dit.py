@@ -200,3 +200,85 @@ def test_factorised_block_matches_a_naive_space_then_time_reference():
             + fc2.bias
         )
     torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-10)
+
+
+def _fresh_context_edm(s=0.5):
+    # A fresh model (adaLN-Zero, zero output layer) has F = 0: only the preconditioning acts.
+    return ActionDiT(patch_size=4, dim=32, depth=1, heads=2, parametrisation="context_edm", residual_std=s)
+
+
+def test_context_edm_at_zero_output_is_the_gaussian_posterior_mean():
+    # Independent float64 reference: x0 = c + r, r ~ N(0, s^2), x_t = (1 - t) x0 + t eps, so
+    # E[x0 | x_t, c] = c + (1 - t) s^2 / ((1 - t)^2 s^2 + t^2) * (x_t - (1 - t) c).
+    s = 0.5
+    model = _fresh_context_edm(s).eval()
+    x, sigma, ctx, actions = _inputs(2, 3, 5, 8, 8)
+    sigma[:, 1:] = torch.tensor([0.05, 0.3, 0.7, 1.0])
+    with torch.no_grad():
+        v = model(x, sigma, ctx, actions).double()
+    t = sigma.double()[:, None, :, None, None]
+    x64, c64 = x.double(), ctx.double()
+    posterior = c64 + (1 - t) * s**2 / ((1 - t) ** 2 * s**2 + t**2) * (x64 - (1 - t) * c64)
+    x0_from_v = x64 - t * v  # x0 implied by a velocity at time t
+    torch.testing.assert_close(x0_from_v[:, :, 1:], posterior[:, :, 1:], rtol=1e-5, atol=1e-5)
+    assert torch.equal(v[:, :, 0], torch.zeros_like(v[:, :, 0]))  # the clean context frame
+
+
+def test_context_edm_zero_output_ode_samples_context_plus_scaled_noise():
+    # Known exact answer: the probability-flow ODE of the Gaussian prior maps eps to c + s * eps.
+    from rlwg.diffusion import ode_step
+
+    s = 0.5
+    model = _fresh_context_edm(s).eval()
+    _, _, ctx, actions = _inputs(1, 3, 5, 8, 8)
+    eps = torch.randn(1, 3, 5, 8, 8, dtype=torch.float64)
+    x = torch.cat([ctx.double(), eps[:, :, 1:]], dim=2)
+    ts = torch.linspace(1.0, 0.0, 2001, dtype=torch.float64)
+    with torch.no_grad():
+        for k in range(len(ts) - 1):
+            sigma = torch.full((1, 5), float(ts[k]))
+            sigma[:, 0] = 0
+            v = model(x.float(), sigma, ctx, actions).double()
+            x = ode_step(v, x, ts[k], ts[k + 1]).x_next
+    expected = ctx.double() + s * eps
+    torch.testing.assert_close(x[:, :, 1:], expected[:, :, 1:], rtol=0, atol=5e-3)
+
+
+def test_context_edm_loss_is_unit_weighted_in_the_raw_output():
+    # With EDM weighting at sigma_data = s, weight * ||v_hat - v||^2 = ||F - F_target||^2, where the
+    # raw-output target is (x0 - x0_skip) / c_out (computed here from its definition in float64).
+    from rlwg.training.sft import edm_velocity_weight
+
+    s = 0.4
+    model = _randomise(_fresh_context_edm(s))
+    x0 = torch.randn(2, 3, 5, 8, 8)
+    eps = torch.randn_like(x0)
+    t = torch.tensor([0.2, 0.8])
+    sigma = t[:, None].repeat(1, 5)
+    sigma[:, 0] = 0
+    x_t = (1 - sigma[:, None, :, None, None]) * x0 + sigma[:, None, :, None, None] * eps
+    _, _, _, actions = _inputs(2, 3, 5, 8, 8)
+    with torch.no_grad():
+        v_hat = model(x_t, sigma, x0[:, :, :1], actions).double()
+        model.parametrisation = "velocity"  # the same network's raw output F
+        F_raw = model(x_t, sigma, x0[:, :, :1], actions).double()
+    tt = t.double()[:, None, None, None, None]
+    c, X0, Xt = x0[:, :, :1].double(), x0.double(), x_t.double()
+    denom = (1 - tt) ** 2 * s**2 + tt**2
+    skip = c + (1 - tt) * s**2 / denom * (Xt - (1 - tt) * c)
+    F_target = (X0 - skip) / (s * tt / denom.sqrt())
+    lhs = edm_velocity_weight(t.double(), s)[:, None, None, None, None] * (v_hat - (eps.double() - X0)) ** 2
+    rhs = (F_raw - F_target) ** 2
+    torch.testing.assert_close(lhs[:, :, 1:], rhs[:, :, 1:], rtol=1e-4, atol=1e-4)
+
+
+def test_context_edm_round_trips_through_save_pretrained(tmp_path):
+    model = _randomise(_fresh_context_edm(0.3))
+    save_pretrained(model, tmp_path / "m", dtype=torch.float32)
+    loaded = load_pretrained(tmp_path / "m").eval()
+    assert loaded.parametrisation == "context_edm" and loaded.residual_std == 0.3
+    x, sigma, ctx, actions = _inputs(1, 3, 5, 8, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x, sigma, ctx, actions), model(x, sigma, ctx, actions))
+    with pytest.raises(ValueError, match="parametrisation"):
+        ActionDiT(parametrisation="x0")

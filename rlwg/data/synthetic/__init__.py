@@ -1,7 +1,12 @@
 """The embedded synthetic navigation world: procedural scenes, an exact ray-casting renderer (RGB and
 z-depth), navigation trajectories, the seen / counterfactual / unseen regimes and their data module."""
 
-from rlwg.data.synthetic.dataset import EVAL_REGIMES, SyntheticDataModule, SyntheticSequenceDataset
+from rlwg.data.synthetic.dataset import (
+    EVAL_REGIMES,
+    PreloadedSequences,
+    SyntheticDataModule,
+    SyntheticSequenceDataset,
+)
 from rlwg.data.synthetic.regimes import (
     REGIMES,
     Regime,
@@ -23,6 +28,7 @@ from rlwg.data.synthetic.trajectory import (
 )
 
 __all__ = [
+    "PreloadedSequences",
     "EVAL_REGIMES",
     "FAMILIES",
     "MOTION_STYLES",

@@ -2,6 +2,8 @@
 
 import hashlib
 import json
+import os
+import threading
 from pathlib import Path
 
 import lightning as L
@@ -71,10 +73,46 @@ class SyntheticSequenceDataset(Dataset):
             return torch.load(path, weights_only=True)
         sample = sample_sequence(self.regime, self.split, index, device=self.device, **self.options)
         if path is not None:
-            tmp = path.with_suffix(".tmp")
+            # a name of this process and thread: several processes may render the same index at once
+            tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
             torch.save(sample, tmp)
             tmp.replace(path)  # atomic, so parallel workers never read a half-written file
         return sample
+
+
+class PreloadedSequences(Dataset):
+    """Every item of ``dataset`` held in memory, frames as 8-bit video (what a camera gives).
+
+    Loads (renders or reads from the cache) each item once, with ``threads`` threads, and keeps only
+    ``keys``. ``frames`` are stored as ``uint8`` (``round(255 x)``, so a quarter of the float32 memory;
+    values come back within ``1 / 510`` of the originals) and returned as float32 in [0, 1]; the other
+    keys are kept as they are. It removes file reads from training: a 10 000-clip 64 x 64 set is
+    1.6 GB of frames.
+    """
+
+    def __init__(self, dataset: Dataset, keys: tuple[str, ...] = ("frames", "actions"), threads: int = 8):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if "frames" not in keys:
+            raise ValueError(f"keys must include 'frames', got {keys}")
+        n = len(dataset)
+        with ThreadPoolExecutor(max(1, threads)) as pool:
+            items = list(pool.map(dataset.__getitem__, range(n)))
+        missing = [k for k in keys if k not in items[0]]
+        if missing:
+            raise KeyError(f"the dataset's items have no {missing}; they have {sorted(items[0])}")
+        self.keys = tuple(keys)
+        self.data = {k: torch.stack([item[k] for item in items]) for k in keys if k != "frames"}
+        frames = torch.stack([item["frames"] for item in items])  # (N, T, 3, H, W) float
+        self.data["frames"] = frames.clamp(0, 1).mul(255).round().to(torch.uint8)
+
+    def __len__(self) -> int:
+        return self.data["frames"].shape[0]
+
+    def __getitem__(self, index: int) -> dict:
+        out = {k: v[index] for k, v in self.data.items()}
+        out["frames"] = out["frames"].float() / 255.0  # (T, 3, H, W)
+        return out
 
 
 class SyntheticDataModule(L.LightningDataModule):
@@ -83,6 +121,8 @@ class SyntheticDataModule(L.LightningDataModule):
     ``train`` and ``val`` draw from disjoint scene seeds of ``regime``; the test loaders (``eval`` split,
     ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both. ``render_device="cuda"``
     renders on the GPU (then keep ``num_workers=0``: CUDA does not survive forked workers).
+    ``preload=True`` holds the train split in memory (``PreloadedSequences``: frames as 8-bit video,
+    only ``frames`` and ``actions``), for fast GPU training from a pre-rendered ``cache_dir``.
     """
 
     def __init__(
@@ -103,6 +143,7 @@ class SyntheticDataModule(L.LightningDataModule):
         eval_regimes: tuple[str, ...] = EVAL_REGIMES,
         render_device: str = "cpu",
         shuffle_seed: int = 0,
+        preload: bool = False,
     ):
         super().__init__()
         for name in (regime, *eval_regimes):
@@ -115,6 +156,7 @@ class SyntheticDataModule(L.LightningDataModule):
         self.save_hyperparameters()
         self.regime, self.eval_regimes = regime, tuple(eval_regimes)
         self.batch_size, self.num_workers, self.shuffle_seed = batch_size, num_workers, shuffle_seed
+        self.preload = preload
         self.num = {"train": num_train, "val": num_val, "eval": num_eval}
         self.options = dict(
             height=height,
@@ -141,6 +183,8 @@ class SyntheticDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         dataset = self.dataset(self.regime, "train")
+        if self.preload:
+            dataset = PreloadedSequences(dataset)
         trainer = getattr(self, "trainer", None)
         if trainer is not None and trainer.world_size > 1:
             # Lightning shards a plain loader with its DistributedSampler

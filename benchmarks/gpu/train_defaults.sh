@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# One H100 call that trains the two shipped networks side by side (about 9.5 minutes wall):
+#   - the SFT world model (configs/sft.yaml, issue 6) in two variants, A = the config as it is
+#     (context_edm parametrisation, fresh weights) and B = the previous shipped model fine-tuned further
+#     (velocity parametrisation), both on clips pre-rendered into one cache and held in memory;
+#   - TinyGeometryNet (configs/evaluator.yaml, issue 7), see benchmarks/gpu/evaluator_job.sh.
+# Run from the repo root on the device machine with $OUT set; lightning/jsonargparse wheels in .whl/.
+#   bash benchmarks/gpu/train_defaults.sh
+set -u
+export PYTHONUNBUFFERED=1 RLWG_DISABLE_EXT=1 PYTHONPATH=/tmp/site:$PWD
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+SFT_TIME=${SFT_TIME:-00:00:06:00}
+RENDER_S=${RENDER_S:-75}
+ACCEL=${ACCEL:-gpu}         # ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:20 RENDER_S=5: a CPU smoke run
+PREC=${PREC:-bf16-mixed}
+RDEV=${RDEV:-cuda}
+EVAL_NUM=${EVAL_NUM:-32}
+CACHE=/tmp/cache
+mkdir -p $OUT/sft_A $OUT/sft_B $OUT/ev $OUT/logs
+nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt
+python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)" >> $OUT/logs/gpu.txt
+T0=$(date +%s)
+
+# 1. the evaluator trains in the background for the whole call
+( bash benchmarks/gpu/evaluator_job.sh $OUT/ev > $OUT/logs/evaluator.log 2>&1 ) &
+EV=$!
+
+# 2. SFT clips: 2 GPU + 5 CPU renderers fill one contiguous prefix of the seen/train cache
+P=7
+R=()
+for j in 0 1; do
+  python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $RENDER_S --device $RDEV &
+  R+=($!)
+done
+for j in 2 3 4 5 6; do
+  OMP_NUM_THREADS=1 python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $RENDER_S --device cpu &
+  R+=($!)
+done
+wait "${R[@]}"
+N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count)
+echo "[train_defaults] $N clips cached after $(( $(date +%s) - T0 )) s" | tee $OUT/logs/sft_data.txt
+
+# 3. the two SFT runs, side by side
+sft() {  # name, extra overrides...
+  local name=$1; shift
+  python3 -m rlwg.fit --config configs/sft.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
+    --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
+    --trainer.val_check_interval 1000 --trainer.enable_progress_bar false \
+    --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
+    --data.init_args.num_train $N --data.init_args.preload true --data.init_args.batch_size 128 \
+    --data.init_args.num_workers 2 --data.init_args.cache_dir $CACHE \
+    --model.init_args.warmup_steps 300 --model.init_args.val_num_rollouts 8 \
+    --model.init_args.export_path $OUT/sft_$name/sft_default "$@" > $OUT/logs/sft_$name.log 2>&1
+}
+sft A --model.init_args.lr 3e-4 &
+A=$!
+sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
+  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 1.0 &
+B=$!
+wait $A $B
+echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
+
+# 4. PSNR against the true render, both variants, held-out scenes, on the GPU
+R=()
+for name in A B; do
+  python3 -m rlwg.training.sft --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
+    --num-steps 10 --cfg-scale 0 7 --device $RDEV --cache-dir /tmp/evalcache > $OUT/sft_$name/psnr_eval.md 2>$OUT/logs/psnr_$name.err &
+  R+=($!)
+done
+wait "${R[@]}"
+echo "[train_defaults] SFT eval done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
+wait $EV
+echo "[train_defaults] all done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
+cd $OUT && for d in sft_A sft_B ev logs; do tar czf $d.tgz $d && rm -rf $d; done; ls -la $OUT
