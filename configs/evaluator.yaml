@@ -1,17 +1,21 @@
 # TinyGeometryNet, the embedded 3D evaluator (issue 7), trained on the synthetic world's exact depth
-# and poses. The shipped rlwg/weights/tiny_geometry.* come from this file on one H100:
-#   python -m rlwg.fit --config configs/evaluator.yaml
-# (a 3.75-minute, time-bounded run; see benchmarks/results/evaluators.md for the figures).
+# and poses. One H100 (sharing it with a light SFT run and ~10 of its 16 CPU cores), 7.75 minutes:
+#   python -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_dir DIR
+# (writes DIR/tiny_geometry.safetensors + .json; the default export_dir is the shipped rlwg/weights).
+# Fresh clips per step: 2 from the 6 CPU render workers (indices [0, 500000) of each regime's train
+# split) plus up to 16 rendered on the GPU by 2 background threads (indices [500000, 1000000), their
+# scenes built by 2 forked processes); the rest of the 112-clip batch comes from a 24000-clip GPU
+# replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluators.report`
+# on the exported weights.
+# See benchmarks/results/evaluators.md for the figures of each run.
 seed_everything: 0
 trainer:
   accelerator: auto
   devices: 1
   precision: bf16-mixed
-  max_time: "00:00:03:45"
+  max_time: "00:00:07:45"
   max_epochs: -1
-  val_check_interval: 1000
-  check_val_every_n_epoch: null
-  limit_val_batches: 2
+  limit_val_batches: 0
   num_sanity_val_steps: 0
   log_every_n_steps: 50
   enable_checkpointing: false
@@ -20,16 +24,24 @@ trainer:
 model:
   class_path: rlwg.training.evaluator.EvaluatorModule
   init_args:
-    schedule_seconds: 215
-    replay_size: 16000
-    replay_batch: 96
+    schedule_seconds: 455
+    depth_loss: split
+    w_clip_scale: 1.0
+    w_frame_scale: 1.0
+    w_temporal: 2.0
+    replay_size: 24000
+    batch_total: 112
+    render_threads: 2
+    render_builders: 2
+    render_per_step: 16
+    render_queue: 256
     export_dir: rlwg/weights
     print_every: 250
 data:
   class_path: rlwg.training.evaluator.EvaluatorDataModule
   init_args:
     regimes: [seen, unseen]
-    num_train: 1000000
+    num_train: 500000
     num_val: 32
-    batch_size: 16
-    num_workers: 14
+    batch_size: 2
+    num_workers: 6

@@ -3,7 +3,8 @@
 Scores TinyGeometryNet (shipped weights, or ``--weights DIR/NAME``) on fresh clips of the synthetic
 world's ``eval`` split (seeds disjoint from every training split) per regime, clean and under blur and
 noise of growing strength, plus the fraction of pure-noise videos it calls valid; prints a table and
-writes JSON.
+writes JSON (``--out``) and markdown tables (``--markdown``). ``--compare-network`` adds the
+network-only figures (refinement off) on the clean clips.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -54,6 +56,32 @@ def evaluate(
     return rows
 
 
+COLUMNS = ("rot_err_last_deg", "trans_err_last_frac", "depth_absrel", "depth_coverage", "dtri_self", "valid")
+
+
+def markdown(result: dict) -> str:
+    """The figures of :func:`main`'s result as markdown tables (one row per regime and condition)."""
+    head = "| evaluator | regime | condition | clips | " + " | ".join(COLUMNS) + " |"
+    lines = [
+        f"# TinyGeometryNet figures: `{result['weights']}`",
+        "",
+        f"Device {result['device']}; fresh `eval` clips; pure noise valid fraction "
+        f"{result['pure_noise_valid_fraction']:.3f}; meta: {json.dumps(result.get('meta', {}))}",
+        "",
+        head,
+        "|" + "---|" * (4 + len(COLUMNS)),
+    ]
+    tables = [("shipped (network + refinement)", result["regimes"])]
+    if "network_only" in result:
+        tables.append(("network only", result["network_only"]))
+    for name, regimes in tables:
+        for regime, rows in regimes.items():
+            for cond, row in rows.items():
+                cells = " | ".join(f"{row[c]:.4f}" for c in COLUMNS)
+                lines.append(f"| {name} | {regime} | {cond} | {result['num_clips']} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m rlwg.evaluators.report", description=__doc__.splitlines()[0])
     p.add_argument(
@@ -66,27 +94,45 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--blur", type=float, nargs="*", default=LEVELS["blur"], help="blur sigmas, pixels")
     p.add_argument("--noise", type=float, nargs="*", default=LEVELS["noise"], help="noise sigmas")
     p.add_argument("--out", default=None, help="write the figures as JSON here")
+    p.add_argument("--markdown", default=None, help="write the figures as markdown tables here")
+    p.add_argument(
+        "--compare-network", action="store_true", help="also score the network alone (no refinement), clean"
+    )
     args = p.parse_args(argv)
     weights = Path(args.weights)
     net = load_pretrained(weights.name, device=args.device, directory=weights.parent)
     result = {"weights": str(weights), "num_clips": args.num, "device": args.device, "regimes": {}}
+    meta_path = weights.parent / f"{weights.name}.json"
+    meta = json.loads(meta_path.read_text())
+    result["meta"] = {
+        k: meta[k] for k in ("train_seconds", "trained_steps", "clips_seen", "fresh_clips") if k in meta
+    }
+    bare = None
+    if args.compare_network:
+        bare = load_pretrained(weights.name, device=args.device, directory=weights.parent)
+        bare.config = replace(bare.config, refine_iters=())
+        result["network_only"] = {}
     for regime in args.regimes:
         start = time.time()
         clips = load_clips(regime, args.num, args.device, args.workers)
         result["regimes"][regime] = evaluate(
             net, clips, {"clean": [0.0], "blur": args.blur, "noise": args.noise}
         )
+        if bare is not None:
+            result["network_only"][regime] = evaluate(bare, clips, {"clean": [0.0]})
         print(f"{regime}: {args.num} clips in {time.time() - start:.1f} s")
     noise = torch.rand(args.num, 13, 3, 64, 64, generator=torch.Generator().manual_seed(1)).to(args.device)
     result["pure_noise_valid_fraction"] = float(net(noise).valid.float().mean())
-    cols = ["rot_err_last_deg", "trans_err_last_frac", "depth_absrel", "depth_coverage", "dtri_self", "valid"]
-    print(f"{'regime':8s} {'condition':10s} " + " ".join(f"{c:>19s}" for c in cols))
-    for regime, rows in result["regimes"].items():
-        for cond, row in rows.items():
-            print(f"{regime:8s} {cond:10s} " + " ".join(f"{row[c]:19.4f}" for c in cols))
+    print(f"{'regime':8s} {'condition':10s} " + " ".join(f"{c:>19s}" for c in COLUMNS))
+    for name, regimes in (("", result["regimes"]), ("net ", result.get("network_only", {}))):
+        for regime, rows in regimes.items():
+            for cond, row in rows.items():
+                print(f"{name + regime:8s} {cond:10s} " + " ".join(f"{row[c]:19.4f}" for c in COLUMNS))
     print(f"pure noise: valid fraction {result['pure_noise_valid_fraction']:.3f}")
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))
+    if args.markdown:
+        Path(args.markdown).write_text(markdown(result))
     return result
 
 

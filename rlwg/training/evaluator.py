@@ -3,19 +3,35 @@
 Each step takes a batch of rendered sequences (frames, exact z-depth, poses relative to frame 0),
 mirrors half of the clips (horizontal flip with the reflected poses, so the net is not biased to the
 training regime's left turns), degrades the frames as generated video is degraded (colour jitter,
-blur, JPEG, noise), and regresses log-depth (L1 + gradient matching), each frame's pose relative to
-frame 0 and the consecutive relative poses (rotation geodesic, translation L1). A device-side replay
-buffer reuses every rendered clip a few times under fresh augmentations, so that the GPU does not
-wait for the CPU renderer. Training is time-bounded (``trainer.max_time``); the learning rate
-follows a cosine over ``schedule_seconds`` of wall-clock time. At the end of fit the frozen net is
-exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
+blur, JPEG, noise), and regresses log-depth, each frame's pose relative to frame 0 and the
+consecutive relative poses (rotation geodesic, translation L1).
+
+The depth loss is split (``depth_loss="split"``, :func:`depth_loss_terms`) into the clip-wide scale
+(mean log error of the clip), the per-frame scale's deviation from it, and the scale-free rest (L1 of
+the log error around the clip mean, plus gradient matching), so that the one number a monocular
+net finds hardest (the metric scale) no longer competes with the frame-to-frame consistency that
+DTRI measures; :func:`temporal_depth_loss` asks the log error itself to stay constant along the true
+correspondences of consecutive frames.
+
+Data: fresh clips from the CPU render workers of the data loader, plus (``gpu_render_threads > 0``)
+clips rendered on the training device by background threads (:class:`DeviceClipSource`), plus a
+device-side replay buffer that reuses every rendered clip a few times under fresh augmentations, so
+that the GPU does not wait for the renderers. Training is time-bounded (``trainer.max_time``); the
+learning rate follows a cosine over ``schedule_seconds`` of wall-clock time. At the end of fit the
+frozen net is exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import math
+import multiprocessing
+import queue
+import random
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import lightning as L
@@ -24,11 +40,14 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader
 
-from rlwg.data.synthetic import SyntheticDataModule
+from rlwg.data.synthetic import Scene, SyntheticDataModule, build_sequence, default_intrinsics, render
+from rlwg.data.synthetic.regimes import SEED_BLOCK
 from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
 from rlwg.evaluators.tiny_geometry import TinyGeometryConfig, TinyGeometryNet, save_pretrained
-from rlwg.geometry import consecutive_relative_poses
+from rlwg.geometry import backproject, consecutive_relative_poses, project
+
+CLIP_KEYS = ("frames", "depth", "R", "t")
 
 
 @dataclass(frozen=True)
@@ -68,6 +87,230 @@ def log_depth_loss(log_pred: Tensor, depth: Tensor) -> Tensor:
     gy = (err[..., 1:, :] - err[..., :-1, :]).abs() * oky  # (B, T, H-1, W)
     grad = (gx.sum() + gy.sum()) / (okx.sum() + oky.sum()).clamp_min(1)
     return l1 + grad
+
+
+def _masked_mean(x: Tensor, ok: Tensor, dims: tuple[int, ...]) -> Tensor:
+    """Mean of ``x`` over ``dims`` where ``ok`` (0 where nothing is valid)."""
+    return (x * ok).sum(dims) / ok.sum(dims).clamp_min(1)
+
+
+def depth_loss_terms(log_pred: Tensor, depth: Tensor) -> dict[str, Tensor]:
+    """The log-depth error ``e = log_pred - log depth`` of ``(B, T, H, W)`` maps split into scalars:
+
+    - ``clip_scale``: mean over clips of ``|m_c|``, ``m_c`` the mean of ``e`` over the clip's valid
+      pixels (the clip-wide metric scale, ``exp(m_c)``);
+    - ``frame_scale``: mean over clips and frames of ``|m_ct - m_c|``, ``m_ct`` the frame's mean error
+      (the per-frame scale's drift within a clip);
+    - ``shape``: mean over valid pixels of ``|e - m_c|`` (scale-free relative depth);
+    - ``grad``: L1 of the spatial gradients of ``e`` (as in :func:`log_depth_loss`).
+
+    Pixels with a non-finite or non-positive true depth (sky) are ignored; a clip or frame without a
+    valid pixel contributes zero.
+    """
+    if log_pred.shape != depth.shape or log_pred.dim() != 4:
+        raise ValueError(
+            f"need log_pred and depth of one shape (B, T, H, W), got {log_pred.shape}, {depth.shape}"
+        )
+    ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
+    okf = ok.to(log_pred.dtype)
+    log_true = torch.where(ok, depth.clamp_min(1e-6).log(), torch.zeros_like(depth))  # (B, T, H, W)
+    err = torch.where(ok, log_pred - log_true, torch.zeros_like(log_pred))  # (B, T, H, W)
+    m_clip = _masked_mean(err, okf, (1, 2, 3))  # (B,)
+    m_frame = _masked_mean(err, okf, (2, 3))  # (B, T)
+    has_clip, has_frame = ok.flatten(1).any(1), ok.flatten(2).any(2)  # (B,), (B, T)
+    clip_scale = (m_clip.abs() * has_clip).sum() / has_clip.sum().clamp_min(1)
+    frame_scale = ((m_frame - m_clip[:, None]).abs() * has_frame).sum() / has_frame.sum().clamp_min(1)
+    shape = ((err - m_clip.view(-1, 1, 1, 1)).abs() * okf).sum() / okf.sum().clamp_min(1)
+    okx, oky = ok[..., 1:] & ok[..., :-1], ok[..., 1:, :] & ok[..., :-1, :]
+    gx = (err[..., 1:] - err[..., :-1]).abs() * okx  # (B, T, H, W-1)
+    gy = (err[..., 1:, :] - err[..., :-1, :]).abs() * oky  # (B, T, H-1, W)
+    grad = (gx.sum() + gy.sum()) / (okx.sum() + oky.sum()).clamp_min(1)
+    return {"clip_scale": clip_scale, "frame_scale": frame_scale, "shape": shape, "grad": grad}
+
+
+def temporal_depth_loss(
+    log_pred: Tensor, depth: Tensor, R: Tensor, t: Tensor, K: Tensor, occlusion_tol: float = 0.02
+) -> Tensor:
+    """Frame-to-frame consistency of the predicted depth along the TRUE geometry.
+
+    For each consecutive pair ``(t, t+1)`` every pixel ``p`` of frame ``t`` with a true depth is carried
+    into frame ``t+1`` with the true depth and relative pose (``X' = R_rel X + t_rel``, ``p' = pi(X')``);
+    where frame ``t+1`` truly sees that point (inside the image, all four bilinear neighbours valid, and
+    the true depth there within ``occlusion_tol`` (relative) of ``z'``: not occluded), the loss is the
+    mean of ``|e_{t+1}(p') - e_t(p)|`` with ``e = log_pred - log depth`` (``e_{t+1}`` bilinear at
+    ``p'``). Zero when the prediction is the truth times any per-clip constant; what DTRI asks of a
+    depth map (the next frame's depth agrees with the carried one) up to the pose.
+
+    ``log_pred, depth (B, T, H, W)``, poses relative to frame 0 ``R (B, T, 3, 3), t (B, T, 3)``,
+    intrinsics ``K (3, 3)`` -> scalar.
+    """
+    B, T, H, W = depth.shape
+    if log_pred.shape != depth.shape or R.shape != (B, T, 3, 3) or t.shape != (B, T, 3) or T < 2:
+        raise ValueError(
+            "need log_pred, depth (B, T>=2, H, W), R (B, T, 3, 3), t (B, T, 3); got "
+            f"{tuple(log_pred.shape)}, {tuple(depth.shape)}, {tuple(R.shape)}, {tuple(t.shape)}"
+        )
+    K = K.to(depth.device, torch.float32)
+    ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
+    log_true = torch.where(ok, depth.clamp_min(1e-6).log(), torch.zeros_like(depth))  # (B, T, H, W)
+    err = torch.where(ok, log_pred.float() - log_true, torch.zeros_like(depth))  # (B, T, H, W)
+    R_rel, t_rel = consecutive_relative_poses(R.float(), t.float())  # (B, T-1, 3, 3), (B, T-1, 3)
+    d0 = torch.where(ok[:, :-1], depth[:, :-1], torch.ones_like(depth[:, :-1]))  # (B, T-1, H, W)
+    X = backproject(d0, K)  # (B, T-1, H, W, 3)
+    X = torch.einsum("btij,bthwj->bthwi", R_rel, X) + t_rel[:, :, None, None]  # (B, T-1, H, W, 3)
+    uv, z = project(X, K)  # (B, T-1, H, W, 2), (B, T-1, H, W)
+    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)  # (B, T-1, H, W, 2)
+    inside = ok[:, :-1] & (z > 1e-3) & (grid.abs() <= 1).all(-1)  # (B, T-1, H, W)
+    grid = torch.where(inside[..., None], grid, torch.zeros_like(grid)).flatten(0, 1)  # (B(T-1), H, W, 2)
+    nxt = torch.stack(
+        [err[:, 1:], ok[:, 1:].float(), torch.where(ok[:, 1:], depth[:, 1:], torch.zeros_like(depth[:, 1:]))],
+        2,
+    ).flatten(0, 1)  # (B(T-1), 3, H, W): error, validity, true depth of frame t+1
+    s = F.grid_sample(nxt, grid, mode="bilinear", align_corners=True).view(B, T - 1, 3, H, W)
+    seen = inside & (s[:, :, 1] > 1 - 1e-4) & ((s[:, :, 2] - z).abs() <= occlusion_tol * z)  # (B, T-1, H, W)
+    diff = (s[:, :, 0] - err[:, :-1]).abs()  # (B, T-1, H, W)
+    return (diff * seen).sum() / seen.sum().clamp_min(1)
+
+
+def _build_packed(regime: str, split: str, index: int, num_frames: int, fps: float) -> dict:
+    """``build_sequence`` in a builder process, returned as NumPy arrays (cheap to pickle)."""
+    seq = build_sequence(regime, split, index, num_frames=num_frames, fps=fps)
+    scene = {f.name: getattr(seq.scene, f.name) for f in fields(seq.scene)}
+    scene = {k: v.numpy() if isinstance(v, Tensor) else v for k, v in scene.items()}
+    return {"scene": scene, "R": seq.R.numpy(), "t": seq.t.numpy()}
+
+
+def _unpack(packed: dict) -> tuple[Scene, Tensor, Tensor]:
+    scene = {
+        k: v if isinstance(v, (int, float, str)) else torch.from_numpy(v) for k, v in packed["scene"].items()
+    }
+    return Scene(**scene), torch.from_numpy(packed["R"]), torch.from_numpy(packed["t"])
+
+
+def _builder_init() -> None:
+    torch.set_num_threads(1)
+
+
+class DeviceClipSource:
+    """Background threads rendering training clips on ``device`` (CUDA: each on its own high-priority
+    stream; CUDA cannot be used in forked data-loader workers, threads share the trainer's context).
+
+    Each thread draws a random regime of ``regimes`` and a random index in ``index_range`` of the
+    ``split``, builds its scene on the CPU (``build_sequence``; with ``builders > 0`` in that many
+    forked processes, so that the NumPy-heavy scene building does not hold the trainer's GIL) and
+    renders it with the exact renderer, then queues
+    ``{"frames" (T, 3, H, W), "depth" (T, H, W), "R" (T, 3, 3), "t" (T, 3)}`` on ``device``. The
+    queue holds at most ``queue_size`` clips, so the threads idle when the trainer consumes fewer.
+    :meth:`take` never blocks. A failing thread stores its exception in ``error`` and stops (the
+    trainer goes on with the loader's clips).
+    """
+
+    def __init__(
+        self,
+        regimes: tuple[str, ...],
+        device: torch.device | str,
+        *,
+        threads: int = 1,
+        builders: int = 0,
+        queue_size: int = 256,
+        split: str = "train",
+        index_range: tuple[int, int] = (SEED_BLOCK // 2, SEED_BLOCK),
+        options: dict | None = None,
+        seed: int = 0,
+    ):
+        opts = {"height": 64, "width": 64, "num_frames": 13, "fps": 4.0, "hfov_deg": 70.0, "ssaa": 1}
+        opts.update({k: v for k, v in (options or {}).items() if k in opts})
+        lo, hi = index_range
+        if not 0 <= lo < hi <= SEED_BLOCK or threads < 1 or queue_size < 1:
+            raise ValueError(f"need 0 <= lo < hi <= {SEED_BLOCK}, threads >= 1, queue_size >= 1; got "
+                             f"{index_range}, {threads}, {queue_size}")  # fmt: skip
+        self.regimes, self.split, self.index_range, self.options = tuple(regimes), split, (lo, hi), opts
+        self.device = torch.device(device)
+        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.error: BaseException | None = None
+        self.rendered = 0
+        self._stop = threading.Event()
+        # fork the builders before any of our threads exists (forking a threaded process is unsafe)
+        self._pool = (
+            multiprocessing.get_context("fork").Pool(builders, initializer=_builder_init)
+            if builders > 0
+            else None
+        )
+        self._threads = [
+            threading.Thread(target=self._run, args=(seed + i,), name=f"clip-render-{i}", daemon=True)
+            for i in range(threads)
+        ]
+        for th in self._threads:
+            th.start()
+
+    def _draw(self, rng: random.Random) -> tuple:
+        """Arguments of :func:`_build_packed` for one random clip."""
+        regime, index = rng.choice(self.regimes), rng.randrange(*self.index_range)
+        return regime, self.split, index, self.options["num_frames"], self.options["fps"]
+
+    def _run(self, seed: int) -> None:
+        o, dev, rng = self.options, self.device, random.Random(seed)
+        try:
+            if dev.type == "cuda":
+                torch.cuda.set_device(dev)
+                context = torch.cuda.stream(torch.cuda.Stream(dev, priority=-1))
+            else:
+                context = contextlib.nullcontext()
+            K = default_intrinsics(o["height"], o["width"], o["hfov_deg"]).to(dev)
+            pending: collections.deque = collections.deque()
+            with context, torch.no_grad():
+                while not self._stop.is_set():
+                    if self._pool is None:
+                        scene, R, t = _unpack(_build_packed(*self._draw(rng)))
+                    else:  # keep 4 scenes in flight per thread
+                        while len(pending) < 4:
+                            pending.append(self._pool.apply_async(_build_packed, self._draw(rng)))
+                        job = pending.popleft()
+                        while not job.ready() and not self._stop.is_set():
+                            job.wait(0.1)
+                        if self._stop.is_set():
+                            break
+                        scene, R, t = _unpack(job.get())
+                    R, t = R.to(dev), t.to(dev)
+                    frames, depth = render(scene, R, t, K, o["height"], o["width"], ssaa=o["ssaa"])
+                    if dev.type == "cuda":
+                        torch.cuda.current_stream(dev).synchronize()  # ready before the trainer reads it
+                    clip = {"frames": frames, "depth": depth, "R": R, "t": t}
+                    while not self._stop.is_set():
+                        try:
+                            self.queue.put(clip, timeout=0.1)
+                            self.rendered += 1
+                            break
+                        except queue.Full:
+                            continue
+        except BaseException as e:  # noqa: BLE001 -- reported by the trainer, which goes on without
+            self.error = e
+
+    def take(self, n: int) -> dict[str, Tensor] | None:
+        """Up to ``n`` queued clips stacked ``(m, ...)`` on ``device`` (``None`` if none is ready)."""
+        clips = []
+        while len(clips) < n:
+            try:
+                clips.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        if not clips:
+            return None
+        if self.device.type == "cuda":  # rendered on another stream: keep its memory until ours is done
+            stream = torch.cuda.current_stream(self.device)
+            for c in clips:
+                for v in c.values():
+                    v.record_stream(stream)
+        return {k: torch.stack([c[k] for c in clips]) for k in CLIP_KEYS}
+
+    def close(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout)
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
 
 
 def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) -> tuple[Tensor, ...]:
@@ -115,15 +358,34 @@ class EvaluatorModule(L.LightningModule):
         w_rot: float = 20.0,
         w_trans: float = 2.0,
         w_rel: float = 1.0,
+        depth_loss: str = "l1",
+        w_clip_scale: float = 1.0,
+        w_frame_scale: float = 1.0,
+        w_temporal: float = 0.0,
         mirror_p: float = 0.5,
         augment: dict | None = None,
         replay_size: int = 0,
         replay_batch: int = 0,
+        batch_total: int = 0,
+        render_threads: int = 0,
+        render_builders: int = 0,
+        render_per_step: int = 16,
+        render_queue: int = 256,
         export_dir: str | None = None,
         export_name: str = "tiny_geometry",
         print_every: int = 0,
     ):
+        """``depth_loss``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"`` (:func:`depth_loss_terms`:
+        ``shape + grad + w_clip_scale * clip_scale + w_frame_scale * frame_scale``); ``w_temporal``
+        weighs :func:`temporal_depth_loss`. ``batch_total > 0``: every step trains on exactly that many
+        clips, the fresh ones topped up from the replay buffer (else ``replay_batch`` replays are
+        added). ``render_threads > 0``: that many :class:`DeviceClipSource` threads render clips on
+        the training device (their scenes built by ``render_builders`` forked processes, 0: in the
+        threads), at most ``render_per_step`` of them joining each step's fresh clips.
+        """
         super().__init__()
+        if depth_loss not in ("l1", "split"):
+            raise ValueError(f"depth_loss must be 'l1' or 'split', got {depth_loss!r}")
         self.save_hyperparameters()
         self.net = TinyGeometryNet(
             TinyGeometryConfig(**{k: tuple(v) if k == "widths" else v for k, v in (net or {}).items()})
@@ -133,6 +395,9 @@ class EvaluatorModule(L.LightningModule):
         self._replay_fill = 0
         self._start: float | None = None
         self._clips_seen = 0
+        self._fresh = {"loader": 0, "device": 0}
+        self._source: DeviceClipSource | None = None
+        self._history: list[dict] = []
 
     # ----------------------------------------------------------------- data
     def _remember(self, batch: dict[str, Tensor]) -> None:
@@ -189,31 +454,89 @@ class EvaluatorModule(L.LightningModule):
     def _losses(self, R_hat, t_hat, log_depth, valid_logit, depth, R, t) -> dict[str, Tensor]:
         Rr_hat, tr_hat = consecutive_relative_poses(R_hat, t_hat)  # (B, T-1, 3, 3), (B, T-1, 3)
         Rr, tr = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
+        h = self.hparams
+        log_depth = log_depth.float()
+        if h.depth_loss == "split":
+            terms = depth_loss_terms(log_depth, depth)
+            depth_term = (
+                terms["shape"] + terms["grad"] + h.w_clip_scale * terms["clip_scale"]
+                + h.w_frame_scale * terms["frame_scale"]
+            )  # fmt: skip
+        else:
+            terms, depth_term = {}, log_depth_loss(log_depth, depth)
         out = {
-            "depth": log_depth_loss(log_depth, depth),
+            "depth": depth_term,
+            **{f"depth_{k}": v for k, v in terms.items()},
             "sky": F.binary_cross_entropy_with_logits(valid_logit, (depth.isfinite() & (depth > 0)).float()),
             "rot": geodesic_loss(R_hat[:, 1:], R[:, 1:]).mean(),
             "trans": (t_hat[:, 1:] - t[:, 1:]).abs().mean(),
             "rot_rel": geodesic_loss(Rr_hat, Rr).mean(),
             "trans_rel": (tr_hat - tr).abs().mean(),
         }
-        h = self.hparams
         out["loss"] = (
             h.w_depth * (out["depth"] + 0.1 * out["sky"])
             + h.w_rot * (out["rot"] + h.w_rel * out["rot_rel"])
             + h.w_trans * (out["trans"] + h.w_rel * out["trans_rel"])
         )
+        if h.w_temporal > 0:
+            out["temporal"] = temporal_depth_loss(log_depth, depth, R, t, self.net.K_net)
+            out["loss"] = out["loss"] + h.w_temporal * out["temporal"]
         return out
+
+    def _source_for(self) -> DeviceClipSource:
+        """Start the device renderers on the first step, i.e. after the loader's workers were forked
+        (forking a process while other threads run is unsafe)."""
+        dm = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+        regimes = tuple(getattr(dm, "regimes", ("seen", "unseen")))
+        num_train = getattr(dm, "num", {}).get("train", SEED_BLOCK // 2)
+        # the loader's clips are indices [0, num_train) of each regime; the renderers take the rest
+        lo = min(num_train, SEED_BLOCK - 1)
+        return DeviceClipSource(
+            regimes,
+            self.device,
+            threads=self.hparams.render_threads,
+            builders=self.hparams.render_builders,
+            queue_size=self.hparams.render_queue,
+            index_range=(lo, SEED_BLOCK),
+            options=getattr(dm, "options", None),
+            seed=int(torch.initial_seed()) % (1 << 30),
+        )
+
+    def _fresh_clips(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The loader's clips plus whatever the device renderers have ready (never waits for them)."""
+        fresh = {k: batch[k].to(self.device).float() for k in CLIP_KEYS}
+        self._fresh["loader"] += fresh["frames"].shape[0]
+        if self.hparams.render_threads > 0:
+            if self._source is None:
+                self._source = self._source_for()
+            if self._source.error is not None and not getattr(self, "_warned", False):
+                self._warned = True
+                self.print(
+                    f"device clip renderer failed, going on with the loader's clips: {self._source.error!r}"
+                )
+            extra = self._source.take(self.hparams.render_per_step)
+            if extra is not None:
+                if extra["frames"].shape[1:] != fresh["frames"].shape[1:]:
+                    raise ValueError(
+                        f"rendered clips {tuple(extra['frames'].shape[1:])} differ from the loader's "
+                        f"{tuple(fresh['frames'].shape[1:])}: give the renderers the data module's options"
+                    )
+                fresh = {k: torch.cat([fresh[k], extra[k].float()]) for k in CLIP_KEYS}
+                self._fresh["device"] += extra["frames"].shape[0]
+        return fresh
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         self._schedule()
-        fresh = {k: batch[k].float() for k in ("frames", "depth", "R", "t")}
+        fresh = self._fresh_clips(batch)
         with torch.no_grad():
             fresh["frames"] = self._jpeg_some(fresh["frames"])
         parts = [fresh]
         if self.hparams.replay_size > 0:
             self._remember(fresh)
-            parts.append(self._recall(self.hparams.replay_batch))
+            n_fresh, h = fresh["frames"].shape[0], self.hparams
+            n_replay = max(0, h.batch_total - n_fresh) if h.batch_total > 0 else h.replay_batch
+            if n_replay > 0:
+                parts.append(self._recall(n_replay))
         data = {k: torch.cat([p[k] for p in parts]) for k in fresh}
         flip = torch.rand(data["frames"].shape[0], device=self.device) < self.hparams.mirror_p
         frames, depth, R, t = mirror(data["frames"], data["depth"], data["R"], data["t"], flip)
@@ -224,9 +547,19 @@ class EvaluatorModule(L.LightningModule):
         self._clips_seen += frames.shape[0]
         if self.hparams.print_every and self.global_step % self.hparams.print_every == 0:
             elapsed = time.monotonic() - self._start
-            parts = " ".join(f"{k}={v.item():.4f}" for k, v in out.items())
+            row = {k: round(v.item(), 5) for k, v in out.items()}
             rate = self.global_step / max(elapsed, 1e-6)
-            self.print(f"step {self.global_step} {elapsed:.0f}s {rate:.2f} it/s {parts}")
+            src = self._source
+            queued = src.queue.qsize() if src is not None else 0
+            self._history.append(
+                {"step": int(self.global_step), "seconds": round(elapsed, 1), **row,
+                 "fresh_loader": self._fresh["loader"], "fresh_device": self._fresh["device"]}
+            )  # fmt: skip
+            parts = " ".join(f"{k}={v:.4f}" for k, v in row.items())
+            self.print(
+                f"step {self.global_step} {elapsed:.0f}s {rate:.2f} it/s fresh "
+                f"loader={self._fresh['loader']} device={self._fresh['device']} (queued {queued}) {parts}"
+            )
         return out["loss"]
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int, dataloader_idx: int = 0) -> None:
@@ -263,16 +596,33 @@ class EvaluatorModule(L.LightningModule):
         self.log("train/lr", h.lr * scale)
 
     def on_fit_start(self) -> None:
-        torch.set_float32_matmul_precision("high")  # TF32 for the fp32 parts (pose and depth heads)
+        # TF32 for the fp32 parts (pose head, pose algebra), except while clips are rendered on this
+        # device: the switch is process-wide, and the renderer's ray algebra must stay exact fp32
+        torch.set_float32_matmul_precision("highest" if self.hparams.render_threads > 0 else "high")
+
+    def _close_source(self) -> None:
+        if self._source is not None:
+            self._source.close()
+
+    def on_train_end(self) -> None:
+        self._close_source()
+
+    def teardown(self, stage: str) -> None:
+        self._close_source()
 
     def on_fit_end(self) -> None:
+        self._close_source()
         if self.hparams.export_dir and self.trainer.is_global_zero:
+            src = self._source
             extra = {
                 "train_seconds": time.monotonic() - (self._start or time.monotonic()),
                 "clips_seen": self._clips_seen,
                 "trained_steps": int(self.global_step),
+                "fresh_clips": dict(self._fresh),
+                "device_render_error": repr(src.error) if src is not None and src.error else None,
                 "command": "python -m rlwg.fit --config configs/evaluator.yaml",
                 "hparams": {k: v for k, v in self.hparams.items() if k != "net"},
+                "history": self._history,
             }
             path = save_pretrained(self.net, self.hparams.export_name, Path(self.hparams.export_dir), extra)
             print(f"exported {path} ({path.stat().st_size / 1e6:.2f} MB)")
