@@ -9,7 +9,7 @@
 set -u
 export PYTHONUNBUFFERED=1 RLWG_DISABLE_EXT=1 PYTHONPATH=/tmp/site:$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-SFT_TIME=${SFT_TIME:-00:00:06:00}
+SFT_TIME=${SFT_TIME:-00:00:05:45}
 RENDER_S=${RENDER_S:-75}
 ACCEL=${ACCEL:-gpu}         # ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:20 RENDER_S=5: a CPU smoke run
 PREC=${PREC:-bf16-mixed}
