@@ -22,10 +22,13 @@ import copy
 import math
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities import rank_zero_only
 from torch import nn
 from torch.utils.data import default_collate
 
@@ -43,6 +46,7 @@ from rlwg.training.grpo_loss import (
     likelihood_ratio,
     trained_steps,
 )
+from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
 
 __all__ = ["GRPOModule"]
 
@@ -74,6 +78,12 @@ class GRPOModule(L.LightningModule):
         kl_beta: weight of the KL to the reference policy (0: no reference is kept).
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
+        lora: ``None`` (the paper): full fine-tuning against a frozen copy of the model. A
+            ``LoRAConfig`` (or a dict of its fields) trains LoRA adapters (``rlwg.training.lora``,
+            ``pip install 'rlwg[lora]'``) and the reference policy is the same network with its
+            adapters off, so no second copy is held.
+        export_path: at the end of ``fit``, write the policy as a plain world model there (adapters
+            merged), as ``export`` does.
         lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate.
         max_grad_norm: gradient-norm clip (``None``: off).
         micro_batch_size: rollouts per forward in the update (``None``: one group, ``G``).
@@ -115,6 +125,8 @@ class GRPOModule(L.LightningModule):
         activation_checkpointing: bool = False,
         seed: int = 0,
         val_group_size: int = 2,
+        lora: LoRAConfig | None = None,
+        export_path: str | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(
@@ -137,8 +149,13 @@ class GRPOModule(L.LightningModule):
         self.autoencoder = _frozen(autoencoder)
         self.geometry_evaluator = _frozen(geometry_evaluator)
         self.video_evaluator = _frozen(video_evaluator)
-        # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3)
-        self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 else None
+        if lora is not None:
+            lora = as_lora_config(lora)
+            self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
+            add_lora(self.world_model, lora)
+        # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
+        # LoRA it is the policy with its adapters off (reference_transition)
+        self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 and lora is None else None
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
@@ -300,6 +317,17 @@ class GRPOModule(L.LightningModule):
         mean, std = sde_transition(v, x_t, t, t_next, eta=traj.eta, noise_form=traj.noise_form)
         return mean.to(self.device), std.to(self.device)  # (n, C, T', h, w), (n,)
 
+    @torch.no_grad()
+    def reference_transition(
+        self, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``transition`` under the reference policy: the frozen copy, or with LoRA the policy with its
+        adapters off."""
+        if self.reference is not None:
+            return self.transition(self.reference, traj, k, rows)
+        with adapters_disabled(self.world_model):
+            return self.transition(self.world_model, traj, k, rows)
+
     def _update(
         self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
     ) -> dict[str, float]:
@@ -332,9 +360,9 @@ class GRPOModule(L.LightningModule):
                 ratio, advantages[rows], clip_range=h.clip_range, adv_clip_max=h.adv_clip_max
             )  # (c,) eq. 10
             kl = torch.zeros_like(loss_i)  # (c,)
-            if self.reference is not None:
+            if h.kl_beta > 0:
                 with torch.no_grad():
-                    ref_mean, _ = self.transition(self.reference, traj, k, rows)  # (c, C, T', h, w)
+                    ref_mean, _ = self.reference_transition(traj, k, rows)  # (c, C, T', h, w)
                 kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
                 loss_i = loss_i + h.kl_beta * kl
             mask = valid[rows]  # (c,)
@@ -413,6 +441,24 @@ class GRPOModule(L.LightningModule):
             if evaluation.geometry is not None
             else None,
         }
+
+    @rank_zero_only
+    def on_fit_end(self) -> None:
+        if self.hparams.export_path is not None:
+            print(f"exported the policy to {self.export(self.hparams.export_path)}", flush=True)
+
+    def export(self, path: str | Path) -> Path:
+        """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
+        and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
+        h = self.hparams
+        metadata = {
+            "stage": "grpo",
+            "global_step": int(self.global_step),
+            "source": h.get("world_model", type(self.world_model).__name__),
+            "lora": h.lora,
+            "sampling": {"num_steps": h.num_steps, "shift": h.shift, "cfg_scale": h.cfg_scale},
+        }
+        return export_merged(self.world_model, path, metadata=metadata)
 
     def _summed(self, scores: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """``sum_k w_k r_k`` per rollout, ``(N,)``."""
@@ -537,6 +583,11 @@ def _check_options(args: dict[str, Any]) -> None:
         raise ValueError(f"kl_beta must be >= 0, got {args['kl_beta']}")
     if args["reference_device"] not in ("same", "cpu"):
         raise ValueError(f"reference_device must be 'same' or 'cpu', got {args['reference_device']!r}")
+    if args["lora"] is not None and args["reference_device"] != "same":
+        raise ValueError(
+            "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
+            "with its adapters off (no copy), so leave reference_device at 'same'"
+        )
     if args["timestep_selection"] not in ("first", "random"):
         raise ValueError(
             f"timestep_selection must be 'first' or 'random', got {args['timestep_selection']!r}"
