@@ -442,6 +442,16 @@ class GRPOModule(L.LightningModule):
             else None,
         }
 
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # Lets the evaluation CLI rebuild the exact architecture (parametrisation included) from the
+        # .ckpt alone; a LoRA policy must be exported first (its state holds adapter weights).
+        config = getattr(self.world_model, "config", None)
+        if self.hparams.lora is None and isinstance(config, dict):
+            checkpoint["world_model_config"] = {
+                "architecture": type(self.world_model).__name__,
+                "model_kwargs": config,
+            }
+
     @rank_zero_only
     def on_fit_end(self) -> None:
         if self.hparams.export_path is not None:

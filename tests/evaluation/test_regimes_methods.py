@@ -136,6 +136,19 @@ def test_world_model_from_a_lightning_checkpoint(tmp_path):
     assert isinstance(m, CopyX0) and m.name == "c"
 
 
+def test_recorded_world_model_config_is_rebuilt_exactly(tmp_path):
+    # Same parameter names as the preset, another constructor option: only the recorded config can tell.
+    kwargs = dict(dim=48, depth=1, heads=2, adaln_rank=8, parametrisation="context_edm", residual_std=0.3)
+    policy = ActionDiT_CPU(**kwargs)
+    state = {f"world_model.{k}": v for k, v in policy.state_dict().items()}
+    config = {"architecture": "ActionDiT", "model_kwargs": policy.config}
+    torch.save({"state_dict": state, "world_model_config": config}, tmp_path / "grpo.ckpt")
+    loaded = load_world_model(str(tmp_path / "grpo.ckpt"))
+    assert loaded.parametrisation == "context_edm" and loaded.residual_std == 0.3
+    for k, v in policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+
+
 def test_exhibits_round_trip_and_figures(tmp_path):
     gen = torch.Generator().manual_seed(0)
     video = torch.rand(2, FRAMES, 3, 16, 16, generator=gen)
