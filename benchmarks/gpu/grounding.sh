@@ -35,9 +35,22 @@ python3 -m rlwg.evaluate --checkpoints sft=sft_default tr=$R/tr.safetensors trd=
   trdv=$R/trdv.safetensors copy-x0 oracle --regimes seen counterfactual unseen \
   --num-sequences $NUM_SEQ --rollouts $ROLLOUTS --steps 20 --batch-size 16 --device $DEV \
   --train-logs tr=$R/tr/version_0/metrics.csv trd=$R/trd/version_0/metrics.csv trdv=$R/trdv/version_0/metrics.csv \
-  --no-progress --out $OUT/eval > $OUT/logs/evaluate.log 2>&1
+  --num-exhibits 1 --no-progress --out $OUT/eval > $OUT/logs/evaluate.log 2>&1
 echo "[grounding] evaluation done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/times.txt
 tail -5 $OUT/logs/evaluate.log
 cat $OUT/eval/table1.md 2>/dev/null; cat $OUT/eval/table2.md 2>/dev/null
-cd $OUT && tar czf grounding.tgz grounding && rm -rf grounding && tar czf eval.tgz eval && rm -rf eval \
-  && tar czf logs.tgz logs && rm -rf logs; ls -la $OUT
+# what comes back (at most 8 files of 16 MB): the policies as fp16 (9.9 MB each; the evaluation above
+# used the fp32 exports), their training logs, the evaluation's tables and figures, the logs
+for name in tr trd trdv; do
+  python3 - $R/$name <<'PY'
+import json, sys
+from rlwg.models import load_pretrained, save_pretrained
+stem = sys.argv[1]
+meta = {k: v for k, v in json.load(open(stem + ".json")).items() if k not in ("architecture", "model_kwargs", "dtype")}
+save_pretrained(load_pretrained(stem + ".safetensors"), stem + "_fp16", metadata=meta)
+PY
+  mkdir -p $OUT/$name && mv $R/${name}_fp16.* $R/$name/version_0/metrics.csv $OUT/$name/
+done
+cd $OUT && for d in tr trd trdv logs; do tar czf $d.tgz $d && rm -rf $d; done
+tar czf eval_figures.tgz eval/figures && rm -rf eval/figures eval/exhibits && tar czf eval.tgz eval && rm -rf eval
+rm -rf $R; ls -la $OUT
