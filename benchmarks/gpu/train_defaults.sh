@@ -16,13 +16,13 @@ PREC=${PREC:-bf16-mixed}
 RDEV=${RDEV:-cuda}
 EVAL_NUM=${EVAL_NUM:-32}
 CACHE=/tmp/cache
-mkdir -p $OUT/sft_A $OUT/sft_B $OUT/ev $OUT/logs
+mkdir -p $OUT/sft_A $OUT/sft_B $OUT/logs
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt
 python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)" >> $OUT/logs/gpu.txt
 T0=$(date +%s)
 
 # 1. the evaluator trains in the background for the whole call
-( bash benchmarks/gpu/evaluator_job.sh $OUT/ev > $OUT/logs/evaluator.log 2>&1 ) &
+( bash benchmarks/gpu/evaluator_job.sh $OUT/ev > $OUT/logs/evaluator.log 2>&1; cd $OUT && tar czf ev.tgz ev && rm -rf ev ) &
 EV=$!
 
 # 2. SFT clips: 2 GPU + 5 CPU renderers fill one contiguous prefix of the seen/train cache
@@ -40,7 +40,9 @@ wait "${R[@]}"
 N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count)
 echo "[train_defaults] $N clips cached after $(( $(date +%s) - T0 )) s" | tee $OUT/logs/sft_data.txt
 
-# 3. the two SFT runs, side by side
+# 3. the two SFT runs, side by side; each is scored (PSNR against the true render, held-out scenes, on
+# the GPU) and packed as soon as it ends, so a call stopped at its limit still brings back what finished
+# (a call's files come back only from $OUT, at most 8 of them: pack early, pack few)
 sft() {  # name, extra overrides...
   local name=$1; shift
   python3 -m rlwg.fit --config configs/sft.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
@@ -51,6 +53,10 @@ sft() {  # name, extra overrides...
     --data.init_args.num_workers 2 --data.init_args.cache_dir $CACHE \
     --model.init_args.warmup_steps 300 --model.init_args.val_num_rollouts 8 \
     --model.init_args.export_path $OUT/sft_$name/sft_default "$@" > $OUT/logs/sft_$name.log 2>&1
+  (cd $OUT && tar czf sft_$name.tgz sft_$name)
+  python3 -m rlwg.training.sft --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
+    --num-steps 10 --cfg-scale 0 7 --device $RDEV --cache-dir /tmp/evalcache > $OUT/logs/psnr_$name.md 2>$OUT/logs/psnr_$name.err
+  rm -rf $OUT/sft_$name
 }
 sft A --model.init_args.lr 3e-4 &
 A=$!
@@ -59,16 +65,6 @@ sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
 B=$!
 wait $A $B
 echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
-
-# 4. PSNR against the true render, both variants, held-out scenes, on the GPU
-R=()
-for name in A B; do
-  python3 -m rlwg.training.sft --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
-    --num-steps 10 --cfg-scale 0 7 --device $RDEV --cache-dir /tmp/evalcache > $OUT/sft_$name/psnr_eval.md 2>$OUT/logs/psnr_$name.err &
-  R+=($!)
-done
-wait "${R[@]}"
-echo "[train_defaults] SFT eval done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
 wait $EV
 echo "[train_defaults] all done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
-cd $OUT && for d in sft_A sft_B ev logs; do tar czf $d.tgz $d && rm -rf $d; done; ls -la $OUT
+cd $OUT && tar czf logs.tgz logs && rm -rf logs; ls -la $OUT
