@@ -3,7 +3,8 @@
 # 1e-4 / 0.1 / (0.9, 0.99) / 1e-8, constant LR, EDM loss scale 10, sigma_data 1); this file only
 # says what the run needs.
 #   python -m rlwg.fit --config configs/sft.yaml
-# GPU (the shipped weights; see benchmarks/results/sft.md for the exact command):
+# GPU (benchmarks/gpu/train_defaults.sh; the shipped weights came from this file before it took
+# parametrisation: context_edm, see benchmarks/results/sft.md for the exact command):
 #   --trainer.accelerator gpu --trainer.precision bf16-mixed --data.init_args.batch_size 64 ...
 seed_everything: 0
 trainer:
