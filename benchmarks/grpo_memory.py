@@ -52,7 +52,7 @@ def naive_update(module: GRPOModule, traj, advantages, valid, steps) -> None:
             adv_clip_max=h.adv_clip_max,
         )
         with torch.no_grad():
-            ref_mean, _ = module.transition(module.reference, traj, k, rows)
+            ref_mean, _ = module.reference_transition(traj, k, rows)  # frozen copy, or LoRA adapters off
         loss = loss + h.kl_beta * gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)
         total = total + torch.where(valid, loss, torch.zeros_like(loss)).sum() / (N * S_train)
     total.backward()
