@@ -74,6 +74,16 @@ class EMA(nn.Module):
         return self
 
 
+def world_model_config(model: nn.Module) -> dict | None:
+    """The ``world_model_config`` entry a checkpoint records so that ``load_world_model`` can rebuild the
+    exact architecture (constructor options such as ``parametrisation`` included); ``None`` for a model
+    without a ``config`` dict."""
+    config = getattr(model, "config", None)
+    if not isinstance(config, dict):
+        return None
+    return {"architecture": type(model).__name__, "model_kwargs": config}
+
+
 def load_world_model(source: str | Path, *, use_ema: bool = True, device="cpu") -> nn.Module:
     """A world model from shipped weights (``"sft_default"``), exported ``.safetensors`` or an SFT ``.ckpt``.
 

@@ -37,7 +37,7 @@ from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
-from rlwg.training.common import build_adamw, load_world_model
+from rlwg.training.common import build_adamw, load_world_model, world_model_config
 from rlwg.training.grpo_loss import (
     approx_kl,
     clip_fraction,
@@ -361,8 +361,7 @@ class GRPOModule(L.LightningModule):
             )  # (c,) eq. 10
             kl = torch.zeros_like(loss_i)  # (c,)
             if h.kl_beta > 0:
-                with torch.no_grad():
-                    ref_mean, _ = self.reference_transition(traj, k, rows)  # (c, C, T', h, w)
+                ref_mean, _ = self.reference_transition(traj, k, rows)  # (c, C, T', h, w), no grad
                 kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
                 loss_i = loss_i + h.kl_beta * kl
             mask = valid[rows]  # (c,)
@@ -445,12 +444,9 @@ class GRPOModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # Lets the evaluation CLI rebuild the exact architecture (parametrisation included) from the
         # .ckpt alone; a LoRA policy must be exported first (its state holds adapter weights).
-        config = getattr(self.world_model, "config", None)
-        if self.hparams.lora is None and isinstance(config, dict):
-            checkpoint["world_model_config"] = {
-                "architecture": type(self.world_model).__name__,
-                "model_kwargs": config,
-            }
+        config = world_model_config(self.world_model)
+        if self.hparams.lora is None and config is not None:
+            checkpoint["world_model_config"] = config
 
     @rank_zero_only
     def on_fit_end(self) -> None:

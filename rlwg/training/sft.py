@@ -26,7 +26,7 @@ from rlwg.models import (
     load_pretrained,
     save_pretrained,
 )
-from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw
+from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, world_model_config
 
 WEIGHTINGS = ("edm", "uniform")
 
@@ -213,11 +213,9 @@ class SFTModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # Lets rlwg.training.common.load_world_model rebuild the model from the .ckpt alone.
-        model = self.world_model
-        checkpoint["world_model_config"] = {
-            "architecture": type(model).__name__,
-            "model_kwargs": model.config,
-        }
+        config = world_model_config(self.world_model)
+        if config is not None:
+            checkpoint["world_model_config"] = config
 
     @rank_zero_only
     def on_fit_end(self) -> None:
