@@ -15,6 +15,8 @@ ACCEL=${ACCEL:-gpu}         # ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:
 PREC=${PREC:-bf16-mixed}
 RDEV=${RDEV:-cuda}
 EVAL_NUM=${EVAL_NUM:-32}
+VARIANTS=${VARIANTS:-"A B"}  # VARIANTS=A: variant A only
+EVALUATOR=${EVALUATOR:-1}    # EVALUATOR=0: no evaluator job beside the SFT runs
 CACHE=/tmp/cache
 mkdir -p $OUT/sft_A $OUT/sft_B $OUT/logs
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt
@@ -22,8 +24,11 @@ python3 -c "import torch, lightning; print(torch.__version__, lightning.__versio
 T0=$(date +%s)
 
 # 1. the evaluator trains in the background for the whole call
-( bash benchmarks/gpu/evaluator_job.sh $OUT/ev > $OUT/logs/evaluator.log 2>&1; cd $OUT && tar czf ev.tgz ev && rm -rf ev ) &
-EV=$!
+EV=
+if [ "$EVALUATOR" = 1 ]; then
+  ( bash benchmarks/gpu/evaluator_job.sh $OUT/ev > $OUT/logs/evaluator.log 2>&1; cd $OUT && tar czf ev.tgz ev && rm -rf ev ) &
+  EV=$!
+fi
 
 # 2. SFT clips: 2 GPU + 5 CPU renderers fill one contiguous prefix of the seen/train cache
 P=7
@@ -58,13 +63,12 @@ sft() {  # name, extra overrides...
     --num-steps 10 --cfg-scale 0 7 --device $RDEV --cache-dir /tmp/evalcache > $OUT/logs/psnr_$name.md 2>$OUT/logs/psnr_$name.err
   rm -rf $OUT/sft_$name
 }
-sft A --model.init_args.lr 3e-4 &
-A=$!
-sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
-  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 1.0 &
-B=$!
-wait $A $B
+S=()
+case " $VARIANTS " in *" A "*) sft A --model.init_args.lr 3e-4 & S+=($!);; esac
+case " $VARIANTS " in *" B "*) sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
+  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 1.0 & S+=($!);; esac
+wait "${S[@]}"
 echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
-wait $EV
+[ -n "$EV" ] && wait $EV
 echo "[train_defaults] all done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
 cd $OUT && tar czf logs.tgz logs && rm -rf logs; ls -la $OUT
