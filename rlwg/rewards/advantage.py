@@ -4,10 +4,20 @@ Rollouts are laid out contiguously by group: rollouts ``g * G .. g * G + G - 1``
 Each reward is z-scored inside its group, the z-scores are summed with weights, and the sum is
 z-scored again. A rollout with any NaN or inf reward is invalid: it gets advantage 0 and enters no
 mean or std, so one failed evaluation does not shift the baseline of the rest of its group.
+
+That exclusion makes an unreadable rollout exactly as good as its group's average: nothing pushes the
+policy away from videos the evaluator cannot read, and a policy drifting there looks better on the
+readable rest. ``unreadable_weight > 0`` (off by default, a deliberate departure from CONVENTIONS.md
+for groups that mix readable and unreadable rollouts) adds readability as one more reward term
+``u = 1[valid]``, z-scored over the whole group with that weight; an invalid rollout's other terms
+score 0 (its group's readable mean) and the combined score is z-scored over the whole group, so
+invalid rollouts get a (negative) advantage too. Groups that are all readable get eq. 9 unchanged,
+groups that are all unreadable get advantage 0.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -124,14 +134,21 @@ def group_advantages(
     rewards: Tensor | Mapping[str, Tensor],
     group_size: int,
     weights: Sequence[float] | Mapping[str, float] | None = None,
+    unreadable_weight: float = 0.0,
 ) -> tuple[Tensor, AdvantageStats]:
     """Advantages ``A (N,)`` of ``N = groups * group_size`` rollouts from ``K`` rewards (eq. 9).
 
     ``rewards`` is an ``(N, K)`` tensor (names ``r0..r{K-1}`` in the stats) or a dict ``name -> (N,)``;
     every reward must be higher-is-better. ``weights`` (default all 1) is a sequence of ``K`` numbers or
     a dict ``name -> weight`` (missing names weigh 1). Computed in float64, returned in the rewards'
-    floating dtype (float32 for integer rewards).
+    floating dtype (float32 for integer rewards). ``unreadable_weight`` (default 0: CONVENTIONS.md's
+    exclusion) weighs the readability term of the module docstring; with it, invalid rollouts of mixed
+    groups get advantages too.
     """
+    if not (isinstance(unreadable_weight, (int, float)) and math.isfinite(unreadable_weight)) or (
+        unreadable_weight < 0
+    ):
+        raise ValueError(f"unreadable_weight must be a finite number >= 0, got {unreadable_weight!r}")
     r, names = _as_matrix(rewards)  # (N, K)
     if isinstance(group_size, bool) or not isinstance(group_size, int) or group_size < 1:
         raise ValueError(f"group_size must be a positive int, got {group_size!r}")
@@ -153,9 +170,16 @@ def group_advantages(
     live_k = std_k >= STD_EPS  # (groups, 1, K)
     z = torch.where(valid_k & live_k, (r - mean_k) / std_k.clamp_min(STD_EPS), torch.zeros_like(r))  # eq. 9
     s = (z * w).sum(dim=-1)  # (groups, G)
-    mean_s, std_s = _masked_mean_std(s, valid, count)  # (groups, 1)
+    scored = valid  # (groups, G) the rollouts that get an advantage
+    if unreadable_weight > 0:
+        u = valid.to(torch.float64)  # (groups, G) readability, 1 = the evaluator could read it
+        mean_u, std_u = u.mean(dim=1, keepdim=True), u.std(dim=1, correction=0, keepdim=True)  # (groups, 1)
+        z_u = torch.where(std_u >= STD_EPS, (u - mean_u) / std_u.clamp_min(STD_EPS), torch.zeros_like(u))
+        s = s + unreadable_weight * z_u  # (groups, G)
+        scored = torch.ones_like(valid)
+    mean_s, std_s = _masked_mean_std(s, scored, scored.sum(dim=1, keepdim=True))  # (groups, 1)
     live_s = std_s >= STD_EPS  # (groups, 1)
-    adv = torch.where(valid & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 9
+    adv = torch.where(scored & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 9
 
     stats = _batch_stats(r, valid, std_k.squeeze(1), live_s.squeeze(1), names, out_dtype)
     return adv.reshape(N).to(out_dtype), stats

@@ -76,6 +76,11 @@ class GRPOModule(L.LightningModule):
             per-element means, so per-step ratios stay within ~1e-3 of 1 and the clip range is small
             (Flow-GRPO's 1e-4); with one inner epoch the ratio is exactly 1 and clipping is inert.
         kl_beta: weight of the KL to the reference policy (0: no reference is kept).
+        unreadable_weight: weight of readability as a reward term in the group advantage
+            (``rlwg.rewards.group_advantages``). 0 (CONVENTIONS.md): invalid rollouts get no advantage
+            and no gradient, so nothing pushes the policy away from videos the evaluator cannot read;
+            > 0: in a group that mixes readable and unreadable rollouts the unreadable ones get a
+            negative advantage and are trained on too.
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
         lora: ``None`` (the paper): full fine-tuning against a frozen copy of the model. A
@@ -91,6 +96,11 @@ class GRPOModule(L.LightningModule):
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
         seed: base seed of the rollout noise; iteration ``k`` on rank ``r`` draws from ``(seed, k, r)``,
             so a resumed run repeats an uninterrupted one without saving generator states.
+        noise_period: ``None`` (default): fresh rollout noise every iteration. ``P``: iteration ``k``
+            draws the noise of iteration ``k mod P``, so with the same contexts (one pass of the
+            training set per iteration, or per ``P`` iterations) iterations ``P, P+1, ..`` replay the
+            contexts and noise of ``0, 1, ..``: their summed reward differs from the first ones'
+            only through what training changed (a paired first-versus-last comparison).
         val_group_size: rollouts per context in validation and the held-out tables.
     """
 
@@ -114,6 +124,7 @@ class GRPOModule(L.LightningModule):
         clip_range: float = 1e-4,
         adv_clip_max: float | None = 5.0,
         kl_beta: float = 0.04,
+        unreadable_weight: float = 0.0,
         reference_device: str = "same",
         lr: float = 1e-4,
         weight_decay: float = 0.1,
@@ -124,6 +135,7 @@ class GRPOModule(L.LightningModule):
         offload_evaluators: bool = False,
         activation_checkpointing: bool = False,
         seed: int = 0,
+        noise_period: int | None = None,
         val_group_size: int = 2,
         lora: LoRAConfig | None = None,
         export_path: str | None = None,
@@ -387,24 +399,31 @@ class GRPOModule(L.LightningModule):
             torch.cuda.reset_peak_memory_stats(self.device)
         opt = self.optimizers()
         iteration = self.global_step // h.inner_epochs
-        traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, iteration))
+        noise_iteration = iteration if h.noise_period is None else iteration % h.noise_period
+        traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, noise_iteration))
         evaluation = self.evaluate(traj.video)
         scores = self.rewards(traj, batch, evaluation)  # name -> (N,)
-        advantages, stats = group_advantages(scores, h.group_size, self.rewards.weights)  # (N,), eq. 9
+        advantages, stats = group_advantages(
+            scores, h.group_size, self.rewards.weights, unreadable_weight=h.unreadable_weight
+        )  # (N,), eq. 9
         valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
+        trained = valid  # (N,) the rollouts whose steps enter the loss
+        if h.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
+            trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
         N = advantages.shape[0]
         step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
         steps = trained_steps(
             h.num_steps, h.timestep_fraction, N, selection=h.timestep_selection, generator=step_gen
         )
         steps = steps.to(self.device)  # (N, S_train)
-        advantages, valid = advantages.to(self.device), valid.to(self.device)
+        advantages, trained = advantages.to(self.device), trained.to(self.device)
+        valid = valid.to(self.device)
 
         # the policy is the deterministic network: rollouts and update both run it in eval mode
         self.world_model.eval()
         for _ in range(h.inner_epochs):
             opt.zero_grad(set_to_none=True)
-            diag = self._update(traj, advantages, valid, steps)
+            diag = self._update(traj, advantages, trained, steps)
             grad_norm = self._clip_gradients()
             opt.step()
 
@@ -412,7 +431,7 @@ class GRPOModule(L.LightningModule):
         logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
         logs.update({k: torch.tensor(v, dtype=torch.float32) for k, v in diag.items()})
         logs["reward/sum/mean"] = summed.float().mean() if summed.numel() else torch.tensor(float("nan"))
-        adv_valid = advantages[valid].float()
+        adv_valid = advantages[trained].float()
         logs["adv/mean"] = adv_valid.mean() if adv_valid.numel() else torch.tensor(0.0)
         logs["adv/std"] = adv_valid.std(correction=0) if adv_valid.numel() else torch.tensor(0.0)
         logs["adv/abs_max"] = advantages.abs().max().float()
@@ -587,6 +606,8 @@ def _check_options(args: dict[str, Any]) -> None:
         raise ValueError(f"inner_epochs must be >= 1, got {args['inner_epochs']}")
     if args["kl_beta"] < 0:
         raise ValueError(f"kl_beta must be >= 0, got {args['kl_beta']}")
+    if not args["unreadable_weight"] >= 0:
+        raise ValueError(f"unreadable_weight must be >= 0, got {args['unreadable_weight']}")
     if args["reference_device"] not in ("same", "cpu"):
         raise ValueError(f"reference_device must be 'same' or 'cpu', got {args['reference_device']!r}")
     if args["lora"] is not None and args["reference_device"] != "same":
@@ -598,6 +619,8 @@ def _check_options(args: dict[str, Any]) -> None:
         raise ValueError(
             f"timestep_selection must be 'first' or 'random', got {args['timestep_selection']!r}"
         )
+    if args["noise_period"] is not None and args["noise_period"] < 1:
+        raise ValueError(f"noise_period must be >= 1 or None, got {args['noise_period']}")
     if args["micro_batch_size"] is not None and args["micro_batch_size"] < 1:
         raise ValueError(f"micro_batch_size must be >= 1 or None, got {args['micro_batch_size']}")
     if not 0.0 <= args["eta"] <= 1.0 or args["eta"] == 0.0:

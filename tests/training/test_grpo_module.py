@@ -66,6 +66,19 @@ class LightReward:
         return -((rollout.video[:, 1].mean(dim=(1, 2, 3)) - LIGHT) ** 2)
 
 
+@register_reward("toy_light_readable", overwrite=True)
+class ReadableIfLight:
+    """0 for a light generated frame, NaN (unreadable) for a dark one: no reward variance among the
+    readable rollouts, so only readability itself can teach anything."""
+
+    name = "toy_light_readable"
+    higher_is_better = True
+
+    def __call__(self, rollout, context, evaluation):
+        light = rollout.video[:, 1].mean(dim=(1, 2, 3)) > 0.5
+        return torch.where(light, 0.0, float("nan"))
+
+
 class Contexts(Dataset):
     def __init__(self, n: int) -> None:
         self.n = n
@@ -156,6 +169,22 @@ def test_toy_task_reaches_the_preferred_mode(toy_flow):
     assert 0.25 < before < 0.75, f"the fitted toy flow should be bimodal, light fraction {before}"
     _trainer(40).fit(module, DataLoader(Contexts(64), batch_size=2))
     after = _light_fraction(module)
+    assert after > 0.9 and after > before + 0.2, (before, after)
+
+
+def test_unreadable_weight_teaches_the_policy_to_stay_readable(toy_flow):
+    # CONVENTIONS.md's exclusion (weight 0): unreadable rollouts get no advantage, the readable ones
+    # all score the same, so there is no gradient at all and the policy does not move
+    excluded = _module(copy.deepcopy(toy_flow), rewards=["toy_light_readable"])
+    before = _light_fraction(excluded)
+    _trainer(30).fit(excluded, DataLoader(Contexts(64), batch_size=2))
+    assert _light_fraction(excluded) == before
+    for p, q in zip(excluded.world_model.parameters(), toy_flow.parameters()):
+        assert torch.equal(p, q)
+    # readability as a reward term: the dark (unreadable) rollouts of mixed groups are pushed down
+    scored = _module(copy.deepcopy(toy_flow), rewards=["toy_light_readable"], unreadable_weight=1.0)
+    _trainer(30).fit(scored, DataLoader(Contexts(64), batch_size=2))
+    after = _light_fraction(scored)
     assert after > 0.9 and after > before + 0.2, (before, after)
 
 
@@ -286,6 +315,8 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
         ({"reference_device": "gpu"}, "reference_device"),
         ({"timestep_selection": "last"}, "timestep_selection"),
         ({"inner_epochs": 0}, "inner_epochs"),
+        ({"unreadable_weight": -1.0}, "unreadable_weight"),
+        ({"noise_period": 0}, "noise_period"),
     ],
 )
 def test_bad_options_raise(toy_flow, kwargs, match):
@@ -302,6 +333,23 @@ class _RewardLog(L.Callback):
             float(trainer.callback_metrics["reward/sum/mean"]),
             batch["index"].tolist(),
         )
+
+
+def test_noise_period_replays_the_first_iterations_noise(toy_flow):
+    # lr 0: the policy stays the SFT one, so a replayed iteration must score exactly what it scored
+    # before, and a fresh one (no period) must not
+    def rewards(**kw):
+        module = _module(copy.deepcopy(toy_flow), lr=0.0, num_steps=4, group_size=4, **kw)
+        log = _RewardLog()
+        trainer = _trainer(5, callbacks=[log])
+        trainer.fit(module, DataLoader(Contexts(2), batch_size=2))  # the same two contexts every iteration
+        return [log.rewards[k][0] for k in range(1, 6)]
+
+    replayed = rewards(noise_period=3)
+    assert replayed[3] == replayed[0] and replayed[4] == replayed[1]
+    assert len(set(replayed[:3])) == 3
+    fresh = rewards()
+    assert fresh[:3] == replayed[:3] and fresh[3] != replayed[3]
 
 
 def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
