@@ -3,9 +3,9 @@
 # 1e-4 / 0.1 / (0.9, 0.99) / 1e-8, constant LR, EDM loss scale 10, sigma_data 1); this file only
 # says what the run needs.
 #   python -m rlwg.fit --config configs/sft.yaml
-# GPU (benchmarks/gpu/train_defaults.sh; the shipped weights came from this file before it took
-# parametrisation: context_edm, see benchmarks/results/sft.md for the exact command):
-#   --trainer.accelerator gpu --trainer.precision bf16-mixed --data.init_args.batch_size 64 ...
+# GPU (benchmarks/gpu/train_defaults.sh, which made the shipped rlwg/weights/sft_default from this file;
+# benchmarks/results/sft.md has the exact command):
+#   --trainer.accelerator gpu --trainer.precision bf16-mixed --data.init_args.batch_size 128 --data.init_args.preload true ...
 seed_everything: 0
 trainer:
   accelerator: auto
