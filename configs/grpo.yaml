@@ -11,10 +11,11 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 40
-  max_time: "00:00:07:30"
+  # 20 iterations of all 4 training contexts (16 rollouts each), about 20 s apiece on 2 idle cores
+  max_steps: 20
+  max_time: "00:00:08:30"
   log_every_n_steps: 1
-  val_check_interval: 20
+  val_check_interval: 10
   check_val_every_n_epoch: null
   limit_val_batches: 1
   num_sanity_val_steps: 0
@@ -42,7 +43,7 @@ trainer:
         # the small SFT model's rollouts often fail the evaluator's check already (about half)
         max_invalid_ratio: 0.95
         patience: 3
-        save_every_n: 20
+        save_every_n: 10
     - class_path: rlwg.training.callbacks.RolloutStrip
       init_args:
         every_n: 10
@@ -59,16 +60,24 @@ model:
     rewards: [trans, rot, dtri, video]
     group_size: 4
     num_steps: 10
-    # below the paper's 1e-4: with one context per iteration the first AdamW steps move this small
-    # model far (at 2e-4, three iterations turned every held-out rollout's reading around)
-    lr: 5.0e-5
+    # the 3 noisiest of the 10 steps (the paper trains 60 %; 30 % halves the update's cost here)
+    timestep_fraction: 0.3
+    # below the paper's 1e-4: at 5e-5 (16 rollouts per iteration) half the held-out rollouts were
+    # unreadable after 6 iterations; at 1e-5 twelve iterations changed little (benchmarks/results/grpo.md)
+    lr: 2.5e-5
+    # an unreadable rollout of a mixed group gets a negative advantage instead of none, so the policy is
+    # not free to drift into videos the evaluator cannot read (rlwg.rewards.advantage)
+    unreadable_weight: 2.0
+    # iterations 18 and 19 replay the contexts and noise of 0 and 1: the first-versus-last 10 % of the
+    # summed reward is a paired comparison (same contexts, same noise), not two independent draws
+    noise_period: 18
     val_group_size: 2
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:
     regime: seen
-    # 4 training contexts, 10 passes: the first and the last 10 % of iterations see the same contexts
+    # every iteration is one pass over the same 4 training contexts (one group of G each)
     num_train: 4
     num_val: 4
     num_eval: 4
-    batch_size: 1
+    batch_size: 4
