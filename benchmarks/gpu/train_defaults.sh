@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # One H100 call that trains the two shipped networks side by side (about 9.5 minutes wall):
 #   - the SFT world model (configs/sft.yaml, issue 6) in two variants, A = the config as it is
-#     (context_edm parametrisation, fresh weights) and B = the previous shipped model fine-tuned further
-#     (velocity parametrisation), both on clips pre-rendered into one cache and held in memory;
+#     (context_edm parametrisation, fresh weights) and B = the shipped model trained further, both on
+#     clips pre-rendered into one cache and held in memory;
 #   - TinyGeometryNet (configs/evaluator.yaml, issue 7), see benchmarks/gpu/evaluator_job.sh.
 # Run from the repo root on the device machine with $OUT set; lightning/jsonargparse wheels in .whl/.
 #   bash benchmarks/gpu/train_defaults.sh
@@ -65,8 +65,9 @@ sft() {  # name, extra overrides...
 }
 S=()
 case " $VARIANTS " in *" A "*) sft A --model.init_args.lr 3e-4 & S+=($!);; esac
+# B continues the shipped model (context_edm since session 3: its kwargs come from sft_default.json)
 case " $VARIANTS " in *" B "*) sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
-  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 1.0 & S+=($!);; esac
+  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 0.5 & S+=($!);; esac
 wait "${S[@]}"
 echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
 [ -n "$EV" ] && wait $EV
