@@ -18,6 +18,7 @@ from typing import Any
 import imageio.v3 as iio
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from rlwg.evaluation.exhibits import Exhibit
 from rlwg.evaluation.tables import TABLE1_METRICS, Stat
@@ -128,7 +129,9 @@ def reward_curves(logs: dict[str, str | Path], path: Path, *, match: str = "rewa
         ax.grid(alpha=0.3)
     for ax in axes[len(columns) :]:
         ax.set_visible(False)
-    axes[0].legend(fontsize=7)
+    # every run in the legend, also one that logs none of the first panel's column (T+R has no DTRI)
+    handles = [Line2D([], [], color=_color(i), lw=1.2, label=name) for i, name in enumerate(runs)]
+    axes[0].legend(handles=handles, fontsize=7)
     fig.savefig(path, dpi=100)
     return path
 

@@ -180,6 +180,24 @@ def test_metrics_csv_reader(tmp_path):
         figures.read_metrics_csv(tmp_path / "bad.csv")
 
 
+def test_reward_curves_legend_names_every_run(tmp_path, monkeypatch):
+    # run "tr" logs no DTRI, the first panel (sorted columns): it must still be in the legend
+    (tmp_path / "tr.csv").write_text("step,reward/trans/mean\n0,-3.0\n1,-2.0\n")
+    (tmp_path / "trd.csv").write_text("step,reward/dtri/mean,reward/trans/mean\n0,0.2,-3.5\n1,0.3,-2.5\n")
+    saved = []
+    savefig = figures.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        saved.append(fig)
+        return savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(figures.Figure, "savefig", spy)
+    figures.reward_curves({"tr": tmp_path / "tr.csv", "trd": tmp_path / "trd.csv"}, tmp_path / "r.png")
+    first = saved[0].axes[0]
+    assert first.get_title() == "reward/dtri/mean"
+    assert [t.get_text() for t in first.get_legend().get_texts()] == ["tr", "trd"]
+
+
 def test_real_dataset_regimes(sources, tmp_path):
     """A sequence folder: the recorded command has its video as truth, its counterfactual has none."""
     from rlwg.data.sequences import write_sequence
