@@ -11,9 +11,11 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  # 20 iterations of all 4 training contexts (16 rollouts each), about 20 s apiece on 2 idle cores
+  # 20 iterations of all 4 training contexts (16 rollouts each), 22-26 s apiece on 2 idle cores (9 min
+  # wall for the whole run from a fresh clone); max_time is only a guard: a run it cuts short loses the
+  # paired last iterations (noise_period below)
   max_steps: 20
-  max_time: "00:00:08:30"
+  max_time: "00:00:12:00"
   log_every_n_steps: 1
   val_check_interval: 10
   check_val_every_n_epoch: null
