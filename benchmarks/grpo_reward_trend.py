@@ -10,8 +10,10 @@ are skipped and counted), of each reward term and of ``invalid_ratio``, and the 
 from __future__ import annotations
 
 import argparse
-import csv
+import json
 import math
+
+from rlwg.evaluation.figures import read_metrics_csv
 
 
 def _mean(values: list[float]) -> float:
@@ -21,29 +23,28 @@ def _mean(values: list[float]) -> float:
 
 def trend(path: str, fraction: float = 0.1) -> dict[str, dict[str, float]]:
     """``{window: {key: mean}}`` for the windows ``first``, ``last``, ``first_half``, ``second_half``."""
-    rows = [r for r in csv.DictReader(open(path)) if r.get("reward/sum/mean", "") != ""]
-    rows.sort(key=lambda r: int(r["step"]))
-    n = len(rows)
+    series = {key: dict(points) for key, points in read_metrics_csv(path).items()}  # key -> {step: value}
+    steps = sorted(series.get("reward/sum/mean", {}))  # the logged training iterations
+    n = len(steps)
     if n == 0:
         raise ValueError(f"{path} has no logged training iterations (no reward/sum/mean column values)")
     k = max(1, round(fraction * n))
-    keys = ["reward/sum/mean"] + sorted(
-        c for c in rows[0] if c.startswith("reward/") and c.endswith("/mean") and c != "reward/sum/mean"
+    terms = sorted(
+        c for c in series if c.startswith("reward/") and c.endswith("/mean") and c != "reward/sum/mean"
     )
-    keys += ["invalid_ratio", "kl_ref"]
+    keys = ["reward/sum/mean", *terms, "invalid_ratio", "kl_ref"]
     windows = {
-        "first": rows[:k],
-        "last": rows[-k:],
-        "first_half": rows[: n // 2],
-        "second_half": rows[n // 2 :],
+        "first": steps[:k],
+        "last": steps[-k:],
+        "first_half": steps[: n // 2],
+        "second_half": steps[n // 2 :],
     }
     out = {}
     for name, window in windows.items():
-        stats = {
-            key: _mean([float(r[key]) if r.get(key, "") != "" else math.nan for r in window]) for key in keys
-        }
+        columns = {key: [series.get(key, {}).get(step, math.nan) for step in window] for key in keys}
+        stats = {key: _mean(values) for key, values in columns.items()}
         stats["iterations"] = len(window)
-        stats["unreadable_iterations"] = sum(not math.isfinite(float(r["reward/sum/mean"])) for r in window)
+        stats["unreadable_iterations"] = sum(not math.isfinite(v) for v in columns["reward/sum/mean"])
         out[name] = stats
     return out
 
@@ -52,8 +53,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("metrics", help="a CSVLogger metrics.csv of a GRPO run")
     parser.add_argument("--fraction", type=float, default=0.1)
+    parser.add_argument("--json", default=None, help="also write the windows to this JSON file")
     args = parser.parse_args()
     result = trend(args.metrics, args.fraction)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
     keys = [k for k in result["first"] if k not in ("iterations", "unreadable_iterations")]
     print(
         f"{'window':<12} {'iters':>5} {'no-read':>7} "
