@@ -18,7 +18,7 @@ EVAL_NUM=${EVAL_NUM:-32}
 VARIANTS=${VARIANTS:-"A B"}  # VARIANTS=A: variant A only
 EVALUATOR=${EVALUATOR:-1}    # EVALUATOR=0: no evaluator job beside the SFT runs
 CACHE=/tmp/cache
-mkdir -p $OUT/sft_A $OUT/sft_B $OUT/logs
+mkdir -p $OUT/logs
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt
 python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)" >> $OUT/logs/gpu.txt
 T0=$(date +%s)
@@ -50,6 +50,7 @@ echo "[train_defaults] $N clips cached after $(( $(date +%s) - T0 )) s" | tee $O
 # (a call's files come back only from $OUT, at most 8 of them: pack early, pack few)
 sft() {  # name, extra overrides...
   local name=$1; shift
+  mkdir -p $OUT/sft_$name
   python3 -m rlwg.fit --config configs/sft.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
     --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
     --trainer.val_check_interval 1000 --trainer.enable_progress_bar false \
