@@ -3,13 +3,13 @@
 # shipped SFT model with the three reward sets of the paper's Table 1, one after the other with the same
 # number of iterations, then `python -m rlwg.evaluate` of SFT, the three policies, copy-x0 and the
 # oracle in the seen / counterfactual / unseen regimes. The GPU version is benchmarks/gpu/grounding.sh.
-#   bash benchmarks/cpu_grounding.sh            # about 45 minutes on 2 idle cores
+#   bash benchmarks/cpu_grounding.sh            # ~41 min on the 2-core VM (36 min measured with NUM_SEQ=6, +5 for 16)
 # ITERS, NUM_SEQ, ROLLOUTS, R (the output folder) shrink or move it.
 set -eu
 PY=${PY:-python}
 R=${R:-runs/grounding_cpu}
 ITERS=${ITERS:-24}
-NUM_SEQ=${NUM_SEQ:-6}
+NUM_SEQ=${NUM_SEQ:-16}
 ROLLOUTS=${ROLLOUTS:-2}
 mkdir -p $R
 T0=$(date +%s)
