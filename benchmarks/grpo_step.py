@@ -19,6 +19,13 @@ encoding and rollout decoding. Measured:
   (the paper's description): its peak memory, or the step at which it runs out of memory;
 - a profile of one rollout step and one trained step (top kernels by GPU time, grouped);
 - host synchronisations per step (CUDA's sync debug mode over the warm-ups).
+- with ``--update-variants SPEC[,SPEC...]`` (e.g. ``mb2:ck0,mb4:ck14,mb8:ck28:compile``: micro-batch,
+  how many of the first blocks are activation-checkpointed, ``torch.compile``d blocks), after the
+  profile and before the keep-all-graph update: the baseline setting and each variant on the same
+  trajectory, one warm trained step (``compile_s``) and ``--variant-steps`` timed ones, the projected
+  update (trained steps x median step + optimizer step) and its MFU, peak memory, or the step at which
+  it ran out of memory; ``--compile-rollout-steps K`` also times K rollout-step forwards eager vs
+  compiled.
 
 The update here backpropagates every trained step as soon as its loss exists (what
 ``GRPOModule._update`` does): the summed loss of eq. 10 is a sum over steps, so the gradient is the
@@ -29,6 +36,7 @@ timer stops the run; either way the results so far are printed and written (``"c
 
     python benchmarks/grpo_step.py --budget-s 330 --out results/   # the paper's scale, CUDA
     python benchmarks/grpo_step.py --tiny --out /tmp/tiny          # tiny config on the CPU (seconds)
+    python benchmarks/grpo_step.py --tiny --update-variants mb2:ck0,mb4:ck1:compile --variant-steps 2
 """
 
 from __future__ import annotations
@@ -55,12 +63,14 @@ import json  # noqa: E402
 import platform  # noqa: E402
 import re  # noqa: E402
 import signal  # noqa: E402
+import statistics  # noqa: E402
 import traceback  # noqa: E402
 import warnings  # noqa: E402
 from collections import Counter  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import torch  # noqa: E402
+import torch.utils.checkpoint  # noqa: E402
 
 from rlwg.diffusion import predict, rollout, sde_transition, transition_log_prob  # noqa: E402
 from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES  # noqa: E402
@@ -93,14 +103,24 @@ class Setting:
     kl_beta: float = 0.04
     clip_range: float = 1e-4
     micro_batch: int = 8
+    # How many transformer blocks the update checkpoints (the first ones; None: all). The blocks that are
+    # not checkpointed are the last ones: their backward runs first, so their kept activations are
+    # freed before the first recompute of a checkpointed block (they never stack with it).
+    checkpoint_blocks: int | None = None
+    # ``torch.compile`` each transformer block (one compiled code object shared by all blocks).
+    compile_blocks: bool = False
 
 
 PAPER = Setting(preset="cosmos_predict2_2b", vae="wan2.1", H=480, W=640)
 TINY = Setting(preset="cosmos_tiny", vae="wan_tiny", H=64, W=64, group_size=4, num_steps=6, micro_batch=4)
 
 
-class OutOfBudget(Exception):
-    """The ``--budget-s`` timer fired, or a phase stopped itself because the budget is spent."""
+class OutOfBudget(BaseException):
+    """The ``--budget-s`` timer fired, or a phase stopped itself because the budget is spent.
+
+    A ``BaseException``: the timer can fire inside library code (``torch.compile``'s tracing and code
+    generation) that catches ``Exception`` broadly and would otherwise swallow the stop.
+    """
 
 
 class Budget:
@@ -358,6 +378,179 @@ def step_loss(policy, reference, traj, k: int, rows: slice, advantages, s: Setti
     return loss.sum() / (N * S_train)
 
 
+def backward_step(policy, reference, traj, k: int, advantages, s: Setting) -> None:
+    """Back-propagate trained step ``k`` of all ``N`` rollouts, ``s.micro_batch`` rollouts at a time."""
+    N = traj.log_probs.shape[1]
+    for lo in range(0, N, s.micro_batch):
+        step_loss(policy, reference, traj, k, slice(lo, min(N, lo + s.micro_batch)), advantages, s).backward()
+
+
+class CheckpointedBlock(torch.nn.Module):
+    """A transformer block run under (non-reentrant) activation checkpointing where grad is enabled.
+
+    Holds the block (or its ``torch.compile`` wrapper) as ``block``; the same parameters, so the
+    optimizer and its gradient hooks are unaffected. Without grad (the rollout) it runs plain.
+    """
+
+    def __init__(self, block: torch.nn.Module):
+        super().__init__()
+        self.block = block
+
+    def forward(self, *args):  # hidden (B, L, D), emb, lora, rope, extra_pos -> (B, L, D)
+        if torch.is_grad_enabled():
+            return torch.utils.checkpoint.checkpoint(self.block, *args, use_reentrant=False)
+        return self.block(*args)
+
+
+def configure_blocks(policy, originals: list, s: Setting) -> None:
+    """Set ``policy``'s blocks for the update of ``s``: the first ``s.checkpoint_blocks`` checkpointed
+    (``None``: all), each block compiled when ``s.compile_blocks``.
+
+    ``originals`` is the list of the model's own blocks (``list(policy.blocks)`` before any change);
+    ``restore_blocks`` puts them back. The model's own checkpointing is turned off meanwhile (the
+    wrappers do it), so ``CosmosActionWorldModel`` needs no change.
+    """
+    n = len(originals)
+    k = n if s.checkpoint_blocks is None else s.checkpoint_blocks
+    if not 0 <= k <= n:
+        raise ValueError(f"checkpoint_blocks must be in [0, {n}] (the model has {n} blocks), got {k}")
+    policy.gradient_checkpointing = False
+    for i, block in enumerate(originals):
+        run = torch.compile(block, dynamic=False) if s.compile_blocks else block
+        policy.blocks[i] = CheckpointedBlock(run) if i < k else run
+
+
+def restore_blocks(policy, originals: list) -> None:
+    """Undo ``configure_blocks``: the model's own blocks, all checkpointed by the model itself."""
+    for i, block in enumerate(originals):
+        policy.blocks[i] = block
+    policy.gradient_checkpointing = True
+
+
+_VARIANT_TOKEN = re.compile(r"^(?:mb(?P<mb>\d+)|ck(?P<ck>\d+)|(?P<compile>compile))$")
+
+
+def parse_variants(spec: str, base: Setting) -> list[tuple[str, Setting]]:
+    """``"mb2:ck0,mb8:ck28:compile"`` -> ``[(name, setting), ...]`` derived from ``base``.
+
+    ``mbN`` micro-batch ``N`` (default: the base's), ``ckK`` the first ``K`` blocks checkpointed
+    (default: all), ``compile`` compiled blocks. Raises ``ValueError`` naming the bad part.
+    """
+    num_layers = COSMOS_PRESETS[base.preset]["num_layers"]
+    variants = []
+    for name in (part.strip() for part in spec.split(",")):
+        if not name:
+            raise ValueError(
+                f"empty variant in {spec!r} (write SPEC[,SPEC...], e.g. mb2:ck0,mb8:ck28:compile)"
+            )
+        fields: dict = {}
+        for token in name.split(":"):
+            m = _VARIANT_TOKEN.match(token)
+            if m is None:
+                raise ValueError(
+                    f"variant {name!r}: unknown part {token!r} (use mbN = micro-batch, ckK = checkpointed "
+                    "blocks, compile = compiled blocks, joined by ':')"
+                )
+            key, value = next((k, v) for k, v in m.groupdict().items() if v is not None)
+            if key in fields:
+                raise ValueError(f"variant {name!r}: {key} given twice")
+            fields[key] = value
+        mb = int(fields.get("mb", base.micro_batch))
+        ck = int(fields["ck"]) if "ck" in fields else None
+        if not 1 <= mb <= base.group_size:
+            raise ValueError(f"variant {name!r}: micro-batch must be in [1, G = {base.group_size}], got {mb}")
+        if ck is not None and ck > num_layers:
+            raise ValueError(f"variant {name!r}: ck{ck} but the model has {num_layers} blocks")
+        setting = dataclasses.replace(
+            base, micro_batch=mb, checkpoint_blocks=ck, compile_blocks="compile" in fields
+        )
+        variants.append((name, setting))
+    return variants
+
+
+def variant_name(s: Setting, num_layers: int) -> str:
+    """The SPEC of a setting, e.g. ``mb8:ck28`` (the inverse of ``parse_variants`` for one entry)."""
+    ck = num_layers if s.checkpoint_blocks is None else s.checkpoint_blocks
+    return f"mb{s.micro_batch}:ck{ck}" + (":compile" if s.compile_blocks else "")
+
+
+def time_variant(
+    policy,
+    originals: list,
+    reference,
+    traj,
+    advantages,
+    v: Setting,
+    *,
+    steps: int,
+    attention,
+    opt: MasterWeights,
+    clock: Clock,
+    budget: Budget,
+    res: dict | None = None,
+) -> dict:
+    """One warm trained step (``compile_s``: compilation happens there) and ``steps`` timed trained steps
+    of the update setting ``v`` on ``traj``; the gradients are discarded (no optimizer step).
+
+    Returns ``ms_per_step`` (each timed step, CUDA events on the GPU), ``ms_per_step_median``,
+    ``peak_gb`` (CUDA) and ``status``: ``ok``, ``oom at <step>``, ``failed: <error>``. Out-of-memory and
+    other errors release the step's memory and return; the budget timer raises ``OutOfBudget`` (after
+    writing its status). The entries go into ``res`` (a new dict by default), which is returned.
+    """
+    device = advantages.device
+    cuda = device.type == "cuda"
+    S_train = num_trained_steps(v.num_steps, v.timestep_fraction)
+    res = {} if res is None else res
+    res["status"] = "ok"
+    reached = "warm step"
+    try:
+        configure_blocks(policy, originals, v)
+        clock.sync()
+        if cuda:
+            torch.cuda.reset_peak_memory_stats(device)
+        start = time.perf_counter()
+        with attention():
+            backward_step(policy, reference, traj, 0, advantages, v)
+        clock.sync()
+        res["compile_s"] = time.perf_counter() - start
+
+        def mark():  # a CUDA event (no host sync in the loop), or the host clock on the CPU
+            if not cuda:
+                return time.perf_counter()
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+            return event
+
+        marks = [mark()]
+        for i in range(steps):
+            reached = f"timed step {i + 1}"
+            with attention():
+                backward_step(policy, reference, traj, (1 + i) % S_train, advantages, v)
+            marks.append(mark())
+        clock.sync()
+        ms = [a.elapsed_time(b) if cuda else (b - a) * 1e3 for a, b in zip(marks, marks[1:])]
+        res["ms_per_step"] = [round(x, 1) for x in ms]
+        res["ms_per_step_median"] = statistics.median(ms) if ms else None
+    except torch.OutOfMemoryError:
+        res["status"] = f"oom at {reached}"
+    except OutOfBudget:
+        res["status"] = f"stopped by the budget at {reached}"
+        raise
+    except Exception as err:
+        if budget.left() < 0:  # the timer fired inside a library that wrapped its exception
+            res["status"] = f"stopped by the budget at {reached}"
+            raise OutOfBudget(f"during variant at {reached}") from err
+        res["status"] = f"failed at {reached}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+    finally:
+        # After the except blocks: the failed step's frames (and their graphs) are gone.
+        opt.zero_grad()
+        restore_blocks(policy, originals)
+        if cuda:
+            res["peak_gb"] = torch.cuda.max_memory_allocated(device) / 1e9
+            torch.cuda.empty_cache()
+    return res
+
+
 def update(
     policy,
     reference,
@@ -381,12 +574,14 @@ def update(
     cuda = advantages.device.type == "cuda"
     total = None
     for k in range(num_trained_steps(s.num_steps, s.timestep_fraction)):
-        for lo in range(0, N, s.micro_batch):
-            loss = step_loss(policy, reference, traj, k, slice(lo, min(N, lo + s.micro_batch)), advantages, s)
-            if keep_graph:
+        if keep_graph:
+            for lo in range(0, N, s.micro_batch):
+                loss = step_loss(
+                    policy, reference, traj, k, slice(lo, min(N, lo + s.micro_batch)), advantages, s
+                )
                 total = loss if total is None else total + loss
-            else:
-                loss.backward()
+        else:
+            backward_step(policy, reference, traj, k, advantages, s)
         progress.append(torch.cuda.memory_allocated(advantages.device) / 1e9 if cuda else 0.0)
         if events is not None:
             events.append(torch.cuda.Event(enable_timing=True))
@@ -470,10 +665,30 @@ def count_syncs(device: torch.device, out: dict, key: str):
     out[key] = {"total": sum(sites.values()), "sites": dict(sites.most_common(8))}
 
 
+# Budget allowance for the first compilation of a block graph at one micro-batch (forward + backward).
+COMPILE_ALLOWANCE_S = {"cuda": 90.0, "cpu": 30.0}
+
+
 def run(
-    s: Setting, device: torch.device, out: dict, *, naive: bool, profile: bool, save, budget: Budget
+    s: Setting,
+    device: torch.device,
+    out: dict,
+    *,
+    naive: bool,
+    profile: bool,
+    save,
+    budget: Budget,
+    variants: list[tuple[str, Setting]] = (),
+    variant_steps: int = 4,
+    compile_rollout_steps: int = 0,
 ) -> dict:
-    """The measurements, into ``out``; ``save(out)`` runs after each phase, so a later stop keeps the rest."""
+    """The measurements, into ``out``; ``save(out)`` runs after each phase, so a later stop keeps the rest.
+
+    ``variants`` (from ``parse_variants``) are update settings timed after the profile, each against the
+    baseline ``s`` measured the same way first (``time_variant``), before the keep-all-graph update.
+    ``compile_rollout_steps`` > 0 then times that many rollout steps (one transformer forward of the
+    ``G`` rollouts, no grad) with eager and with compiled blocks (``time_rollout_steps``).
+    """
     cuda = device.type == "cuda"
     seed = 0
     torch.manual_seed(seed)
@@ -509,6 +724,7 @@ def run(
         policy = CosmosActionWorldModel(s.preset, gradient_checkpointing=True, torch_dtype=dtype)
         ae = WanAutoencoder(s.vae, torch_dtype=dtype)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()  # frozen, same (bf16) weights
+    originals = list(policy.blocks)  # the model's own blocks, for configure_blocks / restore_blocks
     timed_ae = TimedAutoencoder(ae, clock)
     params = [p for m in policy.trainable_modules() for p in m.parameters() if p.requires_grad]
     opt = MasterWeights(params, fused=cuda, lr=1e-5, betas=(0.9, 0.99), weight_decay=0.1)
@@ -642,6 +858,47 @@ def run(
         lap("profile")
         save(out)
 
+    if variants:
+        table = variants_phase(
+            policy,
+            originals,
+            reference,
+            traj,
+            advantages,
+            s,
+            variants,
+            variant_steps,
+            attention,
+            opt,
+            clock,
+            budget,
+            out,
+            save,
+        )
+        lap("variants")
+        save(out)
+        del table
+
+    if compile_rollout_steps:
+        rows = out["rollout_compiled"] = {"steps_timed": compile_rollout_steps}
+        for key, compiled in (("eager", False), ("compiled", True)):
+            need = (compile_rollout_steps + 1) * out["rollout_step_ms"] / 1e3 * 1.5 + 5
+            need += COMPILE_ALLOWANCE_S[device.type] if compiled else 0.0
+            if budget.left() < need:
+                rows[key] = {
+                    "status": f"skipped: {budget.left():.0f} s of budget left, about {need:.0f} s needed"
+                }
+                continue
+            rows[key] = row = {}
+            time_rollout_steps(
+                policy, originals, traj, compiled, compile_rollout_steps, attention, clock, budget, row
+            )
+            if row.get("ms_per_step_median"):
+                row["mfu_sampling"] = N * F_fwd / (row["ms_per_step_median"] / 1e3) / rate
+            save(out)
+        lap("rollout_compiled")
+        save(out)
+
     if naive:
         naive_out: dict = {"oom": False, "stopped_by_budget": False}
         progress: list[float] = []
@@ -677,8 +934,153 @@ def run(
     return out
 
 
+def time_rollout_steps(policy, originals, traj, compiled, steps, attention, clock, budget, res) -> dict:
+    """One warm and ``steps`` timed rollout-step forwards (``predict`` of all ``G`` rollouts under
+    ``no_grad`` on the trajectory's states) with eager or ``torch.compile``d blocks, into ``res``:
+    ``compile_s`` (the warm call), ``ms_per_step``, ``ms_per_step_median``, ``status``."""
+    device = traj.states.device
+    cuda = device.type == "cuda"
+    res["status"] = "ok"
+    reached = "warm step"
+    try:
+        configure_blocks(
+            policy, originals, dataclasses.replace(PAPER, checkpoint_blocks=0, compile_blocks=compiled)
+        )
+        clock.sync()
+        start = time.perf_counter()
+
+        def forward(k):
+            with torch.no_grad(), attention():
+                predict(policy, traj.states[k], traj.timesteps[k], traj.context_latent, traj.actions)
+
+        forward(0)
+        clock.sync()
+        res["compile_s"] = time.perf_counter() - start
+        ms = []
+        for i in range(steps):
+            reached = f"timed step {i + 1}"
+            k = (1 + i) % (traj.states.shape[0] - 1)
+            if cuda:
+                a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                a.record()
+                forward(k)
+                b.record()
+                b.synchronize()
+                ms.append(a.elapsed_time(b))
+            else:
+                t0 = time.perf_counter()
+                forward(k)
+                ms.append((time.perf_counter() - t0) * 1e3)
+        res["ms_per_step"] = [round(x, 1) for x in ms]
+        res["ms_per_step_median"] = statistics.median(ms)
+    except torch.OutOfMemoryError:
+        res["status"] = f"oom at {reached}"
+    except OutOfBudget:
+        res["status"] = f"stopped by the budget at {reached}"
+        raise
+    except Exception as err:
+        if budget.left() < 0:
+            res["status"] = f"stopped by the budget at {reached}"
+            raise OutOfBudget(f"during the compiled rollout at {reached}") from err
+        res["status"] = f"failed at {reached}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+    finally:
+        restore_blocks(policy, originals)
+        if cuda:
+            torch.cuda.empty_cache()
+    return res
+
+
+def variants_phase(
+    policy,
+    originals,
+    reference,
+    traj,
+    advantages,
+    s,
+    variants,
+    steps,
+    attention,
+    opt,
+    clock,
+    budget,
+    out,
+    save,
+) -> dict:
+    """The update variants table (``out["update_variants"]``): the baseline ``s`` first, then each variant.
+
+    Per variant: ``time_variant``, then the projected update ``S_train x median step + optimizer step``
+    (the optimizer step timed here once) and its MFU against the run's matmul rate. A variant whose
+    estimated time (``steps + 1`` baseline steps x 1.5, plus ``COMPILE_ALLOWANCE_S`` for a new compiled
+    micro-batch) does not fit the budget left is skipped.
+    """
+    device = advantages.device
+    num_layers = len(originals)
+    S_train = num_trained_steps(s.num_steps, s.timestep_fraction)
+    table: dict = {
+        "steps_timed": steps,
+        "note": "projected update = trained steps x median ms/step + optimizer step (not a measured update)",
+        "rows": [],
+    }
+    out["update_variants"] = table
+    opt.zero_grad()
+    times = []
+    for _ in range(2):  # the first may still allocate; AdamW's states exist since the warm-up
+        clock.sync()
+        start = time.perf_counter()
+        opt.step()
+        clock.sync()
+        times.append(time.perf_counter() - start)
+    table["optimizer_step_s"] = opt_s = min(times)
+    step_s = out["update_s"] / S_train  # the baseline's seconds per trained step: the estimate
+    rate = out["matmul_tflops"] * 1e12
+    compiled: set[int] = set()
+    todo = [(variant_name(s, num_layers) + " (baseline)", s), *variants]
+    for name, v in todo:
+        row: dict = {
+            "variant": name,
+            "setting": {
+                "micro_batch": v.micro_batch,
+                "checkpoint_blocks": num_layers if v.checkpoint_blocks is None else v.checkpoint_blocks,
+                "compile_blocks": v.compile_blocks,
+            },
+        }
+        table["rows"].append(row)
+        new_compile = v.compile_blocks and v.micro_batch not in compiled
+        need = (steps + 1) * step_s * 1.5 + (COMPILE_ALLOWANCE_S[device.type] if new_compile else 0.0) + 5
+        if budget.left() < need:
+            row["status"] = f"skipped: {budget.left():.0f} s of budget left, about {need:.0f} s needed"
+            continue
+        row["status"] = "running"
+        save(out)
+        time_variant(
+            policy,
+            originals,
+            reference,
+            traj,
+            advantages,
+            v,
+            steps=steps,
+            attention=attention,
+            opt=opt,
+            clock=clock,
+            budget=budget,
+            res=row,
+        )
+        if v.compile_blocks and "compile_s" in row:
+            compiled.add(v.micro_batch)
+        if row.get("ms_per_step_median") is not None:
+            row["projected_update_s"] = S_train * row["ms_per_step_median"] / 1e3 + opt_s
+            row["projected_mfu_update"] = out["flops_update"] / row["projected_update_s"] / rate
+        save(out)
+    return table
+
+
 def _pct(x) -> str:
     return f"{x:.1%}" if isinstance(x, float) else "n/a"
+
+
+def _num(x, fmt: str) -> str:
+    return format(x, fmt) if isinstance(x, (int, float)) else "n/a"
 
 
 def markdown(r: dict) -> str:
@@ -730,6 +1132,42 @@ def markdown(r: dict) -> str:
                     f"| {name} | {p['fwd_ms']} | {p['fwd_bwd_ms']} | {p['fwd_tflops']} | "
                     f"{p['fwd_bwd_tflops']} | {p['rel_err_vs_flash']} |"
                 )
+    if "update_variants" in r:
+        t = r["update_variants"]
+        lines += [
+            "",
+            f"update variants, same trajectory ({t['steps_timed']} timed trained steps each after one warm "
+            f"step; {t['note']}; optimizer step {t.get('optimizer_step_s', float('nan')):.2f} s):",
+            "",
+            "| variant | compile s | ms/step (median) | projected update s | projected MFU | peak GB "
+            "| status |",
+            "|---|---:|---:|---:|---:|---:|---|",
+        ]
+        for row in t["rows"]:
+            lines.append(
+                f"| {row['variant']} | {_num(row.get('compile_s'), '.1f')} | "
+                f"{_num(row.get('ms_per_step_median'), '.1f')} | "
+                f"{_num(row.get('projected_update_s'), '.1f')} | "
+                f"{_pct(row.get('projected_mfu_update'))} | {_num(row.get('peak_gb'), '.1f')} | "
+                f"{row.get('status')} |"
+            )
+    if "rollout_compiled" in r:
+        c = r["rollout_compiled"]
+        lines += [
+            "",
+            f"rollout step (transformer forward of the G rollouts), eager vs compiled blocks, "
+            f"{c['steps_timed']} timed steps after one warm one:",
+            "",
+            "| blocks | compile s | ms/step (median) | sampling MFU | status |",
+            "|---|---:|---:|---:|---|",
+        ]
+        for key in ("eager", "compiled"):
+            row = c.get(key, {})
+            lines.append(
+                f"| {key} | {_num(row.get('compile_s'), '.1f')} | "
+                f"{_num(row.get('ms_per_step_median'), '.1f')} | {_pct(row.get('mfu_sampling'))} | "
+                f"{row.get('status')} |"
+            )
     if "naive_keep_all_graphs" in r:
         lines.append(f"\nnaive keep-all-graphs update: {json.dumps(r['naive_keep_all_graphs'])}")
     for key in ("host_syncs_warmup_rollout_2_steps", "host_syncs_warmup_update_1_step"):
@@ -769,15 +1207,45 @@ def main(argv: list[str] | None = None) -> dict:
         help="seconds for the whole process (from its start); phases that would not fit are skipped and "
         "the timer stops the run at the budget, printing the partial results (exit status 0)",
     )
+    parser.add_argument(
+        "--update-variants",
+        default=None,
+        metavar="SPEC[,SPEC...]",
+        help="update settings timed against the baseline on the same trajectory, after the profile and "
+        "before the keep-all-graph update; SPEC joins by ':' mbN (micro-batch), ckK (the first K blocks "
+        "checkpointed, the rest keep their activations), compile (torch.compile each block), e.g. "
+        "mb2:ck0,mb4:ck14,mb8:ck28:compile",
+    )
+    parser.add_argument(
+        "--variant-steps", type=int, default=4, help="timed trained steps per update variant (default 4)"
+    )
+    parser.add_argument(
+        "--compile-rollout-steps",
+        type=int,
+        default=0,
+        help="after the update variants, time this many rollout-step forwards with eager and with compiled "
+        "blocks (default 0: not measured)",
+    )
     args = parser.parse_args(argv)
     if args.budget_s is not None and not args.budget_s > 0:
         parser.error(f"--budget-s must be > 0, got {args.budget_s}")
+    if args.compile_rollout_steps < 0:
+        parser.error(f"--compile-rollout-steps must be >= 0, got {args.compile_rollout_steps}")
+    if args.variant_steps < 1:
+        parser.error(f"--variant-steps must be >= 1, got {args.variant_steps}")
+    setting = TINY if args.tiny else PAPER
+    variants: list = []
+    if args.update_variants is not None:
+        try:
+            variants = parse_variants(args.update_variants, setting)
+        except ValueError as err:
+            parser.error(f"--update-variants: {err}")
     if args.tiny:
-        setting, device = TINY, torch.device("cpu")
+        device = torch.device("cpu")
     else:
         if not torch.cuda.is_available():
             raise SystemExit("the paper-scale benchmark needs a CUDA device; use --tiny on the CPU")
-        setting, device = PAPER, torch.device("cuda")
+        device = torch.device("cuda")
 
     def save(result: dict) -> None:
         result["elapsed_s"] = round(time.monotonic() - START, 1)
@@ -804,6 +1272,9 @@ def main(argv: list[str] | None = None) -> dict:
             profile=not args.no_profile,
             save=save,
             budget=budget,
+            variants=variants,
+            variant_steps=args.variant_steps,
+            compile_rollout_steps=args.compile_rollout_steps,
         )
     except OutOfBudget as err:
         out["stopped"] = f"out of budget ({args.budget_s} s): {err}"

@@ -3,6 +3,8 @@ the ``--tiny`` run end to end on the CPU."""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import importlib.util
 import json
 import os
@@ -82,6 +84,142 @@ def test_master_weights_sum_bf16_gradients_in_fp32_and_step_like_adamw(bench):
     assert all(float(g.abs().max()) == 0.0 for g in opt.grads())
 
 
+class _PoolAutoencoder:
+    """A stand-in VAE for gradient tests (no VAE cost): 8x average pooling, 4x frames, zero decode."""
+
+    def latent_shape(self, T, H, W):
+        return (16, (T - 1) // 4 + 1, H // 8, W // 8)
+
+    def encode(self, video):  # (B, 1, 3, H, W) -> (B, 16, 1, h, w)
+        x = torch.nn.functional.avg_pool2d(video[:, 0], 8).mean(1, keepdim=True)  # (B, 1, h, w)
+        return x.expand(-1, 16, -1, -1).unsqueeze(2).contiguous()
+
+    def decode(self, latent):  # (N, C, T', h, w) -> (N, 13, 3, 8 h, 8 w)
+        N, _, _, h, w = latent.shape
+        return torch.zeros(N, 13, 3, 8 * h, 8 * w)
+
+
+def _tiny_update_problem(bench):
+    """The tiny model (fp32), a perturbed frozen reference, a 6-step trajectory of 4 rollouts of it."""
+    from rlwg.diffusion import rollout
+
+    torch.manual_seed(0)
+    policy = bench.CosmosActionWorldModel("cosmos_tiny", gradient_checkpointing=True)
+    reference = copy.deepcopy(policy).requires_grad_(False)
+    with torch.no_grad():
+        for p in reference.parameters():
+            p.add_(0.01 * torch.randn_like(p))  # a KL term with a gradient
+    g = torch.Generator().manual_seed(0)
+    context = torch.rand(1, 3, 64, 64, generator=g)
+    actions = (torch.randn(1, 12, 6, generator=g) * 0.1).cumsum(1)
+    traj = rollout(policy, _PoolAutoencoder(), context, actions, 4, num_steps=6, eta=1.0, seed=0)
+    advantages = torch.tensor([1.0, -0.5, 0.3, -0.8])
+    return policy, reference, traj, advantages
+
+
+def _summed_grads(bench, policy, reference, traj, advantages, s, originals=None):
+    """fp32 gradients of the whole update (all trained steps) under setting ``s``."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    for p in params:
+        p.grad = None
+    if originals is not None:
+        bench.configure_blocks(policy, originals, s)
+    try:
+        bench.update(policy, reference, traj, advantages, s, keep_graph=False, progress=[])
+    finally:
+        if originals is not None:
+            bench.restore_blocks(policy, originals)
+    return [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
+
+
+def _assert_same_grads(got, expected):
+    scale = max(float(e.abs().max()) for e in expected)
+    assert scale > 0
+    worst = max(float((a - e).abs().max()) for a, e in zip(got, expected))
+    assert worst <= 1e-5 * scale, (worst, scale)
+
+
+def _check_variant_gradients(bench, compile_blocks: bool):
+    """A variant's summed gradients against the baseline (micro-batch 4, all blocks checkpointed) and
+    against an independent reference: one backward of the summed loss of all steps, no checkpointing."""
+    policy, reference, traj, advantages = _tiny_update_problem(bench)
+    originals = list(policy.blocks)
+    base_setting = bench.TINY  # micro-batch 4 = G, all blocks checkpointed
+    assert base_setting.micro_batch == 4 and base_setting.checkpoint_blocks is None
+    baseline = _summed_grads(bench, policy, reference, traj, advantages, base_setting)
+    variant = dataclasses.replace(
+        base_setting, micro_batch=2, checkpoint_blocks=1, compile_blocks=compile_blocks
+    )
+    got = _summed_grads(bench, policy, reference, traj, advantages, variant, originals)
+    policy.gradient_checkpointing = False
+    plain = [p for p in policy.parameters() if p.requires_grad]
+    for p in plain:
+        p.grad = None
+    bench.update(policy, reference, traj, advantages, base_setting, keep_graph=True, progress=[])
+    independent = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in plain]
+    policy.gradient_checkpointing = True
+    assert list(policy.blocks) == originals  # restored
+    _assert_same_grads(got, baseline)
+    _assert_same_grads(baseline, independent)
+    _assert_same_grads(got, independent)
+
+
+def test_update_variant_gradients_equal_baseline(bench):
+    """Micro-batch 2 with 1 of 2 blocks checkpointed sums the same fp32 gradients as the baseline."""
+    _check_variant_gradients(bench, compile_blocks=False)
+
+
+@pytest.mark.slow
+def test_compiled_update_variant_gradients_equal_baseline(bench):
+    """Same with ``torch.compile``d blocks under checkpointing. Slow: inductor's first CPU compile of the
+    block's forward and backward takes ~25 s on this machine; the two blocks share one graph."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    _check_variant_gradients(bench, compile_blocks=True)
+    assert counters["stats"]["unique_graphs"] == 1  # both blocks (and the recompute) reuse one graph
+    assert not counters["graph_break"]
+
+
+def test_parse_variants(bench):
+    got = bench.parse_variants("mb2:ck0, mb8:ck28:compile,compile:mb4,ck14", bench.PAPER)
+    assert [name for name, _ in got] == ["mb2:ck0", "mb8:ck28:compile", "compile:mb4", "ck14"]
+    fields = [(v.micro_batch, v.checkpoint_blocks, v.compile_blocks) for _, v in got]
+    assert fields == [(2, 0, False), (8, 28, True), (4, None, True), (8, 14, False)]
+    assert bench.variant_name(got[2][1], 28) == "mb4:ck28:compile"
+    for bad in ("mb2:ckx", "mb0", "mb9", "ck29", "mb2:mb4", "mb2,,ck1", "fast"):
+        with pytest.raises(ValueError):
+            bench.parse_variants(bad, bench.PAPER)
+    with pytest.raises(SystemExit):
+        bench.main(["--tiny", "--update-variants", "ck3"])  # the tiny model has 2 blocks
+
+
+def test_tiny_run_reports_update_variants(bench, tmp_path):
+    result = bench.main(
+        [
+            "--tiny",
+            "--no-naive",
+            "--no-profile",
+            "--update-variants",
+            "mb2:ck0,mb4:ck1",
+            "--variant-steps",
+            "2",
+        ]
+        + ["--out", str(tmp_path)]
+    )
+    assert result["complete"] is True
+    rows = result["update_variants"]["rows"]
+    assert [r["variant"] for r in rows] == ["mb4:ck2 (baseline)", "mb2:ck0", "mb4:ck1"]
+    for r in rows:
+        assert r["status"] == "ok" and len(r["ms_per_step"]) == 2, r
+        assert r["projected_update_s"] > r["ms_per_step_median"] / 1e3 * result["trained_steps"]
+        assert r["projected_mfu_update"] > 0
+    text = (tmp_path / "grpo_step.md").read_text()
+    assert "| variant | compile s | ms/step (median) | projected update s |" in text
+    assert "| mb2:ck0 |" in text
+
+
 def test_spent_budget_writes_partial_result(bench, tmp_path):
     result = bench.main(["--tiny", "--budget-s", "0.001", "--out", str(tmp_path)])
     assert result["complete"] is False
@@ -100,6 +238,7 @@ def test_bad_budget_is_rejected(bench):
 def test_tiny_benchmark_reports_phases(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT), "RLWG_DISABLE_EXT": "1"}
     cmd = [sys.executable, str(ROOT / "benchmarks" / "grpo_step.py"), "--tiny", "--out", str(tmp_path)]
+    cmd += ["--update-variants", "mb2:ck0,mb2:ck1:compile", "--variant-steps", "2"]
     subprocess.run(cmd, check=True, cwd=ROOT, env=env, capture_output=True, timeout=600)
     result = json.loads((tmp_path / "grpo_step.json").read_text())
     assert result["complete"] is True
@@ -110,3 +249,6 @@ def test_tiny_benchmark_reports_phases(tmp_path):
     assert result["profile_trained_step"]["top"], "profile has no rows"
     text = (tmp_path / "grpo_step.md").read_text()
     assert "| one GRPO iteration |" in text and "| kernel | calls | ms | share |" in text
+    rows = result["update_variants"]["rows"]
+    assert [r["status"] for r in rows] == ["ok"] * 3, rows
+    assert "| mb2:ck1:compile |" in text
