@@ -725,6 +725,18 @@ def run(
         ae = WanAutoencoder(s.vae, torch_dtype=dtype)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()  # frozen, same (bf16) weights
     originals = list(policy.blocks)  # the model's own blocks, for configure_blocks / restore_blocks
+    num_layers = len(originals)
+    custom = s.checkpoint_blocks is not None or s.compile_blocks
+
+    def home() -> None:
+        """The blocks as the main setting ``s`` wants them (the variant phases restore the model's own)."""
+        if custom:
+            configure_blocks(policy, originals, s)
+        else:
+            restore_blocks(policy, originals)
+
+    home()
+    out["setting_spec"] = variant_name(s, num_layers)
     timed_ae = TimedAutoencoder(ae, clock)
     params = [p for m in policy.trainable_modules() for p in m.parameters() if p.requires_grad]
     opt = MasterWeights(params, fused=cuda, lr=1e-5, betas=(0.9, 0.99), weight_decay=0.1)
@@ -759,7 +771,9 @@ def run(
     out["flops_forward_per_video"] = F_fwd
     out["flops_rollout"] = s.num_steps * N * F_fwd
     out["flops_update"] = S_train * N * (3 + 1) * F_fwd  # policy forward + backward, reference forward
-    out["flops_update_hardware"] = S_train * N * (4 + 1) * F_fwd  # + the checkpoint recompute
+    checkpointed = num_layers if s.checkpoint_blocks is None else s.checkpoint_blocks
+    # + the recompute of the checkpointed blocks' forwards (the blocks carry all but ~0.1 % of the FLOPs)
+    out["flops_update_hardware"] = S_train * N * (4 + checkpointed / num_layers) * F_fwd
     lap("rates")
     save(out)
 
@@ -875,6 +889,7 @@ def run(
             out,
             save,
         )
+        home()
         lap("variants")
         save(out)
         del table
@@ -896,6 +911,7 @@ def run(
             if row.get("ms_per_step_median"):
                 row["mfu_sampling"] = N * F_fwd / (row["ms_per_step_median"] / 1e3) / rate
             save(out)
+        home()
         lap("rollout_compiled")
         save(out)
 
@@ -1093,6 +1109,8 @@ def markdown(r: dict) -> str:
         "(8192^3; bf16 on CUDA, fp32 on the CPU), "
         f"{r.get('matmul_model_shape_tflops', float('nan')):.4g} at the MLP's shape; "
         f"{r.get('parameters', 0) / 1e6:.1f} M trained parameters; setting {json.dumps(s)}",
+        f"main setting: {r.get('setting_spec')} (mbN micro-batch of the update, ckK the first K blocks "
+        "activation-checkpointed, compile = torch.compile of each block)",
     ]
     if not r.get("complete"):
         lines.append(f"\n**PARTIAL RESULT**: {r.get('stopped', 'the run did not finish')}")
@@ -1208,6 +1226,13 @@ def main(argv: list[str] | None = None) -> dict:
         "the timer stops the run at the budget, printing the partial results (exit status 0)",
     )
     parser.add_argument(
+        "--setting",
+        default=None,
+        metavar="SPEC",
+        help="the main run's rollout and update setting, one SPEC as in --update-variants (e.g. "
+        "mb2:ck0:compile); default: the model's own checkpointing of every block, micro-batch G",
+    )
+    parser.add_argument(
         "--update-variants",
         default=None,
         metavar="SPEC[,SPEC...]",
@@ -1234,6 +1259,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.variant_steps < 1:
         parser.error(f"--variant-steps must be >= 1, got {args.variant_steps}")
     setting = TINY if args.tiny else PAPER
+    if args.setting is not None:
+        try:
+            (_, setting), *more = parse_variants(args.setting, setting)
+        except ValueError as err:
+            parser.error(f"--setting: {err}")
+        if more:
+            parser.error(f"--setting takes one SPEC, got {args.setting!r}")
     variants: list = []
     if args.update_variants is not None:
         try:

@@ -220,6 +220,36 @@ def test_tiny_run_reports_update_variants(bench, tmp_path):
     assert "| mb2:ck0 |" in text
 
 
+def test_main_setting_runs_the_rollout_and_update_with_a_variant(bench, tmp_path):
+    """``--setting``: the measured rollout and update use the variant, and the blocks come back to it after
+    the variants phase (which restores the model's own checkpointing)."""
+    argv = ["--tiny", "--no-naive", "--no-profile", "--setting", "mb2:ck1", "--out", str(tmp_path)]
+    result = bench.main(argv + ["--update-variants", "mb4:ck0", "--variant-steps", "1"])
+    assert result["complete"] is True and result["setting_spec"] == "mb2:ck1"
+    assert result["setting"]["micro_batch"] == 2 and result["setting"]["checkpoint_blocks"] == 1
+    # hardware FLOPs: forward + backward (3F) + reference (1F) + recompute of 1 of the 2 blocks
+    F = result["flops_forward_per_video"] * result["trained_steps"] * 4  # G = 4
+    assert result["flops_update_hardware"] == pytest.approx(F * 4.5)
+    assert [r["variant"] for r in result["update_variants"]["rows"]] == ["mb2:ck1 (baseline)", "mb4:ck0"]
+    assert "main setting: mb2:ck1" in (tmp_path / "grpo_step.md").read_text()
+    for bad in ("mb2,mb4", "mb9"):
+        with pytest.raises(SystemExit):
+            bench.main(["--tiny", "--setting", bad])
+
+
+def test_setting_blocks_are_restored_after_a_variant(bench):
+    """``configure_blocks`` then ``restore_blocks`` leaves the model's own blocks, checkpointed by itself."""
+    from rlwg.models.cosmos import CosmosActionWorldModel
+
+    model = CosmosActionWorldModel("cosmos_tiny", gradient_checkpointing=True)
+    originals = list(model.blocks)
+    bench.configure_blocks(model, originals, dataclasses.replace(bench.TINY, checkpoint_blocks=1))
+    assert isinstance(model.blocks[0], bench.CheckpointedBlock) and model.blocks[1] is originals[1]
+    assert model.gradient_checkpointing is False
+    bench.restore_blocks(model, originals)
+    assert list(model.blocks) == originals and model.gradient_checkpointing is True
+
+
 def test_spent_budget_writes_partial_result(bench, tmp_path):
     result = bench.main(["--tiny", "--budget-s", "0.001", "--out", str(tmp_path)])
     assert result["complete"] is False
