@@ -70,7 +70,6 @@ from collections import Counter  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import torch  # noqa: E402
-import torch.utils.checkpoint  # noqa: E402
 
 from rlwg.diffusion import predict, rollout, sde_transition, transition_log_prob  # noqa: E402
 from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES  # noqa: E402
@@ -385,46 +384,18 @@ def backward_step(policy, reference, traj, k: int, advantages, s: Setting) -> No
         step_loss(policy, reference, traj, k, slice(lo, min(N, lo + s.micro_batch)), advantages, s).backward()
 
 
-class CheckpointedBlock(torch.nn.Module):
-    """A transformer block run under (non-reentrant) activation checkpointing where grad is enabled.
-
-    Holds the block (or its ``torch.compile`` wrapper) as ``block``; the same parameters, so the
-    optimizer and its gradient hooks are unaffected. Without grad (the rollout) it runs plain.
-    """
-
-    def __init__(self, block: torch.nn.Module):
-        super().__init__()
-        self.block = block
-
-    def forward(self, *args):  # hidden (B, L, D), emb, lora, rope, extra_pos -> (B, L, D)
-        if torch.is_grad_enabled():
-            return torch.utils.checkpoint.checkpoint(self.block, *args, use_reentrant=False)
-        return self.block(*args)
-
-
-def configure_blocks(policy, originals: list, s: Setting) -> None:
-    """Set ``policy``'s blocks for the update of ``s``: the first ``s.checkpoint_blocks`` checkpointed
-    (``None``: all), each block compiled when ``s.compile_blocks``.
-
-    ``originals`` is the list of the model's own blocks (``list(policy.blocks)`` before any change);
-    ``restore_blocks`` puts them back. The model's own checkpointing is turned off meanwhile (the
-    wrappers do it), so ``CosmosActionWorldModel`` needs no change.
-    """
-    n = len(originals)
-    k = n if s.checkpoint_blocks is None else s.checkpoint_blocks
-    if not 0 <= k <= n:
-        raise ValueError(f"checkpoint_blocks must be in [0, {n}] (the model has {n} blocks), got {k}")
-    policy.gradient_checkpointing = False
-    for i, block in enumerate(originals):
-        run = torch.compile(block, dynamic=False) if s.compile_blocks else block
-        policy.blocks[i] = CheckpointedBlock(run) if i < k else run
-
-
-def restore_blocks(policy, originals: list) -> None:
-    """Undo ``configure_blocks``: the model's own blocks, all checkpointed by the model itself."""
-    for i, block in enumerate(originals):
-        policy.blocks[i] = block
+def configure_blocks(policy, s: Setting) -> None:
+    """Set ``policy``'s blocks for the update of ``s`` with the model's own options: checkpointing on, the
+    first ``s.checkpoint_blocks`` blocks checkpointed (``None``: all), blocks compiled when
+    ``s.compile_blocks`` (``CosmosActionWorldModel.configure_blocks``, which checks the range)."""
     policy.gradient_checkpointing = True
+    policy.configure_blocks(checkpoint_blocks=s.checkpoint_blocks, compile_blocks=s.compile_blocks)
+
+
+def restore_blocks(policy) -> None:
+    """The default setting: every block checkpointed by the model, eager."""
+    policy.gradient_checkpointing = True
+    policy.configure_blocks(checkpoint_blocks=None, compile_blocks=False)
 
 
 _VARIANT_TOKEN = re.compile(r"^(?:mb(?P<mb>\d+)|ck(?P<ck>\d+)|(?P<compile>compile))$")
@@ -476,7 +447,6 @@ def variant_name(s: Setting, num_layers: int) -> str:
 
 def time_variant(
     policy,
-    originals: list,
     reference,
     traj,
     advantages,
@@ -504,7 +474,7 @@ def time_variant(
     res["status"] = "ok"
     reached = "warm step"
     try:
-        configure_blocks(policy, originals, v)
+        configure_blocks(policy, v)
         clock.sync()
         if cuda:
             torch.cuda.reset_peak_memory_stats(device)
@@ -544,7 +514,7 @@ def time_variant(
     finally:
         # After the except blocks: the failed step's frames (and their graphs) are gone.
         opt.zero_grad()
-        restore_blocks(policy, originals)
+        restore_blocks(policy)
         if cuda:
             res["peak_gb"] = torch.cuda.max_memory_allocated(device) / 1e9
             torch.cuda.empty_cache()
@@ -724,16 +694,11 @@ def run(
         policy = CosmosActionWorldModel(s.preset, gradient_checkpointing=True, torch_dtype=dtype)
         ae = WanAutoencoder(s.vae, torch_dtype=dtype)
     reference = copy.deepcopy(policy).requires_grad_(False).eval()  # frozen, same (bf16) weights
-    originals = list(policy.blocks)  # the model's own blocks, for configure_blocks / restore_blocks
-    num_layers = len(originals)
-    custom = s.checkpoint_blocks is not None or s.compile_blocks
+    num_layers = len(policy.blocks)
 
     def home() -> None:
-        """The blocks as the main setting ``s`` wants them (the variant phases restore the model's own)."""
-        if custom:
-            configure_blocks(policy, originals, s)
-        else:
-            restore_blocks(policy, originals)
+        """The blocks as the main setting ``s`` wants them (the variant phases restore the default)."""
+        configure_blocks(policy, s)
 
     home()
     out["setting_spec"] = variant_name(s, num_layers)
@@ -875,7 +840,6 @@ def run(
     if variants:
         table = variants_phase(
             policy,
-            originals,
             reference,
             traj,
             advantages,
@@ -905,9 +869,7 @@ def run(
                 }
                 continue
             rows[key] = row = {}
-            time_rollout_steps(
-                policy, originals, traj, compiled, compile_rollout_steps, attention, clock, budget, row
-            )
+            time_rollout_steps(policy, traj, compiled, compile_rollout_steps, attention, clock, budget, row)
             if row.get("ms_per_step_median"):
                 row["mfu_sampling"] = N * F_fwd / (row["ms_per_step_median"] / 1e3) / rate
             save(out)
@@ -950,7 +912,7 @@ def run(
     return out
 
 
-def time_rollout_steps(policy, originals, traj, compiled, steps, attention, clock, budget, res) -> dict:
+def time_rollout_steps(policy, traj, compiled, steps, attention, clock, budget, res) -> dict:
     """One warm and ``steps`` timed rollout-step forwards (``predict`` of all ``G`` rollouts under
     ``no_grad`` on the trajectory's states) with eager or ``torch.compile``d blocks, into ``res``:
     ``compile_s`` (the warm call), ``ms_per_step``, ``ms_per_step_median``, ``status``."""
@@ -959,9 +921,7 @@ def time_rollout_steps(policy, originals, traj, compiled, steps, attention, cloc
     res["status"] = "ok"
     reached = "warm step"
     try:
-        configure_blocks(
-            policy, originals, dataclasses.replace(PAPER, checkpoint_blocks=0, compile_blocks=compiled)
-        )
+        configure_blocks(policy, dataclasses.replace(PAPER, checkpoint_blocks=0, compile_blocks=compiled))
         clock.sync()
         start = time.perf_counter()
 
@@ -1000,7 +960,7 @@ def time_rollout_steps(policy, originals, traj, compiled, steps, attention, cloc
             raise OutOfBudget(f"during the compiled rollout at {reached}") from err
         res["status"] = f"failed at {reached}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
     finally:
-        restore_blocks(policy, originals)
+        restore_blocks(policy)
         if cuda:
             torch.cuda.empty_cache()
     return res
@@ -1008,7 +968,6 @@ def time_rollout_steps(policy, originals, traj, compiled, steps, attention, cloc
 
 def variants_phase(
     policy,
-    originals,
     reference,
     traj,
     advantages,
@@ -1030,7 +989,7 @@ def variants_phase(
     micro-batch) does not fit the budget left is skipped.
     """
     device = advantages.device
-    num_layers = len(originals)
+    num_layers = len(policy.blocks)
     S_train = num_trained_steps(s.num_steps, s.timestep_fraction)
     table: dict = {
         "steps_timed": steps,
@@ -1070,7 +1029,6 @@ def variants_phase(
         save(out)
         time_variant(
             policy,
-            originals,
             reference,
             traj,
             advantages,

@@ -3,6 +3,12 @@
 # SFT of the same model and data: add --model=rlwg.training.SFTModule (world_model / autoencoder carry over).
 # The paper's model: world_model.init_args {path: /path/to/diffusers-folder} (or preset:
 # cosmos_predict2_2b for random weights), autoencoder.init_args {path: same folder}, 480 x 640 data.
+# The measured fast GRPO update on one H100 (benchmarks/grpo_step.py --setting mb2:ck0:compile, 2B at
+# 480 x 640: 52 % MFU against 33 % for eager all-checkpointed, 59 GB peak in the benchmark's bf16 setup):
+# micro-batch 2 rollouts per backward, no activation checkpointing, compiled blocks. Uncomment the
+# lines marked "fast" below. Partial checkpointing instead (less memory): gradient_checkpointing: true
+# with checkpoint_blocks: K (the first K blocks); leave GRPOModule's activation_checkpointing off then.
+# torch.compile takes tens of seconds per new input shape (rollout G, micro-batch, validation group).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -20,6 +26,8 @@ model:
       class_path: rlwg.models.cosmos.CosmosActionWorldModel
       init_args:
         preset: cosmos_tiny
+        # compile_blocks: true            # fast: torch.compile each block (dynamic=False)
+        # gradient_checkpointing: false   # fast: no recompute (the default; or true + checkpoint_blocks: 0)
     autoencoder:
       class_path: rlwg.models.cosmos.WanAutoencoder
       init_args:
@@ -38,6 +46,8 @@ model:
     group_size: 2
     num_steps: 3
     val_group_size: 1
+    # micro_batch_size: 2               # fast: rollouts per forward/backward of the update (default: G)
+    # activation_checkpointing: false   # fast: the default; true wraps every block in checkpoint_wrapper
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:

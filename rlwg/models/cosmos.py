@@ -27,10 +27,23 @@ network ``F`` as (``diffusers.Cosmos2VideoToWorldPipeline``)
 Since ``c_in x_s = (1 - t) x_0 + t eps`` is exactly rlwg's ``x_t`` and ``x0_hat = x_t - t F``, the
 network input is our ``x_t``, its timestep input is our ``t`` unchanged (no scaling), and its output
 ``F = eps - x_0`` is our velocity target. So ``sigma`` of the protocol is fed straight through.
+
+Speed options (``checkpoint_blocks``, ``compile_blocks``, ``configure_blocks``). With
+``gradient_checkpointing`` on, only the first ``checkpoint_blocks`` blocks are recomputed in backward
+(the last ones keep their activations; their backward runs first, so their memory is freed before the
+first recompute). ``compile_blocks`` runs each block's computation through one ``torch.compile``d
+function (``dynamic=False``; all blocks share its graph). Both change no module: the blocks stay the
+plain diffusers blocks in ``model.blocks`` (FSDP's ``fully_shard`` and ``checkpoint_wrapper`` apply to
+them as before, in either order with these options, their hooks run eagerly around the compiled
+computation), and the state-dict keys and ``save_pretrained`` output stay the same. Measured on one H100
+at the paper's scale (``benchmarks/grpo_step.py --setting mb2:ck0:compile``): the GRPO update with
+micro-batch 2, no checkpointing and compiled blocks runs at 52 % MFU against 33 % for eager and all
+blocks checkpointed, and the rollout's compiled steps at 68 % against 40 %.
 """
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import torch
@@ -192,6 +205,13 @@ class CosmosActionWorldModel(nn.Module):
     diffusers folder (``path=...`` with ``transformer/`` and optionally ``action_embedder/``; the action
     MLPs are created when absent). ``fps`` is the video frame rate Cosmos' temporal RoPE is scaled by
     (the 2B Video2World checkpoint was trained on 16 fps clips).
+
+    ``gradient_checkpointing`` recomputes the blocks in backward (only where grad is enabled);
+    ``checkpoint_blocks`` limits that to the first ``K`` blocks (``None``: all); ``compile_blocks``
+    ``torch.compile``s each block's computation (``dynamic=False``: one compilation per input shape, the
+    first call at a shape takes tens of seconds). ``configure_blocks`` changes both later. The measured
+    fastest update on one H100 (2B, 480 x 640): micro-batch 2 rollouts, no checkpointing
+    (``checkpoint_blocks=0`` or ``gradient_checkpointing=False``), compiled blocks.
     """
 
     prediction_type = "velocity"
@@ -208,6 +228,8 @@ class CosmosActionWorldModel(nn.Module):
         temporal_compression: int = 4,
         spatial_compression: int = 8,
         gradient_checkpointing: bool = False,
+        checkpoint_blocks: int | None = None,
+        compile_blocks: bool = False,
         torch_dtype: str | None = None,
     ):
         super().__init__()
@@ -258,6 +280,36 @@ class CosmosActionWorldModel(nn.Module):
         self.temporal_compression, self.spatial_compression = temporal_compression, spatial_compression
         self.gradient_checkpointing = gradient_checkpointing
         self.latent_channels = transformer.config.out_channels
+        self.checkpoint_blocks: int | None = None
+        self.compile_blocks = False
+        self.configure_blocks(checkpoint_blocks=checkpoint_blocks, compile_blocks=compile_blocks)
+
+    def configure_blocks(self, *, checkpoint_blocks=..., compile_blocks=...) -> None:
+        """Set how the blocks run; an argument left out keeps its current value.
+
+        ``checkpoint_blocks``: ``None`` (every block) or ``K`` in ``[0, num_layers]``, the first ``K``
+        blocks activation-checkpointed when ``gradient_checkpointing`` is on (no effect when it is off).
+        ``compile_blocks``: run each block's computation ``torch.compile``d (``dynamic=False``) or eager.
+        Neither wraps nor replaces a block, so it can be called before or after FSDP / checkpoint
+        wrappers are applied to ``model.blocks`` and leaves the state dict unchanged.
+        """
+        n = len(self.blocks)
+        if checkpoint_blocks is not ...:
+            ok = checkpoint_blocks is None or (
+                isinstance(checkpoint_blocks, int)
+                and not isinstance(checkpoint_blocks, bool)
+                and 0 <= checkpoint_blocks <= n
+            )
+            if not ok:
+                raise ValueError(
+                    f"checkpoint_blocks must be None (all {n} blocks) or an int in [0, {n}] (how many of the "
+                    f"first blocks are activation-checkpointed; the model has {n}), got {checkpoint_blocks!r}"
+                )
+            self.checkpoint_blocks = checkpoint_blocks
+        if compile_blocks is not ...:
+            if not isinstance(compile_blocks, bool):
+                raise ValueError(f"compile_blocks must be True or False, got {compile_blocks!r}")
+            self.compile_blocks = compile_blocks
 
     def latent_shape(self, T: int, H: int, W: int) -> tuple[int, int, int, int]:
         """``(C, T', h, w)`` of a ``T x H x W`` video under the Wan VAE and this patch size."""
@@ -328,13 +380,16 @@ class CosmosActionWorldModel(nn.Module):
 
         p_t, p_h, p_w = cfg.patch_size
         hidden = tr.patch_embed(x).flatten(1, 3)  # (B, L, D), L = T' * h/p_h * w/p_w
-        for block in self.blocks:
-            if self.gradient_checkpointing and torch.is_grad_enabled():
+        recompute = self.gradient_checkpointing and torch.is_grad_enabled()
+        num_checkpointed = len(self.blocks) if self.checkpoint_blocks is None else self.checkpoint_blocks
+        compiled = self.compile_blocks
+        for i, block in enumerate(self.blocks):
+            if recompute and i < num_checkpointed:
                 hidden = checkpoint(
-                    block, hidden, emb, lora, rope, extra_pos, use_reentrant=False
+                    block, hidden, emb, lora, rope, extra_pos, compiled=compiled, use_reentrant=False
                 )  # (B, L, D)
             else:
-                hidden = block(hidden, emb, lora, rope, extra_pos)  # (B, L, D)
+                hidden = block(hidden, emb, lora, rope, extra_pos, compiled=compiled)  # (B, L, D)
 
         hidden = _modulated(tr.norm_out, hidden, emb, lora[..., : 2 * hidden.shape[-1]], Tl)  # (B, L, D)
         hidden = tr.proj_out(hidden)  # (B, L, p_h * p_w * p_t * C)
@@ -400,10 +455,19 @@ class ZeroTextCosmosBlock(CosmosTransformerBlock):
     """``CosmosTransformerBlock`` with zero text: self-attention and MLP (its cross-attention is 0).
 
     Never built directly: ``CosmosActionWorldModel`` re-classes the loaded diffusers blocks, keeping
-    their parameters, so its forward takes the per-latent-frame embeddings.
+    their parameters, so its forward takes the per-latent-frame embeddings: ``hidden (B, L, D)``,
+    ``emb (B, T', 1, D)``, ``lora (B, T', 1, 3D)``, ``rope`` (cos, sin) ``(L, head_dim)`` each,
+    ``extra_pos (B, L, D)`` or None. ``compiled=True`` runs the same computation through the shared
+    ``torch.compile``d function; module hooks (FSDP, checkpoint wrappers) stay outside it, in eager.
     """
 
-    def forward(self, hidden, emb, lora, rope, extra_pos) -> torch.Tensor:
+    def forward(self, hidden, emb, lora, rope, extra_pos, *, compiled: bool = False) -> torch.Tensor:
+        if compiled:
+            return _compiled_block_forward()(self, hidden, emb, lora, rope, extra_pos)  # (B, L, D)
+        return self.block_forward(hidden, emb, lora, rope, extra_pos)  # (B, L, D)
+
+    def block_forward(self, hidden, emb, lora, rope, extra_pos) -> torch.Tensor:
+        """The eager computation of ``forward``, ``(B, L, D) -> (B, L, D)``."""
         Tl = emb.shape[1]
         if extra_pos is not None:
             hidden = hidden + extra_pos  # (B, L, D)
@@ -411,6 +475,16 @@ class ZeroTextCosmosBlock(CosmosTransformerBlock):
         hidden = _gated(hidden, gate, self.attn1(x, image_rotary_emb=rope))  # (B, L, D)
         x, gate = _modulated(self.norm3, hidden, emb, lora, Tl)  # (B, L, D), (B, T', 1, D)
         return _gated(hidden, gate, self.ff(x))  # (B, L, D)
+
+
+@functools.cache
+def _compiled_block_forward():
+    """``ZeroTextCosmosBlock.block_forward`` under ``torch.compile(dynamic=False)``, made on first use.
+
+    One compiled function for every block of every model: the block is an argument, its parameters are
+    graph inputs, so blocks of the same shapes share one graph (a new input shape compiles anew).
+    """
+    return torch.compile(ZeroTextCosmosBlock.block_forward, dynamic=False)
 
 
 def _dtype(name: str | None) -> torch.dtype | None:

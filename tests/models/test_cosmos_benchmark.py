@@ -117,18 +117,16 @@ def _tiny_update_problem(bench):
     return policy, reference, traj, advantages
 
 
-def _summed_grads(bench, policy, reference, traj, advantages, s, originals=None):
+def _summed_grads(bench, policy, reference, traj, advantages, s):
     """fp32 gradients of the whole update (all trained steps) under setting ``s``."""
     params = [p for p in policy.parameters() if p.requires_grad]
     for p in params:
         p.grad = None
-    if originals is not None:
-        bench.configure_blocks(policy, originals, s)
+    bench.configure_blocks(policy, s)
     try:
         bench.update(policy, reference, traj, advantages, s, keep_graph=False, progress=[])
     finally:
-        if originals is not None:
-            bench.restore_blocks(policy, originals)
+        bench.restore_blocks(policy)
     return [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in params]
 
 
@@ -150,7 +148,8 @@ def _check_variant_gradients(bench, compile_blocks: bool):
     variant = dataclasses.replace(
         base_setting, micro_batch=2, checkpoint_blocks=1, compile_blocks=compile_blocks
     )
-    got = _summed_grads(bench, policy, reference, traj, advantages, variant, originals)
+    got = _summed_grads(bench, policy, reference, traj, advantages, variant)
+    assert policy.checkpoint_blocks is None and policy.compile_blocks is False  # restored
     policy.gradient_checkpointing = False
     plain = [p for p in policy.parameters() if p.requires_grad]
     for p in plain:
@@ -158,7 +157,7 @@ def _check_variant_gradients(bench, compile_blocks: bool):
     bench.update(policy, reference, traj, advantages, base_setting, keep_graph=True, progress=[])
     independent = [torch.zeros_like(p) if p.grad is None else p.grad.clone() for p in plain]
     policy.gradient_checkpointing = True
-    assert list(policy.blocks) == originals  # restored
+    assert list(policy.blocks) == originals  # the model's own blocks, never replaced
     _assert_same_grads(got, baseline)
     _assert_same_grads(baseline, independent)
     _assert_same_grads(got, independent)
@@ -238,16 +237,21 @@ def test_main_setting_runs_the_rollout_and_update_with_a_variant(bench, tmp_path
 
 
 def test_setting_blocks_are_restored_after_a_variant(bench):
-    """``configure_blocks`` then ``restore_blocks`` leaves the model's own blocks, checkpointed by itself."""
+    """``configure_blocks`` sets the model's own options (no block replaced); ``restore_blocks``: default."""
     from rlwg.models.cosmos import CosmosActionWorldModel
 
     model = CosmosActionWorldModel("cosmos_tiny", gradient_checkpointing=True)
     originals = list(model.blocks)
-    bench.configure_blocks(model, originals, dataclasses.replace(bench.TINY, checkpoint_blocks=1))
-    assert isinstance(model.blocks[0], bench.CheckpointedBlock) and model.blocks[1] is originals[1]
-    assert model.gradient_checkpointing is False
-    bench.restore_blocks(model, originals)
-    assert list(model.blocks) == originals and model.gradient_checkpointing is True
+    bench.configure_blocks(model, dataclasses.replace(bench.TINY, checkpoint_blocks=1, compile_blocks=True))
+    assert list(model.blocks) == originals
+    assert (model.gradient_checkpointing, model.checkpoint_blocks, model.compile_blocks) == (True, 1, True)
+    bench.restore_blocks(model)
+    assert list(model.blocks) == originals
+    assert (model.gradient_checkpointing, model.checkpoint_blocks, model.compile_blocks) == (
+        True,
+        None,
+        False,
+    )
 
 
 def test_spent_budget_writes_partial_result(bench, tmp_path):
