@@ -400,9 +400,22 @@ class GRPOModule(L.LightningModule):
         opt = self.optimizers()
         iteration = self.global_step // h.inner_epochs
         noise_iteration = iteration if h.noise_period is None else iteration % h.noise_period
+        phases: dict[str, float] = {}
+        mark = [start]
+
+        def lap(name: str) -> None:  # wall seconds of a phase (the device drained, so it is that phase's)
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            now = time.perf_counter()
+            phases[name] = now - mark[0]
+            mark[0] = now
+
         traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, noise_iteration))
+        lap("sample")
         evaluation = self.evaluate(traj.video)
+        lap("evaluate")
         scores = self.rewards(traj, batch, evaluation)  # name -> (N,)
+        lap("rewards")
         advantages, stats = group_advantages(
             scores, h.group_size, self.rewards.weights, unreadable_weight=h.unreadable_weight
         )  # (N,), eq. 9
@@ -426,6 +439,7 @@ class GRPOModule(L.LightningModule):
             diag = self._update(traj, advantages, trained, steps)
             grad_norm = self._clip_gradients()
             opt.step()
+        lap("update")
 
         summed = self._summed(scores)[valid]  # (N_valid,)
         logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
@@ -437,6 +451,7 @@ class GRPOModule(L.LightningModule):
         logs["adv/abs_max"] = advantages.abs().max().float()
         logs["grad_norm"] = grad_norm.cpu()
         logs["sec_per_iter"] = torch.tensor(time.perf_counter() - start)
+        logs.update({f"sec/{name}": torch.tensor(sec) for name, sec in phases.items()})
         if self.device.type == "cuda":
             logs["peak_mem_gb"] = torch.tensor(torch.cuda.max_memory_allocated(self.device) / 2**30)
         logs = {k: v.detach().to(self.device) for k, v in logs.items()}

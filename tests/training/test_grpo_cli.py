@@ -58,12 +58,24 @@ def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
         "invalid_ratio",
         "grad_norm",
         "sec_per_iter",
+        "sec/sample",
+        "sec/evaluate",
+        "sec/rewards",
+        "sec/update",
         "adv/std",
         "reward/trans/mean",
         "val/reward",
     ):
         assert key in metrics, key
     assert cli.trainer.global_step == 2
+    # the phase timings partition the iteration: each positive, together at most its wall time
+    import csv
+
+    rows = [r for r in csv.DictReader(open(next(root.rglob("metrics.csv")))) if r["sec_per_iter"]]
+    assert len(rows) == 2
+    for r in rows:
+        parts = [float(r[f"sec/{k}"]) for k in ("sample", "evaluate", "rewards", "update")]
+        assert all(x > 0 for x in parts) and sum(parts) <= float(r["sec_per_iter"]) + 1e-6
 
 
 @pytest.mark.parametrize(
