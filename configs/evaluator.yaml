@@ -1,12 +1,17 @@
 # TinyGeometryNet, the embedded 3D evaluator (issue 7), trained on the synthetic world's exact depth
-# and poses. One H100 (sharing it with a light SFT run and ~10 of its 16 CPU cores), 7.75 minutes:
+# and poses:
 #   python -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_dir DIR
 # (writes DIR/tiny_geometry.safetensors + .json; the default export_dir is the shipped rlwg/weights).
+# The shipped weights (session 4) are this config run for 7 min 15 s with the LR cosine over 425 s, on
+# one NVIDIA H200 beside an SFT run: benchmarks/gpu/evaluator_job.sh, started by
+#   VARIANTS=B EVALUATOR=1 SFT_TIME=00:00:05:45 RENDER_S=75 bash benchmarks/gpu/train_defaults.sh
+# i.e. this file with --trainer.max_time 00:00:07:15 --model.init_args.schedule_seconds 425
+# (1122 steps, 125664 clip-samples, 19413 fresh clips: 2244 loader + 17169 GPU-rendered).
 # Fresh clips per step: 2 from the 6 CPU render workers (indices [0, 500000) of each regime's train
 # split) plus up to 16 rendered on the GPU by 2 background threads (indices [500000, 1000000), their
 # scenes built by 2 forked processes); the rest of the 112-clip batch comes from a 24000-clip GPU
 # replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluators.report`
-# on the exported weights.
+# on the exported weights (benchmarks/results/evaluator_session4_report.{json,md}).
 # See benchmarks/results/evaluators.md for the figures of each run.
 seed_everything: 0
 trainer:

@@ -1,8 +1,13 @@
 """The shipped TinyGeometryNet reads fresh synthetic clips (eval split, seeds disjoint from training)
 against their exact geometry, and calls pure noise unreadable.
 
-CI-sized: 3 clips per regime. The bounds are what the shipped 3.75-minute weights reach with margin
-(benchmarks/results/evaluators.md has the full figures, below the issue's targets on some rows).
+CI-sized: 3 clips per regime (the first 3 of each regime's ``eval`` split). The bounds are what the
+shipped session-4 weights (7.25-minute run, 1122 steps) reach on these clips, measured on the CPU, with
+margin: ``rot < ~1.45x``, ``trans < ~1.45x``, ``AbsRel < ~1.4x`` the measured value and ``DTRI`` above
+~0.86x of it. Measured (network + refinement): seen rot 1.36 deg, trans 0.120 of the path, AbsRel
+0.191, DTRI 0.601; unseen 1.66 deg, 0.050, 0.147, 0.593. The previous (3.75-minute) weights reach DTRI
+0.50 / 0.48 here and fail the DTRI bounds. benchmarks/results/evaluators.md has the full figures (some
+rows are still short of the issue's targets: rotation, AbsRel, seen translation).
 """
 
 import pytest
@@ -16,6 +21,10 @@ from rlwg.evaluators.tiny_geometry import TinyGeometryNet, load_pretrained
 @pytest.fixture(scope="module")
 def net():
     return load_pretrained()
+
+
+# regime -> (rot deg <, trans / path <, AbsRel <, DTRI >)
+BOUNDS = {"seen": (2.0, 0.17, 0.26, 0.52), "unseen": (2.4, 0.075, 0.21, 0.51)}
 
 
 def _clips(regime, n=3):
@@ -36,10 +45,11 @@ def test_accuracy_on_fresh_clips(net, regime):
     batch = _clips(regime)
     est = net(batch["frames"])
     figures = summarize(geometry_errors(est, batch))
-    assert figures["rot_err_last_deg"] < 3.0
-    assert figures["trans_err_last_frac"] < 0.2
-    assert figures["depth_absrel"] < 0.25 and figures["depth_coverage"] > 0.95
-    assert figures["dtri_self"] > 0.35
+    rot, trans, absrel, dtri = BOUNDS[regime]
+    assert figures["rot_err_last_deg"] < rot, figures
+    assert figures["trans_err_last_frac"] < trans, figures
+    assert figures["depth_absrel"] < absrel and figures["depth_coverage"] > 0.98, figures
+    assert figures["dtri_self"] > dtri, figures
     assert est.valid.all()
 
 
