@@ -445,6 +445,27 @@ def variant_name(s: Setting, num_layers: int) -> str:
     return f"mb{s.micro_batch}:ck{ck}" + (":compile" if s.compile_blocks else "")
 
 
+@contextlib.contextmanager
+def guarded(res: dict, budget: Budget, what: str):
+    """A measurement whose outcome goes into ``res["status"]``: ``ok``, ``oom at <where>``, ``failed at
+    <where>: <error>`` (both swallowed, so the run goes on) or ``stopped by the budget at <where>``
+    (re-raised as ``OutOfBudget``). Yields a dict whose ``"at"`` the body keeps up to date."""
+    where = {"at": "warm step"}
+    res["status"] = "ok"
+    try:
+        yield where
+    except torch.OutOfMemoryError:
+        res["status"] = f"oom at {where['at']}"
+    except OutOfBudget:
+        res["status"] = f"stopped by the budget at {where['at']}"
+        raise
+    except Exception as err:
+        if budget.left() < 0:  # the timer fired inside a library that wrapped its exception
+            res["status"] = f"stopped by the budget at {where['at']}"
+            raise OutOfBudget(f"during {what} at {where['at']}") from err
+        res["status"] = f"failed at {where['at']}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+
+
 def time_variant(
     policy,
     reference,
@@ -471,48 +492,37 @@ def time_variant(
     cuda = device.type == "cuda"
     S_train = num_trained_steps(v.num_steps, v.timestep_fraction)
     res = {} if res is None else res
-    res["status"] = "ok"
-    reached = "warm step"
     try:
-        configure_blocks(policy, v)
-        clock.sync()
-        if cuda:
-            torch.cuda.reset_peak_memory_stats(device)
-        start = time.perf_counter()
-        with attention():
-            backward_step(policy, reference, traj, 0, advantages, v)
-        clock.sync()
-        res["compile_s"] = time.perf_counter() - start
-
-        def mark():  # a CUDA event (no host sync in the loop), or the host clock on the CPU
-            if not cuda:
-                return time.perf_counter()
-            event = torch.cuda.Event(enable_timing=True)
-            event.record()
-            return event
-
-        marks = [mark()]
-        for i in range(steps):
-            reached = f"timed step {i + 1}"
+        with guarded(res, budget, "variant") as where:
+            configure_blocks(policy, v)
+            clock.sync()
+            if cuda:
+                torch.cuda.reset_peak_memory_stats(device)
+            start = time.perf_counter()
             with attention():
-                backward_step(policy, reference, traj, (1 + i) % S_train, advantages, v)
-            marks.append(mark())
-        clock.sync()
-        ms = [a.elapsed_time(b) if cuda else (b - a) * 1e3 for a, b in zip(marks, marks[1:])]
-        res["ms_per_step"] = [round(x, 1) for x in ms]
-        res["ms_per_step_median"] = statistics.median(ms) if ms else None
-    except torch.OutOfMemoryError:
-        res["status"] = f"oom at {reached}"
-    except OutOfBudget:
-        res["status"] = f"stopped by the budget at {reached}"
-        raise
-    except Exception as err:
-        if budget.left() < 0:  # the timer fired inside a library that wrapped its exception
-            res["status"] = f"stopped by the budget at {reached}"
-            raise OutOfBudget(f"during variant at {reached}") from err
-        res["status"] = f"failed at {reached}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+                backward_step(policy, reference, traj, 0, advantages, v)
+            clock.sync()
+            res["compile_s"] = time.perf_counter() - start
+
+            def mark():  # a CUDA event (no host sync in the loop), or the host clock on the CPU
+                if not cuda:
+                    return time.perf_counter()
+                event = torch.cuda.Event(enable_timing=True)
+                event.record()
+                return event
+
+            marks = [mark()]
+            for i in range(steps):
+                where["at"] = f"timed step {i + 1}"
+                with attention():
+                    backward_step(policy, reference, traj, (1 + i) % S_train, advantages, v)
+                marks.append(mark())
+            clock.sync()
+            ms = [a.elapsed_time(b) if cuda else (b - a) * 1e3 for a, b in zip(marks, marks[1:])]
+            res["ms_per_step"] = [round(x, 1) for x in ms]
+            res["ms_per_step_median"] = statistics.median(ms) if ms else None
     finally:
-        # After the except blocks: the failed step's frames (and their graphs) are gone.
+        # After `guarded` handled the error: the failed step's frames (and their graphs) are gone.
         opt.zero_grad()
         restore_blocks(policy)
         if cuda:
@@ -918,47 +928,36 @@ def time_rollout_steps(policy, traj, compiled, steps, attention, clock, budget, 
     ``compile_s`` (the warm call), ``ms_per_step``, ``ms_per_step_median``, ``status``."""
     device = traj.states.device
     cuda = device.type == "cuda"
-    res["status"] = "ok"
-    reached = "warm step"
     try:
-        configure_blocks(policy, dataclasses.replace(PAPER, checkpoint_blocks=0, compile_blocks=compiled))
-        clock.sync()
-        start = time.perf_counter()
+        with guarded(res, budget, "the compiled rollout") as where:
+            configure_blocks(policy, dataclasses.replace(PAPER, checkpoint_blocks=0, compile_blocks=compiled))
+            clock.sync()
+            start = time.perf_counter()
 
-        def forward(k):
-            with torch.no_grad(), attention():
-                predict(policy, traj.states[k], traj.timesteps[k], traj.context_latent, traj.actions)
+            def forward(k):
+                with torch.no_grad(), attention():
+                    predict(policy, traj.states[k], traj.timesteps[k], traj.context_latent, traj.actions)
 
-        forward(0)
-        clock.sync()
-        res["compile_s"] = time.perf_counter() - start
-        ms = []
-        for i in range(steps):
-            reached = f"timed step {i + 1}"
-            k = (1 + i) % (traj.states.shape[0] - 1)
-            if cuda:
-                a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-                a.record()
-                forward(k)
-                b.record()
-                b.synchronize()
-                ms.append(a.elapsed_time(b))
-            else:
-                t0 = time.perf_counter()
-                forward(k)
-                ms.append((time.perf_counter() - t0) * 1e3)
-        res["ms_per_step"] = [round(x, 1) for x in ms]
-        res["ms_per_step_median"] = statistics.median(ms)
-    except torch.OutOfMemoryError:
-        res["status"] = f"oom at {reached}"
-    except OutOfBudget:
-        res["status"] = f"stopped by the budget at {reached}"
-        raise
-    except Exception as err:
-        if budget.left() < 0:
-            res["status"] = f"stopped by the budget at {reached}"
-            raise OutOfBudget(f"during the compiled rollout at {reached}") from err
-        res["status"] = f"failed at {reached}: {type(err).__name__}: {str(err).splitlines()[0][:200]}"
+            forward(0)
+            clock.sync()
+            res["compile_s"] = time.perf_counter() - start
+            ms = []
+            for i in range(steps):
+                where["at"] = f"timed step {i + 1}"
+                k = (1 + i) % (traj.states.shape[0] - 1)
+                if cuda:
+                    a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                    a.record()
+                    forward(k)
+                    b.record()
+                    b.synchronize()
+                    ms.append(a.elapsed_time(b))
+                else:
+                    t0 = time.perf_counter()
+                    forward(k)
+                    ms.append((time.perf_counter() - t0) * 1e3)
+            res["ms_per_step"] = [round(x, 1) for x in ms]
+            res["ms_per_step_median"] = statistics.median(ms)
     finally:
         restore_blocks(policy)
         if cuda:

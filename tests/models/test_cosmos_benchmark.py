@@ -286,3 +286,31 @@ def test_tiny_benchmark_reports_phases(tmp_path):
     rows = result["update_variants"]["rows"]
     assert [r["status"] for r in rows] == ["ok"] * 3, rows
     assert "| mb2:ck1:compile |" in text
+
+
+def test_guarded_records_each_outcome(bench):
+    """``guarded``: out of memory and other errors become a status (the run goes on); the budget stops it."""
+    budget = bench.Budget(None)
+    outcomes = {}
+    for name, exc in (
+        ("oom", torch.OutOfMemoryError("CUDA out of memory")),
+        ("bad", ValueError("bad\nmore")),
+    ):
+        res = outcomes[name] = {}
+        with bench.guarded(res, budget, "a test") as where:
+            where["at"] = "timed step 2"
+            raise exc
+    assert outcomes["oom"]["status"] == "oom at timed step 2"
+    assert outcomes["bad"]["status"] == "failed at timed step 2: ValueError: bad"
+    res = {}
+    with bench.guarded(res, budget, "a test"):
+        pass
+    assert res["status"] == "ok"
+    with pytest.raises(bench.OutOfBudget):
+        with bench.guarded(res, budget, "a test"):
+            raise bench.OutOfBudget("spent")
+    assert res["status"] == "stopped by the budget at warm step"
+    spent = bench.Budget(-1.0)  # a library wrapped the timer's exception: still a budget stop
+    with pytest.raises(bench.OutOfBudget, match="during a test at warm step"):
+        with bench.guarded({}, spent, "a test"):
+            raise RuntimeError("wrapped")
