@@ -4,6 +4,11 @@
 # and evaluates them with the SFT baseline (docs/results.md has the commands and the outcome):
 #   python -m rlwg.fit --config configs/grounding.yaml --model.init_args.rewards "[trans, rot]" \
 #     --model.init_args.export_path runs/grounding/tr --trainer.logger.init_args.name tr
+# More iterations than one 10-minute GPU call holds: PART=1 / PART=2 of the script; call 2 continues each
+# policy from its fp16 export with the KL still to the SFT model and the seeds and data order of the
+# uninterrupted run (GRPOModule reference_model / start_iteration; AdamW's moments restart from zero):
+#   --model.init_args.world_model .grounding_part1/trdv_fp16.safetensors \
+#     --model.init_args.reference_model sft_default --model.init_args.start_iteration 75 --trainer.max_steps 75
 # Paper Table 5 settings where our single GPU allows them: G = 8 rollouts per context, eta 1, the first
 # 60 % of the sampler steps trained, KL beta 0.04, clip 1e-4, AdamW (0.1, (0.9, 0.99), 1e-8), cfg 0.
 # Differences, for the small world model and one GPU: 20 sampler steps instead of 35, 4 contexts per
@@ -46,6 +51,8 @@ model:
     cfg_scale: 0.0
     lr: 5.0e-5
     export_path: runs/grounding/trdv
+    reference_model: null   # null: the KL anchor is world_model as given
+    start_iteration: 0
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:

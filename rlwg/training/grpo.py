@@ -28,7 +28,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.utilities import rank_zero_only
+from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torch.utils.data import default_collate
 
@@ -89,6 +89,25 @@ class GRPOModule(L.LightningModule):
             adapters off, so no second copy is held.
         export_path: at the end of ``fit``, write the policy as a plain world model there (adapters
             merged), as ``export`` does.
+        reference_model: ``None`` (default): the reference policy (the KL anchor) is a frozen copy of
+            ``world_model`` as given. Otherwise the reference is loaded separately, by the same loader
+            as ``world_model`` (a shipped name such as ``"sft_default"``, an exported ``.safetensors``,
+            an SFT ``.ckpt``, or a module): to continue a run from an exported policy, pass that policy
+            as ``world_model`` and the model before post-training as ``reference_model``, so the KL
+            keeps pointing at it (paper I3). It must have the policy's architecture (class, ``config``,
+            parameter names and shapes, hence latent shape); it needs ``kl_beta > 0`` and no ``lora``.
+        start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued
+            from an exported policy after ``k`` iterations passes ``k``: iteration ``start_iteration + i``
+            then draws the rollout noise, the trained-step selection and the ``noise_period`` pairing
+            of that iteration of the uninterrupted run, and a ``ResumableDataLoader`` (the synthetic
+            datamodule's, one process) is advanced by ``k`` batches at the start of ``fit``, so the
+            contexts are that run's too. What is not the same as the uninterrupted run: AdamW's moments
+            (and its bias-correction step count) start from zero, so the first updates after the restart
+            have the size of a fresh run's first ones; an fp16 export rounds the policy's weights
+            (relative 2^-11); callbacks' own state (CollapseGuard's baseline window) starts afresh;
+            under DDP (a plain loader) the data order restarts at the first batch (a warning says so).
+            A Lightning checkpoint (``ckpt_path``) resumes everything exactly instead; a continued run
+            may itself be resumed from its checkpoints.
         lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate.
         max_grad_norm: gradient-norm clip (``None``: off).
         micro_batch_size: rollouts per forward in the update (``None``: one group, ``G``).
@@ -139,16 +158,24 @@ class GRPOModule(L.LightningModule):
         val_group_size: int = 2,
         lora: LoRAConfig | None = None,
         export_path: str | None = None,
+        reference_model: nn.Module | str | None = None,
+        start_iteration: int = 0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(
-            ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator"]
+            ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
         )
         self.automatic_optimization = False
         _check_options(locals())
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             world_model = _load_world_model(world_model)
+        # a module given as the reference is not a hyperparameter; its weights are in the state dict
+        self.hparams["reference_model"] = reference_model if isinstance(reference_model, str) else None
+        if isinstance(reference_model, str):
+            reference_model = _load_world_model(reference_model)
+        if reference_model is not None:
+            _check_reference(world_model, reference_model)
         if isinstance(geometry_evaluator, str):
             from rlwg.evaluators.tiny_geometry import load_pretrained
 
@@ -167,7 +194,11 @@ class GRPOModule(L.LightningModule):
             add_lora(self.world_model, lora)
         # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
         # LoRA it is the policy with its adapters off (reference_transition)
-        self.reference = _frozen(copy.deepcopy(world_model)) if kl_beta > 0 and lora is None else None
+        self.reference = None
+        if reference_model is not None:
+            self.reference = _frozen(reference_model)
+        elif kl_beta > 0 and lora is None:
+            self.reference = _frozen(copy.deepcopy(world_model))
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
@@ -229,6 +260,26 @@ class GRPOModule(L.LightningModule):
         if not params:
             raise ValueError("the world model has no trainable parameters: check trainable_modules()")
         return params
+
+    def on_train_start(self) -> None:
+        """A continued run (``start_iteration > 0``, not resumed from a checkpoint) skips the batches the
+        uninterrupted run consumed before ``start_iteration``. Runs after Lightning built the train loader
+        (and restored its state from a checkpoint) and before its first batch is drawn."""
+        start = self.hparams.start_iteration
+        if start == 0 or self.global_step > 0:
+            return  # fresh, or resumed from a checkpoint whose loader state already holds the offset
+        from rlwg.data.loader import ResumableDataLoader
+
+        loader = self.trainer.train_dataloader
+        if isinstance(loader, ResumableDataLoader) and loader.state_dict() == {"epoch": 0, "batches": 0}:
+            per_epoch = len(loader)
+            loader.load_state_dict({"epoch": start // per_epoch, "batches": start % per_epoch})
+            return
+        rank_zero_warn(
+            f"start_iteration={start}: the train loader ({type(loader).__name__}) cannot be advanced, so "
+            "the contexts restart at the first batch (the rollout noise and trained steps still follow "
+            "the uninterrupted run); the synthetic datamodule on one process gives a ResumableDataLoader"
+        )
 
     def on_fit_start(self) -> None:
         if self.reference is not None and self.hparams.reference_device == "cpu":
@@ -398,7 +449,7 @@ class GRPOModule(L.LightningModule):
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         opt = self.optimizers()
-        iteration = self.global_step // h.inner_epochs
+        iteration = self.iteration
         noise_iteration = iteration if h.noise_period is None else iteration % h.noise_period
         phases: dict[str, float] = {}
         mark = [start]
@@ -475,6 +526,12 @@ class GRPOModule(L.LightningModule):
             else None,
         }
 
+    @property
+    def iteration(self) -> int:
+        """The GRPO iteration of the next (or current) ``training_step``: ``start_iteration`` plus the
+        batches trained on in this run (``inner_epochs`` optimizer steps each)."""
+        return self.hparams.start_iteration + self.global_step // self.hparams.inner_epochs
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # Lets the evaluation CLI rebuild the exact architecture (parametrisation included) from the
         # .ckpt alone; a LoRA policy must be exported first (its state holds adapter weights).
@@ -491,10 +548,16 @@ class GRPOModule(L.LightningModule):
         """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
         and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
         h = self.hparams
+        source = h.get("world_model", type(self.world_model).__name__)
         metadata = {
             "stage": "grpo",
             "global_step": int(self.global_step),
-            "source": h.get("world_model", type(self.world_model).__name__),
+            # GRPO iterations since the SFT model, those of the runs this one continues included
+            "iterations": int(self.iteration),
+            "start_iteration": int(h.start_iteration),
+            "source": source,
+            # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
+            "reference": h.get("reference_model") or (source if h.kl_beta > 0 else None),
             "lora": h.lora,
             "sampling": {"num_steps": h.num_steps, "shift": h.shift, "cfg_scale": h.cfg_scale},
         }
@@ -593,6 +656,35 @@ def _load_world_model(name: str) -> nn.Module:
     return load_world_model(name).requires_grad_(True)
 
 
+def _check_reference(policy: nn.Module, reference: nn.Module) -> None:
+    """A clear error unless ``reference`` has the architecture of ``policy``: the same class, the same
+    ``config`` (latent channels, patch size, compressions, parametrisation, ...) when both keep one,
+    and the same parameter and buffer names and shapes (so the same latent shape)."""
+    if not isinstance(reference, nn.Module):
+        raise TypeError(f"reference_model must be a world model (nn.Module) or a name, got {type(reference)}")
+    if type(policy) is not type(reference):
+        raise ValueError(
+            f"reference_model is a {type(reference).__name__}, the policy a {type(policy).__name__}: "
+            "the KL anchor must have the policy's architecture"
+        )
+    a, b = getattr(policy, "config", None), getattr(reference, "config", None)
+    if isinstance(a, dict) and isinstance(b, dict) and a != b:
+        diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+        raise ValueError(f"reference_model's config differs from the policy's (policy, reference): {diff}")
+    shapes_p = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    shapes_r = {k: tuple(v.shape) for k, v in reference.state_dict().items()}
+    if shapes_p != shapes_r:
+        diff = [
+            f"{k}: {shapes_p.get(k)} vs {shapes_r.get(k)}"
+            for k in sorted(set(shapes_p) | set(shapes_r))
+            if shapes_p.get(k) != shapes_r.get(k)
+        ]
+        raise ValueError(
+            f"reference_model's parameters differ from the policy's ({len(diff)} tensors, policy vs "
+            f"reference): {'; '.join(diff[:5])}"
+        )
+
+
 def _blocks(net: nn.Module) -> nn.ModuleList:
     blocks = getattr(net, "blocks", None)
     if not isinstance(blocks, nn.ModuleList):
@@ -634,6 +726,20 @@ def _check_options(args: dict[str, Any]) -> None:
         raise ValueError(
             f"timestep_selection must be 'first' or 'random', got {args['timestep_selection']!r}"
         )
+    start = args["start_iteration"]
+    if isinstance(start, bool) or not isinstance(start, int) or start < 0:
+        raise ValueError(f"start_iteration must be an integer >= 0, got {start!r}")
+    if args["reference_model"] is not None:
+        if args["kl_beta"] == 0:
+            raise ValueError(
+                "reference_model is only the KL anchor, and kl_beta=0 keeps no reference: "
+                "drop reference_model or set kl_beta > 0"
+            )
+        if args["lora"] is not None:
+            raise ValueError(
+                "reference_model with lora is not supported: with LoRA the reference is the policy with "
+                "its adapters off; continue a LoRA run from its Lightning checkpoint, or train fully"
+            )
     if args["noise_period"] is not None and args["noise_period"] < 1:
         raise ValueError(f"noise_period must be >= 1 or None, got {args['noise_period']}")
     if args["micro_batch_size"] is not None and args["micro_batch_size"] < 1:
