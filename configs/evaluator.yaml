@@ -13,6 +13,15 @@
 # replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluators.report`
 # on the exported weights (benchmarks/results/evaluator_session4_report.{json,md}).
 # See benchmarks/results/evaluators.md for the figures of each run.
+# Continuing from exported weights instead of training from scratch (a GPU call is at most 10
+# minutes, so training accumulates across calls): --model.init_args.init_weights tiny_geometry (the
+# shipped weights) or PATH/NAME.safetensors of an earlier export; `net` stays unset (the export's
+# architecture is taken). When continuing, a lower peak lr and a short warm-up are usually right:
+# --model.init_args.lr 5e-4 --model.init_args.warmup_steps 50 (the cosine over schedule_seconds runs
+# again from the top; the optimizer state starts afresh). The export's json then records
+# `init_weights` (source, path, sha256, the totals it started from) and `cumulative` (trained_steps,
+# train_seconds, clips_seen, runs over the chain). benchmarks/gpu/evaluator_job.sh: EV_INIT, EV_LR,
+# EV_WARMUP.
 seed_everything: 0
 trainer:
   accelerator: auto
@@ -42,6 +51,7 @@ model:
     render_queue: 256
     export_dir: rlwg/weights
     print_every: 250
+    init_weights: null  # scratch; tiny_geometry or PATH.safetensors continues an export (see above)
 data:
   class_path: rlwg.training.evaluator.EvaluatorDataModule
   init_args:

@@ -19,19 +19,27 @@ device-side replay buffer that reuses every rendered clip a few times under fres
 that the GPU does not wait for the renderers. Training is time-bounded (``trainer.max_time``); the
 learning rate follows a cosine over ``schedule_seconds`` of wall-clock time. At the end of fit the
 frozen net is exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
+
+Continuing a run (``init_weights``, :func:`load_init_weights`): a GPU call lasts at most ten minutes,
+so training accumulates across calls by starting each from the previous export (fp16 in the file,
+fp32 in training; the optimizer state starts afresh, and the warm-up + cosine schedule runs again,
+usually with a lower ``lr`` and a short ``warmup_steps``). The export's json then records the weights
+it started from (``init_weights``) and the totals over the whole chain of runs (``cumulative``).
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import hashlib
+import json
 import math
 import multiprocessing
 import queue
 import random
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import lightning as L
@@ -44,7 +52,7 @@ from rlwg.data.synthetic import Scene, SyntheticDataModule, build_sequence, defa
 from rlwg.data.synthetic.regimes import SEED_BLOCK
 from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
-from rlwg.evaluators.tiny_geometry import TinyGeometryConfig, TinyGeometryNet, save_pretrained
+from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryConfig, TinyGeometryNet, save_pretrained
 from rlwg.geometry import backproject, consecutive_relative_poses, project
 
 CLIP_KEYS = ("frames", "depth", "R", "t")
@@ -344,6 +352,78 @@ class EvaluatorDataModule(SyntheticDataModule):
         return [self._loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]
 
 
+TOTAL_KEYS = ("trained_steps", "train_seconds", "clips_seen")
+
+
+def resolve_init_weights(init_weights: str | Path) -> tuple[Path, Path]:
+    """``(weights.safetensors, weights.json)`` of ``init_weights``: a bare name (no ``/``, no
+    ``.safetensors``, e.g. ``"tiny_geometry"``) names weights shipped in ``rlwg/weights/``; anything
+    else is a path to an exported ``.safetensors`` (or to its stem, ``DIR/tiny_geometry``), its json
+    beside it. Raises ``FileNotFoundError`` naming the missing file."""
+    text = str(init_weights)
+    if not text:
+        raise ValueError("init_weights is empty: give a shipped name or a path to a .safetensors export")
+    if "/" not in text and not text.endswith(".safetensors"):
+        weights = WEIGHTS_DIR / f"{text}.safetensors"
+    else:
+        weights = Path(text) if text.endswith(".safetensors") else Path(f"{text}.safetensors")
+    meta = weights.with_suffix(".json")
+    for path in (weights, meta):
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"init_weights {text!r}: {path} is missing (an export is NAME.safetensors + NAME.json, "
+                "written by EvaluatorModule's export_dir or rlwg.evaluators.tiny_geometry.save_pretrained)"
+            )
+    return weights, meta
+
+
+def _config_dict(config: TinyGeometryConfig | dict) -> dict:
+    """A TinyGeometryConfig (or its json) as a plain dict with tuples as lists, comparable to the json."""
+    d = asdict(TinyGeometryConfig(**config)) if isinstance(config, dict) else asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tuple[TinyGeometryNet, dict]:
+    """The trainable (fp32, train mode) :class:`TinyGeometryNet` of an export, and its provenance.
+
+    ``net`` (the module's ``net`` argument): ``None`` takes the architecture from the export's json;
+    otherwise the config it builds (defaults filled in) must equal the export's, else ``ValueError``
+    naming every differing key with both values. Returns ``(net, info)`` with
+    ``info = {"source", "path", "sha256", "previous": {trained_steps, train_seconds, clips_seen,
+    runs}}``, ``previous`` the totals of the chain up to this export (its ``cumulative`` if it has
+    one, else its own run's figures, else zeros).
+    """
+    from safetensors.torch import load_file
+
+    weights, meta_path = resolve_init_weights(init_weights)
+    meta = json.loads(meta_path.read_text())
+    if "config" not in meta:
+        raise ValueError(f"{meta_path} has no 'config': not a TinyGeometryNet export")
+    exported = _config_dict(meta["config"])
+    if net is not None:
+        wanted = _config_dict({k: tuple(v) if k == "widths" else v for k, v in net.items()})
+        diff = {k: (wanted[k], exported.get(k)) for k in wanted if wanted[k] != exported.get(k)}
+        if diff:
+            raise ValueError(
+                f"net config differs from the export {meta_path} in "
+                + ", ".join(f"{k} (net {a!r}, export {b!r})" for k, (a, b) in diff.items())
+                + ": leave `net` unset to take the export's architecture"
+            )
+    model = TinyGeometryNet(**meta["config"])
+    state = {k: v.float() for k, v in load_file(str(weights)).items()}
+    model.load_state_dict(state)
+    cumulative = meta.get("cumulative") or {}
+    previous = {k: cumulative.get(k, meta.get(k, 0)) for k in TOTAL_KEYS}
+    previous["runs"] = cumulative.get("runs", 1 if "trained_steps" in meta else 0)
+    info = {
+        "source": str(init_weights),
+        "path": str(weights.resolve()),
+        "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "previous": previous,
+    }
+    return model.train().requires_grad_(True), info
+
+
 class EvaluatorModule(L.LightningModule):
     """Trains :class:`TinyGeometryNet` with exact supervision; see the module docstring."""
 
@@ -374,6 +454,7 @@ class EvaluatorModule(L.LightningModule):
         export_dir: str | None = None,
         export_name: str = "tiny_geometry",
         print_every: int = 0,
+        init_weights: str | None = None,
     ):
         """``depth_loss``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"`` (:func:`depth_loss_terms`:
         ``shape + grad + w_clip_scale * clip_scale + w_frame_scale * frame_scale``); ``w_temporal``
@@ -382,14 +463,25 @@ class EvaluatorModule(L.LightningModule):
         added). ``render_threads > 0``: that many :class:`DeviceClipSource` threads render clips on
         the training device (their scenes built by ``render_builders`` forked processes, 0: in the
         threads), at most ``render_per_step`` of them joining each step's fresh clips.
+
+        ``init_weights``: start from exported weights instead of a fresh net, either a shipped name
+        (``"tiny_geometry"``: ``rlwg/weights/tiny_geometry.safetensors``) or a path to an exported
+        ``.safetensors`` (:func:`load_init_weights`; with ``net`` left at ``None`` the architecture is
+        the export's, else it must match it). The export then records ``init_weights`` (source, path,
+        sha256, the totals it started from) and ``cumulative`` (``trained_steps``, ``train_seconds``,
+        ``clips_seen``, ``runs``: the previous totals plus this run's).
         """
         super().__init__()
         if depth_loss not in ("l1", "split"):
             raise ValueError(f"depth_loss must be 'l1' or 'split', got {depth_loss!r}")
         self.save_hyperparameters()
-        self.net = TinyGeometryNet(
-            TinyGeometryConfig(**{k: tuple(v) if k == "widths" else v for k, v in (net or {}).items()})
-        )
+        self._init_info: dict | None = None
+        if init_weights:
+            self.net, self._init_info = load_init_weights(init_weights, net)
+        else:
+            self.net = TinyGeometryNet(
+                TinyGeometryConfig(**{k: tuple(v) if k == "widths" else v for k, v in (net or {}).items()})
+            )
         self.augment = Augment(**(augment or {}))
         self._replay: dict[str, Tensor] | None = None
         self._replay_fill = 0
@@ -614,10 +706,17 @@ class EvaluatorModule(L.LightningModule):
         self._close_source()
         if self.hparams.export_dir and self.trainer.is_global_zero:
             src = self._source
-            extra = {
+            run = {
+                "trained_steps": int(self.global_step),
                 "train_seconds": time.monotonic() - (self._start or time.monotonic()),
                 "clips_seen": self._clips_seen,
-                "trained_steps": int(self.global_step),
+            }
+            info = self._init_info
+            prev = info["previous"] if info else {**dict.fromkeys(TOTAL_KEYS, 0), "runs": 0}
+            extra = {
+                **run,
+                "init_weights": info,
+                "cumulative": {**{k: prev[k] + run[k] for k in TOTAL_KEYS}, "runs": prev["runs"] + 1},
                 "fresh_clips": dict(self._fresh),
                 "device_render_error": repr(src.error) if src is not None and src.error else None,
                 "command": "python -m rlwg.fit --config configs/evaluator.yaml",
