@@ -104,9 +104,8 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"weights": str(weights), "num_clips": args.num, "device": args.device, "regimes": {}}
     meta_path = weights.parent / f"{weights.name}.json"
     meta = json.loads(meta_path.read_text())
-    result["meta"] = {
-        k: meta[k] for k in ("train_seconds", "trained_steps", "clips_seen", "fresh_clips") if k in meta
-    }
+    kept = ("train_seconds", "trained_steps", "clips_seen", "fresh_clips", "cumulative", "init_weights")
+    result["meta"] = {k: meta[k] for k in kept if k in meta}  # cumulative: totals over continued runs
     bare = None
     if args.compare_network:
         bare = load_pretrained(weights.name, device=args.device, directory=weights.parent)
