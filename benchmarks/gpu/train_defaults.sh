@@ -6,6 +6,12 @@
 #   - TinyGeometryNet (configs/evaluator.yaml, issue 7), see benchmarks/gpu/evaluator_job.sh.
 # Run from the repo root on the device machine with $OUT set; lightning/jsonargparse wheels in .whl/.
 #   bash benchmarks/gpu/train_defaults.sh
+# Variant B decays its lr by default (SFT_SCHEDULE=cosine): after the warm-up, a cosine from lr to 2 % of
+# it over SFT_TIME less SFT_STARTUP_S seconds of wall clock (SFTModule lr_schedule/schedule_seconds);
+# SFT_SCHEDULE=constant gives the paper's constant lr, as before. Variant A is always constant.
+# CPU smoke run (a fake $OUT, the venv's python first on PATH):
+#   OUT=$(mktemp -d) CACHE=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:40 \
+#     RENDER_S=5 EVAL_NUM=2 BATCH=4 VARIANTS=B EVALUATOR=0 bash benchmarks/gpu/train_defaults.sh
 set -u
 export PYTHONUNBUFFERED=1 RLWG_DISABLE_EXT=1 PYTHONPATH=/tmp/site:$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
@@ -17,7 +23,25 @@ RDEV=${RDEV:-cuda}
 EVAL_NUM=${EVAL_NUM:-32}
 VARIANTS=${VARIANTS:-"A B"}  # VARIANTS=A: variant A only
 EVALUATOR=${EVALUATOR:-1}    # EVALUATOR=0: no evaluator job beside the SFT runs
-CACHE=/tmp/cache
+BATCH=${BATCH:-128}
+SFT_SCHEDULE=${SFT_SCHEDULE:-cosine}  # variant B's lr after the warm-up: cosine | constant
+SFT_STARTUP_S=${SFT_STARTUP_S:-20}    # SFT_TIME counts from the trainer's start, the cosine from step 1
+if [[ ! "$SFT_TIME" =~ ^[0-9]+:[0-9]+:[0-9]+:[0-9]+$ ]]; then
+  echo "SFT_TIME must be DD:HH:MM:SS, got $SFT_TIME" >&2; exit 1
+fi
+IFS=: read -r _d _h _m _s <<< "$SFT_TIME"
+SFT_S=$(( 10#$_d * 86400 + 10#$_h * 3600 + 10#$_m * 60 + 10#$_s ))
+SCHED_S=$(( SFT_S - SFT_STARTUP_S ))
+case "$SFT_SCHEDULE" in
+  cosine)
+    if [ "$SCHED_S" -lt 1 ]; then
+      echo "SFT_TIME ($SFT_S s) must exceed SFT_STARTUP_S ($SFT_STARTUP_S s) for the cosine" >&2; exit 1
+    fi
+    B_SCHED=(--model.init_args.lr_schedule cosine --model.init_args.schedule_seconds "$SCHED_S");;
+  constant) B_SCHED=();;
+  *) echo "SFT_SCHEDULE must be cosine or constant, got $SFT_SCHEDULE" >&2; exit 1;;
+esac
+CACHE=${CACHE:-/tmp/cache}
 mkdir -p $OUT/logs
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt
 python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)" >> $OUT/logs/gpu.txt
@@ -44,6 +68,8 @@ done
 wait "${R[@]}"
 N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count)
 echo "[train_defaults] $N clips cached after $(( $(date +%s) - T0 )) s" | tee $OUT/logs/sft_data.txt
+echo "[train_defaults] SFT_TIME $SFT_TIME = $SFT_S s; variant B lr: $SFT_SCHEDULE ${B_SCHED[*]-}" \
+  | tee -a $OUT/logs/sft_data.txt
 
 # 3. the two SFT runs, side by side; each is scored (PSNR against the true render, held-out scenes, on
 # the GPU) and packed as soon as it ends, so a call stopped at its limit still brings back what finished
@@ -55,7 +81,7 @@ sft() {  # name, extra overrides...
     --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
     --trainer.val_check_interval 1000 --trainer.enable_progress_bar false \
     --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
-    --data.init_args.num_train $N --data.init_args.preload true --data.init_args.batch_size 128 \
+    --data.init_args.num_train $N --data.init_args.preload true --data.init_args.batch_size $BATCH \
     --data.init_args.num_workers 2 --data.init_args.cache_dir $CACHE \
     --model.init_args.warmup_steps 300 --model.init_args.val_num_rollouts 8 \
     --model.init_args.export_path $OUT/sft_$name/sft_default "$@" > $OUT/logs/sft_$name.log 2>&1
@@ -68,7 +94,8 @@ S=()
 case " $VARIANTS " in *" A "*) sft A --model.init_args.lr 3e-4 & S+=($!);; esac
 # B continues the shipped model (context_edm since session 3: its kwargs come from sft_default.json)
 case " $VARIANTS " in *" B "*) sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
-  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 0.5 & S+=($!);; esac
+  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 0.5 ${B_SCHED[@]+"${B_SCHED[@]}"} \
+  & S+=($!);; esac
 wait "${S[@]}"
 echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt
 [ -n "$EV" ] && wait $EV

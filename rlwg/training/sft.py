@@ -9,10 +9,13 @@ that repeats x_0). ``python -m rlwg.fit --config configs/sft.yaml`` runs it.
 
 from __future__ import annotations
 
+import math
+import time
+
 import lightning as L
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
-from lightning.pytorch.utilities import rank_zero_only
+from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
@@ -29,6 +32,8 @@ from rlwg.models import (
 from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, world_model_config
 
 WEIGHTINGS = ("edm", "uniform")
+LR_SCHEDULES = ("constant", "cosine")
+ELAPSED_KEY = "sft_schedule_elapsed_s"  # the wall clock of the lr schedule, in SFT checkpoints
 
 
 def edm_velocity_weight(t: torch.Tensor, sigma_data: float = 1.0) -> torch.Tensor:
@@ -100,8 +105,18 @@ class SFTModule(L.LightningModule):
         world_model_kwargs: constructor overrides for a preset (e.g. ``parametrisation``); an
             error for exported weights, whose architecture is fixed.
         autoencoder: frozen; default ``PixelAutoencoder``.
-        lr, weight_decay, betas, eps: AdamW (paper defaults), constant learning rate after
-            ``warmup_steps`` of linear warm-up (0: none, the paper).
+        lr, weight_decay, betas, eps: AdamW (paper defaults).
+        warmup_steps: linear warm-up of the learning rate, ``min(1, (k + 1) / warmup_steps)`` at
+            optimizer step ``k`` (0: none, the paper).
+        lr_schedule: after the warm-up, ``"constant"`` (the paper: ``lr``) or ``"cosine"``: at step ``k``
+            ``lr * warm(k) * (r + (1 - r) (1 + cos(pi min(1, p))) / 2)`` with ``r = min_lr_ratio``, so it
+            falls from ``lr`` to ``r * lr`` and stays there. The progress ``p`` is the wall clock
+            since the first training step (rank 0's under DDP) over ``schedule_seconds`` when given
+            (GPU runs are bounded by ``--trainer.max_time``), else ``k / schedule_steps``, else ``k``
+            over the trainer's ``estimated_stepping_batches`` (an error when that is infinite). The
+            elapsed seconds are stored in checkpoints (``"sft_schedule_elapsed_s"``), so a resumed
+            run continues its cosine. The lr in use is logged as ``train/lr``.
+        schedule_seconds, schedule_steps, min_lr_ratio: the cosine's horizon and floor (``"cosine"`` only).
         weighting, loss_scale, sigma_data, p_mean, p_std: ``FlowMatchingLoss``.
         action_dropout: probability that a sample's actions are dropped (classifier-free guidance).
         ema_decay: EMA of the weights for validation and export (``None``: off).
@@ -120,6 +135,10 @@ class SFTModule(L.LightningModule):
         betas: tuple[float, float] = ADAMW_DEFAULTS["betas"],
         eps: float = ADAMW_DEFAULTS["eps"],
         warmup_steps: int = 0,
+        lr_schedule: str = "constant",
+        schedule_seconds: float | None = None,
+        schedule_steps: int | None = None,
+        min_lr_ratio: float = 0.02,
         weighting: str = "edm",
         loss_scale: float = 10.0,
         sigma_data: float = 1.0,
@@ -137,6 +156,9 @@ class SFTModule(L.LightningModule):
         self.save_hyperparameters(ignore=["world_model", "autoencoder"])
         if not 0.0 <= action_dropout < 1.0:
             raise ValueError(f"action_dropout must be in [0, 1), got {action_dropout}")
+        _check_lr_schedule(lr_schedule, schedule_seconds, schedule_steps, min_lr_ratio)
+        self._clock_offset = 0.0  # schedule seconds elapsed before this fit (from a checkpoint)
+        self._clock_start: float | None = None  # time.monotonic() at this fit's first training step
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
@@ -158,6 +180,28 @@ class SFTModule(L.LightningModule):
     def sampling_model(self) -> nn.Module:
         return self.ema.module if self.ema is not None else self.world_model
 
+    @property
+    def schedule_elapsed_s(self) -> float:
+        """Wall-clock seconds of training the lr schedule has seen: earlier fits (checkpoint) + this one."""
+        now = 0.0 if self._clock_start is None else time.monotonic() - self._clock_start
+        return self._clock_offset + now
+
+    def lr_scale(self, step: int, horizon_steps: float | None = None) -> float:
+        """The factor on ``lr`` at optimizer step ``step`` (see the class docstring)."""
+        hp = self.hparams
+        warm = min(1.0, (step + 1) / hp.warmup_steps) if hp.warmup_steps > 0 else 1.0
+        if hp.lr_schedule == "constant":
+            return warm
+        if hp.schedule_seconds is not None:
+            elapsed = self.schedule_elapsed_s
+            if self._trainer is not None and self.trainer.world_size > 1:  # one lr on every rank
+                elapsed = float(self.trainer.strategy.broadcast(elapsed, src=0))
+            progress = elapsed / hp.schedule_seconds
+        else:
+            progress = step / horizon_steps
+        cosine = 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+        return warm * (hp.min_lr_ratio + (1.0 - hp.min_lr_ratio) * cosine)
+
     def configure_optimizers(self):
         hp = self.hparams
         opt = build_adamw(
@@ -167,10 +211,35 @@ class SFTModule(L.LightningModule):
             betas=hp.betas,
             eps=hp.eps,
         )
-        if hp.warmup_steps <= 0:
-            return opt
-        warmup = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: min(1.0, (step + 1) / hp.warmup_steps))
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": warmup, "interval": "step"}}
+        if hp.lr_schedule == "constant":
+            if hp.warmup_steps <= 0:
+                return opt
+            warmup = torch.optim.lr_scheduler.LambdaLR(
+                opt, lambda step: min(1.0, (step + 1) / hp.warmup_steps)
+            )
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": warmup, "interval": "step"}}
+        horizon = None
+        if hp.schedule_seconds is None:
+            horizon = hp.schedule_steps or self.trainer.estimated_stepping_batches
+            if not math.isfinite(horizon):
+                raise ValueError(
+                    "lr_schedule='cosine' needs a horizon: the trainer's estimated_stepping_batches is "
+                    "infinite (max_steps -1 with max_time only?); set schedule_seconds (e.g. max_time "
+                    "in seconds) or schedule_steps, or give the trainer max_steps"
+                )
+
+        def scale(step: int) -> float:  # a plain function: LambdaLR's state_dict leaves it out
+            return self.lr_scale(step, horizon)
+
+        cosine = torch.optim.lr_scheduler.LambdaLR(opt, scale)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": cosine, "interval": "step"}}
+
+    def on_train_start(self) -> None:
+        self._clock_start = None  # the schedule's clock starts at this fit's first training step
+
+    def on_train_batch_start(self, batch, batch_idx) -> None:
+        if self._clock_start is None:
+            self._clock_start = time.monotonic()
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
@@ -179,6 +248,9 @@ class SFTModule(L.LightningModule):
         keep = torch.rand(frames.shape[0], device=frames.device) >= self.hparams.action_dropout  # (B,)
         loss = self.loss_fn(self.world_model, x_0, actions, action_mask=keep).mean()
         self.log("train/loss", loss, prog_bar=True, batch_size=frames.shape[0])
+        if self._trainer is not None and self.trainer.optimizers:
+            lr = self.trainer.optimizers[0].param_groups[0]["lr"]
+            self.log("train/lr", lr, batch_size=frames.shape[0])
         return loss
 
     def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
@@ -216,6 +288,17 @@ class SFTModule(L.LightningModule):
         config = world_model_config(self.world_model)
         if config is not None:
             checkpoint["world_model_config"] = config
+        checkpoint[ELAPSED_KEY] = self.schedule_elapsed_s
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        hp = self.hparams
+        if ELAPSED_KEY not in checkpoint and hp.lr_schedule == "cosine" and hp.schedule_seconds is not None:
+            rank_zero_warn(
+                f"the checkpoint has no {ELAPSED_KEY!r} (written before the SFT lr schedule stored its "
+                "clock): the wall-clock cosine restarts at 0 seconds"
+            )
+        self._clock_offset = float(checkpoint.get(ELAPSED_KEY, 0.0))
+        self._clock_start = None
 
     @rank_zero_only
     def on_fit_end(self) -> None:
@@ -230,6 +313,22 @@ class SFTModule(L.LightningModule):
             "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
         }
         save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+
+
+def _check_lr_schedule(lr_schedule, schedule_seconds, schedule_steps, min_lr_ratio) -> None:
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
+    if schedule_seconds is not None and not (math.isfinite(schedule_seconds) and schedule_seconds > 0):
+        raise ValueError(f"schedule_seconds must be a positive finite number, got {schedule_seconds}")
+    if schedule_steps is not None and (isinstance(schedule_steps, bool) or schedule_steps <= 0):
+        raise ValueError(f"schedule_steps must be a positive number of steps, got {schedule_steps}")
+    if not 0.0 <= min_lr_ratio <= 1.0:
+        raise ValueError(f"min_lr_ratio must be in [0, 1], got {min_lr_ratio}")
+    if lr_schedule == "constant" and (schedule_seconds is not None or schedule_steps is not None):
+        raise ValueError(
+            "schedule_seconds / schedule_steps set the horizon of lr_schedule='cosine'; "
+            "lr_schedule is 'constant'"
+        )
 
 
 @torch.no_grad()
