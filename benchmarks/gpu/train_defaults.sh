@@ -11,7 +11,7 @@
 # SFT_SCHEDULE=constant gives the paper's constant lr, as before. Variant A is always constant.
 # CPU smoke run (a fake $OUT, the venv's python first on PATH):
 #   OUT=$(mktemp -d) CACHE=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:40 \
-#     RENDER_S=5 EVAL_NUM=2 BATCH=4 VARIANTS=B EVALUATOR=0 bash benchmarks/gpu/train_defaults.sh
+#     RENDER_S=10 EVAL_NUM=2 BATCH=4 VARIANTS=B EVALUATOR=0 bash benchmarks/gpu/train_defaults.sh
 set -u
 export PYTHONUNBUFFERED=1 RLWG_DISABLE_EXT=1 PYTHONPATH=/tmp/site:$PWD
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
