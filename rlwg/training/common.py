@@ -1,8 +1,10 @@
-"""Helpers shared by the SFT and GRPO stages: the paper's AdamW, EMA weights, loading a world model."""
+"""Helpers shared by the training stages: the paper's AdamW, EMA weights, a warm-up + cosine lr factor,
+loading a world model."""
 
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -11,6 +13,16 @@ from torch import nn
 
 # Paper appendix, hyperparameter table (SFT and GRPO): fused AdamW, constant learning rate.
 ADAMW_DEFAULTS = {"lr": 1e-4, "weight_decay": 0.1, "betas": (0.9, 0.99), "eps": 1e-8}
+
+
+def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -> float:
+    """The learning-rate factor of a linear warm-up then a cosine to ``floor``: at optimizer step ``step``
+    ``min(1, (step + 1) / warmup_steps) * (floor + (1 - floor) (1 + cos(pi min(1, progress))) / 2)``
+    (no warm-up when ``warmup_steps <= 0``); ``progress`` is the fraction of the horizon gone (steps or
+    wall clock, the caller's choice), past 1 the factor stays at ``floor``."""
+    warm = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
+    cosine = 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+    return warm * (floor + (1.0 - floor) * cosine)
 
 
 def build_adamw(

@@ -33,7 +33,6 @@ import collections
 import contextlib
 import hashlib
 import json
-import math
 import multiprocessing
 import queue
 import random
@@ -54,6 +53,7 @@ from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryConfig, TinyGeometryNet, save_pretrained
 from rlwg.geometry import backproject, consecutive_relative_poses, project
+from rlwg.training.common import warmup_cosine
 
 CLIP_KEYS = ("frames", "depth", "R", "t")
 
@@ -680,9 +680,7 @@ class EvaluatorModule(L.LightningModule):
             progress = (time.monotonic() - self._start) / h.schedule_seconds
         else:
             progress = step / max(1, self.trainer.estimated_stepping_batches)
-        scale = min(1.0, (step + 1) / h.warmup_steps) * (
-            0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-        )
+        scale = warmup_cosine(step, h.warmup_steps, progress, floor=0.02)
         for group in self.trainer.optimizers[0].param_groups:
             group["lr"] = h.lr * scale
         self.log("train/lr", h.lr * scale)

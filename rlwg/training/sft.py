@@ -29,7 +29,7 @@ from rlwg.models import (
     load_pretrained,
     save_pretrained,
 )
-from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, world_model_config
+from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, warmup_cosine, world_model_config
 
 WEIGHTINGS = ("edm", "uniform")
 LR_SCHEDULES = ("constant", "cosine")
@@ -189,9 +189,8 @@ class SFTModule(L.LightningModule):
     def lr_scale(self, step: int, horizon_steps: float | None = None) -> float:
         """The factor on ``lr`` at optimizer step ``step`` (see the class docstring)."""
         hp = self.hparams
-        warm = min(1.0, (step + 1) / hp.warmup_steps) if hp.warmup_steps > 0 else 1.0
         if hp.lr_schedule == "constant":
-            return warm
+            return min(1.0, (step + 1) / hp.warmup_steps) if hp.warmup_steps > 0 else 1.0
         if hp.schedule_seconds is not None:
             elapsed = self.schedule_elapsed_s
             if self._trainer is not None and self.trainer.world_size > 1:  # one lr on every rank
@@ -199,8 +198,7 @@ class SFTModule(L.LightningModule):
             progress = elapsed / hp.schedule_seconds
         else:
             progress = step / horizon_steps
-        cosine = 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
-        return warm * (hp.min_lr_ratio + (1.0 - hp.min_lr_ratio) * cosine)
+        return warmup_cosine(step, hp.warmup_steps, progress, hp.min_lr_ratio)
 
     def configure_optimizers(self):
         hp = self.hparams
@@ -211,15 +209,10 @@ class SFTModule(L.LightningModule):
             betas=hp.betas,
             eps=hp.eps,
         )
-        if hp.lr_schedule == "constant":
-            if hp.warmup_steps <= 0:
-                return opt
-            warmup = torch.optim.lr_scheduler.LambdaLR(
-                opt, lambda step: min(1.0, (step + 1) / hp.warmup_steps)
-            )
-            return {"optimizer": opt, "lr_scheduler": {"scheduler": warmup, "interval": "step"}}
+        if hp.lr_schedule == "constant" and hp.warmup_steps <= 0:
+            return opt  # the paper: a constant lr, no scheduler
         horizon = None
-        if hp.schedule_seconds is None:
+        if hp.lr_schedule == "cosine" and hp.schedule_seconds is None:
             horizon = hp.schedule_steps or self.trainer.estimated_stepping_batches
             if not math.isfinite(horizon):
                 raise ValueError(
@@ -231,8 +224,8 @@ class SFTModule(L.LightningModule):
         def scale(step: int) -> float:  # a plain function: LambdaLR's state_dict leaves it out
             return self.lr_scale(step, horizon)
 
-        cosine = torch.optim.lr_scheduler.LambdaLR(opt, scale)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": cosine, "interval": "step"}}
+        schedule = torch.optim.lr_scheduler.LambdaLR(opt, scale)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
     def on_train_start(self) -> None:
         self._clock_start = None  # the schedule's clock starts at this fit's first training step
