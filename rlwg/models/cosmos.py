@@ -38,7 +38,8 @@ them as before, in either order with these options, their hooks run eagerly arou
 computation), and the state-dict keys and ``save_pretrained`` output stay the same. Measured on one H100
 at the paper's scale (``benchmarks/grpo_step.py --setting mb2:ck0:compile``): the GRPO update with
 micro-batch 2, no checkpointing and compiled blocks runs at 52 % MFU against 33 % for eager and all
-blocks checkpointed, and the rollout's compiled steps at 68 % against 40 %.
+blocks checkpointed, and the rollout's compiled steps at 68 % against 40 % (measured with the
+benchmark's own block wrappers, which these options replaced: benchmarks/results/cosmos.md).
 """
 
 from __future__ import annotations
