@@ -6,6 +6,10 @@
 # sequences, and where the checkpoints and logs (CSV, TensorBoard) went.
 # Defaults live in rlwg.training.grpo.GRPOModule (paper: AdamW 1e-4 / 0.1 / (0.9, 0.99) / 1e-8,
 # constant LR, first 60 % of the steps trained); this file only says what differs on the CPU.
+# It is a smoke run of the whole pipeline, not a demonstration of learning: at 16 rollouts per iteration
+# the policy gradient has no consistent direction (an update with random advantages moves the summed
+# reward and held-out T as much), so its before/after figures are noise; a measurable gain needs several
+# hundred rollouts per update (benchmarks/results/grpo.md, "Session 5").
 seed_everything: 0
 trainer:
   accelerator: cpu
