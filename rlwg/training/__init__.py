@@ -1,15 +1,35 @@
-"""Training stages as LightningModules: SFT (``sft.py``), GRPO (``grpo.py``), the tiny evaluator."""
+"""Training stages as LightningModules: SFT (``sft.py``), GRPO (``grpo.py``), the tiny evaluator.
 
-from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, frozen_copy, load_world_model
-from rlwg.training.grpo import GRPOModule as GRPOModule
-from rlwg.training.sft import FlowMatchingLoss, SFTModule
+The names below are imported lazily (PEP 562), so that ``python -m rlwg.training.sft`` runs its module
+once, as ``__main__``, instead of after a package import that already loaded it.
+"""
 
-__all__ = [
-    "ADAMW_DEFAULTS",
-    "EMA",
-    "FlowMatchingLoss",
-    "SFTModule",
-    "build_adamw",
-    "frozen_copy",
-    "load_world_model",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "ADAMW_DEFAULTS": "rlwg.training.common",
+    "EMA": "rlwg.training.common",
+    "build_adamw": "rlwg.training.common",
+    "frozen_copy": "rlwg.training.common",
+    "load_world_model": "rlwg.training.common",
+    "FlowMatchingLoss": "rlwg.training.sft",
+    "SFTModule": "rlwg.training.sft",
+    "GRPOModule": "rlwg.training.grpo",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module 'rlwg.training' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_WHERE[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_WHERE))
