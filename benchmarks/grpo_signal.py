@@ -178,6 +178,25 @@ def cmd_gradcos(args) -> None:
         "gradient norm (full): "
         + " ".join(f"{torch.stack([g.norm() for g in grads[('full', k)]]).mean():.1e}" for k in range(S))
     )
+    # split-half: the mean gradient of batches 0..B/2-1 against that of B/2..B-1, each over 16 B / 2
+    # rollouts; with a per-rollout squared signal-to-noise r2, two means of n rollouts have an expected
+    # cosine of about n r2 / (1 + n r2), so this row against the pairwise one says whether r2 is above 0
+    if args.batches >= 4:
+        half = args.batches // 2
+        trained = trained_steps(S, module.hparams.timestep_fraction, 1)[0].tolist()
+        for kind in ("full", "T"):
+
+            def halves(ks, kind=kind):
+                a = sum(torch.stack(grads[(kind, k)][:half]).mean(0) for k in ks)
+                b = sum(torch.stack(grads[(kind, k)][half : 2 * half]).mean(0) for k in ks)
+                return cos(a, b, dim=0).item()
+
+            row = " ".join(f"{halves([k]):+.3f}" for k in range(S))
+            print(
+                f"{kind:>4}: split-half cosine ({half * 16} vs {half * 16} rollouts), "
+                f"steps 0..{S - 1}: {row}; "
+                f"summed over the trained steps {trained}: {halves(trained):+.3f}"
+            )
 
 
 @torch.no_grad()
