@@ -24,9 +24,11 @@ import argparse
 import itertools
 import math
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import torch
+import yaml
 from torch.utils.data import default_collate
 
 from rlwg.data.synthetic import SyntheticDataModule
@@ -39,21 +41,17 @@ from rlwg.rewards.advantage import group_advantages
 from rlwg.training.grpo import GRPOModule, _mix
 from rlwg.training.grpo_loss import trained_steps
 
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "grpo.yaml"
+
 
 def build(world_model: str) -> GRPOModule:
-    """The module of ``configs/grpo.yaml`` with its AdamW, ``manual_backward`` outside a Trainer."""
-    module = GRPOModule(
-        world_model=world_model,
-        geometry_evaluator="tiny_geometry",
-        video_evaluator=ProxyVideoQuality(),
-        rewards=["trans", "rot", "dtri", "video"],
-        group_size=4,
-        num_steps=10,
-        timestep_fraction=0.3,
-        lr=2.5e-5,
-        unreadable_weight=2.0,
-        val_group_size=2,
-    )
+    """The module of ``configs/grpo.yaml`` (read from the file, so the probes follow the config), with its
+    AdamW and ``manual_backward`` outside a Trainer; ``world_model`` replaces the config's."""
+    init = dict(yaml.safe_load(CONFIG.read_text())["model"]["init_args"])
+    video = init.pop("video_evaluator")
+    if video["class_path"] != "rlwg.evaluators.proxy_video.ProxyVideoQuality":
+        raise ValueError(f"{CONFIG}: the probes expect ProxyVideoQuality, got {video['class_path']}")
+    module = GRPOModule(**{**init, "world_model": world_model}, video_evaluator=ProxyVideoQuality())
     module.manual_backward = lambda loss: loss.backward()
     module.opt = module.configure_optimizers()
     return module
