@@ -1,6 +1,6 @@
 """Rectified-flow sampling of the world model with per-step Gaussian log-probs (paper 3.3)."""
 
-from rlwg.diffusion.rollout import Trajectory, predict, rollout, step_log_prob
+from rlwg.diffusion.rollout import Trajectory, predict, recompute_transition, rollout
 from rlwg.diffusion.schedule import CPU_NUM_STEPS, PAPER_NUM_STEPS, add_noise, timesteps, velocity_target
 from rlwg.diffusion.sde import (
     NOISE_FORMS,
@@ -21,11 +21,11 @@ __all__ = [
     "add_noise",
     "ode_step",
     "predict",
+    "recompute_transition",
     "rollout",
     "sde_sigma",
     "sde_step",
     "sde_transition",
-    "step_log_prob",
     "timesteps",
     "transition_log_prob",
     "velocity_target",

@@ -2,8 +2,9 @@
 
 ``predict`` is the policy's velocity for a state (frame replacement of the context + classifier-free
 guidance); ``rollout`` runs the sampler and records what GRPO needs (states, Gaussian means and
-stds, times, per-step log-probs, the decoded video); ``step_log_prob`` recomputes one step's
-log-prob of the stored next state under the current model, with gradients.
+stds, times, per-step log-probs, the decoded video); ``recompute_transition`` is the one
+recomputation of a stored step's Gaussian transition under a (current or reference) model, with
+gradients, which the GRPO update and every benchmark of it use.
 
 Classifier-free guidance convention (Cosmos-Predict2's): ``v = v_cond + s (v_cond - v_uncond)``,
 where ``v_uncond`` drops the actions; ``cfg_scale = 0`` is the plain conditional model (GRPO),
@@ -12,6 +13,7 @@ where ``v_uncond`` drops the actions; ``cfg_scale = 0`` is the plain conditional
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,6 +56,8 @@ def predict(
 ) -> torch.Tensor:
     """Guided velocity ``(N, C, T', h, w)`` at flow time ``t`` (float or ``(N,)``) of the generated frames."""
     N, _, Tl = x_t.shape[:3]
+    if isinstance(t, (int, float)):
+        t = torch.full((N,), float(t), dtype=torch.float32, device=x_t.device)  # (N,) a fill, no copy
     t = torch.as_tensor(t, dtype=torch.float32, device=x_t.device).expand(N)  # (N,)
     sigma = t[:, None].repeat(1, Tl)  # (N, T')
     sigma[:, :NUM_CONTEXT_FRAMES] = CONTEXT_T
@@ -75,8 +79,12 @@ def _derived_seed(seed: int, stream: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, stream, index]).generate_state(1, np.uint64)[0] >> 1)
 
 
+def _generator(key: tuple[int, int, int], device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(_derived_seed(*key))
+
+
 def _generators(seed: int, stream: int, indices, device) -> list[torch.Generator]:
-    return [torch.Generator(device=device).manual_seed(_derived_seed(seed, stream, i)) for i in indices]
+    return [_generator((seed, stream, i), device) for i in indices]
 
 
 @torch.no_grad()
@@ -93,14 +101,17 @@ def rollout(
     noise_form: str = "flow_grpo",
     cfg_scale: float = 0.0,
     same_noise: bool = True,
-    seed: int | None = None,
+    seed: int | Sequence[int] | None = None,
 ) -> Trajectory:
     """Sample ``group_size`` rollouts of every context ``(B, 3, H, W)`` under its actions ``(B, T-1, 6)``.
 
     ``same_noise``: the rollouts of a group start from the same initial noise (the paper) and differ
     only by the SDE's per-step noise; otherwise every rollout draws its own. Each rollout's noise
     comes from its own generator seeded from ``seed`` (drawn from torch's global RNG when None), so
-    a rollout does not depend on the batch it is sampled in.
+    a rollout does not depend on the batch it is sampled in. ``seed`` may also be one seed per
+    context (a sequence of ``B`` ints): then the rollouts of context ``b`` draw exactly the noise that
+    ``rollout`` of that context alone with ``seed=seed[b]`` draws, so all contexts run as one batch
+    (one forward of ``B * group_size`` rollouts per step) with the per-context noise unchanged.
     """
     if context_frames.ndim != 4 or context_frames.shape[1] != 3:
         raise ValueError(f"context_frames must be (B, 3, H, W), got {tuple(context_frames.shape)}")
@@ -114,39 +125,52 @@ def rollout(
     T = actions.shape[1] + 1
     N, device = B * group_size, context_frames.device
     latent_shape = model.latent_shape(T, H, W)
+    if isinstance(seed, int):
+        # one seed for the call: rollout n has index n among all (its group's initial noise index n // G)
+        init_keys = [(seed, 0, n // group_size) if same_noise else (seed, 1, n) for n in range(N)]
+        step_keys = [(seed, 2, n) for n in range(N)]
+    else:
+        seeds = [int(s) for s in seed]
+        if len(seeds) != B:
+            raise ValueError(f"seed must be an int or one seed per context ({B}), got {len(seeds)} seeds")
+        # rollout j of context b: the index it has when context b is sampled alone
+        init_keys = [
+            (seeds[n // group_size], 0, 0) if same_noise else (seeds[n // group_size], 1, n % group_size)
+            for n in range(N)
+        ]
+        step_keys = [(seeds[n // group_size], 2, n % group_size) for n in range(N)]
 
     context_latent = autoencoder.encode(context_frames[:, None])  # (B, C, 1, h, w)
     context_latent = context_latent.repeat_interleave(group_size, dim=0)  # (N, C, 1, h, w)
     actions = actions.repeat_interleave(group_size, dim=0)  # (N, T-1, 6)
 
-    # Same noise: every member of group g draws its initial noise from a generator seeded by g.
-    init = (
-        _generators(seed, 0, (n // group_size for n in range(N)), device)
-        if same_noise
-        else _generators(seed, 1, range(N), device)
-    )
-    step_gens = _generators(seed, 2, range(N), device)
+    init = [_generator(key, device) for key in init_keys]
+    step_gens = [_generator(key, device) for key in step_keys]
     x = torch.stack([torch.randn(latent_shape, generator=g, device=device) for g in init])  # (N, C, T', h, w)
     x = torch.cat([context_latent.to(x.dtype), x[:, :, NUM_CONTEXT_FRAMES:]], dim=2)  # (N, C, T', h, w)
 
     ts = timesteps(num_steps, shift, device=device)  # (S+1,)
+    # the times as Python floats: the step's checks then run on the host, without a device sync per step
+    t_host = ts.tolist()
     states, means, stds, log_probs = [x], [], [], []
     for k in range(num_steps):
-        v = predict(model, x, ts[k], context_latent, actions, cfg_scale=cfg_scale).float()  # (N, C, T', h, w)
+        v = predict(
+            model, x, t_host[k], context_latent, actions, cfg_scale=cfg_scale
+        ).float()  # (N, C, T', h, w)
         if eta > 0:
             noise = torch.stack([torch.randn(latent_shape, generator=g, device=device) for g in step_gens])
             out = sde_step(
                 v,
                 x,
-                ts[k],
-                ts[k + 1],
+                t_host[k],
+                t_host[k + 1],
                 eta=eta,
                 noise_form=noise_form,
                 noise=noise,
                 num_context_frames=NUM_CONTEXT_FRAMES,
             )
         else:
-            out = ode_step(v, x, ts[k], ts[k + 1], num_context_frames=NUM_CONTEXT_FRAMES)
+            out = ode_step(v, x, t_host[k], t_host[k + 1], num_context_frames=NUM_CONTEXT_FRAMES)
         x = out.x_next  # (N, C, T', h, w)
         states.append(x)
         means.append(out.mean)
@@ -169,24 +193,39 @@ def rollout(
     )
 
 
-def step_log_prob(model, trajectory: Trajectory, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The current policy's ``log_prob (N,)`` and ``mean (N, C, T', h, w)`` of step ``k``.
+def recompute_transition(
+    model, trajectory: Trajectory, k: torch.Tensor | int, rows: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean ``(n, C, T', h, w)`` and std ``(n,)`` of ``p(x_{k+1} | x_k)`` under ``model`` at stored states.
 
-    The log-prob is that of the stored ``states[k+1]`` given the stored ``states[k]``.
-
-    Differentiable in the model's parameters; the GRPO ratio is ``exp(log_prob - trajectory.log_probs[k])``.
+    For rollouts ``rows (n,)`` (default: all ``N``) at their sampler steps ``k`` (an int, or ``(n,)``
+    per rollout): the sampler's own step math (``predict`` then ``sde_transition``) at the stored
+    ``states[k]``, differentiable in the model's parameters. Evaluated on the model's device; the
+    GRPO log-prob of the stored next state is
+    ``transition_log_prob(states[k + 1, rows], mean, std)``, its ratio to the rollout's
+    ``exp(log_prob - log_probs[k, rows])``.
     """
-    S = trajectory.log_probs.shape[0]
-    if not 0 <= k < S:
-        raise ValueError(f"step index k must be in [0, {S}), got {k}")
     if trajectory.eta <= 0:
-        raise ValueError("step_log_prob needs a stochastic trajectory (eta > 0): an ODE step has no density")
-    x_t, x_next = trajectory.states[k], trajectory.states[k + 1]  # 2 x (N, C, T', h, w)
-    t, t_next = trajectory.timesteps[k], trajectory.timesteps[k + 1]
+        raise ValueError(
+            "recompute_transition needs a stochastic trajectory (eta > 0): an ODE step has no density"
+        )
+    S, N = trajectory.log_probs.shape
+    if rows is None:
+        rows = torch.arange(N)
+    k = torch.as_tensor(k).to(torch.long).expand(rows.shape[0])  # (n,)
+    if k.device.type == "cpu" and bool(((k < 0) | (k >= S)).any()):  # device indices: the caller's range
+        raise ValueError(f"step indices k must lie in [0, {S}), got {k.tolist()}")
+    k, rows = k.to(trajectory.states.device), rows.to(trajectory.states.device)
+    device = next(model.parameters()).device
+    x_t = trajectory.states[k, rows].to(device)  # (n, C, T', h, w)
+    t = trajectory.timesteps.to(k.device)[k].to(device)  # (n,)
+    t_next = trajectory.timesteps.to(k.device)[k + 1].to(device)  # (n,)
+    context_latent = trajectory.context_latent[rows].to(device)  # (n, C, 1, h, w)
+    actions = trajectory.actions[rows].to(device)  # (n, T-1, 6)
     v = predict(
-        model, x_t, t, trajectory.context_latent, trajectory.actions, cfg_scale=trajectory.cfg_scale
-    ).float()  # (N, C, T', h, w)
-    mean, std = sde_transition(
+        model, x_t, t, context_latent, actions, cfg_scale=trajectory.cfg_scale
+    ).float()  # (n, C, T', h, w)
+    return sde_transition(
         v,
         x_t,
         t,
@@ -194,6 +233,4 @@ def step_log_prob(model, trajectory: Trajectory, k: int) -> tuple[torch.Tensor, 
         eta=trajectory.eta,
         noise_form=trajectory.noise_form,
         num_context_frames=NUM_CONTEXT_FRAMES,
-    )  # (N, C, T', h, w), (N,)
-    log_prob = transition_log_prob(x_next, mean, std, num_context_frames=NUM_CONTEXT_FRAMES)  # (N,)
-    return log_prob, mean
+    )  # (n, C, T', h, w), (n,)

@@ -29,6 +29,8 @@ class StepOutput(NamedTuple):
 
 
 def _per_sample(t, n: int, like: torch.Tensor) -> torch.Tensor:
+    if isinstance(t, (int, float)):
+        return torch.full((n,), float(t), dtype=torch.float32, device=like.device)  # a fill, no copy
     t = torch.as_tensor(t, dtype=torch.float32, device=like.device)
     if t.dim() == 0:
         t = t.expand(n)
@@ -37,16 +39,25 @@ def _per_sample(t, n: int, like: torch.Tensor) -> torch.Tensor:
     return t
 
 
-def _check_step(x_t: torch.Tensor, velocity: torch.Tensor, t: torch.Tensor, t_next: torch.Tensor) -> None:
+def _times(t, t_next, x_t: torch.Tensor, velocity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample ``(N,)`` flow times of a reverse step, checked: on the host when both are floats (the
+    sampler's case, no device sync), on the tensors otherwise."""
     if x_t.ndim != 5 or velocity.shape != x_t.shape:
         raise ValueError(
             f"x_t and velocity must be latent videos (N, C, T', h, w) of one shape, "
             f"got {tuple(x_t.shape)} and {tuple(velocity.shape)}"
         )
-    if not bool(((t > t_next) & (t <= 1) & (t_next >= 0)).all()):
+    N = x_t.shape[0]
+    host = isinstance(t, (int, float)) and isinstance(t_next, (int, float))
+    ok = (1 >= t > t_next >= 0) if host else None
+    t, t_next = _per_sample(t, N, x_t), _per_sample(t_next, N, x_t)
+    if ok is None:
+        ok = bool(((t > t_next) & (t <= 1) & (t_next >= 0)).all())
+    if not ok:
         raise ValueError(
             f"a reverse step needs 1 >= t > t_next >= 0, got t={t.tolist()}, t_next={t_next.tolist()}"
         )
+    return t, t_next
 
 
 def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -97,9 +108,7 @@ def sde_transition(
     At ``eta = 0`` the mean is the probability-flow ODE's Euler step exactly. The context frames of
     the mean are those of ``x_t``.
     """
-    N = x_t.shape[0]
-    t, t_next = _per_sample(t, N, x_t), _per_sample(t_next, N, x_t)
-    _check_step(x_t, velocity, t, t_next)
+    t, t_next = _times(t, t_next, x_t, velocity)
     sigma = sde_sigma(t, t_next, eta, noise_form)  # (N,)
     dt = t_next - t  # (N,) negative
     eps_hat = x_t + _bcast(1 - t, x_t) * velocity  # (N, C, T', h, w), equals -t * score
@@ -128,8 +137,7 @@ def ode_step(
 ) -> StepOutput:
     """Euler step of the probability-flow ODE ``dx/dt = v`` (the paper's probability-flow ODE, eq:pf-ode)."""
     N = x_t.shape[0]
-    t, t_next = _per_sample(t, N, x_t), _per_sample(t_next, N, x_t)
-    _check_step(x_t, velocity, t, t_next)
+    t, t_next = _times(t, t_next, x_t, velocity)
     x_next = x_t + _bcast(t_next - t, x_t) * velocity  # (N, C, T', h, w)
     x_next = _hold_context(x_next, x_t, num_context_frames)  # (N, C, T', h, w)
     zeros = torch.zeros(N, device=x_t.device, dtype=torch.float32)  # (N,)

@@ -32,18 +32,15 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torch.utils.data import default_collate
 
-from rlwg.diffusion import Trajectory, predict, rollout, sde_transition, transition_log_prob
-from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
+from rlwg.diffusion import NOISE_FORMS, Trajectory, recompute_transition, rollout
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.training.common import build_adamw, load_world_model, world_model_config
 from rlwg.training.grpo_loss import (
-    approx_kl,
-    clip_fraction,
-    clipped_surrogate,
-    gaussian_mean_kl,
-    likelihood_ratio,
+    KL_FORMS,
+    GRPOStepLoss,
+    num_trained_steps,
     trained_steps,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
@@ -76,6 +73,15 @@ class GRPOModule(L.LightningModule):
             per-element means, so per-step ratios stay within ~1e-3 of 1 and the clip range is small
             (Flow-GRPO's 1e-4); with one inner epoch the ratio is exactly 1 and clipping is inert.
         kl_beta: weight of the KL to the reference policy (0: no reference is kept).
+        kl_form: what the KL term is (``rlwg.training.grpo_loss``): ``"transition"``, the exact KL of
+            the two Gaussian transitions (``||mu - mu_ref||^2 / (2 sigma_t^2 |dt|)``), or
+            ``"flow_grpo"``, Flow-GRPO's per-step form (``/ (2 sigma_t^2)``, i.e. ``|dt|`` times the
+            exact KL). A ``kl_beta`` copied from Flow-GRPO means the same anchoring only under
+            ``"flow_grpo"``; both forms are logged (``kl/transition``, ``kl/flow_grpo``) either way.
+        advantage_source: ``"group"`` (GRPO): the group advantages of eq. 9. ``"random"``: the null
+            control of a grounding experiment: each group's trained rollouts get z-scored standard
+            normals (seeded by ``(seed, iteration, rank)``) instead, so the update has GRPO's size and
+            statistics but no information from the rewards (which are still computed and logged).
         unreadable_weight: weight of readability as a reward term in the group advantage
             (``rlwg.rewards.group_advantages``). 0 (CONVENTIONS.md): invalid rollouts get no advantage
             and no gradient, so nothing pushes the policy away from videos the evaluator cannot read;
@@ -110,7 +116,15 @@ class GRPOModule(L.LightningModule):
             may itself be resumed from its checkpoints.
         lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate.
         max_grad_norm: gradient-norm clip (``None``: off).
-        micro_batch_size: rollouts per forward in the update (``None``: one group, ``G``).
+        sample_batch_size: contexts sampled together in one sampler call (one forward of
+            ``sample_batch_size * G`` rollouts per step); ``None``: every context of the batch at once.
+            Each context's noise is its own (``rollout`` with one seed per context), so the rollouts do
+            not depend on it beyond floating-point summation order.
+        micro_batch_size: rollouts per forward in the update (``None``: those of one sampler call, so
+            the recomputed log-probs of the first update equal the stored ones bit for bit).
+        compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
+            place (``nn.Module.compile``: no module is replaced, so state dicts, exports and FSDP2
+            are unchanged); fuses the blocks' elementwise work on the GPU.
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
         seed: base seed of the rollout noise; iteration ``k`` on rank ``r`` draws from ``(seed, k, r)``,
@@ -143,6 +157,8 @@ class GRPOModule(L.LightningModule):
         clip_range: float = 1e-4,
         adv_clip_max: float | None = 5.0,
         kl_beta: float = 0.04,
+        kl_form: str = "transition",
+        advantage_source: str = "group",
         unreadable_weight: float = 0.0,
         reference_device: str = "same",
         lr: float = 1e-4,
@@ -150,7 +166,9 @@ class GRPOModule(L.LightningModule):
         betas: tuple[float, float] = (0.9, 0.99),
         eps: float = 1e-8,
         max_grad_norm: float | None = 1.0,
+        sample_batch_size: int | None = None,
         micro_batch_size: int | None = None,
+        compile_blocks: bool = False,
         offload_evaluators: bool = False,
         activation_checkpointing: bool = False,
         seed: int = 0,
@@ -193,12 +211,15 @@ class GRPOModule(L.LightningModule):
             self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
             add_lora(self.world_model, lora)
         # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
-        # LoRA it is the policy with its adapters off (reference_transition)
+        # LoRA it is the policy with its adapters off (reference_mean)
         self.reference = None
         if reference_model is not None:
             self.reference = _frozen(reference_model)
         elif kl_beta > 0 and lora is None:
             self.reference = _frozen(copy.deepcopy(world_model))
+        self.step_loss = GRPOStepLoss(
+            epsilon=clip_range, beta=kl_beta, kl_form=kl_form, adv_clip_max=adv_clip_max
+        )
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
@@ -213,6 +234,11 @@ class GRPOModule(L.LightningModule):
         reduction on the GPU (Table 5: bfloat16).
         """
         nets = [net for net in (self.world_model, self.reference) if net is not None]
+        if self.hparams.compile_blocks:
+            for net in nets:
+                for block in _blocks(net):
+                    if getattr(block, "_compiled_call_impl", None) is None:
+                        block.compile()
         if self.hparams.activation_checkpointing:
             from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
 
@@ -316,6 +342,10 @@ class GRPOModule(L.LightningModule):
                 "a GRPO batch needs frames (B, T, 3, H, W) and actions (B, T-1, 6), got "
                 f"{tuple(frames.shape)} and {tuple(actions.shape)}"
             )
+        B = frames.shape[0]
+        if len(seeds) != B:
+            raise ValueError(f"sample needs one seed per context ({B}), got {len(seeds)}")
+        per_call = h.sample_batch_size or B
         was_training = self.world_model.training
         self.world_model.eval()
         try:
@@ -323,8 +353,8 @@ class GRPOModule(L.LightningModule):
                 rollout(
                     self.world_model,
                     self.autoencoder,
-                    frames[b : b + 1, 0],
-                    actions[b : b + 1],
+                    frames[lo : lo + per_call, 0],
+                    actions[lo : lo + per_call],
                     group_size,
                     num_steps=h.num_steps,
                     shift=h.shift,
@@ -332,9 +362,9 @@ class GRPOModule(L.LightningModule):
                     noise_form=h.noise_form,
                     cfg_scale=h.cfg_scale,
                     same_noise=h.same_noise,
-                    seed=seed,
+                    seed=list(seeds[lo : lo + per_call]),
                 )
-                for b, seed in enumerate(seeds)
+                for lo in range(0, B, per_call)
             ]
         finally:
             self.world_model.train(was_training)
@@ -359,53 +389,45 @@ class GRPOModule(L.LightningModule):
         finally:
             evaluator.to("cpu")
 
-    # ------------------------------------------------------------------ the policy's transition
-
-    def transition(
-        self, net: nn.Module, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean ``(n, C, T', h, w)`` and std ``(n,)`` of ``p(x_{k+1} | x_k)`` under ``net``.
-
-        For rollouts ``rows (n,)`` at their steps ``k (n,)``; the same math as the sampler's step.
-        """
-        device = next(net.parameters()).device
-        x_t = traj.states[k, rows].to(device)  # (n, C, T', h, w)
-        t = traj.timesteps[k].to(device)  # (n,)
-        t_next = traj.timesteps[k + 1].to(device)  # (n,)
-        context_latent = traj.context_latent[rows].to(device)  # (n, C, 1, h, w)
-        actions = traj.actions[rows].to(device)  # (n, T-1, 6)
-        v = predict(
-            net, x_t, t, context_latent, actions, cfg_scale=traj.cfg_scale
-        ).float()  # (n, C, T', h, w)
-        mean, std = sde_transition(v, x_t, t, t_next, eta=traj.eta, noise_form=traj.noise_form)
-        return mean.to(self.device), std.to(self.device)  # (n, C, T', h, w), (n,)
+    # ------------------------------------------------------------------ the update
 
     @torch.no_grad()
-    def reference_transition(
-        self, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``transition`` under the reference policy: the frozen copy, or with LoRA the policy with its
-        adapters off."""
+    def reference_mean(self, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """The reference policy's transition mean ``(n, C, T', h, w)`` at stored steps ``k`` of rollouts
+        ``rows``: the frozen copy, or with LoRA the policy with its adapters off."""
         if self.reference is not None:
-            return self.transition(self.reference, traj, k, rows)
+            return recompute_transition(self.reference, traj, k, rows)[0]
         with adapters_disabled(self.world_model):
-            return self.transition(self.world_model, traj, k, rows)
+            return recompute_transition(self.world_model, traj, k, rows)[0]
 
     def _update(
         self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
     ) -> dict[str, float]:
         """Accumulate the gradient of eq. 10 (+ beta KL) over trained steps and rollouts.
 
-        One backward per (trained step, chunk of rollouts): memory holds one step's graph.
+        One backward per (trained step, chunk of rollouts): memory holds one step's graph. The
+        diagnostics stay on the device until the end (one host sync per update).
         """
         h = self.hparams
         N, S_train = steps.shape
-        # by default one group per forward: the shapes of the rollout's own forwards, so at the first
-        # update the recomputed log-probs equal the stored ones bit for bit
-        chunk = h.micro_batch_size or h.group_size
+        # by default the rollouts of one sampler call per forward: the shapes of the rollout's own
+        # forwards, so at the first update the recomputed log-probs equal the stored ones bit for bit
+        chunk = h.micro_batch_size or (
+            N if h.sample_batch_size is None else h.sample_batch_size * traj.group_size
+        )
         scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 10 over every rollout of this rank
-        n = NUM_CONTEXT_FRAMES
-        sums = dict.fromkeys(("loss", "ratio_mean", "clip_frac", "approx_kl", "kl_ref"), 0.0)
+        keys = (
+            "loss",
+            "ratio_mean",
+            "clip_frac",
+            "approx_kl",
+            "kl_ref",
+            "kl/transition",
+            "kl/flow_grpo",
+            "delta_mu",
+        )
+        sums = {key: torch.zeros((), device=self.device) for key in keys}
+        reference = self.reference_mean if h.kl_beta > 0 else None
         chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
         # under FSDP2 the gradients are reduce-scattered once, after the last backward, not after each
         sync = getattr(self.world_model, "set_requires_gradient_sync", None)
@@ -414,32 +436,27 @@ class GRPOModule(L.LightningModule):
                 sync(i_chunk == len(chunks) - 1)
             rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
             k = steps[rows, j]  # (c,)
-            mean, std = self.transition(self.world_model, traj, k, rows)  # (c, C, T', h, w), (c,)
-            x_next = traj.states[k + 1, rows]  # (c, C, T', h, w)
-            log_prob = transition_log_prob(x_next, mean, std, num_context_frames=n)  # (c,)
-            old = traj.log_probs[k, rows]  # (c,)
-            ratio = likelihood_ratio(log_prob, old)  # (c,)
-            loss_i = clipped_surrogate(
-                ratio, advantages[rows], clip_range=h.clip_range, adv_clip_max=h.adv_clip_max
-            )  # (c,) eq. 10
-            kl = torch.zeros_like(loss_i)  # (c,)
-            if h.kl_beta > 0:
-                ref_mean, _ = self.reference_transition(traj, k, rows)  # (c, C, T', h, w), no grad
-                kl = gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (c,)
-                loss_i = loss_i + h.kl_beta * kl
-            mask = valid[rows]  # (c,)
-            loss = torch.where(mask, loss_i, torch.zeros_like(loss_i)).sum() * scale
+            terms = self.step_loss(self.world_model, traj, k, rows, advantages[rows], reference)  # (c,) each
+            mask = valid[rows].to(terms.loss.device)  # (c,)
+            loss = torch.where(mask, terms.loss, torch.zeros_like(terms.loss)).sum() * scale
             self.manual_backward(loss)
             with torch.no_grad():
-                sums["loss"] += loss.item()
-                if mask.any():
-                    w = int(mask.sum())
-                    sums["ratio_mean"] += ratio[mask].sum().item()
-                    sums["clip_frac"] += clip_fraction(ratio[mask], h.clip_range).item() * w
-                    sums["approx_kl"] += approx_kl(log_prob[mask], old[mask]).item() * w
-                    sums["kl_ref"] += kl[mask].sum().item()
+                w = mask.to(torch.float32)  # (c,)
+                old = traj.log_probs[k.to(traj.log_probs.device), rows.to(traj.log_probs.device)]
+                old = old.to(terms.log_prob.device)  # (c,)
+                sums["loss"] += loss.detach().to(self.device)
+                sums["ratio_mean"] += (terms.ratio * w).sum().to(self.device)
+                outside = ((terms.ratio - 1.0).abs() > h.clip_range).to(torch.float32)  # (c,)
+                sums["clip_frac"] += (outside * w).sum().to(self.device)
+                sums["approx_kl"] += (0.5 * (terms.log_prob - old) ** 2 * w).sum().to(self.device)
+                kl_used = terms.kl_transition if h.kl_form == "transition" else terms.kl_flow_grpo
+                sums["kl_ref"] += (kl_used * w).sum().to(self.device)
+                sums["kl/transition"] += (terms.kl_transition * w).sum().to(self.device)
+                sums["kl/flow_grpo"] += (terms.kl_flow_grpo * w).sum().to(self.device)
+                sums["delta_mu"] += (terms.delta_mu * w).sum().to(self.device)
         denom = max(1, int(valid.sum()) * S_train)
-        return {key: value if key == "loss" else value / denom for key, value in sums.items()}
+        values = torch.stack([sums[key] for key in keys]).tolist()  # the one host sync
+        return {key: v if key == "loss" else v / denom for key, v in zip(keys, values)}
 
     # ------------------------------------------------------------------ one GRPO iteration
 
@@ -474,6 +491,8 @@ class GRPOModule(L.LightningModule):
         trained = valid  # (N,) the rollouts whose steps enter the loss
         if h.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
             trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
+        if h.advantage_source == "random":
+            advantages = self.random_advantages(trained, iteration)  # (N,) the null control
         N = advantages.shape[0]
         step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
         steps = trained_steps(
@@ -526,6 +545,15 @@ class GRPOModule(L.LightningModule):
             else None,
         }
 
+    def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
+        """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
+        rollouts (eq. 9 applied to a reward that is pure noise); 0 for the others."""
+        gen = torch.Generator().manual_seed(_mix(self.hparams.seed, 4, iteration, self.global_rank))
+        noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
+        noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
+        advantages, _ = group_advantages({"noise": noise}, self.hparams.group_size)  # (N,)
+        return advantages.to(torch.float32).to(trained.device)
+
     @property
     def iteration(self) -> int:
         """The GRPO iteration of the next (or current) ``training_step``: ``start_iteration`` plus the
@@ -559,6 +587,15 @@ class GRPOModule(L.LightningModule):
             # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
             "reference": h.get("reference_model") or (source if h.kl_beta > 0 else None),
             "lora": h.lora,
+            "training": {
+                "rewards": [r if isinstance(r, str) else dict(r) for r in h.rewards],
+                "advantage_source": h.advantage_source,
+                "kl_form": h.kl_form,
+                "kl_beta": h.kl_beta,
+                "lr": h.lr,
+                "group_size": h.group_size,
+                "seed": h.seed,
+            },
             "sampling": {"num_steps": h.num_steps, "shift": h.shift, "cfg_scale": h.cfg_scale},
         }
         return export_merged(self.world_model, path, metadata=metadata)
@@ -705,14 +742,47 @@ def _mix(*parts: int) -> int:
 
 
 def _check_options(args: dict[str, Any]) -> None:
+    """Every option checked at construction, before any model, logger or loader is built."""
+
+    def positive_int(name: str, minimum: int = 1) -> None:
+        v = args[name]
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
+
+    def finite(name: str, low: float, *, low_open: bool) -> None:
+        v = args[name]
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (v > low if low_open else v >= low)
+        if not ok:
+            raise ValueError(f"{name} must be a finite number {'>' if low_open else '>='} {low}, got {v!r}")
+
+    positive_int("num_steps")
+    positive_int("val_group_size")
+    num_trained_steps(args["num_steps"], args["timestep_fraction"])  # checks timestep_fraction
+    if args["noise_form"] not in NOISE_FORMS:
+        raise ValueError(f"noise_form must be one of {NOISE_FORMS}, got {args['noise_form']!r}")
+    if args["kl_form"] not in KL_FORMS:
+        raise ValueError(f"kl_form must be one of {KL_FORMS}, got {args['kl_form']!r}")
+    if args["advantage_source"] not in ("group", "random"):
+        raise ValueError(f"advantage_source must be 'group' or 'random', got {args['advantage_source']!r}")
+    finite("lr", 0.0, low_open=False)  # 0: rollouts and rewards without moving the policy (probes)
+    finite("clip_range", 0.0, low_open=True)
+    finite("shift", 0.0, low_open=True)
+    finite("weight_decay", 0.0, low_open=False)
+    finite("cfg_scale", 0.0, low_open=False)
+    if args["adv_clip_max"] is not None:
+        finite("adv_clip_max", 0.0, low_open=True)
+    if args["max_grad_norm"] is not None:
+        finite("max_grad_norm", 0.0, low_open=True)
+    if args["sample_batch_size"] is not None:
+        positive_int("sample_batch_size")
     if args["group_size"] < 2:
         raise ValueError(
             f"group_size must be >= 2 (a group advantage needs several rollouts), got {args['group_size']}"
         )
     if args["inner_epochs"] < 1:
         raise ValueError(f"inner_epochs must be >= 1, got {args['inner_epochs']}")
-    if args["kl_beta"] < 0:
-        raise ValueError(f"kl_beta must be >= 0, got {args['kl_beta']}")
+    finite("kl_beta", 0.0, low_open=False)
     if not args["unreadable_weight"] >= 0:
         raise ValueError(f"unreadable_weight must be >= 0, got {args['unreadable_weight']}")
     if args["reference_device"] not in ("same", "cpu"):
@@ -742,8 +812,8 @@ def _check_options(args: dict[str, Any]) -> None:
             )
     if args["noise_period"] is not None and args["noise_period"] < 1:
         raise ValueError(f"noise_period must be >= 1 or None, got {args['noise_period']}")
-    if args["micro_batch_size"] is not None and args["micro_batch_size"] < 1:
-        raise ValueError(f"micro_batch_size must be >= 1 or None, got {args['micro_batch_size']}")
+    if args["micro_batch_size"] is not None:
+        positive_int("micro_batch_size")
     if not 0.0 <= args["eta"] <= 1.0 or args["eta"] == 0.0:
         raise ValueError(
             f"eta must lie in (0, 1], got {args['eta']}: GRPO needs a stochastic sampler (eta = 0 is the ODE)"

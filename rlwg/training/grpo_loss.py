@@ -7,18 +7,45 @@ logged (approximate KL, clip fraction). Log-probs are the per-element mean of th
 transition density (``rlwg.ops.gaussian_logprob(..., reduction="mean")``); the KL uses the same
 reduction so that ``beta`` weighs the two on one scale.
 
-Every function here is pure and batched over rollouts ``N``; the LightningModule wires them.
+Every function here is pure and batched over rollouts ``N``; :class:`GRPOStepLoss` puts them together
+into the loss of one trained step, the one callable that ``GRPOModule`` and every benchmark of the
+update call.
+
+The KL term's scale (``kl_form``). Both transitions are Gaussians with the sampler's std
+``s = sigma_t sqrt(|dt|)``, so ``KL(N(mu_theta, s^2) || N(mu_ref, s^2)) = ||mu_theta - mu_ref||^2 / (2 s^2)``:
+
+- ``"transition"``: that exact KL of the two one-step transition densities (per element mean);
+- ``"flow_grpo"``: Flow-GRPO's ``kl_loss`` (``train_sd3.py``), which divides by ``2 sigma_t^2`` with no
+  ``dt``: ``|dt|`` times the exact KL. On the paper's 35-step shift-3 schedule ``1 / |dt|`` is 39-103 over
+  the 21 trained steps, so a ``beta`` taken from Flow-GRPO (0.04) weighs the KL 39-103 times harder
+  under ``"transition"`` than it does there.
+
+``beta_transition = beta_flow_grpo * |dt|`` gives the same term; ``kl_beta`` always multiplies the form
+chosen, and both forms are logged.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import torch
 
+from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES, Trajectory, recompute_transition
+from rlwg.diffusion.sde import transition_log_prob
+
+KL_FORMS = ("transition", "flow_grpo")
+
 __all__ = [
+    "KL_FORMS",
+    "GRPOStepLoss",
+    "StepTerms",
     "approx_kl",
     "clip_fraction",
     "clipped_surrogate",
     "gaussian_mean_kl",
+    "kl_std",
     "likelihood_ratio",
     "num_trained_steps",
     "trained_steps",
@@ -74,6 +101,16 @@ def gaussian_mean_kl(mean: torch.Tensor, ref_mean: torch.Tensor, std: torch.Tens
     return per_element.flatten(1).mean(dim=1) if mean.ndim > 1 else per_element  # (N,)
 
 
+def kl_std(std: torch.Tensor, dt: torch.Tensor, form: str) -> torch.Tensor:
+    """The std ``(N,)`` the KL term divides by under ``form`` (module docstring): the transition std
+    ``sigma_t sqrt(|dt|)`` itself (``"transition"``) or ``sigma_t = std / sqrt(|dt|)`` (``"flow_grpo"``)."""
+    if form == "transition":
+        return std
+    if form == "flow_grpo":
+        return std / dt.abs().sqrt()
+    raise ValueError(f"kl_form must be one of {KL_FORMS}, got {form!r}")
+
+
 def approx_kl(log_prob: torch.Tensor, old_log_prob: torch.Tensor) -> torch.Tensor:
     """``0.5 E[(log pi_theta - log pi_old)^2]``, the second-order estimate of ``KL(old || theta)``, scalar."""
     return 0.5 * ((log_prob - old_log_prob) ** 2).mean()
@@ -117,3 +154,80 @@ def trained_steps(
         scores = torch.rand(num_rollouts, num_steps, generator=generator)  # (N, S)
         return scores.argsort(dim=1)[:, :k].sort(dim=1).values  # (N, S_train)
     raise ValueError(f"selection must be 'first' or 'random', got {selection!r}")
+
+
+@dataclass
+class StepTerms:
+    """Per-rollout terms of one trained step, ``(n,)`` each."""
+
+    loss: torch.Tensor  # -min(rho A, clip(rho) A) + beta KL (with gradient)
+    log_prob: torch.Tensor  # log pi_theta(x_{k+1} | x_k), detached
+    ratio: torch.Tensor  # rho, detached
+    kl_transition: torch.Tensor  # exact KL of the two transitions, detached (0 without a reference)
+    kl_flow_grpo: torch.Tensor  # Flow-GRPO's per-step form, |dt| kl_transition, detached
+    delta_mu: torch.Tensor  # mean |mu_theta - mu_ref| over the generated elements, detached
+
+
+ReferenceMean = Callable[[Trajectory, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class GRPOStepLoss:
+    """The GRPO loss of one trained sampler step ``k`` for rollouts ``rows`` (eq. 10 + beta KL).
+
+    ``loss_i = -min(rho_i A_i, clip(rho_i, 1 - epsilon, 1 + epsilon) A_i) + beta KL_i`` with
+    ``rho_i = exp(log pi_theta(x_{k+1} | x_k) - log pi_old(x_{k+1} | x_k))`` at the stored states,
+    ``KL_i`` of ``kl_form`` (module docstring) between the current and the reference transition.
+    ``reference(traj, k, rows)`` returns the reference policy's mean (no gradient); it is needed only
+    when ``beta > 0``.
+    """
+
+    def __init__(
+        self,
+        *,
+        epsilon: float,
+        beta: float = 0.0,
+        kl_form: str = "transition",
+        adv_clip_max: float | None = None,
+    ):
+        if not epsilon > 0:
+            raise ValueError(f"clip_range (epsilon) must be > 0, got {epsilon}")
+        if not (beta >= 0 and math.isfinite(beta)):
+            raise ValueError(f"kl_beta must be a finite number >= 0, got {beta}")
+        if kl_form not in KL_FORMS:
+            raise ValueError(f"kl_form must be one of {KL_FORMS}, got {kl_form!r}")
+        if adv_clip_max is not None and not adv_clip_max > 0:
+            raise ValueError(f"adv_clip_max must be > 0 or None, got {adv_clip_max}")
+        self.epsilon, self.beta, self.kl_form, self.adv_clip_max = epsilon, beta, kl_form, adv_clip_max
+
+    def __call__(
+        self,
+        policy,
+        traj: Trajectory,
+        k: torch.Tensor,
+        rows: torch.Tensor,
+        A: torch.Tensor,
+        reference: ReferenceMean | None = None,
+    ) -> StepTerms:
+        n = NUM_CONTEXT_FRAMES
+        mu, std = recompute_transition(policy, traj, k, rows)  # (c, C, T', h, w), (c,)
+        device = mu.device
+        k, rows = k.to(traj.states.device), rows.to(traj.states.device)
+        x_next = traj.states[k + 1, rows].to(device)  # (c, C, T', h, w)
+        log_prob = transition_log_prob(x_next, mu, std, num_context_frames=n)  # (c,)
+        rho = likelihood_ratio(log_prob, traj.log_probs[k, rows].to(device))  # (c,)
+        loss = clipped_surrogate(rho, A.to(device), clip_range=self.epsilon, adv_clip_max=self.adv_clip_max)
+        zeros = torch.zeros_like(loss)  # (c,)
+        kl_tr, kl_fg, delta_mu = zeros, zeros, zeros
+        if self.beta > 0:
+            if reference is None:
+                raise ValueError("kl_beta > 0 needs the reference policy's mean (reference=...)")
+            with torch.no_grad():
+                mu_ref = reference(traj, k, rows).to(device)  # (c, C, T', h, w)
+            dt = traj.timesteps.to(device)[k + 1] - traj.timesteps.to(device)[k]  # (c,) negative
+            kl = gaussian_mean_kl(mu[:, :, n:], mu_ref[:, :, n:], kl_std(std, dt, self.kl_form))  # (c,)
+            loss = loss + self.beta * kl
+            with torch.no_grad():
+                kl_tr = gaussian_mean_kl(mu[:, :, n:], mu_ref[:, :, n:], std)  # (c,)
+                kl_fg = kl_tr * dt.abs()  # (c,)
+                delta_mu = (mu[:, :, n:] - mu_ref[:, :, n:]).abs().flatten(1).mean(1)  # (c,)
+        return StepTerms(loss, log_prob.detach(), rho.detach(), kl_tr, kl_fg, delta_mu)

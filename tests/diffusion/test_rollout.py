@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from rlwg.diffusion import predict, rollout, step_log_prob
+from rlwg.diffusion import predict, recompute_transition, rollout, transition_log_prob
 from rlwg.models import ActionDiT, PixelAutoencoder
 
 
@@ -60,15 +60,42 @@ def test_rollouts_are_reproducible_and_independent_of_the_batch(model):
     assert not torch.allclose(a.states[-1], c.states[-1])
 
 
+@pytest.mark.parametrize("same_noise", [True, False])
+def test_one_seed_per_context_batches_the_contexts_with_their_own_noise(model, same_noise):
+    frames, actions = _batch()
+    ae = PixelAutoencoder()
+    kw = dict(num_steps=3, eta=0.7, same_noise=same_noise)
+    both = rollout(model, ae, frames, actions, 3, seed=[11, 29], **kw)
+    alone = [
+        rollout(model, ae, frames[b : b + 1], actions[b : b + 1], 3, seed=s, **kw)
+        for b, s in enumerate((11, 29))
+    ]
+    # the same noise as each context sampled alone; only the batched forward's summation order differs
+    torch.testing.assert_close(both.states[0], torch.cat([a.states[0] for a in alone]), atol=0, rtol=0)
+    torch.testing.assert_close(both.states, torch.cat([a.states for a in alone], dim=1), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(
+        both.log_probs, torch.cat([a.log_probs for a in alone], dim=1), atol=1e-5, rtol=1e-5
+    )
+    with pytest.raises(ValueError, match="one seed per context"):
+        rollout(model, ae, frames, actions, 3, seed=[1], **kw)
+
+
 @pytest.mark.parametrize("cfg_scale", [0.0, 2.0])
-def test_step_log_prob_recomputes_the_stored_log_probs(model, cfg_scale):
+def test_recompute_transition_recomputes_the_stored_log_probs(model, cfg_scale):
     frames, actions = _batch()
     tr = rollout(model, PixelAutoencoder(), frames, actions, 2, num_steps=3, eta=0.8, cfg_scale=cfg_scale)
     for k in range(3):
-        lp, mean = step_log_prob(model, tr, k)
+        mean, std = recompute_transition(model, tr, k)
+        lp = transition_log_prob(tr.states[k + 1], mean, std)
         torch.testing.assert_close(lp, tr.log_probs[k], atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(mean, tr.means[k], atol=1e-5, rtol=1e-5)
-    lp, _ = step_log_prob(model, tr, 0)
+        torch.testing.assert_close(std, tr.stds[k], atol=1e-6, rtol=1e-6)
+    # per-rollout steps and a subset of rows: each row's own step
+    rows, ks = torch.tensor([3, 0]), torch.tensor([2, 1])
+    mean, _ = recompute_transition(model, tr, ks, rows)
+    torch.testing.assert_close(mean, torch.stack([tr.means[2, 3], tr.means[1, 0]]), atol=1e-5, rtol=1e-5)
+    mean, std = recompute_transition(model, tr, 0)
+    lp = transition_log_prob(tr.states[1], mean, std)
     lp.sum().backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.parameters())
     model.zero_grad(set_to_none=True)
@@ -103,4 +130,7 @@ def test_rollout_rejects_bad_inputs(model):
         rollout(model, ae, frames, actions, 0)
     tr = rollout(model, ae, frames, actions, 1, num_steps=2, eta=0.0)
     with pytest.raises(ValueError, match="eta > 0"):
-        step_log_prob(model, tr, 0)
+        recompute_transition(model, tr, 0)
+    stochastic = rollout(model, ae, frames, actions, 1, num_steps=2, eta=0.5)
+    with pytest.raises(ValueError, match="step indices"):
+        recompute_transition(model, stochastic, 2)

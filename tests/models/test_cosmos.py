@@ -385,7 +385,8 @@ def test_sde_rollout_log_probs_are_reproduced(model, autoencoder):
         traj.states[-1, :, :, :1], autoencoder.encode(frames[:, None]).expand(2, -1, -1, -1, -1)
     )
     for k in range(3):
-        log_prob, _ = rollout_mod.step_log_prob(model, traj, k)
+        mean, std = rollout_mod.recompute_transition(model, traj, k)
+        log_prob = rollout_mod.transition_log_prob(traj.states[k + 1], mean, std)
         torch.testing.assert_close(log_prob, traj.log_probs[k], rtol=1e-4, atol=1e-4)
 
 

@@ -192,20 +192,23 @@ def test_first_update_has_ratio_one_and_zero_kl(toy_flow):
     module = _module(copy.deepcopy(toy_flow), kl_beta=0.1)
     batch = next(iter(DataLoader(Contexts(4), batch_size=2)))
     traj = module.sample(batch, 8, module.context_seeds(batch, 0, 0))
-    for k, lo in [(0, 0), (1, 8), (2, 0)]:
-        rows = torch.arange(lo, lo + 8)  # one group per forward, as the rollout and the update run it
-        ks = torch.full((8,), k)
-        mean, std = module.transition(module.world_model, traj, ks, rows)
-        ref_mean, _ = module.transition(module.reference, traj, ks, rows)
-        from rlwg.diffusion import transition_log_prob
+    from rlwg.diffusion import recompute_transition, transition_log_prob
 
+    for k in range(3):
+        rows = torch.arange(16)  # every rollout per forward, as the batched rollout and the update run it
+        ks = torch.full((16,), k)
+        mean, std = recompute_transition(module.world_model, traj, ks, rows)
+        ref_mean, _ = recompute_transition(module.reference, traj, ks, rows)
         log_prob = transition_log_prob(traj.states[k + 1, rows], mean, std)
-        assert torch.equal(torch.exp(log_prob - traj.log_probs[k, rows]), torch.ones(8))
+        assert torch.equal(torch.exp(log_prob - traj.log_probs[k, rows]), torch.ones(16))
         assert torch.equal(mean[:, :, 1:], ref_mean[:, :, 1:])
 
 
-def _reference_gradient(model, traj, advantages, steps, *, clip_range, beta, ref_model):
-    """Eq. 10 + beta KL over every trained step in one float64 graph, the Gaussian written out by hand."""
+def _reference_gradient(model, traj, advantages, steps, *, clip_range, beta, ref_model, kl_form="transition"):
+    """Eq. 10 + beta KL over every trained step in one float64 graph, the Gaussian written out by hand.
+
+    ``kl_form="flow_grpo"``: the KL divides by ``2 sigma_t^2`` with ``sigma_t = eta sqrt(t / (1 - t))``
+    (``1 - t_next`` at ``t = 1``), as Flow-GRPO's ``kl_loss``, instead of the transition's ``2 s^2``."""
     model = copy.deepcopy(model).double()
     ref_model = copy.deepcopy(ref_model).double()
     N, S_train = steps.shape
@@ -230,17 +233,26 @@ def _reference_gradient(model, traj, advantages, steps, *, clip_range, beta, ref
             rho = torch.exp(log_prob - traj.log_probs[k, i].double())
             A = float(advantages[i])
             surrogate = -torch.minimum(rho * A, rho.clamp(1 - clip_range, 1 + clip_range) * A)
-            kl = (((mean - ref_mean)[:, :, 1:]) ** 2 / (2 * s**2)).mean()
+            if kl_form == "transition":
+                kl_var = s**2
+            else:
+                one_minus = (1 - t) if float(t) < 1 else (1 - t_next)
+                kl_var = traj.eta**2 * t / one_minus
+            kl = (((mean - ref_mean)[:, :, 1:]) ** 2 / (2 * kl_var)).mean()
             total = total + (surrogate + beta * kl) / (N * S_train)
     total.backward()
     return [p.grad for p in model.parameters()]
 
 
-@pytest.mark.parametrize("selection", ["first", "random"])
-def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection):
+@pytest.mark.parametrize(
+    ("selection", "kl_form"), [("first", "transition"), ("random", "transition"), ("first", "flow_grpo")]
+)
+def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection, kl_form):
     torch.manual_seed(0)
     policy = copy.deepcopy(toy_flow)
-    module = _module(policy, kl_beta=0.5, num_steps=5, timestep_fraction=0.6, timestep_selection=selection)
+    module = _module(
+        policy, kl_beta=0.5, num_steps=5, timestep_fraction=0.6, timestep_selection=selection, kl_form=kl_form
+    )
     # move the policy away from the reference so that ratio != 1 and the KL is not zero
     with torch.no_grad():
         for p in policy.parameters():
@@ -253,8 +265,9 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection)
     with torch.no_grad():
         N = traj.video.shape[0]
         for k in range(5):
-            mean, std = module.transition(ref_traj_model, traj, torch.full((N,), k), torch.arange(N))
-            from rlwg.diffusion import transition_log_prob
+            from rlwg.diffusion import recompute_transition, transition_log_prob
+
+            mean, std = recompute_transition(ref_traj_model, traj, torch.full((N,), k), torch.arange(N))
 
             traj_old.log_probs[k] = transition_log_prob(traj.states[k + 1], mean, std)
     advantages = torch.linspace(-1.5, 1.5, N)
@@ -275,6 +288,7 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection)
         clip_range=module.hparams.clip_range,
         beta=0.5,
         ref_model=module.reference,
+        kl_form=kl_form,
     )
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w, rtol=2e-4, atol=1e-7)

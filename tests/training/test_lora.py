@@ -13,6 +13,8 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+
+from rlwg.diffusion import recompute_transition
 import yaml
 from torch.utils.data import DataLoader, Dataset
 
@@ -237,8 +239,8 @@ def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
     refs = []
     for k in range(3):
         ks = torch.full((4,), k)
-        mean, std = module.transition(module.world_model, traj, ks, rows)
-        ref_mean, _ = module.reference_transition(traj, ks, rows)
+        mean, std = recompute_transition(module.world_model, traj, ks, rows)
+        ref_mean = module.reference_mean(traj, ks, rows)
         log_prob = transition_log_prob(traj.states[k + 1, rows], mean, std)
         assert torch.equal(torch.exp(log_prob - traj.log_probs[k, rows]), torch.ones(4))
         assert torch.equal(mean, ref_mean)
@@ -253,8 +255,8 @@ def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
     opt.step()
     for k, (mean_before, ref_before) in enumerate(refs):
         ks = torch.full((4,), k)
-        mean, _ = module.transition(module.world_model, traj, ks, rows)
-        ref_mean, _ = module.reference_transition(traj, ks, rows)
+        mean, _ = recompute_transition(module.world_model, traj, ks, rows)
+        ref_mean = module.reference_mean(traj, ks, rows)
         assert torch.equal(ref_mean, ref_before), "the reference must not move"
         assert not torch.equal(mean, mean_before), "the policy must move"
 
