@@ -1,25 +1,29 @@
-# The grounding experiment of issue 9 on one GPU: GRPO from the shipped SFT world model with one of
-# the paper's Table 1 reward sets, the same budget for each set, the policy exported at the end for
-# `python -m rlwg.evaluate`. benchmarks/gpu/grounding.sh runs the three sets side by side on one H100
-# and evaluates them with the SFT baseline (docs/results.md has the commands and the outcome):
+# The grounding experiment on one GPU: GRPO from the shipped SFT world model with one of the paper's
+# Table 1 reward sets (and a null control with random advantages), the same budget for each, the policy
+# exported at the end for `python -m rlwg.evaluate`. benchmarks/gpu/grounding.sh runs every run of the
+# experiment side by side in slots of GPU time and benchmarks/gpu/LEDGER.md says where each stands:
 #   python -m rlwg.fit --config configs/grounding.yaml --model.init_args.rewards "[trans, rot]" \
 #     --model.init_args.export_path runs/grounding/tr --trainer.logger.init_args.name tr
-# More iterations than one 10-minute GPU call holds: PART=1 / PART=2 of the script; call 2 continues each
-# policy from its fp16 export with the KL still to the SFT model and the seeds and data order of the
-# uninterrupted run (GRPOModule reference_model / start_iteration; AdamW's moments restart from zero):
-#   --model.init_args.world_model .grounding_part1/trdv_fp16.safetensors \
-#     --model.init_args.reference_model sft_default --model.init_args.start_iteration 75 --trainer.max_steps 75
-# Paper Table 5 settings where our single GPU allows them: G = 8 rollouts per context, eta 1, the first
-# 60 % of the sampler steps trained, KL beta 0.04, clip 1e-4, AdamW (0.1, (0.9, 0.99), 1e-8), cfg 0.
-# Differences, for the small world model and one GPU: 20 sampler steps instead of 35, 4 contexts per
-# iteration instead of 8 (one per GPU), lr 5e-5 instead of 1e-4.
+# A run continues from its fp16 export with the KL still to the SFT model and the seeds and data order
+# of the uninterrupted run (GRPOModule reference_model / start_iteration; AdamW's moments restart):
+#   --model.init_args.world_model .grounding/tr0_fp16.safetensors \
+#     --model.init_args.reference_model sft_default --model.init_args.start_iteration 40 --trainer.max_steps 40
+# Size: 16 contexts x G 8 = 128 rollouts per iteration and 80 iterations (10240 rollouts per run, the
+# number the measured per-rollout signal needs: docs/results.md, "The power of the experiment"); 10 SDE
+# steps at eta 1, the first 60 % (6) trained. Settings from the paper's Table 5 where it lists them:
+# G = 8, AdamW (0.1, (0.9, 0.99), 1e-8), bf16, cfg 0. Not in the paper's table, chosen here:
+# clip 1e-4 and KL beta 0.04 with the KL in Flow-GRPO's per-step form (kl_form flow_grpo), the peer
+# these values come from; under the exact transition KL the same beta anchors 4-112x harder on this
+# schedule (rlwg.training.grpo_loss). lr 5e-5, half the paper's 1e-4, for the small world model.
+# The fast path (benchmarks/results/grpo_throughput.md): every context in one sampler call, one update
+# forward per trained step, compiled blocks, only frame 0 of each context rendered.
 seed_everything: 0
 trainer:
   accelerator: gpu
   devices: 1
   precision: bf16-mixed
-  max_steps: 150
-  max_time: "00:00:05:30"
+  max_steps: 80
+  max_time: "00:00:07:00"
   log_every_n_steps: 1
   limit_val_batches: 0
   num_sanity_val_steps: 0
@@ -46,10 +50,13 @@ model:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
     rewards: [trans, rot, dtri, video]
     group_size: 8
-    num_steps: 20
+    num_steps: 10
     timestep_fraction: 0.6
     cfg_scale: 0.0
+    kl_beta: 0.04
+    kl_form: flow_grpo
     lr: 5.0e-5
+    compile_blocks: true
     export_path: runs/grounding/trdv
     reference_model: null   # null: the KL anchor is world_model as given
     start_iteration: 0
@@ -60,5 +67,6 @@ data:
     num_train: 2000
     num_val: 4
     num_eval: 4
-    batch_size: 4
-    num_workers: 3
+    batch_size: 16
+    num_workers: 2
+    context_only: true

@@ -1,160 +1,141 @@
 #!/usr/bin/env bash
-# The grounding experiment of issue 9: GRPO from the shipped SFT model with the three reward sets of the
-# paper's Table 1, side by side on one GPU with the same budget (configs/grounding.yaml), then
-# `python -m rlwg.evaluate` of SFT and the three policies (plus copy-x0 and the oracle) in the seen /
-# counterfactual / unseen regimes. Run from the repo root on the device machine with $OUT set; the
-# lightning/jsonargparse wheels travel in .whl/.
-#   bash benchmarks/gpu/grounding.sh            # one call (about 9 minutes wall): GRPO for GRPO_TIME, evaluation
-# In two calls, for more iterations than one call holds (4.1 s per iteration with the three sets side by
-# side on an H100):
-#   PART=1 bash benchmarks/gpu/grounding.sh     # GRPO only, ITERS1 iterations (default 75, ~6 min); brings
-#                                               # back <set>_fp16.safetensors x 3 and part1.tgz (their .json,
-#                                               # <set>_metrics.csv, logs/)
-#   PART=2 bash benchmarks/gpu/grounding.sh     # continues each set from $PART1_DIR (default .grounding_part1/,
-#                                               # call 1's files: the safetensors as they are, part1.tgz
-#                                               # unpacked) to ITERS in all (default 150), KL still to
-#                                               # sft_default, then the evaluation as in one call (~8.5 min)
-# The continued run draws the contexts, noise and trained steps the uninterrupted run would have drawn
-# (GRPOModule start_iteration); AdamW's moments restart from zero and the policy restarts from its fp16
-# rounding (rlwg/training/grpo.py says what else differs). A CPU smoke run:
-#   ACCEL=cpu PREC=32-true DEV=cpu GRPO_TIME=00:00:00:30 NUM_SEQ=1 ROLLOUTS=2 \
-#     EXTRA="--model.init_args.group_size 2 --model.init_args.num_steps 2 --data.init_args.num_workers 0" ...
+# The grounding experiment (paper Table 1 on the embedded default) in slots of GPU time: every call moves
+# every run forward and brings back what the next call needs; benchmarks/gpu/LEDGER.md says where each
+# run stands and the exact next command. Run from the repo root on the device machine with $OUT set;
+# the jsonargparse wheels travel in .whl/, the previous slot's state in $STATE (default .grounding/).
+#
+#   STAGE=train bash benchmarks/gpu/grounding.sh   # GRPO: every run of RUNS continues to ITERS iterations
+#   STAGE=eval  bash benchmarks/gpu/grounding.sh   # python -m rlwg.evaluate of SFT and every run's policy
+#
+# RUNS: name=rewards:seed:advantage_source, rewards one of tr | trd | trdv (Table 1's sets),
+# advantage_source group (GRPO) or random (the null control: z-scored noise for advantages, same budget).
+# Each run is configs/grounding.yaml (16 contexts x G 8 = 128 rollouts per iteration, 10 SDE steps, 6
+# trained, the fast path) with its rewards and seed; a run whose state holds k iterations continues from
+# its fp16 policy with the KL still to sft_default and the seeds, noise and data order of the
+# uninterrupted run (GRPOModule start_iteration; AdamW's moments restart, the policy restarts from its
+# fp16 rounding). The runs of a slot train side by side on the one GPU, each under GRPO_TIME.
+#
+# What comes back ($OUT, at most 8 files): <name>_fp16.safetensors per run (9.9 MB each) and state.tgz
+# (<name>_fp16.json, <name>_metrics.csv over all slots so far, logs/). Between calls, here:
+#   mkdir -p .grounding && cp <files_at>/*_fp16.safetensors .grounding/ && tar xzf <files_at>/state.tgz -C .grounding/
+# (.grounding/ is git-ignored; its files are also kept in the repository under docs/results/grounding/
+# once a run is reported.)
+# CPU smoke run:
+#   OUT=$(mktemp -d) ACCEL=cpu PREC=32-true ITERS=2 RUNS="tr0=tr:0:group" \
+#     EXTRA="--data.init_args.batch_size 1 --model.init_args.group_size 2 --model.init_args.num_steps 2 \
+#     --model.init_args.compile_blocks false --data.init_args.num_workers 0" bash benchmarks/gpu/grounding.sh
 set -u
 export PYTHONUNBUFFERED=1 RLWG_DISABLE_EXT=1 PYTHONPATH=/tmp/site:$PWD
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
-PART=${PART:-}
-case "$PART" in
-  "") GRPO_TIME=${GRPO_TIME:-00:00:04:30} ;;
-  1) GRPO_TIME=${GRPO_TIME:-00:00:07:30} ;;  # a guard: 75 iterations take ~5 min 10 s
-  2) GRPO_TIME=${GRPO_TIME:-00:00:06:00} ;;  # a guard: the evaluation (~2 min) must still fit
-  *) echo "PART must be empty, 1 or 2, got '$PART'" >&2; exit 2 ;;
-esac
-ITERS1=${ITERS1:-75}          # PART=1: iterations of call 1
-ITERS=${ITERS:-150}           # PART=2: iterations in all, call 1's included
-PART1_DIR=${PART1_DIR:-.grounding_part1}
-ACCEL=${ACCEL:-gpu}           # ACCEL=cpu PREC=32-true DEV=cpu ...: a CPU smoke run (see above)
+if ls .whl/*.whl >/dev/null 2>&1; then
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl || exit 1
+fi
+STAGE=${STAGE:-train}
+RUNS=${RUNS:-"tr0=tr:0:group tr1=tr:1:group trd=trd:0:group trdv=trdv:0:group null=tr:0:random"}
+ITERS=${ITERS:-80}                  # iterations per run in all: 80 x 128 = 10240 rollouts
+GRPO_TIME=${GRPO_TIME:-00:00:07:00} # max_time of each run in this slot (a guard: the export still happens)
+STATE=${STATE:-.grounding}
+ACCEL=${ACCEL:-gpu}
 PREC=${PREC:-bf16-mixed}
 DEV=${DEV:-cuda}
-NUM_SEQ=${NUM_SEQ:-$([ "$PART" = 2 ] && echo 24 || echo 48)}  # PART=2: 24 x 4 rollouts take ~2 min, 48 would not fit
+NUM_SEQ=${NUM_SEQ:-48}
 ROLLOUTS=${ROLLOUTS:-4}
 EXTRA=${EXTRA:-}
-SETS=("tr:[trans, rot]" "trd:[trans, rot, dtri]" "trdv:[trans, rot, dtri, video]")
-R=$OUT/grounding
+R=/tmp/grounding
 mkdir -p $R $OUT/logs
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/logs/gpu.txt 2>&1
 T0=$(date +%s)
 
-if [ "$PART" = 2 ]; then
-  for spec in "${SETS[@]}"; do
-    name=${spec%%:*}
-    for f in ${name}_fp16.safetensors ${name}_fp16.json ${name}_metrics.csv; do
-      [ -f "$PART1_DIR/$f" ] || { echo "PART=2 needs $PART1_DIR/$f (call 1's files)" >&2; exit 2; }
-    done
-  done
-fi
-
-# the iterations a part-1 policy was trained for (its export's metadata; max_time may have cut call 1)
+rewards_of() {
+  case "$1" in
+    tr) echo "[trans, rot]" ;;
+    trd) echo "[trans, rot, dtri]" ;;
+    trdv) echo "[trans, rot, dtri, video]" ;;
+    *) echo "unknown reward set '$1' (tr, trd or trdv)" >&2; return 1 ;;
+  esac
+}
+# the GRPO iterations a policy holds (its export's metadata), 0 when there is none yet
 done_iterations() {
+  [ -f "$1" ] || { echo 0; return; }
   python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print(m.get('iterations', m['global_step']))" "$1"
 }
 
+if [ "$STAGE" = eval ]; then
+  CK=(sft=sft_default)
+  for spec in $RUNS; do
+    name=${spec%%=*}
+    [ -f $STATE/${name}_fp16.safetensors ] && CK+=($name=$STATE/${name}_fp16.safetensors)
+  done
+  python3 -m rlwg.evaluate --checkpoints "${CK[@]}" copy-x0 oracle --regimes seen counterfactual unseen \
+    --num-sequences $NUM_SEQ --rollouts $ROLLOUTS --steps 10 --batch-size 48 --device $DEV \
+    --num-exhibits 1 --no-progress --out $OUT/eval > $OUT/logs/evaluate.log 2>&1
+  echo "[grounding] evaluation done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/times.txt
+  tail -5 $OUT/logs/evaluate.log
+  cat $OUT/eval/table1.md 2>/dev/null
+  cd $OUT && tar czf eval_figures.tgz eval/figures 2>/dev/null; rm -rf eval/figures eval/exhibits; tar czf eval.tgz eval logs && rm -rf eval logs
+  ls -la $OUT; exit 0
+fi
+[ "$STAGE" = train ] || { echo "STAGE must be train or eval, got '$STAGE'" >&2; exit 2; }
+
 P=()
-for spec in "${SETS[@]}"; do
-  name=${spec%%:*}; rewards=${spec#*:}
-  ARGS=()
-  case "$PART" in
-    1) ARGS=(--trainer.max_steps $ITERS1) ;;
-    2)
-      start=$(done_iterations $PART1_DIR/${name}_fp16.json) || exit 1
-      [ "$start" -lt "$ITERS" ] || { echo "$name: call 1 already ran $start >= ITERS=$ITERS iterations" >&2; exit 2; }
-      echo "[grounding] $name continues from iteration $start to $ITERS" | tee -a $OUT/logs/times.txt
-      ARGS=(--trainer.max_steps $(( ITERS - start )) --model.init_args.world_model $PART1_DIR/${name}_fp16.safetensors
-        --model.init_args.reference_model sft_default --model.init_args.start_iteration $start) ;;
-  esac
+NAMES=()
+for spec in $RUNS; do
+  name=${spec%%=*}; rest=${spec#*=}
+  IFS=: read -r set seed source <<< "$rest"
+  rewards=$(rewards_of "$set") || exit 2
+  start=$(done_iterations $STATE/${name}_fp16.json) || exit 1
+  if [ "$start" -ge "$ITERS" ]; then
+    echo "[grounding] $name: already $start >= ITERS=$ITERS iterations" | tee -a $OUT/logs/times.txt; continue
+  fi
+  ARGS=(--trainer.max_steps $(( ITERS - start )))
+  if [ "$start" -gt 0 ]; then
+    ARGS+=(--model.init_args.world_model $STATE/${name}_fp16.safetensors --model.init_args.reference_model sft_default
+      --model.init_args.start_iteration $start)
+  fi
+  echo "[grounding] $name ($set, seed $seed, $source): iteration $start -> $ITERS" | tee -a $OUT/logs/times.txt
   python3 -m rlwg.fit --config configs/grounding.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
-    --trainer.max_time $GRPO_TIME --model.init_args.rewards "$rewards" \
-    --model.init_args.export_path $R/$name --trainer.logger.init_args.save_dir $R \
-    --trainer.logger.init_args.name $name --trainer.default_root_dir $R/$name.run \
-    --data.init_args.cache_dir /tmp/cache ${ARGS[@]+"${ARGS[@]}"} $EXTRA > $OUT/logs/grpo_$name.log 2>&1 &
-  P+=($!)
+    --trainer.max_time $GRPO_TIME --seed_everything $seed --model.init_args.seed $seed \
+    --data.init_args.shuffle_seed $seed --model.init_args.rewards "$rewards" \
+    --model.init_args.advantage_source $source --model.init_args.export_path $R/$name \
+    --trainer.logger.init_args.save_dir $R --trainer.logger.init_args.name $name \
+    --trainer.default_root_dir $R/$name.run "${ARGS[@]}" $EXTRA > $OUT/logs/grpo_$name.log 2>&1 &
+  P+=($!); NAMES+=($name)
 done
-wait "${P[@]}"
+[ ${#P[@]} -gt 0 ] && wait "${P[@]}"
 echo "[grounding] GRPO done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/times.txt
 
-# the policies as fp16 (9.9 MB each; the evaluation below reads the fp32 exports), the export's metadata kept
-export_fp16() {
-  python3 - "$1" <<'PY'
-import json, sys
+# the policies as fp16 (the export's metadata kept), each run's training log over every slot so far
+mkdir -p $OUT/state
+for name in ${NAMES[@]+"${NAMES[@]}"}; do
+  if [ ! -f $R/$name.json ]; then
+    echo "[grounding] $name: no policy exported, see logs/grpo_$name.log" | tee -a $OUT/logs/times.txt; continue
+  fi
+  python3 - "$R/$name" "$OUT/state/${name}_fp16" "$STATE/${name}_metrics.csv" "$R/$name/version_0/metrics.csv" \
+    "$(done_iterations $STATE/${name}_fp16.json)" "$OUT/state/${name}_metrics.csv" <<'PY'
+import csv, json, sys
+from pathlib import Path
 from rlwg.models import load_pretrained, save_pretrained
-stem = sys.argv[1]
+stem, out, previous, current, offset, merged = sys.argv[1:7]
 meta = {k: v for k, v in json.load(open(stem + ".json")).items() if k not in ("architecture", "model_kwargs", "dtype")}
-save_pretrained(load_pretrained(stem + ".safetensors"), stem + "_fp16", metadata=meta)
-PY
-}
-
-if [ "$PART" = 1 ]; then
-  # what comes back (at most 8 files of 16 MB): the three fp16 policies as plain files and part1.tgz
-  # (their .json, the training logs as <set>_metrics.csv, logs/); PART=2 reads them from $PART1_DIR
-  mkdir -p $OUT/part1
-  for spec in "${SETS[@]}"; do
-    name=${spec%%:*}
-    export_fp16 $R/$name || echo "[grounding] $name: no policy exported, see logs/grpo_$name.log"
-    mv $R/${name}_fp16.safetensors $OUT/ && mv $R/${name}_fp16.json $OUT/part1/
-    cp $R/$name/version_0/metrics.csv $OUT/part1/${name}_metrics.csv
-    echo "[grounding] $name: $(done_iterations $OUT/part1/${name}_fp16.json) iterations" | tee -a $OUT/logs/times.txt
-  done
-  mv $OUT/logs $OUT/part1/logs
-  cd $OUT/part1 && tar czf $OUT/part1.tgz * && cd $OUT && rm -rf part1 $R; ls -la $OUT
-  exit 0
-fi
-
-LOGS=()
-for spec in "${SETS[@]}"; do
-  name=${spec%%:*}
-  log=$R/$name/version_0/metrics.csv
-  if [ "$PART" = 2 ]; then
-    # one training log per set with continuous steps: call 1's rows, then call 2's shifted by its start
-    python3 - $PART1_DIR/${name}_metrics.csv $log $(done_iterations $PART1_DIR/${name}_fp16.json) $R/${name}_metrics.csv <<'PY'
-import csv, sys
-first, second, offset, out = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+save_pretrained(load_pretrained(stem + ".safetensors"), out, metadata=meta)
 rows, columns = [], []
-for path, shift in ((first, 0), (second, offset)):
+for path, shift in ((previous, 0), (current, int(offset))):
+    if not Path(path).exists():
+        continue
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         columns += [c for c in reader.fieldnames if c not in columns]
         for row in reader:
-            if row.get("step"):
+            if row.get("step") and path == current:
                 row["step"] = str(int(float(row["step"])) + shift)
             rows.append(row)
-with open(out, "w", newline="") as f:
+with open(merged, "w", newline="") as f:
     writer = csv.DictWriter(f, fieldnames=columns, restval="")
     writer.writeheader()
     writer.writerows(rows)
-print(f"{out}: {len(rows)} rows, steps shifted by {offset} after {first}")
+print(f"{out}: {meta['iterations']} iterations; {merged}: {len(rows)} rows")
 PY
-    log=$R/${name}_metrics.csv
-  fi
-  LOGS+=($name=$log)
+  mv $OUT/state/${name}_fp16.safetensors $OUT/
+  echo "[grounding] $name: $(done_iterations $OUT/state/${name}_fp16.json) iterations" | tee -a $OUT/logs/times.txt
 done
-python3 -m rlwg.evaluate --checkpoints sft=sft_default tr=$R/tr.safetensors trd=$R/trd.safetensors \
-  trdv=$R/trdv.safetensors copy-x0 oracle --regimes seen counterfactual unseen \
-  --num-sequences $NUM_SEQ --rollouts $ROLLOUTS --steps 20 --batch-size 16 --device $DEV \
-  --train-logs "${LOGS[@]}" --num-exhibits 1 --no-progress --out $OUT/eval > $OUT/logs/evaluate.log 2>&1
-echo "[grounding] evaluation done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/times.txt
-tail -5 $OUT/logs/evaluate.log
-cat $OUT/eval/table1.md 2>/dev/null; cat $OUT/eval/table2.md 2>/dev/null
-# what comes back (at most 8 files of 16 MB): the policies as fp16, their training logs (after PART=2 the
-# merged one of both calls), the evaluation's tables and figures, the logs
-for spec in "${SETS[@]}"; do
-  name=${spec%%:*}
-  export_fp16 $R/$name
-  mkdir -p $OUT/$name && mv $R/${name}_fp16.* $OUT/$name/
-  if [ "$PART" = 2 ]; then
-    mv $R/${name}_metrics.csv $OUT/$name/metrics.csv && mv $R/$name/version_0/metrics.csv $OUT/$name/metrics_part2.csv
-  else
-    mv $R/$name/version_0/metrics.csv $OUT/$name/
-  fi
-done
-cd $OUT && for d in tr trd trdv logs; do tar czf $d.tgz $d && rm -rf $d; done
-tar czf eval_figures.tgz eval/figures && rm -rf eval/figures eval/exhibits && tar czf eval.tgz eval && rm -rf eval
-rm -rf $R; ls -la $OUT
+mv $OUT/logs $OUT/state/logs
+cd $OUT/state && tar czf $OUT/state.tgz * && cd $OUT && rm -rf state $R; ls -la $OUT

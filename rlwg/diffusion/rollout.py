@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from rlwg.diffusion.schedule import PAPER_NUM_STEPS, timesteps
-from rlwg.diffusion.sde import ode_step, sde_step, sde_transition, transition_log_prob
+from rlwg.diffusion.sde import ode_step, sde_step, sde_transition
 
 CONTEXT_T = 0.0  # flow time of the clean context frame (EDM's sigma_cond ~ 0)
 NUM_CONTEXT_FRAMES = 1  # x_0 is one latent frame for the pixel and the causal video autoencoders

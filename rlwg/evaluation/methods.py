@@ -98,22 +98,20 @@ class ModelMethod:
         from rlwg.diffusion.rollout import rollout
 
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
-        videos = []
-        for b, seed in enumerate(seeds):
-            traj = rollout(
-                self.model,
-                self.autoencoder,
-                frames[b : b + 1, 0].to(self.device),  # (1, 3, H, W)
-                actions[b : b + 1].to(self.device),  # (1, T-1, 6)
-                rollouts,
-                num_steps=self.num_steps,
-                shift=self.shift,
-                eta=self.eta,
-                cfg_scale=self.cfg_scale,
-                seed=int(seed),
-            )
-            videos.append(traj.video.float().cpu())  # (K, T, 3, H, W)
-        return torch.cat(videos)  # (B*K, T, 3, H, W)
+        # one batched sampler call; each sequence draws the noise of its own seed, as it would alone
+        traj = rollout(
+            self.model,
+            self.autoencoder,
+            frames[:, 0].to(self.device),  # (B, 3, H, W)
+            actions.to(self.device),  # (B, T-1, 6)
+            rollouts,
+            num_steps=self.num_steps,
+            shift=self.shift,
+            eta=self.eta,
+            cfg_scale=self.cfg_scale,
+            seed=[int(seed) for seed in seeds],
+        )
+        return traj.video.float().cpu()  # (B*K, T, 3, H, W)
 
 
 def _state_from_lightning(ckpt: dict[str, Any], path: Path) -> list[dict[str, torch.Tensor]]:

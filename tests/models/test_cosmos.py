@@ -375,6 +375,7 @@ def test_checkpoint_wrapped_blocks_match(model):
 def test_sde_rollout_log_probs_are_reproduced(model, autoencoder):
     """rlwg's sampler drives the Cosmos model: the update's recomputed log-probs equal the stored ones."""
     rollout_mod = pytest.importorskip("rlwg.diffusion.rollout")
+    sde_mod = pytest.importorskip("rlwg.diffusion.sde")
     frames = torch.rand(1, 3, 32, 32, generator=torch.Generator().manual_seed(12))
     actions = torch.randn(1, 12, 6, generator=torch.Generator().manual_seed(13)) * 0.1
     traj = rollout_mod.rollout(model, autoencoder, frames, actions, 2, num_steps=3, eta=1.0, seed=0)
@@ -386,7 +387,7 @@ def test_sde_rollout_log_probs_are_reproduced(model, autoencoder):
     )
     for k in range(3):
         mean, std = rollout_mod.recompute_transition(model, traj, k)
-        log_prob = rollout_mod.transition_log_prob(traj.states[k + 1], mean, std)
+        log_prob = sde_mod.transition_log_prob(traj.states[k + 1], mean, std)
         torch.testing.assert_close(log_prob, traj.log_probs[k], rtol=1e-4, atol=1e-4)
 
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-
-from rlwg.diffusion import recompute_transition
 import yaml
 from torch.utils.data import DataLoader, Dataset
+
+from rlwg.diffusion import recompute_transition
 
 pytest.importorskip("peft")
 

@@ -38,6 +38,7 @@ class SyntheticSequenceDataset(Dataset):
         counterfactual: str | None = None,
         cache_dir: str | Path | None = None,
         device: str = "cpu",
+        context_only: bool = False,
     ):
         get_regime(regime)
         if split not in SPLITS:
@@ -54,6 +55,8 @@ class SyntheticSequenceDataset(Dataset):
             ssaa=ssaa,
             counterfactual=counterfactual,
         )
+        if context_only:  # part of the cache key only when set, so existing caches keep their names
+            self.options["context_only"] = True
         self.device = device
         self.cache = None
         if cache_dir is not None:
@@ -123,6 +126,8 @@ class SyntheticDataModule(L.LightningDataModule):
     renders on the GPU (then keep ``num_workers=0``: CUDA does not survive forked workers).
     ``preload=True`` holds the train split in memory (``PreloadedSequences``: frames as 8-bit video,
     only ``frames`` and ``actions``), for fast GPU training from a pre-rendered ``cache_dir``.
+    ``context_only=True`` renders only frame 0 of every sequence (``frames (1, 3, H, W)``): what GRPO
+    reads of a context (the rewards compare with the commanded actions), at a 13th of the rendering.
     """
 
     def __init__(
@@ -144,6 +149,7 @@ class SyntheticDataModule(L.LightningDataModule):
         render_device: str = "cpu",
         shuffle_seed: int = 0,
         preload: bool = False,
+        context_only: bool = False,
     ):
         super().__init__()
         for name in (regime, *eval_regimes):
@@ -167,6 +173,7 @@ class SyntheticDataModule(L.LightningDataModule):
             ssaa=ssaa,
             cache_dir=cache_dir,
             device=render_device,
+            context_only=context_only,
         )
 
     def dataset(self, regime: str, split: str) -> SyntheticSequenceDataset:

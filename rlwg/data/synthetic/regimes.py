@@ -110,12 +110,18 @@ def sample_sequence(
     ssaa: int = 1,
     counterfactual: str | None = None,
     device: str | torch.device = "cpu",
+    context_only: bool = False,
 ) -> dict:
-    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU."""
+    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU.
+
+    ``context_only``: render frame 0 alone (``frames (1, 3, H, W)``, ``depth (1, H, W)``), what GRPO
+    reads of a context; poses and actions still cover all ``num_frames``.
+    """
     seq = build_sequence(regime, split, index, num_frames=num_frames, fps=fps, counterfactual=counterfactual)
     K = default_intrinsics(height, width, hfov_deg)
+    shown = slice(0, 1) if context_only else slice(None)
     frames, depth = render(
-        seq.scene, seq.R.to(device), seq.t.to(device), K.to(device), height, width, ssaa=ssaa
+        seq.scene, seq.R[shown].to(device), seq.t[shown].to(device), K.to(device), height, width, ssaa=ssaa
     )
     return {
         "frames": frames.cpu(),  # (T, 3, H, W)
