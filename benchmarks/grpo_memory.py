@@ -26,35 +26,22 @@ import torch
 from torch.utils.data import default_collate
 
 from rlwg.data.synthetic import SyntheticSequenceDataset
-from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES
-from rlwg.diffusion.sde import transition_log_prob
 from rlwg.evaluators.proxy_video import ProxyVideoQuality
 from rlwg.rewards.advantage import group_advantages
 from rlwg.training.grpo import GRPOModule
-from rlwg.training.grpo_loss import clipped_surrogate, gaussian_mean_kl, likelihood_ratio, trained_steps
+from rlwg.training.grpo_loss import trained_steps
 
 
 def naive_update(module: GRPOModule, traj, advantages, valid, steps) -> None:
-    """Every trained step's loss in one graph, one backward at the end (memory grows with ``k``)."""
-    h = module.hparams
+    """Every trained step's loss (the library's ``GRPOStepLoss``) in one graph, one backward at the end
+    (memory grows with ``k``)."""
     N, S_train = steps.shape
-    n = NUM_CONTEXT_FRAMES
     rows = torch.arange(N, device=steps.device)
+    reference = module.reference_mean if module.hparams.kl_beta > 0 else None
     total = 0.0
     for j in range(S_train):
-        k = steps[:, j]
-        mean, std = module.transition(module.world_model, traj, k, rows)
-        log_prob = transition_log_prob(traj.states[k + 1, rows], mean, std, num_context_frames=n)
-        loss = clipped_surrogate(
-            likelihood_ratio(log_prob, traj.log_probs[k, rows]),
-            advantages,
-            clip_range=h.clip_range,
-            adv_clip_max=h.adv_clip_max,
-        )
-        with torch.no_grad():
-            ref_mean, _ = module.reference_transition(traj, k, rows)  # frozen copy, or LoRA adapters off
-        loss = loss + h.kl_beta * gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)
-        total = total + torch.where(valid, loss, torch.zeros_like(loss)).sum() / (N * S_train)
+        terms = module.step_loss(module.world_model, traj, steps[:, j], rows, advantages, reference)  # (N,)
+        total = total + torch.where(valid, terms.loss, torch.zeros_like(terms.loss)).sum() / (N * S_train)
     total.backward()
 
 

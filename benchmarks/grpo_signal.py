@@ -32,13 +32,13 @@ import yaml
 from torch.utils.data import default_collate
 
 from rlwg.data.synthetic import SyntheticDataModule
-from rlwg.diffusion import predict, transition_log_prob
+from rlwg.diffusion import predict, recompute_transition, transition_log_prob
 from rlwg.diffusion.rollout import Trajectory, _generators
 from rlwg.diffusion.schedule import timesteps
 from rlwg.diffusion.sde import ode_step, sde_step
 from rlwg.evaluators.proxy_video import ProxyVideoQuality
 from rlwg.rewards.advantage import group_advantages
-from rlwg.training.grpo import GRPOModule, _mix
+from rlwg.training.grpo import GRPOModule
 from rlwg.training.grpo_loss import trained_steps
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "grpo.yaml"
@@ -52,7 +52,6 @@ def build(world_model: str) -> GRPOModule:
     if video["class_path"] != "rlwg.evaluators.proxy_video.ProxyVideoQuality":
         raise ValueError(f"{CONFIG}: the probes expect ProxyVideoQuality, got {video['class_path']}")
     module = GRPOModule(**{**init, "world_model": world_model}, video_evaluator=ProxyVideoQuality())
-    module.manual_backward = lambda loss: loss.backward()
     module.opt = module.configure_optimizers()
     return module
 
@@ -73,30 +72,13 @@ def _zscore(x: torch.Tensor, G: int) -> torch.Tensor:
 
 
 def iterate(module: GRPOModule, batch: dict, iteration: int, sign: float) -> dict[str, float]:
-    """One iteration as ``GRPOModule.training_step`` runs it; ``sign`` 1 GRPO, -1 negated advantages,
-    0 random advantages (z-scored normals per group: the same kind of update without the reward)."""
-    h = module.hparams
-    traj = module.sample(batch, h.group_size, module.context_seeds(batch, 0, iteration))
-    scores = module.rewards(traj, batch, module.evaluate(traj.video))
-    adv, _ = group_advantages(
-        scores, h.group_size, module.rewards.weights, unreadable_weight=h.unreadable_weight
+    """One iteration of ``GRPOModule.grpo_iteration`` (the library's own); ``sign`` 1 GRPO, -1 negated
+    advantages, 0 the null control's random advantages (z-scored normals per group)."""
+    source = {1: "group", -1: "negated", 0: "random"}[int(sign)]
+    out = module.grpo_iteration(
+        batch, iteration, module.opt, advantage_source=source, backward=lambda loss: loss.backward()
     )
-    valid = torch.stack([torch.isfinite(r) for r in scores.values()], -1).all(-1)  # (N,)
-    trained = valid | torch.isfinite(traj.video).flatten(1).all(1)  # unreadable_weight > 0
-    N = adv.shape[0]
-    if sign == 0:
-        g = torch.Generator().manual_seed(_mix(99, iteration))
-        adv = _zscore(torch.randn(N, generator=g, dtype=torch.float64), h.group_size).float()
-    else:
-        adv = sign * adv
-    gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, 0))
-    steps = trained_steps(h.num_steps, h.timestep_fraction, N, selection=h.timestep_selection, generator=gen)
-    module.world_model.eval()
-    module.opt.zero_grad(set_to_none=True)
-    diag = module._update(traj, adv, trained, steps)
-    module._clip_gradients()
-    module.opt.step()
-    return {"sum": module._summed(scores)[valid].mean().item(), "kl": diag["kl_ref"]}
+    return {"sum": module._summed(out.scores)[out.valid].mean().item(), "kl": out.diag["kl_ref"]}
 
 
 def _means(out: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -147,7 +129,7 @@ def cmd_gradcos(args) -> None:
             acc = {kind: [torch.zeros_like(p) for p in params] for kind in advs}
             for lo in range(0, traj.video.shape[0], G):
                 rows, ks = torch.arange(lo, lo + G), torch.full((G,), k)
-                mean, std = module.transition(module.world_model, traj, ks, rows)
+                mean, std = recompute_transition(module.world_model, traj, ks, rows)
                 lp = transition_log_prob(traj.states[ks + 1, rows], mean, std)  # (G,)
                 for i, (kind, a) in enumerate(advs.items()):
                     loss = -(a[rows] * lp).sum()

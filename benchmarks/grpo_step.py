@@ -71,8 +71,7 @@ from dataclasses import dataclass  # noqa: E402
 
 import torch  # noqa: E402
 
-from rlwg.diffusion import predict, rollout, sde_transition, transition_log_prob  # noqa: E402
-from rlwg.diffusion.rollout import NUM_CONTEXT_FRAMES  # noqa: E402
+from rlwg.diffusion import predict, recompute_transition, rollout  # noqa: E402
 from rlwg.models.cosmos import (  # noqa: E402
     COSMOS_PRESETS,
     CosmosActionWorldModel,
@@ -80,12 +79,7 @@ from rlwg.models.cosmos import (  # noqa: E402
     transformer_flops,
 )
 from rlwg.rewards.advantage import group_advantages  # noqa: E402
-from rlwg.training.grpo_loss import (  # noqa: E402
-    clipped_surrogate,
-    gaussian_mean_kl,
-    likelihood_ratio,
-    num_trained_steps,
-)
+from rlwg.training.grpo_loss import GRPOStepLoss, num_trained_steps  # noqa: E402
 
 
 @dataclass
@@ -359,22 +353,21 @@ def stand_in_rewards(video: torch.Tensor) -> dict[str, torch.Tensor]:
 
 
 def step_loss(policy, reference, traj, k: int, rows: slice, advantages, s: Setting) -> torch.Tensor:
-    """Eq. 10 plus ``beta`` KL of step ``k`` for rollouts ``rows``, scaled by ``1 / (N S_train)``."""
-    x_t, x_next = traj.states[k, rows], traj.states[k + 1, rows]  # 2 x (n, C, T', h, w)
-    t, t_next = traj.timesteps[k], traj.timesteps[k + 1]
-    ctx, actions = traj.context_latent[rows], traj.actions[rows]
-    v = predict(policy, x_t, t, ctx, actions).float()  # (n, C, T', h, w)
-    mean, std = sde_transition(v, x_t, t, t_next, eta=s.eta)  # (n, C, T', h, w), (n,)
-    log_prob = transition_log_prob(x_next, mean, std, num_context_frames=NUM_CONTEXT_FRAMES)  # (n,)
-    ratio = likelihood_ratio(log_prob, traj.log_probs[k, rows])  # (n,)
-    loss = clipped_surrogate(ratio, advantages[rows], clip_range=s.clip_range)  # (n,) eq. 10
-    with torch.no_grad():
-        v_ref = predict(reference, x_t, t, ctx, actions).float()  # (n, C, T', h, w)
-        ref_mean, _ = sde_transition(v_ref, x_t, t, t_next, eta=s.eta)
-    n = NUM_CONTEXT_FRAMES
-    loss = loss + s.kl_beta * gaussian_mean_kl(mean[:, :, n:], ref_mean[:, :, n:], std)  # (n,)
+    """The library's per-step loss (``GRPOStepLoss``: eq. 10 plus ``beta`` KL) of step ``k`` for rollouts
+    ``rows``, summed and scaled by ``1 / (N S_train)`` as ``GRPOModule`` scales it."""
+    loss_fn = GRPOStepLoss(epsilon=s.clip_range, beta=s.kl_beta)
+    idx = torch.arange(rows.start, rows.stop, device=traj.states.device)  # (n,)
+    ks = torch.full_like(idx, k)  # (n,)
+    terms = loss_fn(
+        policy,
+        traj,
+        ks,
+        idx,
+        advantages[idx],
+        reference=lambda tr, kk, rr: recompute_transition(reference, tr, kk, rr)[0],
+    )
     N, S_train = traj.log_probs.shape[1], num_trained_steps(s.num_steps, s.timestep_fraction)
-    return loss.sum() / (N * S_train)
+    return terms.loss.sum() / (N * S_train)
 
 
 def backward_step(policy, reference, traj, k: int, advantages, s: Setting) -> None:

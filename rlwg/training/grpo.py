@@ -22,7 +22,7 @@ import copy
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,23 @@ from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_
 __all__ = ["GRPOModule"]
 
 RewardSpec = str | dict[str, Any]
+ADVANTAGE_SOURCES = ("group", "random", "negated")
+
+
+@dataclass
+class IterationResult:
+    """What one GRPO iteration produced (``GRPOModule.grpo_iteration``)."""
+
+    traj: Trajectory  # the rollouts, N = B * G
+    evaluation: Evaluation  # the frozen evaluators' reading
+    scores: dict[str, torch.Tensor]  # reward name -> (N,)
+    advantages: torch.Tensor  # (N,) the advantages trained on
+    valid: torch.Tensor  # (N,) every reward finite
+    trained: torch.Tensor  # (N,) the rollouts whose steps entered the loss
+    stats: Any  # the group-advantage statistics (rlwg.rewards.advantage)
+    diag: dict[str, float]  # the update's diagnostics (loss, ratio, clip fraction, KL forms, delta_mu)
+    grad_norm: torch.Tensor  # the gradient norm before clipping
+    phases: dict[str, float]  # wall seconds of sample, evaluate, rewards, update
 
 
 class GRPOModule(L.LightningModule):
@@ -82,6 +99,8 @@ class GRPOModule(L.LightningModule):
             control of a grounding experiment: each group's trained rollouts get z-scored standard
             normals (seeded by ``(seed, iteration, rank)``) instead, so the update has GRPO's size and
             statistics but no information from the rewards (which are still computed and logged).
+            ``"negated"``: minus the group advantages (a sign test: the update must then lower the
+            rewards it raises under ``"group"``).
         unreadable_weight: weight of readability as a reward term in the group advantage
             (``rlwg.rewards.group_advantages``). 0 (CONVENTIONS.md): invalid rollouts get no advantage
             and no gradient, so nothing pushes the policy away from videos the evaluator cannot read;
@@ -460,16 +479,31 @@ class GRPOModule(L.LightningModule):
 
     # ------------------------------------------------------------------ one GRPO iteration
 
-    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+    def grpo_iteration(
+        self,
+        batch: Mapping[str, Any],
+        iteration: int,
+        optimizer,
+        *,
+        advantage_source: str | None = None,
+        backward=None,
+    ) -> IterationResult:
+        """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 9), the update.
+
+        ``iteration`` seeds the rollout noise (through ``noise_period``), the trained steps and the null
+        control's advantages. ``optimizer`` is stepped ``inner_epochs`` times (``zero_grad``, the update,
+        gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
+        ``"random"``, or ``"negated"``: minus the group advantages, a sign test of the update);
+        ``backward`` replaces ``manual_backward`` (a benchmark driving the module without a Trainer).
+        Phase wall times are in the result's ``phases``.
+        """
         h = self.hparams
-        start = time.perf_counter()
-        if self.device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(self.device)
-        opt = self.optimizers()
-        iteration = self.iteration
+        source = advantage_source or h.advantage_source
+        if source not in ADVANTAGE_SOURCES:
+            raise ValueError(f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
         noise_iteration = iteration if h.noise_period is None else iteration % h.noise_period
         phases: dict[str, float] = {}
-        mark = [start]
+        mark = [time.perf_counter()]
 
         def lap(name: str) -> None:  # wall seconds of a phase (the device drained, so it is that phase's)
             if self.device.type == "cuda":
@@ -491,8 +525,10 @@ class GRPOModule(L.LightningModule):
         trained = valid  # (N,) the rollouts whose steps enter the loss
         if h.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
             trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
-        if h.advantage_source == "random":
+        if source == "random":
             advantages = self.random_advantages(trained, iteration)  # (N,) the null control
+        elif source == "negated":
+            advantages = -advantages
         N = advantages.shape[0]
         step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
         steps = trained_steps(
@@ -504,12 +540,38 @@ class GRPOModule(L.LightningModule):
 
         # the policy is the deterministic network: rollouts and update both run it in eval mode
         self.world_model.eval()
-        for _ in range(h.inner_epochs):
-            opt.zero_grad(set_to_none=True)
-            diag = self._update(traj, advantages, trained, steps)
-            grad_norm = self._clip_gradients()
-            opt.step()
+        saved_backward = self.manual_backward
+        if backward is not None:
+            self.manual_backward = backward
+        try:
+            for _ in range(h.inner_epochs):
+                optimizer.zero_grad(set_to_none=True)
+                diag = self._update(traj, advantages, trained, steps)
+                grad_norm = self._clip_gradients()
+                optimizer.step()
+        finally:
+            if backward is not None:
+                self.manual_backward = saved_backward
         lap("update")
+        return IterationResult(
+            traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, phases
+        )
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
+        h = self.hparams
+        start = time.perf_counter()
+        if self.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.device)
+        out = self.grpo_iteration(batch, self.iteration, self.optimizers())
+        traj, evaluation, scores, advantages = out.traj, out.evaluation, out.scores, out.advantages
+        valid, trained, stats, diag, grad_norm, phases = (
+            out.valid,
+            out.trained,
+            out.stats,
+            out.diag,
+            out.grad_norm,
+            out.phases,
+        )
 
         summed = self._summed(scores)[valid]  # (N_valid,)
         logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
@@ -763,8 +825,10 @@ def _check_options(args: dict[str, Any]) -> None:
         raise ValueError(f"noise_form must be one of {NOISE_FORMS}, got {args['noise_form']!r}")
     if args["kl_form"] not in KL_FORMS:
         raise ValueError(f"kl_form must be one of {KL_FORMS}, got {args['kl_form']!r}")
-    if args["advantage_source"] not in ("group", "random"):
-        raise ValueError(f"advantage_source must be 'group' or 'random', got {args['advantage_source']!r}")
+    if args["advantage_source"] not in ADVANTAGE_SOURCES:
+        raise ValueError(
+            f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {args['advantage_source']!r}"
+        )
     finite("lr", 0.0, low_open=False)  # 0: rollouts and rewards without moving the policy (probes)
     finite("clip_range", 0.0, low_open=True)
     finite("shift", 0.0, low_open=True)

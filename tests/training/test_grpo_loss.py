@@ -7,10 +7,12 @@ import pytest
 import torch
 
 from rlwg.training.grpo_loss import (
+    GRPOStepLoss,
     approx_kl,
     clip_fraction,
     clipped_surrogate,
     gaussian_mean_kl,
+    kl_std,
     likelihood_ratio,
     num_trained_steps,
     trained_steps,
@@ -119,3 +121,46 @@ def test_trained_steps_paper_and_random():
 def test_bad_input_raises(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_flow_grpo_kl_form_is_flow_grpos_formula_and_dt_times_the_exact_kl():
+    """Flow-GRPO's kl_loss: mean((mu - mu_ref)^2) / (2 std_dev_t^2), std_dev_t = eta sqrt(t / (1 - t)),
+    written out here in float64 from the schedule; the exact KL of the transitions divides by
+    (std_dev_t sqrt(|dt|))^2, so it is the flow form over |dt|."""
+    from rlwg.diffusion import sde_sigma, timesteps
+
+    g = torch.Generator().manual_seed(0)
+    ts = timesteps(10, 3.0).double()
+    eta = 0.7
+    for k in (0, 3, 8):
+        t, t_next = float(ts[k]), float(ts[k + 1])
+        std_dev_t = eta * math.sqrt(t / (1 - (t if t < 1 else t_next)))
+        mu, mu_ref = (
+            torch.randn(3, 4, 5, 2, 2, generator=g, dtype=torch.float64),
+            torch.randn(3, 4, 5, 2, 2, generator=g, dtype=torch.float64),
+        )
+        flow = ((mu - mu_ref) ** 2).mean(dim=(1, 2, 3, 4)) / (2 * std_dev_t**2)
+        sigma = sde_sigma(torch.tensor([t]), torch.tensor([t_next]), eta).double()
+        std = (sigma * math.sqrt(t - t_next)).expand(3)  # the transition std
+        dt = torch.full((3,), t_next - t, dtype=torch.float64)
+        got_flow = gaussian_mean_kl(mu, mu_ref, kl_std(std, dt, "flow_grpo"))
+        got_exact = gaussian_mean_kl(mu, mu_ref, kl_std(std, dt, "transition"))
+        torch.testing.assert_close(got_flow, flow, rtol=1e-6, atol=0)
+        torch.testing.assert_close(got_exact, flow / (t - t_next), rtol=1e-6, atol=0)
+    with pytest.raises(ValueError, match="kl_form"):
+        kl_std(std, dt, "exact")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"epsilon": 0.0}, "clip_range"),
+        ({"epsilon": 1e-4, "beta": -1.0}, "kl_beta"),
+        ({"epsilon": 1e-4, "beta": float("nan")}, "kl_beta"),
+        ({"epsilon": 1e-4, "kl_form": "exact"}, "kl_form"),
+        ({"epsilon": 1e-4, "adv_clip_max": 0.0}, "adv_clip_max"),
+    ],
+)
+def test_step_loss_rejects_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GRPOStepLoss(**kwargs)

@@ -331,6 +331,19 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
         ({"inner_epochs": 0}, "inner_epochs"),
         ({"unreadable_weight": -1.0}, "unreadable_weight"),
         ({"noise_period": 0}, "noise_period"),
+        ({"num_steps": 0}, "num_steps"),
+        ({"timestep_fraction": 0.0}, "timestep_fraction"),
+        ({"timestep_fraction": 1.5}, "timestep_fraction"),
+        ({"noise_form": "cosine"}, "noise_form"),
+        ({"lr": -1e-4}, "lr"),
+        ({"lr": float("nan")}, "lr"),
+        ({"clip_range": 0.0}, "clip_range"),
+        ({"val_group_size": 0}, "val_group_size"),
+        ({"kl_beta": float("inf")}, "kl_beta"),
+        ({"kl_form": "exact"}, "kl_form"),
+        ({"advantage_source": "shuffled"}, "advantage_source"),
+        ({"sample_batch_size": 0}, "sample_batch_size"),
+        ({"micro_batch_size": 0}, "micro_batch_size"),
     ],
 )
 def test_bad_options_raise(toy_flow, kwargs, match):
@@ -431,3 +444,59 @@ def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpoint
     for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
         b = b.full_tensor() if hasattr(b, "full_tensor") else b
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
+
+
+def test_batched_sampling_equals_one_call_per_context(toy_flow):
+    batch = next(iter(DataLoader(Contexts(3), batch_size=3)))
+    alone = _module(copy.deepcopy(toy_flow), sample_batch_size=1)
+    together = _module(copy.deepcopy(toy_flow))  # sample_batch_size None: all contexts in one call
+    seeds = alone.context_seeds(batch, 0, 5)
+    a, b = alone.sample(batch, 8, seeds), together.sample(batch, 8, seeds)
+    assert torch.equal(a.states[0], b.states[0])  # the same noise, drawn per context
+    torch.testing.assert_close(a.states, b.states, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a.log_probs, b.log_probs, atol=1e-5, rtol=1e-5)
+
+
+def test_null_control_advantages_are_group_zscored_noise(toy_flow):
+    module = _module(copy.deepcopy(toy_flow), group_size=4, seed=3)
+    trained = torch.tensor([True] * 4 + [True, False, True, True])
+    a = module.random_advantages(trained, iteration=7)
+    assert torch.equal(a, module.random_advantages(trained, iteration=7))  # seeded by (seed, iteration)
+    assert not torch.equal(a, module.random_advantages(trained, iteration=8))
+    assert a[5] == 0  # an untrained rollout gets none
+    for group in (a[:4], a[[4, 6, 7]]):
+        g = group.double()
+        assert abs(g.mean()) < 1e-6 and abs(g.std(correction=0) - 1) < 1e-6
+
+
+def test_null_control_ignores_the_rewards(toy_flow):
+    """The update of the null control does not depend on the rewards; GRPO's does."""
+    batch = next(iter(DataLoader(Contexts(2), batch_size=2)))
+
+    def grad(source, negate_reward):
+        module = _module(copy.deepcopy(toy_flow), advantage_source=source, num_steps=4, lr=0.0)
+        if negate_reward:
+            rewards = module.rewards
+            module.rewards = lambda traj, b, ev: {k: -v for k, v in rewards(traj, b, ev).items()}
+            module.rewards.weights = rewards.weights
+        opt = module.configure_optimizers()
+        module.grpo_iteration(batch, 0, opt, backward=lambda loss: loss.backward())
+        return torch.cat([p.grad.flatten() for p in module.world_model.parameters() if p.grad is not None])
+
+    torch.testing.assert_close(grad("random", False), grad("random", True))
+    torch.testing.assert_close(grad("group", False), -grad("negated", False), rtol=1e-4, atol=1e-7)
+    assert not torch.allclose(grad("group", False), grad("group", True))
+
+
+def test_export_records_the_training_settings(toy_flow, tmp_path, monkeypatch):
+    import rlwg.training.grpo as grpo_mod
+
+    captured = {}
+    monkeypatch.setattr(
+        grpo_mod, "export_merged", lambda net, path, metadata: captured.update(metadata) or path
+    )
+    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, kl_form="flow_grpo", advantage_source="random")
+    module.export(tmp_path / "policy")
+    t = captured["training"]
+    assert t["kl_form"] == "flow_grpo" and t["kl_beta"] == 0.1 and t["advantage_source"] == "random"
+    assert t["rewards"] == ["toy_light"] and t["group_size"] == 8 and t["seed"] == 0
