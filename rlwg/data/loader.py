@@ -3,7 +3,7 @@
 Lightning saves and restores the ``state_dict`` of every train loader that has one. This loader
 draws epoch ``e``'s order from ``(seed, e)`` alone and counts the batches it has handed out, so a
 run resumed from a mid-epoch checkpoint continues with exactly the batches an uninterrupted run
-would have seen next (issue 8: "data position saved").
+would have seen next.
 """
 
 from __future__ import annotations

@@ -35,11 +35,8 @@ first recompute). ``compile_blocks`` runs each block's computation through one `
 function (``dynamic=False``; all blocks share its graph). Both change no module: the blocks stay the
 plain diffusers blocks in ``model.blocks`` (FSDP's ``fully_shard`` and ``checkpoint_wrapper`` apply to
 them as before, in either order with these options, their hooks run eagerly around the compiled
-computation), and the state-dict keys and ``save_pretrained`` output stay the same. Measured on one H100
-at the paper's scale (``benchmarks/grpo_step.py --setting mb2:ck0:compile``): the GRPO update with
-micro-batch 2, no checkpointing and compiled blocks runs at 52 % MFU against 33 % for eager and all
-blocks checkpointed, and the rollout's compiled steps at 68 % against 40 % (measured with the
-benchmark's own block wrappers, which these options replaced: benchmarks/results/cosmos.md).
+computation), and the state-dict keys and ``save_pretrained`` output stay the same. Their measured effect at the
+paper's scale is in ``benchmarks/results/cosmos.md``.
 """
 
 from __future__ import annotations
@@ -210,9 +207,8 @@ class CosmosActionWorldModel(nn.Module):
     ``gradient_checkpointing`` recomputes the blocks in backward (only where grad is enabled);
     ``checkpoint_blocks`` limits that to the first ``K`` blocks (``None``: all); ``compile_blocks``
     ``torch.compile``s each block's computation (``dynamic=False``: one compilation per input shape, the
-    first call at a shape takes tens of seconds). ``configure_blocks`` changes both later. The measured
-    fastest update on one H100 (2B, 480 x 640): micro-batch 2 rollouts, no checkpointing
-    (``checkpoint_blocks=0`` or ``gradient_checkpointing=False``), compiled blocks.
+    first call at a shape takes tens of seconds). ``configure_blocks`` changes both later; which
+    setting is fastest where is measured in ``benchmarks/results/cosmos.md``.
     """
 
     prediction_type = "velocity"
