@@ -125,6 +125,17 @@ def _check_poses(R, t, K, timestamps, N: int, where) -> None:
         raise SequenceFormatError(f"{where}: R must hold proper rotation matrices (R R^T = I, det +1)")
     if timestamps.shape != (N,) or (np.diff(timestamps) <= 0).any():
         raise SequenceFormatError(f"{where}: timestamps must be ({N},) and strictly increasing")
+    _check_finite_camera(t, K, timestamps, where)
+
+
+def _check_finite_camera(t, K, timestamps, where) -> None:
+    """Translations, intrinsics and timestamps that a window can use: finite, focal lengths non-zero."""
+    for name, x in (("t", t), ("K", K), ("timestamps", timestamps)):
+        if not np.isfinite(x).all():
+            raise SequenceFormatError(f"{where}: {name} holds NaN or inf values")
+    focal = K[..., [0, 1], [0, 1]]  # (..., 2) fx, fy
+    if (np.abs(focal) < 1e-9).any():
+        raise SequenceFormatError(f"{where}: K has a zero focal length (fx, fy = {focal.reshape(-1, 2)[0]})")
 
 
 class _SequenceFolder:
@@ -240,6 +251,16 @@ class _SequenceFolder:
             return z["depth"][idx].astype(np.float32)
 
 
+def _select_split(sequences: list[_SequenceFolder], split: str | None, root) -> list[_SequenceFolder]:
+    if split is None:
+        return sequences
+    kept = [s for s in sequences if s.meta.get("split", split) == split]
+    if not kept:
+        found = sorted({str(s.meta.get("split")) for s in sequences})
+        raise SequenceFormatError(f"{root}: no sequence folder of split {split!r} (their splits: {found})")
+    return kept
+
+
 class SequenceFolderDataset(Dataset):
     """Windows of ``num_frames`` frames (``frame_step`` apart, starting every ``window_step`` frames) over
     one or more sequence folders, as the sequence dict of ARCHITECTURE.md.
@@ -247,6 +268,8 @@ class SequenceFolderDataset(Dataset):
     Poses are re-expressed relative to each window's first frame and turned into actions with
     ``rlwg.geometry``; ``height`` / ``width`` resize frames (anti-aliased bilinear) and depth (nearest)
     and rescale ``K`` to match. ``root`` is a sequence folder, a folder of sequence folders, or a list.
+    ``split`` keeps the folders whose meta.json names that ``"split"`` (the converters of
+    ``rlwg.data.convert`` write ``"train"`` or ``"eval"``); a folder that names none is in every split.
     """
 
     def __init__(
@@ -259,13 +282,14 @@ class SequenceFolderDataset(Dataset):
         height: int | None = None,
         width: int | None = None,
         regime: str = "real",
+        split: str | None = None,
     ):
         if num_frames < 2 or frame_step < 1:
             raise ValueError(f"need num_frames >= 2 and frame_step >= 1, got {num_frames}, {frame_step}")
         if (height is None) != (width is None):
             raise ValueError("give both height and width to resize, or neither")
         folders = [Path(p) for p in root] if isinstance(root, list) else self._discover(Path(root))
-        self.sequences = [_SequenceFolder(f) for f in folders]
+        self.sequences = _select_split([_SequenceFolder(f) for f in folders], split, root)
         self.num_frames, self.frame_step = num_frames, frame_step
         self.window_step = window_step or (num_frames - 1) * frame_step
         self.size = (height, width) if height is not None else None

@@ -2,7 +2,7 @@
 
 from rlwg.geometry.alignment import align_scale_lstsq, umeyama
 from rlwg.geometry.camera import backproject, pixel_grid, project
-from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler
+from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler, quaternion_to_matrix
 from rlwg.geometry.se3 import (
     actions_to_poses,
     compose,
@@ -24,6 +24,7 @@ __all__ = [
     "pixel_grid",
     "poses_to_actions",
     "project",
+    "quaternion_to_matrix",
     "relative_pose",
     "umeyama",
 ]

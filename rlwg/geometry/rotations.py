@@ -39,3 +39,21 @@ def matrix_to_euler(R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     roll = torch.atan2(R[..., 1, 0], R[..., 1, 1])  # (...)
     yaw = torch.atan2(R[..., 0, 2], R[..., 2, 2])  # (...)
     return roll, pitch, yaw
+
+
+def quaternion_to_matrix(q: Tensor) -> Tensor:
+    """Rotation matrices of unit quaternions ``q (..., 4)`` in ``(w, x, y, z)`` order -> ``(..., 3, 3)``.
+
+    ``q`` and ``-q`` give the same rotation. The quaternion is normalised first, so a file's rounding
+    does not leave the matrix off the rotation group; callers that must reject non-unit input check
+    the norm themselves.
+    """
+    if q.shape[-1] != 4:
+        raise ValueError(f"q must have shape (..., 4) = (w, x, y, z), got {tuple(q.shape)}")
+    w, x, y, z = (q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)).unbind(-1)  # (...) each
+    rows = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)  # (..., 3, 3)

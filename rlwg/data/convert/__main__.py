@@ -1,0 +1,125 @@
+"""``python -m rlwg.data.convert {coda,scand,video} ... --out DIR``: a downloaded dataset -> sequence folders.
+
+::
+
+    python -m rlwg.data.convert coda ROOT --sequence N --out DIR
+    python -m rlwg.data.convert scand BAG --out DIR [--intrinsics FX FY CX CY]
+    python -m rlwg.data.convert video VIDEO TRAJECTORY --intrinsics FX FY CX CY --out DIR
+
+each with ``--fps F``, ``--size H W``, ``--max-sequences N --seed S``. ``DIR`` then holds one sequence
+folder per 13-frame window (``SequenceFolderDataset(DIR)`` reads them, ``split`` in each meta.json)
+and ``manifest.json``. Several recordings may go into one ``DIR``; a stopped conversion rerun with
+the same options continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from rlwg.data.convert.common import ConversionError, Options, convert_recording
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, required=True, help="folder of sequence folders (created)")
+    p.add_argument("--fps", type=float, default=None, help="target frame rate (default: the source's)")
+    p.add_argument("--size", type=int, nargs=2, default=(64, 64), metavar=("H", "W"),
+                   help="output resolution: scaled to cover, centre-cropped, K updated")  # fmt: skip
+    p.add_argument("--num-frames", type=int, default=13, help="frames per window")
+    p.add_argument("--max-sequences", type=int, default=None, help="cap on training windows (seeded draw)")
+    p.add_argument("--max-eval-sequences", type=int, default=200, help="cap on evaluation windows")
+    p.add_argument("--eval-fraction", type=float, default=0.1,
+                   help="the last fraction of the recording (in time) that is the eval split")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", choices=("png", "npz", "mp4"), default="png", help="frame storage")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m rlwg.data.convert", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="source", required=True)
+    coda = sub.add_parser("coda", help="UT Campus Object Dataset: one sequence of a CODa download")
+    coda.add_argument(
+        "root", type=Path, help="the CODa folder (2d_rect/, poses/, calibrations/, timestamps/)"
+    )
+    coda.add_argument("--sequence", required=True, help="sequence number")
+    coda.add_argument("--camera", choices=("cam0", "cam1"), default="cam0")
+    coda.add_argument("--poses", choices=("auto", "dense", "dense_global"), default="auto")
+    coda.add_argument("--tolerance", type=float, default=0.02, help="frame-pose time tolerance (s)")
+    scand = sub.add_parser("scand", help="SCAND: one ROS1 bag (Jackal or Spot)")
+    scand.add_argument("bag", type=Path)
+    scand.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
+                       help="pixels; overrides camera_info, needed without it")  # fmt: skip
+    scand.add_argument("--image-topic", default=None)
+    scand.add_argument("--odom-topic", default=None)
+    scand.add_argument("--info-topic", default=None)
+    scand.add_argument("--tolerance", type=float, default=0.05, help="image-odometry time tolerance (s)")
+    video = sub.add_parser("video", help="any video with a TUM trajectory (ts tx ty tz qx qy qz qw)")
+    video.add_argument("video", type=Path)
+    video.add_argument("trajectory", type=Path)
+    video.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), required=True)
+    video.add_argument("--video-fps", type=float, default=None, help="override the container's frame rate")
+    video.add_argument("--time-offset", type=float, default=0.0, help="time of the video's first frame (s)")
+    video.add_argument("--trajectory-time", choices=("seconds", "frames"), default="seconds",
+                       help="what the TUM timestamps count")  # fmt: skip
+    video.add_argument("--tolerance", type=float, default=None, help="default: half a frame period")
+    for s in (coda, scand, video):
+        _common(s)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    args = build_parser().parse_args(argv)
+    try:
+        options = Options(
+            fps=args.fps,
+            size=tuple(args.size),
+            num_frames=args.num_frames,
+            max_sequences=args.max_sequences,
+            max_eval_sequences=args.max_eval_sequences,
+            eval_fraction=args.eval_fraction,
+            seed=args.seed,
+            frames_format=args.frames,
+        )
+        if args.source == "coda":
+            from rlwg.data.convert import coda
+
+            rec = coda.load(
+                args.root, args.sequence, camera=args.camera, poses=args.poses, tolerance=args.tolerance
+            )
+        elif args.source == "scand":
+            from rlwg.data.convert import scand
+
+            rec = scand.load(
+                args.bag,
+                intrinsics_px=args.intrinsics,
+                image_topic=args.image_topic,
+                odom_topic=args.odom_topic,
+                info_topic=args.info_topic,
+                tolerance=args.tolerance,
+            )
+        else:
+            from rlwg.data.convert import video
+
+            rec = video.load(
+                args.video,
+                args.trajectory,
+                tuple(args.intrinsics),
+                fps=args.video_fps,
+                time_offset=args.time_offset,
+                trajectory_time=args.trajectory_time,
+                tolerance=args.tolerance,
+            )
+        manifest = convert_recording(
+            rec, args.out, options, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr)
+        )
+    except (ConversionError, ValueError) as err:
+        raise SystemExit(f"rlwg.data.convert {args.source}: {err}") from err
+    print(f"[rlwg.data.convert] manifest: {manifest}", file=sys.stderr)
+    return manifest
+
+
+if __name__ == "__main__":
+    main()

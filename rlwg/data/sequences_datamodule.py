@@ -1,0 +1,131 @@
+"""A ``LightningDataModule`` over sequence folders (``rlwg.data.sequences``), for SFT and GRPO on real data.
+
+Its batches are the synthetic data module's: ``frames (B, T, 3, H, W)``, ``actions (B, T-1, 6)``,
+``R``, ``t``, ``K``, ``depth`` (NaN: real data has none), ``index``; so ``configs/sft.yaml`` and the
+GRPO configs run on it with only ``data:`` changed (``configs/sft_sequences.yaml``,
+``configs/grpo_sequences.yaml``).
+
+Splits come from each folder's meta.json ``"split"`` (what ``python -m rlwg.data.convert`` writes):
+``train`` for the train loader, ``eval`` for validation (its first ``num_val`` windows) and the
+held-out regimes. The regimes, as the paper defines them on real data:
+
+- ``seen``: evaluation windows of the training recordings (their scenes and motion);
+- ``counterfactual``: the same windows under transformed actions (``mirror`` by default). There is
+  no video of the transformed command, so these carry ``has_truth = False`` and the evaluation
+  tables print no PSNR / SSIM for them;
+- ``unseen``: the ``eval`` windows of ``unseen_root`` (another dataset, or a held-out part).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from rlwg.data.loader import ResumableDataLoader
+from rlwg.data.sequences import SequenceFolderDataset
+
+EVAL_REGIMES = ("seen", "counterfactual", "unseen")
+_FOLDER_SPLIT = {"train": "train", "val": "eval", "eval": "eval"}
+
+
+class SequenceDataModule(L.LightningDataModule):
+    """Train / val loaders over ``root``'s sequence folders, ``dataset(regime, split)`` for held-out tables.
+
+    ``height`` / ``width`` resize on load (K follows); ``num_train`` / ``num_eval`` cap the windows
+    used (first ones, in folder order; ``None`` = all).
+    """
+
+    def __init__(
+        self,
+        root: str,
+        unseen_root: str | None = None,
+        num_frames: int = 13,
+        height: int | None = None,
+        width: int | None = None,
+        num_train: int | None = None,
+        num_val: int = 16,
+        num_eval: int | None = 200,
+        counterfactual: str = "mirror",
+        batch_size: int = 8,
+        num_workers: int = 0,
+        shuffle_seed: int = 0,
+        eval_regimes: tuple[str, ...] = EVAL_REGIMES,
+    ):
+        super().__init__()
+        from rlwg.data.counterfactual import COUNTERFACTUALS
+
+        if counterfactual not in COUNTERFACTUALS:
+            raise ValueError(
+                f"unknown counterfactual {counterfactual!r}; choose one of {tuple(COUNTERFACTUALS)}"
+            )
+        bad = [r for r in eval_regimes if r not in EVAL_REGIMES]
+        if bad:
+            raise ValueError(f"unknown regimes {bad}; choose from {EVAL_REGIMES}")
+        if "unseen" in eval_regimes and unseen_root is None:
+            eval_regimes = tuple(r for r in eval_regimes if r != "unseen")
+        for name, path in (("root", root), ("unseen_root", unseen_root)):
+            if path is not None and not Path(path).is_dir():
+                raise ValueError(f"{name}={path!r} is not a folder (run python -m rlwg.data.convert first)")
+        self.save_hyperparameters()
+        self.root, self.unseen_root = root, unseen_root
+        self.counterfactual = counterfactual
+        self.eval_regimes = tuple(eval_regimes)
+        self.batch_size, self.num_workers, self.shuffle_seed = batch_size, num_workers, shuffle_seed
+        self.num = {"train": num_train, "val": num_val, "eval": num_eval}
+        self.options = dict(num_frames=num_frames, height=height, width=width)
+
+    def _folders(self, root: str, split: str, regime: str) -> Dataset:
+        if split not in _FOLDER_SPLIT:
+            raise ValueError(f"unknown split {split!r}; choose one of {tuple(_FOLDER_SPLIT)}")
+        ds = SequenceFolderDataset(root, split=_FOLDER_SPLIT[split], regime=regime, **self.options)
+        n = self.num[split]
+        return ds if n is None or n >= len(ds) else Subset(ds, range(n))
+
+    def dataset(self, regime: str, split: str) -> Dataset:
+        """The windows of ``regime`` in ``split`` as evaluation sequences (``has_truth`` included)."""
+        from rlwg.evaluation.regimes import RegimeSource, counterfactual_transform
+
+        if regime == "seen":
+            return RegimeSource("seen", self._folders(self.root, split, "seen"))
+        if regime == "counterfactual":
+            base = self._folders(self.root, split, "counterfactual")
+            return RegimeSource(
+                "counterfactual", base, transform=counterfactual_transform(self.counterfactual)
+            )
+        if regime == "unseen":
+            if self.unseen_root is None:
+                raise ValueError("the unseen regime of real data needs unseen_root (a converted folder)")
+            return RegimeSource("unseen", self._folders(self.unseen_root, split, "unseen"))
+        raise ValueError(f"unknown regime {regime!r}; choose from {EVAL_REGIMES}")
+
+    def _loader(self, dataset: Dataset) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=False,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        dataset = self._folders(self.root, "train", "seen")
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.world_size > 1:
+            # Lightning shards a plain loader with its DistributedSampler
+            return DataLoader(dataset, batch_size=self.batch_size, shuffle=True, num_workers=self.num_workers)
+        return ResumableDataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=True,
+            seed=self.shuffle_seed,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.dataset("seen", "val"))
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return [self._loader(self.dataset(name, "eval")) for name in self.eval_regimes]
