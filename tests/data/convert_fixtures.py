@@ -184,9 +184,13 @@ def write_scand_bag(
     stamps), ``/tf_static`` and ``camera_info`` where asked. Returns the truth: image times, the
     base poses at them and ``T_base_cam`` (None without ``tf_static``)."""
     from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
+    # the Noetic store has no tf2_msgs; the bag embeds the definition, as a recorded bag does
+    store.register(
+        get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+    )
     T = store.types
     image_topic = "/camera/rgb/image_raw/compressed" if robot == "jackal" else "/image_raw/compressed"
     odom_topic = "/jackal_velocity_controller/odom" if robot == "jackal" else "/odom"

@@ -78,6 +78,11 @@ def static_chain(edges: dict[tuple[str, str], np.ndarray], source: str, target: 
     return best.get(target.lstrip("/")) if target.lstrip("/") != source else np.eye(4)
 
 
+def _messages(reader, connections: list):
+    """The messages of ``connections``; none for an empty list (rosbags reads every topic then)."""
+    return reader.messages(connections=connections) if connections else iter(())
+
+
 def _pick_topics(topics: dict[str, str], bag: Path, image_topic, odom_topic) -> tuple[str, str, str | None]:
     robot = None
     if image_topic is None or odom_topic is None:
@@ -131,7 +136,7 @@ def load(
         }
 
         odom_ts, odom_T, base = [], [], None
-        for conn, _, raw in reader.messages(connections=conns[odom_topic]):
+        for conn, _, raw in _messages(reader, conns[odom_topic]):
             msg = reader.deserialize(raw, conn.msgtype)
             p = msg.pose.pose
             odom_T.append(
@@ -143,7 +148,7 @@ def load(
             raise ConversionError(f"{bag}: topic {odom_topic} has no messages")
 
         edges = {}
-        for conn, _, raw in reader.messages(connections=conns["/tf_static"]):
+        for conn, _, raw in _messages(reader, conns["/tf_static"]):
             for tf in reader.deserialize(raw, conn.msgtype).transforms:
                 tr = tf.transform
                 key = (tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/"))
@@ -152,12 +157,12 @@ def load(
                 )
 
         K_info = None
-        for conn, _, raw in reader.messages(connections=[c for c in conns[info_topic] if c.msgtype == INFO]):
+        for conn, _, raw in _messages(reader, [c for c in conns[info_topic] if c.msgtype == INFO]):
             K_info = np.asarray(reader.deserialize(raw, conn.msgtype).K, dtype=np.float64).reshape(3, 3)
             break
 
         image_ts, image_order, camera_frame = [], [], None
-        for k, (conn, t_bag, raw) in enumerate(reader.messages(connections=conns[image_topic])):
+        for k, (conn, t_bag, raw) in enumerate(_messages(reader, conns[image_topic])):
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = _stamp(msg.header)
             image_ts.append(stamp if stamp > 0 else t_bag * 1e-9)
@@ -209,7 +214,7 @@ def load(
         wanted = {int(frame_msgs[i]) for i in indices}
         with AnyReader([bag], default_typestore=typestore) as r:
             conn = [c for c in r.connections if c.topic == image_topic]
-            for k, (c, _, raw) in enumerate(r.messages(connections=conn)):
+            for k, (c, _, raw) in enumerate(_messages(r, conn)):
                 if k not in wanted:
                     continue
                 data = np.frombuffer(r.deserialize(raw, c.msgtype).data, np.uint8)
