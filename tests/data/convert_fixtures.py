@@ -70,8 +70,9 @@ def relative(T: np.ndarray, s: int, k: np.ndarray) -> np.ndarray:
 
 
 def frame_colour(k: int) -> tuple[int, int, int]:
-    """RGB of fixture frame ``k`` (distinct for k < 37 on the red channel, 5 levels apart)."""
-    return 20 + (k * 5) % 185, 120, 200 - (k * 3) % 150
+    """RGB of fixture frame ``k``: the red channel jumps by 37 levels (mod 211) from frame to frame, so
+    no two of 211 consecutive frames share it and a shifted window does not fit an affine colour change."""
+    return 20 + (k * 37) % 211, 120, 200 - (k * 3) % 150
 
 
 def flat_frame(k: int, h: int, w: int) -> np.ndarray:
@@ -311,3 +312,16 @@ def write_video(
     traj = folder / "walk_tum.txt"
     traj.write_text("".join(lines))
     return video, traj, T_cam
+
+
+def frame_offset(frames: np.ndarray, source) -> int:
+    """The shift ``d`` in -3..3 for which the red levels of ``frames`` best fit those of source frames
+    ``k + d`` up to gain and offset (a lossy video's colour conversion); 0 when the window holds
+    exactly the frames ``source``."""
+    red = red_of(frames)
+    errs = {}
+    for d in range(-3, 4):
+        ref = np.array([frame_colour(k + d)[0] for k in source], float)
+        A = np.stack([ref, np.ones_like(ref)], 1)
+        errs[d] = np.linalg.lstsq(A, red, rcond=None)[1].sum()
+    return min(errs, key=errs.get)
