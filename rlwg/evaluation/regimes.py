@@ -131,14 +131,16 @@ def build_sources(
     """The sources of ``regimes`` for the synthetic world (``data="synthetic"``) or a sequence folder.
 
     A folder is read by ``rlwg.data.sequences.SequenceFolderDataset`` (a sequence folder or a folder of
-    them, cut into windows of ``num_frames``); ``options`` go to the dataset of either kind.
+    them, cut into windows of ``num_frames``), keeping the folders of ``split`` where their meta.json
+    names one (``rlwg.data.convert`` writes ``train`` / ``eval``); ``options`` go to the dataset of
+    either kind.
     """
     if data == "synthetic":
         return synthetic_sources(regimes, counterfactual, num_sequences, split=split, **(options or {}))
     from rlwg.data.sequences import SequenceFolderDataset
 
     transform = counterfactual_transform(counterfactual)
-    seen = SequenceFolderDataset(data, regime="seen", **(options or {}))
+    seen = SequenceFolderDataset(data, regime="seen", split=split, **(options or {}))
     sources = []
     for regime in regimes:
         if regime == "seen":
@@ -149,6 +151,9 @@ def build_sources(
             if unseen_data is None:
                 raise ValueError("the unseen regime of a real dataset needs --unseen-data FOLDER")
             sources.append(
-                RegimeSource("unseen", SequenceFolderDataset(unseen_data, regime="unseen", **(options or {})))
+                RegimeSource(
+                    "unseen",
+                    SequenceFolderDataset(unseen_data, regime="unseen", split=split, **(options or {})),
+                )
             )
     return sources

@@ -96,7 +96,7 @@ def write_outputs(
     sections = (
         ("table1", "Table 1: mean over sequences and rollouts"),
         ("table2", "Table 2: mean ± std of T and R over the stochastic rollouts"),
-        ("table_gt", "Ground truth of the synthetic world: PSNR and SSIM against the true render"),
+        ("table_gt", "Ground truth: PSNR and SSIM against the true video (render or recording)"),
     )
     for name, title in sections:
         if f"{name}.md" in tables:

@@ -205,6 +205,22 @@ def _unreadable_note(summary: dict, methods: Sequence[str] | None, regimes: Sequ
     )
 
 
+def _unavailable_note(summary: dict, methods: Sequence[str] | None, regimes: Sequence[str] | None) -> str:
+    """Regimes without a true video of the command (a real dataset's counterfactual) have no PSNR / SSIM."""
+    methods, regimes = _order(summary, methods, regimes)
+    missing = [
+        g
+        for g in regimes
+        if any((s := summary.get((m, g, "psnr"))) is not None and s.n == 0 and s.n_invalid for m in methods)
+    ]
+    if not missing:
+        return ""
+    return (
+        f"\nPSNR and SSIM are not available for {', '.join(missing)}: no true video of the commanded "
+        "trajectory exists (on real data, counterfactual actions have no recording).\n"
+    )
+
+
 def write_tables(
     records: Iterable[dict[str, Any]],
     out_dir: str | Path,
@@ -228,6 +244,8 @@ def write_tables(
         md, csv_rows, js = metric_table(summary, methods=methods, regimes=regimes, **kw)
         if name == "table1":
             md += _unreadable_note(summary, methods, regimes)
+        if name == "table_gt":
+            md += _unavailable_note(summary, methods, regimes)
         (out_dir / f"{name}.md").write_text(md, encoding="utf-8")
         with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
             csv.writer(f).writerows(csv_rows)

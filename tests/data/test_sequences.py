@@ -131,3 +131,38 @@ def test_malformed_folders_raise_clear_errors(tmp_path, clip):
         )
     with pytest.raises(ValueError, match="frames must be"):
         write_sequence(tmp_path / "f", clip["frames"][:, :2], clip["R"], clip["t"], clip["K"])
+
+
+@pytest.mark.parametrize(
+    "field, pattern",
+    [("t", "t holds NaN or inf"), ("K", "K holds NaN or inf"), ("focal", "zero focal length"),
+     ("timestamps", "timestamps")],
+)  # fmt: skip
+def test_non_finite_translations_intrinsics_and_timestamps_are_refused(tmp_path, clip, field, pattern):
+    folder = _write(tmp_path / "s", clip)
+    with np.load(folder / "poses.npz") as p:
+        arrays = {k: p[k].copy() for k in p.files}
+    if field == "t":
+        arrays["t"][3, 1] = np.nan
+    elif field == "K":
+        arrays["K"][0, 2] = np.inf
+    elif field == "focal":
+        arrays["K"][1, 1] = 0.0
+    else:
+        arrays["timestamps"][5] = np.nan
+    np.savez(folder / "poses.npz", **arrays)
+    with pytest.raises(SequenceFormatError, match=pattern) as err:
+        SequenceFolderDataset(folder)
+    assert "poses.npz" in str(err.value)
+
+
+def test_split_keeps_the_folders_that_name_it(tmp_path, clip):
+    for name, split in (("a", "train"), ("b", "eval"), ("c", None)):
+        write_sequence(tmp_path / name, clip["frames"], clip["R"], clip["t"], clip["K"],
+                       meta={"split": split} if split else None)  # fmt: skip
+    folders = lambda ds: sorted(s.folder.name for s in ds.sequences)  # noqa: E731
+    assert folders(SequenceFolderDataset(tmp_path, split="train")) == ["a", "c"]
+    assert folders(SequenceFolderDataset(tmp_path, split="eval")) == ["b", "c"]
+    assert folders(SequenceFolderDataset(tmp_path)) == ["a", "b", "c"]
+    with pytest.raises(SequenceFormatError, match=r"no sequence folder of split 'val'"):
+        SequenceFolderDataset([tmp_path / "a", tmp_path / "b"], split="val")

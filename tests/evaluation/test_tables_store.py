@@ -84,3 +84,19 @@ def test_store_resume_truncated_line_and_order(tmp_path):
     assert ResultStore(path).records()[-1]["T"] == x
     with pytest.raises(KeyError, match="rollout"):
         record_key({"checkpoint": "A", "regime": "seen", "index": 0})
+
+
+def test_gt_table_says_psnr_is_not_available_without_a_true_video(tmp_path):
+    from rlwg.evaluation.tables import write_tables
+
+    nan = float("nan")
+    records = [
+        {"checkpoint": "sft", "regime": g, "index": i, "rollout": 0, "T": 0.1, "R": 0.2, "V": 0.5, "DTRI": 0.4,
+         "psnr": 20.0 + i if g == "seen" else nan, "ssim": 0.5 if g == "seen" else nan}
+        for g in ("seen", "counterfactual") for i in range(2)
+    ]  # fmt: skip
+    text = write_tables(records, tmp_path)["table_gt.md"].read_text()
+    assert "| sft | 20.50 | 0.5000 | – | – |" in text
+    assert "PSNR and SSIM are not available for counterfactual" in text
+    write_tables(records[:2], tmp_path / "seen_only")
+    assert "not available" not in (tmp_path / "seen_only" / "table_gt.md").read_text()
