@@ -123,7 +123,8 @@ def write_coda(root: Path, seq: str = "3", n: int = 60, late: int = 2, seed: int
         q = matrix_to_quaternion(T_os1[k, :3, :3])
         x, y, z = T_os1[k, :3, 3]
         lines.append(
-            f"{ts[k] + 0.003:.6f} {x:.10f} {y:.10f} {z:.10f} {q[0]:.10f} {q[1]:.10f} {q[2]:.10f} {q[3]:.10f}\n"
+            f"{ts[k] + 0.003:.6f} {x:.10f} {y:.10f} {z:.10f} "
+            f"{q[0]:.10f} {q[1]:.10f} {q[2]:.10f} {q[3]:.10f}\n"
         )
     (root / "poses" / "dense" / f"{seq}.txt").write_text("".join(lines))
     calib = root / "calibrations" / seq
@@ -254,7 +255,9 @@ def write_scand_bag(
             header=header(t0, camera_frame), height=48, width=64, distortion_model="plumb_bob",
             D=np.zeros(5), K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]), R=np.eye(3).reshape(-1),
             P=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
-            roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+            roi=T["sensor_msgs/msg/RegionOfInterest"](
+                x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+            ),
         )  # fmt: skip
         messages.append((info_topic, "sensor_msgs/msg/CameraInfo", t0, msg))
     if tf_static:

@@ -91,8 +91,8 @@ def test_gt_table_says_psnr_is_not_available_without_a_true_video(tmp_path):
 
     nan = float("nan")
     records = [
-        {"checkpoint": "sft", "regime": g, "index": i, "rollout": 0, "T": 0.1, "R": 0.2, "V": 0.5, "DTRI": 0.4,
-         "psnr": 20.0 + i if g == "seen" else nan, "ssim": 0.5 if g == "seen" else nan}
+        {"checkpoint": "sft", "regime": g, "index": i, "rollout": 0, "T": 0.1, "R": 0.2, "V": 0.5,
+         "DTRI": 0.4, "psnr": 20.0 + i if g == "seen" else nan, "ssim": 0.5 if g == "seen" else nan}
         for g in ("seen", "counterfactual") for i in range(2)
     ]  # fmt: skip
     text = write_tables(records, tmp_path)["table_gt.md"].read_text()
