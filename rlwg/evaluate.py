@@ -182,6 +182,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
         split=args.split,
         unseen_data=args.unseen_data,
     )
+    # a trajectory without metric scale (a video's SLAM poses) is compared after least-squares alignment
+    scale_free = any(getattr(s.base, "metric_scale", True) is False for s in sources)
+    reward_options = {"dtri": {"gamma": args.dtri_gamma}} | (
+        {"trans": {"scale": "lstsq"}} if scale_free else {}
+    )
     methods = [
         build_method(
             n,
@@ -213,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         settings,
         geometry_evaluator,
         ProxyVideoQuality(),
-        default_rewards({"dtri": {"gamma": args.dtri_gamma}}),
+        default_rewards(reward_options),
         exhibits_dir=args.out / "exhibits",
         progress=not args.no_progress,
         log=lambda msg: print(msg, file=sys.stderr),
@@ -227,7 +232,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
         f"counterfactual = {args.counterfactual}",
         "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
         f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
-        "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}",
+        "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}"
+        + ("; T after least-squares scale alignment (the data has no metric scale)" if scale_free else ""),
         "this call": f"{generated} rollouts generated in {wall:.1f} s on {args.device} "
         f"({platform.processor() or platform.machine()}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads)",

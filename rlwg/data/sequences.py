@@ -314,6 +314,12 @@ class SequenceFolderDataset(Dataset):
             )
         return found
 
+    @property
+    def metric_scale(self) -> bool:
+        """False when a sequence's meta.json says its translations have no metric scale (a monocular
+        trajectory); pose errors against it need a scale alignment."""
+        return all(s.meta.get("metric_scale", True) is not False for s in self.sequences)
+
     def __len__(self) -> int:
         return len(self.windows)
 

@@ -66,7 +66,7 @@ def test_poses_intrinsics_and_frames_are_recovered(coda, tmp_path):
         assert (meta["height"], meta["width"]) == SIZE
     train = SequenceFolderDataset(out, split="train")
     evals = SequenceFolderDataset(out, split="eval")
-    assert len(train) == 2 and len(evals) == 1
+    assert len(train) == 2 and len(evals) == 1 and train.metric_scale is True
     w = train[1]
     expected = [frame_colour(k)[0] for k in range(15, 28)]
     np.testing.assert_allclose(red_of(w["frames"].numpy()), expected, atol=3)

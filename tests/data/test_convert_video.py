@@ -34,6 +34,7 @@ def test_video_and_tum_poses_are_recovered(tmp_path):
         assert meta["metric_scale"] is False and meta["source"] == "video"
     assert starts == [0, 21]  # frames 0..19, then 21..39: no window spans the missing pose
     ds = SequenceFolderDataset(tmp_path / "out")
+    assert ds.metric_scale is False
     assert frame_offset(ds[1]["frames"].numpy(), range(21, 34)) == 0
 
 
@@ -75,3 +76,19 @@ def test_unreadable_video(tmp_path):
     bad.write_bytes(b"\x00" * 100)
     with pytest.raises(SystemExit, match=r"bad.mp4: OpenCV cannot open this video"):
         _convert(bad, traj, tmp_path / "out")
+
+
+@pytest.mark.slow  # about 35 s on 2 shared cores (the evaluator and the tables)
+def test_evaluate_aligns_the_scale_of_scale_free_data(tmp_path):
+    """rlwg.evaluate on converted video: T after least-squares alignment, said in the report; the
+    counterfactual regime has no PSNR (no recording of mirrored actions)."""
+    from rlwg.evaluate import main as evaluate
+
+    video, traj, _ = write_video(tmp_path / "src", n=40)
+    _convert(video, traj, tmp_path / "walk", "--eval-fraction", "0.5", "--size", "32", "32")
+    report = evaluate(["--data", str(tmp_path / "walk"), "--regimes", "seen", "counterfactual",
+                       "--checkpoints", "copy-x0", "--num-sequences", "1", "--rollouts", "1",
+                       "--out", str(tmp_path / "eval"), "--no-figures", "--no-progress"])  # fmt: skip
+    text = report.read_text()
+    assert "T after least-squares scale alignment (the data has no metric scale)" in text
+    assert "PSNR and SSIM are not available for counterfactual" in text
