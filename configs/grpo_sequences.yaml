@@ -59,6 +59,9 @@ model:
     geometry_evaluator: tiny_geometry
     video_evaluator:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
+    # on data without metric scale (converted videos: meta.json "metric_scale": false) compare T after a
+    # least-squares scale alignment, as rlwg.evaluate does there:
+    #   --model.init_args.rewards '[{name: trans, scale: lstsq}, rot, dtri, video]'
     rewards: [trans, rot, dtri, video]
     group_size: 4
     num_steps: 10
