@@ -361,7 +361,9 @@ def convert_recording(
     log(
         f"[rlwg.data.convert] {rec.name}: {len(rec.timestamps)} frames "
         f"({rec.dropped} dropped without a pose), "
-        f"{len(wins)} windows of {options.num_frames}; writing {len(todo)} sequences "
+        f"{len(wins)} windows of {options.num_frames} "
+        f"(train {len(parts['train'])}, eval {len(parts['eval'])}); "
+        f"writing {len(todo)} sequences "
         f"({done} already done) to {out}"
     )
     if todo:
