@@ -75,7 +75,7 @@ def static_chain(edges: dict[tuple[str, str], np.ndarray], source: str, target: 
             if nxt not in best:
                 best[nxt] = best[frame] @ T
                 frontier.append(nxt)
-    return best.get(target.lstrip("/")) if target.lstrip("/") != source else np.eye(4)
+    return best.get(target.lstrip("/"))
 
 
 def _messages(reader, connections: list):
