@@ -107,7 +107,7 @@ def _break(root: Path, what: str) -> str:
     if what == "never_match":
         shifted = [" ".join([f"{float(line.split()[0]) + 1000:.6f}"] + line.split()[1:]) for line in lines]
         poses.write_text("\n".join(shifted) + "\n")
-        return r"timestamps/3.txt: no frame timestamp lies within 0.02 s of a pose of .*dense/3.txt"
+        return r"timestamps/3.txt: no frame timestamp lies within 0.05 s of a pose of .*dense/3.txt"
     if what == "unreadable_image":
         (root / "2d_rect" / "cam0" / "3" / "2d_rect_cam0_3_20.jpg").write_bytes(b"\xff\xd8 truncated")
         return r"2d_rect_cam0_3_20.jpg: unreadable image"

@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     coda.add_argument("--sequence", required=True, help="sequence number")
     coda.add_argument("--camera", choices=("cam0", "cam1"), default="cam0")
     coda.add_argument("--poses", choices=("auto", "dense", "dense_global"), default="auto")
-    coda.add_argument("--tolerance", type=float, default=0.02, help="frame-pose time tolerance (s)")
+    coda.add_argument("--tolerance", type=float, default=0.05, help="frame-pose time tolerance (s)")
     scand = sub.add_parser("scand", help="SCAND: one ROS1 bag (Jackal or Spot)")
     scand.add_argument("bag", type=Path)
     scand.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,

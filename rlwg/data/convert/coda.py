@@ -73,7 +73,7 @@ def load(
     *,
     camera: str = "cam0",
     poses: str = "auto",
-    tolerance: float = 0.02,
+    tolerance: float = 0.05,
 ) -> Recording:
     """The frames of ``camera`` in ``sequence`` of the CODa download at ``root``, with camera poses.
 

@@ -42,8 +42,9 @@ class Recording:
     ``R (N, 3, 3)``, ``t (N, 3)``: camera -> world of each frame, OpenCV camera axes (x right, y down,
     z forward), float64. ``K (3, 3)`` in pixels of the source images; ``timestamps (N,)`` seconds,
     strictly increasing. ``frames(indices)`` yields ``(index, RGB uint8 (h, w, 3))`` for the given
-    indices (in any order; the writer completes a window when its last frame arrives) and raises :class:`ConversionError` naming the unreadable image. ``meta`` goes to every
-    sequence's meta.json (``metric_scale`` says whether ``t`` is in metres).
+    indices, in any order (the writer completes a window when its last frame arrives), and raises
+    :class:`ConversionError` naming an unreadable image. ``meta`` goes to every sequence's meta.json
+    (``metric_scale`` says whether ``t`` is in metres).
     """
 
     name: str
