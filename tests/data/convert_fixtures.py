@@ -181,6 +181,7 @@ def write_scand_bag(
     odom_offset: float = 0.0,
     broken_image: int | None = None,
     drop_topic: str | None = None,
+    info_size: tuple[int, int] = (48, 64),
 ) -> dict:
     """A SCAND-like ROS1 bag: images at 15 Hz, odometry at 45 Hz (an image every third message, same
     stamps), ``/tf_static`` and ``camera_info`` where asked. Returns the truth: image times, the
@@ -252,7 +253,8 @@ def write_scand_bag(
     if camera_info:
         fx, fy, cx, cy = SCAND_K
         msg = T["sensor_msgs/msg/CameraInfo"](
-            header=header(t0, camera_frame), height=48, width=64, distortion_model="plumb_bob",
+            header=header(t0, camera_frame), height=info_size[0], width=info_size[1],
+            distortion_model="plumb_bob",
             D=np.zeros(5), K=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1.0]), R=np.eye(3).reshape(-1),
             P=np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1.0, 0]), binning_x=0, binning_y=0,
             roi=T["sensor_msgs/msg/RegionOfInterest"](

@@ -84,6 +84,10 @@ def test_spot_bag_without_camera_info_needs_intrinsics(tmp_path):
         (dict(drop_topic="/jackal_velocity_controller/odom"), r"none of the Jackal or Spot topic pairs"),
         (dict(odom_offset=30.0), r"no image of /camera/rgb/image_raw/compressed .* within 0.05 s"),
         (
+            dict(info_size=(480, 640)),
+            r"message 1 is 64 x 48 pixels, /camera/rgb/camera_info is for 640 x 480",
+        ),
+        (
             dict(broken_image=5),
             r"/camera/rgb/image_raw/compressed message 6: the compressed image cannot be decoded",
         ),

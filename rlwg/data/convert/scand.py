@@ -156,9 +156,10 @@ def load(
                     tr.translation, tr.rotation, f"{bag}: /tf_static {key[0]} -> {key[1]}"
                 )
 
-        K_info = None
+        K_info, info_size = None, None
         for conn, _, raw in _messages(reader, [c for c in conns[info_topic] if c.msgtype == INFO]):
-            K_info = np.asarray(reader.deserialize(raw, conn.msgtype).K, dtype=np.float64).reshape(3, 3)
+            info = reader.deserialize(raw, conn.msgtype)
+            K_info, info_size = np.asarray(info.K, dtype=np.float64).reshape(3, 3), (info.height, info.width)
             break
 
         image_ts, image_order, camera_frame = [], [], None
@@ -173,12 +174,13 @@ def load(
     finally:
         reader.close()
 
+    K_size = None  # (height, width) the intrinsics are in pixels of, where camera_info says
     if intrinsics_px is not None:
         K = intrinsics(*intrinsics_px, "--intrinsics")
         K_source = "command line"
     elif K_info is not None:
         K = intrinsics(K_info[0, 0], K_info[1, 1], K_info[0, 2], K_info[1, 2], f"{bag}: {info_topic}")
-        K_source = info_topic
+        K_source, K_size = info_topic, (info_size if 0 not in info_size else None)
     else:
         raise ConversionError(
             f"{bag}: no camera_info on {info_topic}; pass --intrinsics FX FY CX CY (pixels)"
@@ -222,6 +224,11 @@ def load(
                 if img is None:
                     raise ConversionError(
                         f"{bag}: {image_topic} message {k + 1}: the compressed image cannot be decoded"
+                    )
+                if K_size is not None and img.shape[:2] != tuple(K_size):
+                    raise ConversionError(
+                        f"{bag}: {image_topic} message {k + 1} is {img.shape[1]} x {img.shape[0]} pixels, "
+                        f"{info_topic} is for {K_size[1]} x {K_size[0]}; pass --intrinsics for these images"
                     )
                 yield slot[k], img[..., ::-1]
 
