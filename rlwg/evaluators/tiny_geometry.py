@@ -273,7 +273,7 @@ def load_pretrained(
 ) -> TinyGeometryNet:
     """The frozen evaluator from ``{directory}/{name}.safetensors`` (+ ``{name}.json``), by default the
     weights shipped in ``rlwg/weights/``."""
-    from safetensors.torch import load_file
+    from rlwg.files import load_safetensors, read_json
 
     weights, meta = Path(directory) / f"{name}.safetensors", Path(directory) / f"{name}.json"
     for path in (weights, meta):
@@ -282,9 +282,17 @@ def load_pretrained(
                 f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
                 "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
             )
-    net = TinyGeometryNet(**json.loads(meta.read_text())["config"])
-    state = {k: v.float() for k, v in load_file(str(weights)).items()}
-    net.load_state_dict(state)
+    config = read_json(meta)
+    if "config" not in config:
+        hint = " (world-model weights: rlwg.models.load_pretrained reads them)"
+        hint = hint if "architecture" in config else ""
+        raise ValueError(f"{meta} has no 'config': not a TinyGeometryNet export{hint}")
+    net = TinyGeometryNet(**config["config"])
+    state = {k: v.float() for k, v in load_safetensors(weights).items()}
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"{weights} does not match the architecture in {meta}: {err}") from err
     return net.eval().requires_grad_(False).to(device)
 
 
@@ -292,9 +300,12 @@ def save_pretrained(net: TinyGeometryNet, name: str, directory: Path, extra: dic
     """Write ``{name}.safetensors`` (fp16, to stay well under 10 MB) and ``{name}.json`` (config + extra)."""
     from safetensors.torch import save_file
 
-    directory.mkdir(parents=True, exist_ok=True)
+    from rlwg.files import atomic_file, atomic_write_text
+
+    directory = Path(directory)
     state = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in net.state_dict().items()}
-    save_file(state, str(directory / f"{name}.safetensors"))
-    meta = {"config": asdict(net.config), **(extra or {})}
-    (directory / f"{name}.json").write_text(json.dumps(meta, indent=2))
+    text = json.dumps({"config": asdict(net.config), **(extra or {})}, indent=2)
+    with atomic_file(directory / f"{name}.safetensors") as tmp:  # the weights first, then their json
+        save_file(state, str(tmp))
+    atomic_write_text(directory / f"{name}.json", text)
     return directory / f"{name}.safetensors"

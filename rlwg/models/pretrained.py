@@ -11,9 +11,10 @@ import json
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
+from rlwg.files import atomic_file, atomic_write_text, load_safetensors, read_json
 from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -48,22 +49,37 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, Path]:
 def save_pretrained(
     model: nn.Module, path: str | Path, *, metadata: dict | None = None, dtype: torch.dtype = torch.float16
 ) -> tuple[Path, Path]:
-    """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json``; returns both paths."""
+    """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json``; returns both paths.
+
+    Each file is written to a temp beside it and renamed into place (``rlwg.files``), the weights
+    first: an interrupted export leaves the previous pair, or no pair, never a truncated file.
+    """
     name = type(model).__name__
     if name not in ARCHITECTURES or not hasattr(model, "config"):
         raise TypeError(f"save_pretrained exports {sorted(ARCHITECTURES)} models, got {name}")
     stem = Path(path).with_suffix("")
-    stem.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in model.state_dict().items()}
-    save_file(tensors, str(stem.with_suffix(".safetensors")))
     config = {"architecture": name, "model_kwargs": model.config, "dtype": str(dtype).removeprefix("torch.")}
     config.update(metadata or {})
-    stem.with_suffix(".json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
+    text = json.dumps(config, indent=2, sort_keys=True) + "\n"  # fails here, before any file, if not JSON
+    with atomic_file(stem.with_suffix(".safetensors")) as tmp:
+        save_file(tensors, str(tmp))
+    atomic_write_text(stem.with_suffix(".json"), text)
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
 def read_pretrained_config(name_or_path: str | Path = "sft_default") -> dict:
-    return json.loads(_resolve(name_or_path)[1].read_text())
+    """The ``.json`` of a shipped name or an export, checked to describe a world model."""
+    config_path = _resolve(name_or_path)[1]
+    config = read_json(config_path)
+    if config.get("architecture") not in ARCHITECTURES or not isinstance(config.get("model_kwargs"), dict):
+        hint = " (3D evaluator weights: rlwg.evaluators.load_pretrained reads them)"
+        hint = hint if "config" in config else ""
+        raise ValueError(
+            f"{config_path} does not describe a world model{hint}: it needs 'architecture' (one of "
+            f"{sorted(ARCHITECTURES)}) and 'model_kwargs', as rlwg.models.save_pretrained writes"
+        )
+    return config
 
 
 def load_pretrained(
@@ -71,7 +87,10 @@ def load_pretrained(
 ) -> nn.Module:
     """The world model of a shipped name (``"sft_default"``) or an exported path, in eval mode."""
     weights, config_path = _resolve(name_or_path)
-    config = json.loads(config_path.read_text())
+    config = read_pretrained_config(name_or_path)
     model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
-    model.load_state_dict({k: v.to(dtype) for k, v in load_file(str(weights)).items()})
+    try:
+        model.load_state_dict({k: v.to(dtype) for k, v in load_safetensors(weights).items()})
+    except RuntimeError as err:  # missing / unexpected keys or shapes: the pair does not belong together
+        raise ValueError(f"{weights} does not match the architecture in {config_path}: {err}") from err
     return model.to(device=device, dtype=dtype).eval()

@@ -115,3 +115,51 @@ def load_world_model(source: str | Path, *, use_ema: bool = True, device="cpu") 
     model.load_state_dict({k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)})
     model.requires_grad_(False)
     return model.to(device).eval()
+
+
+def check_number(
+    value,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    integer: bool = False,
+    allow_none: bool = False,
+) -> str | None:
+    """What is wrong with a numeric option, as the rest of a sentence ("must be ..., got ..."), or ``None``.
+
+    ``low`` / ``high`` bound it (``*_open``: strictly); NaN, inf and booleans are always wrong.
+    """
+    if value is None:
+        return None if allow_none else "must be set, got None"
+    bounds = []
+    if low is not None:
+        bounds.append(f"{'>' if low_open else '>='} {low:g}")
+    if high is not None:
+        bounds.append(f"{'<' if high_open else '<='} {high:g}")
+    kind = "an integer" if integer else "a finite number"
+    want = f"{kind} {' and '.join(bounds)}".rstrip()
+    wrong = isinstance(value, bool) or not isinstance(value, int if integer else (int, float))
+    wrong = wrong or not math.isfinite(value)
+    wrong = wrong or (low is not None and (value < low or (low_open and value == low)))
+    wrong = wrong or (high is not None and (value > high or (high_open and value == high)))
+    return f"must be {want}, got {value!r}" if wrong else None
+
+
+def check_choice(value, choices) -> str | None:
+    """``None`` when ``value`` is one of ``choices``, else what is wrong with it."""
+    return None if value in tuple(choices) else f"must be one of {tuple(choices)}, got {value!r}"
+
+
+def raise_bad_options(owner: str, problems: dict[str, str | None]) -> None:
+    """Raise one ``ValueError`` listing every bad option of ``owner``, one line each; nothing if all are fine.
+
+    ``problems`` maps an option's name to what is wrong with it (``None``: nothing), as
+    :func:`check_number` and :func:`check_choice` return.
+    """
+    bad = [f"{name} {why}" for name, why in problems.items() if why]
+    if len(bad) == 1:
+        raise ValueError(f"{owner}: {bad[0]}")
+    if bad:
+        raise ValueError(f"{owner}: {len(bad)} bad options:\n" + "\n".join(f"  {line}" for line in bad))

@@ -32,7 +32,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import hashlib
-import json
 import multiprocessing
 import queue
 import random
@@ -53,7 +52,7 @@ from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryConfig, TinyGeometryNet, save_pretrained
 from rlwg.geometry import backproject, consecutive_relative_poses, project
-from rlwg.training.common import warmup_cosine
+from rlwg.training.common import check_choice, check_number, raise_bad_options, warmup_cosine
 
 CLIP_KEYS = ("frames", "depth", "R", "t")
 
@@ -393,10 +392,10 @@ def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tupl
     runs}}``, ``previous`` the totals of the chain up to this export (its ``cumulative`` if it has
     one, else its own run's figures, else zeros).
     """
-    from safetensors.torch import load_file
+    from rlwg.files import load_safetensors, read_json
 
     weights, meta_path = resolve_init_weights(init_weights)
-    meta = json.loads(meta_path.read_text())
+    meta = read_json(meta_path)
     if "config" not in meta:
         raise ValueError(f"{meta_path} has no 'config': not a TinyGeometryNet export")
     exported = _config_dict(meta["config"])
@@ -410,8 +409,11 @@ def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tupl
                 + ": leave `net` unset to take the export's architecture"
             )
     model = TinyGeometryNet(**meta["config"])
-    state = {k: v.float() for k, v in load_file(str(weights)).items()}
-    model.load_state_dict(state)
+    state = {k: v.float() for k, v in load_safetensors(weights).items()}
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"{weights} does not match the architecture in {meta_path}: {err}") from err
     cumulative = meta.get("cumulative") or {}
     previous = {k: cumulative.get(k, meta.get(k, 0)) for k in TOTAL_KEYS}
     previous["runs"] = cumulative.get("runs", 1 if "trained_steps" in meta else 0)
@@ -422,6 +424,40 @@ def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tupl
         "previous": previous,
     }
     return model.train().requires_grad_(True), info
+
+
+DEPTH_LOSSES = ("l1", "split")
+
+
+def _check_options(args: dict) -> None:
+    """Every option of EvaluatorModule checked at construction, one line per bad one."""
+    count = lambda name, low=0: check_number(args[name], low=low, integer=True)  # noqa: E731
+    weight = lambda name: check_number(args[name], low=0)  # noqa: E731
+    problems = {
+        "lr": check_number(args["lr"], low=0, low_open=True),
+        "weight_decay": weight("weight_decay"),
+        "warmup_steps": count("warmup_steps"),
+        "schedule_seconds": check_number(args["schedule_seconds"], low=0, low_open=True, allow_none=True),
+        **{name: weight(name) for name in ("w_depth", "w_rot", "w_trans", "w_rel")},
+        "depth_loss": check_choice(args["depth_loss"], DEPTH_LOSSES),
+        **{name: weight(name) for name in ("w_clip_scale", "w_frame_scale", "w_temporal")},
+        "mirror_p": check_number(args["mirror_p"], low=0, high=1),
+        **{name: count(name) for name in ("replay_size", "replay_batch", "batch_total", "render_threads")},
+        "render_builders": count("render_builders"),
+        "render_per_step": count("render_per_step", 1),
+        "render_queue": count("render_queue", 1),
+        "print_every": count("print_every"),
+        "export_name": None
+        if isinstance(args["export_name"], str) and args["export_name"]
+        else (f"must be a non-empty file name, got {args['export_name']!r}"),
+    }
+    augment = args["augment"] or {}
+    unknown = sorted(set(augment) - {f.name for f in fields(Augment)}) if isinstance(augment, dict) else None
+    if unknown is None or unknown:
+        problems["augment"] = f"takes the keys {[f.name for f in fields(Augment)]}, got {augment!r}"
+    if (args["replay_batch"] or args["batch_total"]) and not args["replay_size"]:
+        problems["replay_size"] = "must be > 0 when replay_batch or batch_total asks for replayed clips"
+    raise_bad_options("EvaluatorModule", problems)
 
 
 class EvaluatorModule(L.LightningModule):
@@ -472,8 +508,7 @@ class EvaluatorModule(L.LightningModule):
         ``clips_seen``, ``runs``: the previous totals plus this run's).
         """
         super().__init__()
-        if depth_loss not in ("l1", "split"):
-            raise ValueError(f"depth_loss must be 'l1' or 'split', got {depth_loss!r}")
+        _check_options(locals())
         self.save_hyperparameters()
         self._init_info: dict | None = None
         if init_weights:

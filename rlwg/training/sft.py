@@ -29,7 +29,16 @@ from rlwg.models import (
     load_pretrained,
     save_pretrained,
 )
-from rlwg.training.common import ADAMW_DEFAULTS, EMA, build_adamw, warmup_cosine, world_model_config
+from rlwg.training.common import (
+    ADAMW_DEFAULTS,
+    EMA,
+    build_adamw,
+    check_choice,
+    check_number,
+    raise_bad_options,
+    warmup_cosine,
+    world_model_config,
+)
 
 WEIGHTINGS = ("edm", "uniform")
 LR_SCHEDULES = ("constant", "cosine")
@@ -153,10 +162,8 @@ class SFTModule(L.LightningModule):
         export_path: str | None = None,
     ):
         super().__init__()
+        _check_options(locals())
         self.save_hyperparameters(ignore=["world_model", "autoencoder"])
-        if not 0.0 <= action_dropout < 1.0:
-            raise ValueError(f"action_dropout must be in [0, 1), got {action_dropout}")
-        _check_lr_schedule(lr_schedule, schedule_seconds, schedule_steps, min_lr_ratio)
         self._clock_offset = 0.0  # schedule seconds elapsed before this fit (from a checkpoint)
         self._clock_start: float | None = None  # time.monotonic() at this fit's first training step
         if isinstance(world_model, str):
@@ -308,20 +315,45 @@ class SFTModule(L.LightningModule):
         save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
 
 
-def _check_lr_schedule(lr_schedule, schedule_seconds, schedule_steps, min_lr_ratio) -> None:
-    if lr_schedule not in LR_SCHEDULES:
-        raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
-    if schedule_seconds is not None and not (math.isfinite(schedule_seconds) and schedule_seconds > 0):
-        raise ValueError(f"schedule_seconds must be a positive finite number, got {schedule_seconds}")
-    if schedule_steps is not None and (isinstance(schedule_steps, bool) or schedule_steps <= 0):
-        raise ValueError(f"schedule_steps must be a positive number of steps, got {schedule_steps}")
-    if not 0.0 <= min_lr_ratio <= 1.0:
-        raise ValueError(f"min_lr_ratio must be in [0, 1], got {min_lr_ratio}")
-    if lr_schedule == "constant" and (schedule_seconds is not None or schedule_steps is not None):
-        raise ValueError(
-            "schedule_seconds / schedule_steps set the horizon of lr_schedule='cosine'; "
-            "lr_schedule is 'constant'"
+def _check_options(args: dict) -> None:
+    """Every option of SFTModule checked at construction, one line per bad one."""
+    betas = args["betas"]
+    betas_ok = isinstance(betas, (tuple, list)) and len(betas) == 2
+    problems = {
+        "lr": check_number(args["lr"], low=0, low_open=True),
+        "weight_decay": check_number(args["weight_decay"], low=0),
+        "betas": None if betas_ok else f"must be two numbers (beta1, beta2), got {betas!r}",
+        "eps": check_number(args["eps"], low=0, low_open=True),
+        "warmup_steps": check_number(args["warmup_steps"], low=0, integer=True),
+        "lr_schedule": check_choice(args["lr_schedule"], LR_SCHEDULES),
+        "schedule_seconds": check_number(args["schedule_seconds"], low=0, low_open=True, allow_none=True),
+        "schedule_steps": check_number(args["schedule_steps"], low=1, integer=True, allow_none=True),
+        "min_lr_ratio": check_number(args["min_lr_ratio"], low=0, high=1),
+        "weighting": check_choice(args["weighting"], WEIGHTINGS),
+        "loss_scale": check_number(args["loss_scale"], low=0, low_open=True),
+        "sigma_data": check_number(args["sigma_data"], low=0, low_open=True),
+        "p_mean": check_number(args["p_mean"]),
+        "p_std": check_number(args["p_std"], low=0, low_open=True),
+        "action_dropout": check_number(args["action_dropout"], low=0, high=1, high_open=True),
+        "ema_decay": check_number(
+            args["ema_decay"], low=0, high=1, low_open=True, high_open=True, allow_none=True
+        ),
+        "val_num_rollouts": check_number(args["val_num_rollouts"], low=0, integer=True),
+        "val_num_steps": check_number(args["val_num_steps"], low=1, integer=True),
+        "val_shift": check_number(args["val_shift"], low=0, low_open=True),
+        "val_cfg_scale": check_number(args["val_cfg_scale"]),
+    }
+    if betas_ok:
+        problems["betas"] = check_number(betas[0], low=0, high=1, high_open=True) or check_number(
+            betas[1], low=0, high=1, high_open=True
         )
+    if args["lr_schedule"] == "constant" and (
+        args["schedule_seconds"] is not None or args["schedule_steps"] is not None
+    ):
+        problems["lr_schedule"] = (
+            "is 'constant', but schedule_seconds / schedule_steps set the horizon of lr_schedule='cosine'"
+        )
+    raise_bad_options("SFTModule", problems)
 
 
 @torch.no_grad()
