@@ -20,7 +20,8 @@ class DTRI(Metric):
     transform ``X_tgt = R X_src + t`` (``(N, 3, 3)``, ``(N, 3)``) and intrinsics ``(3, 3)`` or ``(N, 3, 3)``.
     By default the inlier and valid pixel counts are summed (across processes too) and ``compute()``
     is their ratio; ``per_pair=True`` keeps each pair's ratio and returns their mean, the paper's
-    ``r_dtr = mean_t DTRI_t``.
+    ``r_dtr = mean_t DTRI_t``. No evidence is NaN, as for the pose metrics: ``compute()`` before any
+    pair, with no valid pixel pooled, or (``per_pair``) with a pair of no valid pixel.
     """
 
     higher_is_better = True
@@ -68,4 +69,4 @@ class DTRI(Metric):
         if not self.per_pair:
             return _dtri_compute(self.inliers, self.valid)
         ratios = dim_zero_cat(self.ratios) if len(self.ratios) else torch.zeros(0, device=self.device)
-        return ratios.mean().float() if ratios.numel() else torch.tensor(0.0, device=self.device)
+        return ratios.mean().float() if ratios.numel() else torch.tensor(float("nan"), device=self.device)

@@ -63,11 +63,12 @@ def dtri_counts(
 
     See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI).
     """
+    reference.check_tensors("dtri_counts", depth_src=depth_src)
     if not _compiled("dtri_counts", depth_src.device):
         return reference.dtri_counts(
             depth_src, depth_tgt, R, t, K_src, K_tgt, gamma=gamma, min_depth=min_depth, sampling=sampling
         )
-    reference.check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling)
+    reference.check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, gamma, min_depth)
     return torch.ops.rlwg.dtri_counts(
         depth_src, depth_tgt, R, t, K_src, K_tgt, float(gamma), float(min_depth), sampling
     )
@@ -75,6 +76,7 @@ def dtri_counts(
 
 def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     """Geodesic angle in ``[0, pi]`` of ``R1 @ R2^T`` (``(..., 3, 3)`` each, broadcast), differentiable."""
+    reference.check_tensors("so3_geodesic", R1=R1)
     if not _compiled("so3_geodesic", R1.device):
         return reference.so3_geodesic(R1, R2)
     reference.check_so3_inputs(R1, R2)
@@ -88,6 +90,7 @@ def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
 def gaussian_logprob(x: torch.Tensor, mean: torch.Tensor, std, *, reduction: str = "mean") -> torch.Tensor:
     """Per-sample log-density of ``x`` under ``N(mean, std^2)``, ``(B, ...) -> (B,)``, differentiable
     in ``x``, ``mean`` and ``std``; fp32 accumulation, deterministic, no ``(x - mean)^2`` tensor."""
+    reference.check_tensors("gaussian_logprob", x=x)
     if not _compiled("gaussian_logprob", x.device):
         return reference.gaussian_logprob(x, mean, std, reduction=reduction)
     reference.check_logprob_inputs(x, mean, reduction)

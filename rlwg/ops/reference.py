@@ -21,6 +21,35 @@ def _opmath(*tensors: torch.Tensor) -> torch.dtype:
     return torch.float64 if any(x.dtype == torch.float64 for x in tensors) else torch.float32
 
 
+def check_tensors(op: str, **tensors) -> None:
+    """Raise a TypeError naming the first argument of ``op`` that is not a torch.Tensor (a NumPy array,
+    a list), with the conversion to use."""
+    for name, x in tensors.items():
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(
+                f"{op}: {name} must be a torch.Tensor, got {type(x).__module__}.{type(x).__name__}; "
+                "convert it with torch.as_tensor(...)"
+            )
+
+
+def _finite_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_positive_std(std: torch.Tensor) -> None:
+    # A data-dependent check: skipped while torch.compile traces (it would break the graph); eager calls
+    # and the compiled function's first eager run still see it.
+    if torch.compiler.is_compiling():
+        return
+    bad = ~(torch.isfinite(std) & (std > 0))
+    if bool(bad.any()):
+        first = int(bad.nonzero()[0, 0])
+        raise ValueError(
+            f"gaussian_logprob: std must be finite and > 0, got {float(std[first])} at index {first} "
+            "(a deterministic step has no density: leave it out, as rlwg.diffusion.transition_log_prob does)"
+        )
+
+
 def _valid_depth(d: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(d) & (d > 0)
 
@@ -47,7 +76,7 @@ def dtri_counts(
     Returns:
         ``(inliers, valid)``, two int64 tensors of shape ``(N,)``.
     """
-    check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling)
+    check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, gamma, min_depth)
     N, H, W = depth_src.shape
     f = _opmath(depth_src, depth_tgt, R, t, K_src, K_tgt)
     dev = depth_src.device
@@ -90,8 +119,13 @@ def dtri_counts(
     return inlier.sum((1, 2)), ok.sum((1, 2))
 
 
-def check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling) -> None:
-    """Raise a ValueError naming the first argument whose shape, dtype or device is off."""
+def check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, gamma, min_depth) -> None:
+    """Raise a ValueError naming the first argument whose shape, dtype, device or value is off."""
+    check_tensors("dtri_counts", depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
+    if not (_finite_number(gamma) and gamma > 0):
+        raise ValueError(f"dtri_counts: gamma must be a finite number > 0 (e.g. 0.03), got {gamma!r}")
+    if not (_finite_number(min_depth) and min_depth >= 0):
+        raise ValueError(f"dtri_counts: min_depth must be a finite number >= 0 metres, got {min_depth!r}")
     if sampling not in SAMPLING_MODES:
         raise ValueError(f"dtri_counts: sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
     if depth_src.dim() != 3:
@@ -136,6 +170,7 @@ def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
 
 
 def check_so3_inputs(R1: torch.Tensor, R2: torch.Tensor) -> None:
+    check_tensors("so3_geodesic", R1=R1, R2=R2)
     for name, x in (("R1", R1), ("R2", R2)):
         if x.dim() < 2 or tuple(x.shape[-2:]) != (3, 3):
             raise ValueError(f"so3_geodesic: {name} must be (..., 3, 3), got shape {tuple(x.shape)}")
@@ -171,6 +206,8 @@ def logprob_from_sum_sq_diff(s2: torch.Tensor, std: torch.Tensor, numel: int, re
 
 def std_as_batch(std, batch: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """Validate ``std`` (a positive scalar or a ``(B,)`` tensor) and return it as ``(B,)`` of ``dtype``."""
+    if not isinstance(std, (torch.Tensor, int, float)) or isinstance(std, bool):
+        check_tensors("gaussian_logprob", std=std)
     if isinstance(std, torch.Tensor):
         if std.dim() == 0:
             std = std.reshape(1)
@@ -180,14 +217,16 @@ def std_as_batch(std, batch: int, dtype: torch.dtype, device: torch.device) -> t
             )
         if std.device != device:
             raise ValueError(f"gaussian_logprob: std is on {std.device} but x on {device}")
+        _check_positive_std(std)
         return std.to(dtype).expand(batch)
     std = float(std)
-    if not std > 0:
-        raise ValueError(f"gaussian_logprob: std must be positive, got {std}")
+    if not (math.isfinite(std) and std > 0):
+        raise ValueError(f"gaussian_logprob: std must be finite and > 0, got {std}")
     return torch.full((batch,), std, dtype=dtype, device=device)
 
 
 def check_logprob_inputs(x: torch.Tensor, mean: torch.Tensor, reduction: str) -> None:
+    check_tensors("gaussian_logprob", x=x, mean=mean)
     if reduction not in REDUCTIONS:
         raise ValueError(f"gaussian_logprob: reduction must be one of {REDUCTIONS}, got {reduction!r}")
     if x.dim() < 1:

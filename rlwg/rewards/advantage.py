@@ -66,6 +66,12 @@ def _as_matrix(rewards: Tensor | Mapping[str, Tensor]) -> tuple[Tensor, list[str
         for name, col in zip(names, columns):
             if col.ndim != 1:
                 raise ValueError(f"reward {name!r} must have shape (N,), got {tuple(col.shape)}")
+        devices = {n: str(c.device) for n, c in zip(names, columns)}
+        if len(set(devices.values())) > 1:
+            raise ValueError(
+                f"every reward must be on one device, got {devices}; move them with .to(...) (a reward "
+                "computed on the CPU beside GPU rewards, say)"
+            )
         if len({col.shape[0] for col in columns}) != 1:
             sizes = {n: c.shape[0] for n, c in zip(names, columns)}
             raise ValueError(f"every reward must score the same N rollouts, got sizes {sizes}")

@@ -4,6 +4,10 @@ Every reward is higher-is-better. The pose rewards take the *evaluated* frames `
 a caller holding full sequences whose frame 0 is the shared identity (the evaluator's poses are
 relative to frame 0) passes ``[:, 1:]``, as the registry's rewards do. DTRI takes the full video,
 context frame included, and scores its consecutive pairs.
+
+"No evidence" is NaN everywhere: a DTRI ratio over no valid pixel is NaN, and a mean over pairs keeps
+it (``r_dtr`` of a rollout with a pair of no valid pixel is NaN), as the pose rewards are NaN for a
+rollout the evaluator could not read. The group advantage treats a NaN reward as an invalid rollout.
 """
 
 from __future__ import annotations
@@ -42,9 +46,10 @@ def translation_scale(
     """The factor ``s (B,)`` that ``translation_reward`` multiplies ``t_est`` by before comparing.
 
     ``"none"``: 1 (the evaluator is metric). ``"evaluator"``: the evaluator's own metric scale
-    ``est_scale (B,)`` (``None`` means already metric, so 1). ``"lstsq"``: the closed-form least-squares
-    scale of ``t_est`` against the command, ``argmin_s sum_t ||s t^e_t - t_t||^2`` (0 for an estimate
-    with no motion, which carries no scale).
+    ``est_scale (B,)`` (``None`` means already metric, so 1), each value > 0 or NaN (no scale read: the
+    reward is NaN, an invalid rollout); zero, negative or infinite scales raise. ``"lstsq"``: the
+    closed-form least-squares scale of ``t_est`` against the command, ``argmin_s sum_t ||s t^e_t - t_t||^2``
+    (0 for an estimate with no motion, which carries no scale).
     """
     _check_trajectories(t_est, t_cmd, (3,), "t")
     B = t_est.shape[0]
@@ -56,6 +61,13 @@ def translation_scale(
         est_scale = torch.as_tensor(est_scale, dtype=t_est.dtype, device=t_est.device)
         if est_scale.shape != (B,):
             raise ValueError(f"est_scale must have shape (B,) = ({B},), got {tuple(est_scale.shape)}")
+        impossible = ~(est_scale.isnan() | (est_scale.isfinite() & (est_scale > 0)))  # (B,)
+        if bool(impossible.any()):
+            k = int(impossible.nonzero()[0, 0])
+            raise ValueError(
+                f"est_scale must be > 0 (a metric scale) or NaN (none read), got {float(est_scale[k])} for "
+                f"sequence {k}; fix the evaluator's metric_scale, or align by least squares (scale='lstsq')"
+            )
         return est_scale
     if scale == "lstsq":
         return align_scale_lstsq(t_est, t_cmd)  # (B,)
@@ -82,8 +94,9 @@ def rotation_reward(R_est: Tensor, R_cmd: Tensor) -> Tensor:
 
 
 def dtri_ratio(inliers: Tensor, valid: Tensor) -> Tensor:
-    """``DTRI_t = inliers / valid`` of counted pairs, float64, 0 where nothing is valid (CONVENTIONS.md)."""
-    return inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (N,)
+    """``DTRI_t = inliers / valid`` of counted pairs, float64, NaN where no pixel is valid (no evidence)."""
+    ratio = inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (N,)
+    return torch.where(valid > 0, ratio, torch.full_like(ratio, float("nan")))  # (N,)
 
 
 def dtri_pair_ratios(
@@ -96,7 +109,7 @@ def dtri_pair_ratios(
     min_depth: float = 1e-3,
     sampling: str = "nearest",
 ) -> Tensor:
-    """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, 0 if none is valid.
+    """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid.
 
     ``depth (B, T, H, W)`` z-depth; ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)`` carry camera-t points
     into camera t+1 (``X_{t+1} = R_rel X_t + t_rel``); ``K`` is ``(B, T, 3, 3)`` per frame or ``(B, 3, 3)``
@@ -148,7 +161,7 @@ def dtri_reward(
 ) -> Tensor:
     """``r_dtr = mean_t DTRI_t`` over the consecutive pairs of ``depth (B, T, H, W)`` -> ``(B,)``.
 
-    Arguments as :func:`dtri_pair_ratios`.
+    Arguments as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no valid pixel.
     """
     ratios = dtri_pair_ratios(depth, R_rel, t_rel, K, gamma=gamma, min_depth=min_depth, sampling=sampling)
     return ratios.mean(dim=1)  # (B,)  r_dtr

@@ -46,8 +46,8 @@ def _dtri_update(
 
 
 def _dtri_compute(inliers: Tensor, valid: Tensor) -> Tensor:
-    """Pooled ratio ``sum inliers / sum valid`` (0 when nothing is valid), float32."""
-    return (inliers.sum().double() / valid.sum().clamp_min(1).double()).float()
+    """Pooled ratio ``sum inliers / sum valid`` (NaN when nothing is valid: no evidence), float32."""
+    return dtri_ratio(inliers.sum(), valid.sum()).float()
 
 
 def dtri(
@@ -67,7 +67,8 @@ def dtri(
     or ``(N, 3, 3)``.
 
     ``per_pair=False`` pools the pixels of all pairs (``sum inliers / sum valid``); ``per_pair=True``
-    averages the per-pair ratios, as the paper's ``r_dtr = mean_t DTRI_t`` does. Returns a 0-dim float32.
+    averages the per-pair ratios, as the paper's ``r_dtr = mean_t DTRI_t`` does. Returns a 0-dim float32,
+    NaN where there is no evidence (no valid pixel at all; with ``per_pair``, in some pair).
     """
     inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
     if per_pair:

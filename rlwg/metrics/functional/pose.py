@@ -26,6 +26,8 @@ def _translation_error_update(t_est: Tensor, t_cmd: Tensor, scale: str, est_scal
     errors = -translation_reward(t_est, t_cmd, scale=scale, est_scale=est_scale)  # (B,)
     _check_finite(t_est, "t_est")
     _check_finite(t_cmd, "t_cmd")
+    if scale == "evaluator" and est_scale is not None:
+        _check_finite(torch.as_tensor(est_scale), "est_scale")
     return errors
 
 
