@@ -17,9 +17,15 @@ Layout, one folder per sequence::
 
 Poses follow CONVENTIONS.md (OpenCV camera axes, ``X_ref = R X_cam + t``). Sequences without depth
 yield NaN depth maps (invalid everywhere).
+
+``write_sequence`` checks everything it is given before it writes a byte, and writes the folder
+atomically (a temp folder beside it, renamed into place), so a failed or killed write leaves the
+previous folder or none. Reading checks the same rules and names the file at fault.
 """
 
 import json
+import zipfile
+import zlib
 from pathlib import Path
 
 import cv2
@@ -29,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from rlwg.files import atomic_folder
 from rlwg.geometry import compose, invert, poses_to_actions
 
 FORMAT, VERSION = "rlwg-sequence", 1
@@ -54,20 +61,35 @@ def write_sequence(
     pose_frame: str = "first",
     meta: dict | None = None,
 ) -> Path:
-    """Write one sequence folder. ``frames``: ``(N, 3, H, W)`` float in [0, 1] or ``(N, H, W, 3)`` uint8."""
+    """Write one sequence folder. ``frames``: ``(N, 3, H, W)`` float in [0, 1] or ``(N, H, W, 3)`` uint8.
+
+    Every argument is checked first (:func:`_check_write_arguments`); the folder is then written whole
+    or not at all, replacing an earlier sequence folder of that name.
+    """
     if frames_format not in FRAME_FORMATS:
         raise ValueError(f"frames_format must be one of {FRAME_FORMATS}, got {frames_format!r}")
     if pose_frame not in POSE_FRAMES:
         raise ValueError(f"pose_frame must be one of {POSE_FRAMES}, got {pose_frame!r}")
     images = _to_uint8_hwc(frames)  # (N, H, W, 3)
     N, H, W, _ = images.shape
-    R, t, K = (np.asarray(x.cpu() if isinstance(x, Tensor) else x, dtype=np.float64) for x in (R, t, K))
+    R, t, K = (_as_float64(x, name) for x, name in ((R, "R"), (t, "t"), (K, "K")))
+    if timestamps is None and fps is not None:
+        _check_fps(fps)
     if timestamps is None:
         timestamps = np.arange(N) / (fps if fps else 1.0)
-    timestamps = np.asarray(timestamps, dtype=np.float64)
+    timestamps = _as_float64(timestamps, "timestamps")
+    if depth is not None:
+        depth = _as_float64(depth, "depth").astype(np.float32)
     _check_poses(R, t, K, timestamps, N, "arguments")
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    info = _check_write_arguments(Path(folder), N, H, W, depth, fps, meta)
+    info |= {"frames": frames_format, "pose_frame": pose_frame}
+    with atomic_folder(folder) as tmp:
+        _write_files(tmp, images, R, t, K, timestamps, depth, fps, frames_format, info)
+    return Path(folder)
+
+
+def _write_files(folder: Path, images, R, t, K, timestamps, depth, fps, frames_format: str, info) -> None:
+    W, H = images.shape[2], images.shape[1]
     if frames_format == "png":
         (folder / "frames").mkdir(exist_ok=True)
         for k, img in enumerate(images):
@@ -87,19 +109,8 @@ def write_sequence(
         writer.release()
     np.savez(folder / "poses.npz", R=R, t=t, K=K, timestamps=timestamps)
     if depth is not None:
-        depth = np.asarray(depth.cpu() if isinstance(depth, Tensor) else depth, dtype=np.float32)
-        if depth.shape != (N, H, W):
-            raise ValueError(f"depth must have shape (N, H, W) = {(N, H, W)}, got {depth.shape}")
         np.savez_compressed(folder / "depth.npz", depth=depth)
-    info = {"format": FORMAT, "version": VERSION, "num_frames": N, "height": H, "width": W}
-    info |= {
-        "frames": frames_format,
-        "pose_frame": pose_frame,
-        **({"fps": fps} if fps else {}),
-        **(meta or {}),
-    }
     (folder / "meta.json").write_text(json.dumps(info, indent=2))
-    return folder
 
 
 def _to_uint8_hwc(frames) -> np.ndarray:
@@ -113,7 +124,31 @@ def _to_uint8_hwc(frames) -> np.ndarray:
     )
 
 
+# ---------------------------------------------------------------------------------------- validation
+# The rules a sequence obeys, shared by write_sequence (before anything is written) and the reader.
+
+RESERVED_META = ("format", "version", "num_frames", "height", "width", "frames", "pose_frame", "fps")
+
+
+def _as_float64(x, name: str) -> np.ndarray:
+    try:
+        return np.asarray(x.detach().cpu() if isinstance(x, Tensor) else x, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array or tensor, got {type(x).__name__} ({err})") from err
+
+
+def _check_fps(fps) -> None:
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (np.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a finite number > 0 (frames per second), got {fps!r}")
+
+
+def _first_bad(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask.reshape(len(mask), -1).any(axis=1))[0])
+
+
 def _check_poses(R, t, K, timestamps, N: int, where) -> None:
+    """R proper rotations, t and K finite, K ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``,
+    timestamps finite and strictly increasing; raises naming ``where`` and the first frame at fault."""
     if R.shape != (N, 3, 3) or t.shape != (N, 3):
         raise SequenceFormatError(
             f"{where}: R must be ({N}, 3, 3) and t ({N}, 3), got {R.shape} and {t.shape}"
@@ -123,8 +158,70 @@ def _check_poses(R, t, K, timestamps, N: int, where) -> None:
     orth = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() if N else 0.0
     if not np.isfinite(R).all() or orth > 1e-4 or (np.linalg.det(R) < 0).any():
         raise SequenceFormatError(f"{where}: R must hold proper rotation matrices (R R^T = I, det +1)")
-    if timestamps.shape != (N,) or (np.diff(timestamps) <= 0).any():
-        raise SequenceFormatError(f"{where}: timestamps must be ({N},) and strictly increasing")
+    if not np.isfinite(t).all():
+        raise SequenceFormatError(f"{where}: t holds NaN or inf (frame {_first_bad(~np.isfinite(t))})")
+    Ks = K.reshape(-1, 3, 3)
+    if not np.isfinite(Ks).all():
+        raise SequenceFormatError(f"{where}: K holds NaN or inf")
+    if not ((Ks[:, 0, 0] > 0) & (Ks[:, 1, 1] > 0)).all():
+        raise SequenceFormatError(
+            f"{where}: K's focal lengths fx = K[0, 0] and fy = K[1, 1] must be > 0 pixels, got "
+            f"fx {Ks[:, 0, 0].min():g}, fy {Ks[:, 1, 1].min():g} (smallest)"
+        )
+    form = np.abs(Ks[:, [0, 1, 2, 2, 2], [1, 0, 0, 1, 2]] - np.array([0, 0, 0, 0, 1])).max()
+    if form > 1e-6:
+        raise SequenceFormatError(f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
+    if timestamps.shape != (N,) or not np.isfinite(timestamps).all() or (np.diff(timestamps) <= 0).any():
+        raise SequenceFormatError(f"{where}: timestamps must be ({N},), finite and strictly increasing")
+
+
+def _check_write_arguments(folder: Path, N: int, H: int, W: int, depth, fps, meta) -> dict:
+    """What ``write_sequence`` checks beyond the poses; returns meta.json's content without the frame keys."""
+    if N < 1 or H < 1 or W < 1:
+        raise ValueError(f"frames must hold at least one frame of at least 1 x 1 pixels, got {(N, H, W)}")
+    if fps is not None:
+        _check_fps(fps)
+    if depth is not None and depth.shape != (N, H, W):
+        raise ValueError(f"depth must have shape (N, H, W) = {(N, H, W)}, got {depth.shape}")
+    meta = dict(meta or {})
+    clash = sorted(set(meta) & set(RESERVED_META))
+    if clash:
+        raise ValueError(f"meta must not set {clash}: write_sequence derives them from its arguments")
+    try:
+        json.dumps(meta)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"meta must be JSON-serialisable ({err})") from err
+    foreign = folder.is_dir() and any(folder.iterdir()) and not (folder / "meta.json").is_file()
+    if foreign or (folder.exists() and not folder.is_dir()):
+        raise ValueError(
+            f"{folder} exists and is not a sequence folder (no meta.json): write_sequence replaces the whole "
+            "folder, so give a new or sequence folder path"
+        )
+    info = {"format": FORMAT, "version": VERSION, "num_frames": N, "height": H, "width": W}
+    return info | ({"fps": fps} if fps else {}) | meta
+
+
+def _read_npz(path: Path, keys: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """The named arrays of ``path``; a truncated or corrupt archive or a missing key raise naming the file."""
+    try:
+        with np.load(path) as z:
+            absent = sorted(set(keys) - set(z.files))
+            if absent:
+                raise SequenceFormatError(f"{path}: missing arrays {absent}")
+            return {k: z[k] for k in (*keys, *optional) if k in z.files}
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as err:
+        if isinstance(err, SequenceFormatError):
+            raise
+        raise SequenceFormatError(
+            f"{path}: not a readable .npz ({type(err).__name__}: {err}); truncated or corrupt, write it again"
+        ) from err
+
+
+def _meta_size(meta: dict, key: str, meta_path: Path) -> int:
+    value = meta[key]
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise SequenceFormatError(f"{meta_path}: {key!r} must be a positive integer, got {value!r}")
+    return value
 
 
 class _SequenceFolder:
@@ -148,25 +245,17 @@ class _SequenceFolder:
             raise SequenceFormatError(
                 f"{meta_path}: 'frames' must be one of {FRAME_FORMATS} and 'pose_frame' one of {POSE_FRAMES}"
             )
-        self.N, self.H, self.W = (
-            int(self.meta["num_frames"]),
-            int(self.meta["height"]),
-            int(self.meta["width"]),
-        )
+        sizes = ("num_frames", "height", "width")
+        self.N, self.H, self.W = (_meta_size(self.meta, k, meta_path) for k in sizes)
         poses_path = folder / "poses.npz"
         if not poses_path.is_file():
             raise SequenceFormatError(f"{folder}: missing poses.npz (R, t, K, timestamps)")
-        with np.load(poses_path) as poses:
-            absent = {"R", "t", "K"} - set(poses.files)
-            if absent:
-                raise SequenceFormatError(f"{poses_path}: missing arrays {sorted(absent)}")
-            self.R, self.t, self.K = (poses[k].astype(np.float64) for k in ("R", "t", "K"))
-            fps = self.meta.get("fps") or 1.0
-            self.timestamps = (
-                poses["timestamps"].astype(np.float64)
-                if "timestamps" in poses.files
-                else np.arange(self.N) / fps
-            )
+        poses = _read_npz(poses_path, ("R", "t", "K"), optional=("timestamps",))
+        self.R, self.t, self.K = (poses[k].astype(np.float64) for k in ("R", "t", "K"))
+        fps = self.meta.get("fps") or 1.0
+        self.timestamps = (
+            poses["timestamps"].astype(np.float64) if "timestamps" in poses else np.arange(self.N) / fps
+        )
         _check_poses(self.R, self.t, self.K, self.timestamps, self.N, poses_path)
         self.frame_source = {
             "png": folder / "frames",
@@ -192,9 +281,14 @@ class _SequenceFolder:
         if kind == "png":
             out = []
             for k in idx:
-                img = cv2.imread(str(self.frame_source / f"{k:06d}.png"), cv2.IMREAD_COLOR)
+                path = self.frame_source / f"{k:06d}.png"
+                img = cv2.imread(str(path), cv2.IMREAD_COLOR)
                 if img is None:
-                    raise SequenceFormatError(f"{self.frame_source}: cannot read {k:06d}.png")
+                    raise SequenceFormatError(f"{path}: missing or not a readable PNG")
+                if img.shape[:2] != (self.H, self.W):
+                    raise SequenceFormatError(
+                        f"{path}: {img.shape[1]} x {img.shape[0]} pixels, meta.json says {self.W} x {self.H}"
+                    )
                 out.append(img[..., ::-1])
             video = np.stack(out)
         else:
@@ -209,10 +303,7 @@ class _SequenceFolder:
 
     def _decode_all(self) -> np.ndarray:
         if self.meta["frames"] == "npz":
-            with np.load(self.frame_source) as z:
-                if "frames" not in z.files:
-                    raise SequenceFormatError(f"{self.frame_source}: missing array 'frames'")
-                video = z["frames"]
+            video = _read_npz(self.frame_source, ("frames",))["frames"]
         else:
             cap = cv2.VideoCapture(str(self.frame_source))
             out = []
@@ -232,12 +323,12 @@ class _SequenceFolder:
     def depth(self, idx: list[int]) -> np.ndarray:
         if self.depth_path is None:
             return np.full((len(idx), self.H, self.W), np.nan, np.float32)
-        with np.load(self.depth_path) as z:
-            if "depth" not in z.files or z["depth"].shape != (self.N, self.H, self.W):
-                raise SequenceFormatError(
-                    f"{self.depth_path}: needs array 'depth' of shape {(self.N, self.H, self.W)}"
-                )
-            return z["depth"][idx].astype(np.float32)
+        depth = _read_npz(self.depth_path, ("depth",))["depth"]
+        if depth.shape != (self.N, self.H, self.W):
+            raise SequenceFormatError(
+                f"{self.depth_path}: 'depth' must be {(self.N, self.H, self.W)}, got {depth.shape}"
+            )
+        return depth[idx].astype(np.float32)
 
 
 class SequenceFolderDataset(Dataset):
