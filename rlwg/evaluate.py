@@ -34,6 +34,7 @@ from rlwg.evaluation.report import select, write_outputs
 from rlwg.evaluation.runner import RunSettings, run_evaluation
 from rlwg.evaluation.scoring import default_rewards
 from rlwg.evaluation.store import ResultStore
+from rlwg.files import atomic_write_text
 
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
@@ -118,14 +119,21 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
     """The run's settings record to store in ``run.json``, after checking them against a stored run."""
     now = _settings_record(args)
     if not run_file.exists():
-        if (args.out / "results.jsonl").exists() and not args.resume:
-            raise SystemExit(f"{args.out} already holds results: pass --resume to continue, or another --out")
+        results = args.out / "results.jsonl"
+        if results.exists() and results.stat().st_size > 0:
+            raise SystemExit(
+                f"{results} exists but {run_file} does not, so nothing says which settings produced its "
+                "records and resuming could mix two runs: use another --out (or delete results.jsonl)"
+            )
         return now
     if not args.resume:
         raise SystemExit(
             f"{args.out} already holds a run ({run_file}): pass --resume to continue, or another --out"
         )
-    before = json.loads(run_file.read_text())
+    try:
+        before = json.loads(run_file.read_text())
+    except json.JSONDecodeError as err:
+        raise SystemExit(f"{run_file} is not valid JSON ({err}): use another --out") from None
     diff = [k for k in FROZEN_SETTINGS if before.get(k) != now[k]]
     clash = [n for n, s in now["checkpoints"].items() if before["checkpoints"].get(n, s) != s]
     if diff or clash:
@@ -204,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
     # written once everything loaded, so a typo in a checkpoint path leaves no run behind
     args.out.mkdir(parents=True, exist_ok=True)
-    run_file.write_text(json.dumps(run_record, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(run_file, json.dumps(run_record, indent=2, sort_keys=True) + "\n")
     store = ResultStore(args.out / "results.jsonl")
     generated = run_evaluation(
         methods,

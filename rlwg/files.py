@@ -67,22 +67,29 @@ def _fsync_dir(folder: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_file(destination: str | os.PathLike) -> Iterator[Path]:
+def atomic_file(destination: str | os.PathLike, *, clean: bool = True, sync: bool = True) -> Iterator[Path]:
     """``with atomic_file(dest) as tmp: write(tmp)``: ``dest`` appears whole when the block ends, or
-    not at all (an exception removes the temp, a kill leaves it to :func:`remove_stale_temps`)."""
+    not at all (an exception removes the temp, a kill leaves it to :func:`remove_stale_temps`).
+
+    ``clean=False`` skips the stale-temp sweep of the folder (a cache of many files sweeps once at
+    start instead); ``sync=False`` skips the fsyncs (a cache that can be rebuilt).
+    """
     dest = Path(destination)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(dest.parent)
+    if clean:
+        remove_stale_temps(dest.parent)
     tmp = temp_path(dest)
     try:
         yield tmp
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        if sync:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.replace(tmp, dest)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(dest.parent)
+    if sync:
+        _fsync_dir(dest.parent)
 
 
 def atomic_write_bytes(destination: str | os.PathLike, data: bytes) -> Path:

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rlwg.files import atomic_file
+
 TRUTH = "truth"
 
 
@@ -44,19 +46,21 @@ def save_truth(
     arrays = {"t_cmd": t_cmd.detach().double().cpu().numpy(), "context": to_uint8(context)}
     if video is not None:
         arrays["video"] = to_uint8(video)
-    np.savez_compressed(_file(folder, regime, index, TRUTH), **arrays)
+    _save_npz(_file(folder, regime, index, TRUTH), arrays)
 
 
 def save_rollouts(
     folder: Path, regime: str, index: int, method: str, video: torch.Tensor, t_est: torch.Tensor
 ) -> None:
     """``video (K, T, 3, H, W)`` rollouts of one method, ``t_est (K, T, 3)`` the evaluator's positions."""
-    folder.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        _file(folder, regime, index, method),
-        video=to_uint8(video),
-        t_est=t_est.detach().double().cpu().numpy(),
-    )
+    arrays = {"video": to_uint8(video), "t_est": t_est.detach().double().cpu().numpy()}
+    _save_npz(_file(folder, regime, index, method), arrays)
+
+
+def _save_npz(path: Path, arrays: dict) -> None:
+    # whole or absent: a resumed run takes an existing file as done
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
 
 
 def exists(folder: Path, regime: str, indices: list[int], method: str) -> bool:

@@ -424,10 +424,14 @@ class CosmosActionWorldModel(nn.Module):
         return cls(path=str(path), **kwargs)
 
     def save_pretrained(self, path: str | Path) -> None:
-        """Write ``path/transformer`` and ``path/action_embedder`` in diffusers format."""
+        """Write ``path/transformer`` and ``path/action_embedder`` in diffusers format, each folder
+        atomically (``rlwg.files.atomic_folder``)."""
+        from rlwg.files import atomic_folder
+
         root = Path(path)
-        self.transformer.save_pretrained(root / TRANSFORMER_FOLDER)
-        self.action_embedder.save_pretrained(root / ACTION_FOLDER)
+        for folder, module in ((TRANSFORMER_FOLDER, self.transformer), (ACTION_FOLDER, self.action_embedder)):
+            with atomic_folder(root / folder) as tmp:
+                module.save_pretrained(tmp)
 
 
 def _modulated(norm: nn.Module, hidden: torch.Tensor, emb: torch.Tensor, lora: torch.Tensor, Tl: int):
@@ -569,5 +573,8 @@ class WanAutoencoder(nn.Module):
         return cls(path=str(path), **kwargs)
 
     def save_pretrained(self, path: str | Path) -> None:
-        """Write ``path/vae`` in diffusers format."""
-        self.vae.save_pretrained(Path(path) / VAE_FOLDER)
+        """Write ``path/vae`` in diffusers format, atomically (``rlwg.files.atomic_folder``)."""
+        from rlwg.files import atomic_folder
+
+        with atomic_folder(Path(path) / VAE_FOLDER) as tmp:
+            self.vae.save_pretrained(tmp)

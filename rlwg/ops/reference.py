@@ -45,7 +45,7 @@ def _check_positive_std(std: torch.Tensor) -> None:
     if bool(bad.any()):
         first = int(bad.nonzero()[0, 0])
         raise ValueError(
-            f"gaussian_logprob: std must be finite and > 0, got {float(std[first])} at index {first} "
+            f"gaussian_logprob: std must be positive and finite, got {float(std[first])} at index {first} "
             "(a deterministic step has no density: leave it out, as rlwg.diffusion.transition_log_prob does)"
         )
 
@@ -221,7 +221,7 @@ def std_as_batch(std, batch: int, dtype: torch.dtype, device: torch.device) -> t
         return std.to(dtype).expand(batch)
     std = float(std)
     if not (math.isfinite(std) and std > 0):
-        raise ValueError(f"gaussian_logprob: std must be finite and > 0, got {std}")
+        raise ValueError(f"gaussian_logprob: std must be positive and finite, got {std}")
     return torch.full((batch,), std, dtype=dtype, device=device)
 
 

@@ -1,3 +1,4 @@
+import math
 import pickle
 
 import numpy as np
@@ -31,7 +32,7 @@ def test_functional_matches_numpy_loop(gamma):
     assert 0 < pooled.item() < 1  # the random pairs hold both inliers and outliers
 
 
-def test_identity_pair_is_all_inliers_and_empty_pair_is_zero():
+def test_identity_pair_is_all_inliers_and_empty_pair_is_nan():
     H, W = 6, 8
     depth = 1.0 + torch.rand(2, H, W, dtype=torch.float64)
     R, t, K = (
@@ -41,8 +42,12 @@ def test_identity_pair_is_all_inliers_and_empty_pair_is_zero():
     )
     assert dtri(depth, depth, R, t, K, K).item() == 1.0
     empty = torch.full((2, H, W), float("nan"), dtype=torch.float64)
-    assert dtri(empty, depth, R, t, K, K).item() == 0.0
-    assert dtri(empty, depth, R, t, K, K, per_pair=True).item() == 0.0
+    # no valid pixel is no evidence: NaN, as the pose metrics and rewards say it
+    assert math.isnan(dtri(empty, depth, R, t, K, K).item())
+    assert math.isnan(dtri(empty, depth, R, t, K, K, per_pair=True).item())
+    one_empty = torch.stack([depth[0], empty[0]])  # pooled: the evidence of pair 0; per pair: undefined
+    assert dtri(one_empty, depth, R, t, K, K).item() == 1.0
+    assert math.isnan(dtri(one_empty, depth, R, t, K, K, per_pair=True).item())
 
 
 @pytest.mark.parametrize("per_pair", [False, True])
@@ -83,7 +88,7 @@ def test_reset_and_pickle():
         assert clone.gamma == 0.05 and clone.per_pair is per_pair
         metric.reset()
         with pytest.warns(UserWarning, match="before the ``update``"):
-            assert metric.compute().item() == 0.0
+            assert math.isnan(metric.compute().item())
         metric.update(d_src[:2], d_tgt[:2], R[:2], t[:2], K[:2], K[:2])
         torch.testing.assert_close(
             metric.compute(),

@@ -183,8 +183,9 @@ def test_dtri_sideways_plane_known_counts():
     )
     depth[0, 2] = 4.5  # the last frame's plane is off by 12.5 %: that pair has no inlier
     torch.testing.assert_close(dtri_reward(depth, R_rel, t_rel, K), torch.tensor([0.5], dtype=torch.float64))
-    depth[0, 1] = float("nan")  # nothing valid anywhere: ratio 0, not NaN
-    assert dtri_reward(depth, R_rel, t_rel, K).item() == 0.0
+    depth[0, 1] = float("nan")  # no valid pixel in either pair: no evidence, NaN (an invalid rollout)
+    assert torch.isnan(dtri_pair_ratios(depth, R_rel, t_rel, K)).all()
+    assert torch.isnan(dtri_reward(depth, R_rel, t_rel, K)).all()
 
 
 def test_dtri_accepts_shared_and_per_frame_intrinsics():

@@ -149,7 +149,9 @@ def test_scale_modes_through_the_reward():
 
 def test_invalid_rollouts_get_nan_from_geometric_rewards():
     g = torch.Generator().manual_seed(5)
-    actions = random_actions(3, g)
+    # small motions, so that consecutive frames overlap: a pair with no valid pixel would make DTRI NaN
+    # (no evidence) for a readable rollout too
+    actions = random_actions(3, g) * 0.05
     R, t = full_poses(actions)
     valid = torch.tensor([True, False, True])
     evaluation = Evaluation(estimate(R, t, valid=valid), VideoScores(torch.ones(3), torch.ones(3)))

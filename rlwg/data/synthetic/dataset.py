@@ -2,8 +2,6 @@
 
 import hashlib
 import json
-import os
-import threading
 from pathlib import Path
 
 import lightning as L
@@ -12,6 +10,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from rlwg.data.loader import ResumableDataLoader
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
+from rlwg.files import atomic_file, atomic_write_text, remove_stale_temps
 
 EVAL_REGIMES = ("seen", "counterfactual", "unseen")
 
@@ -60,7 +59,8 @@ class SyntheticSequenceDataset(Dataset):
             key = json.dumps({"regime": regime, "split": split, **self.options}, sort_keys=True)
             self.cache = Path(cache_dir) / f"{regime}_{split}_{hashlib.sha1(key.encode()).hexdigest()[:12]}"
             self.cache.mkdir(parents=True, exist_ok=True)
-            (self.cache / "options.json").write_text(key)
+            remove_stale_temps(self.cache)
+            atomic_write_text(self.cache / "options.json", key)
 
     def __len__(self) -> int:
         return self.num_sequences
@@ -73,10 +73,10 @@ class SyntheticSequenceDataset(Dataset):
             return torch.load(path, weights_only=True)
         sample = sample_sequence(self.regime, self.split, index, device=self.device, **self.options)
         if path is not None:
-            # a name of this process and thread: several processes may render the same index at once
-            tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
-            torch.save(sample, tmp)
-            tmp.replace(path)  # atomic, so parallel workers never read a half-written file
+            # a temp of its own per writer (several processes may render the same index at once), renamed
+            # into place, so parallel workers never read a half-written file
+            with atomic_file(path, clean=False, sync=False) as tmp:
+                torch.save(sample, tmp)
         return sample
 
 
