@@ -6,10 +6,10 @@ honoured.
   (Lightning's default stages the bytes in ``$TMPDIR``); loading names the file when it is unreadable.
 - :class:`ResumeGuard` installs that IO, deletes the temps a killed run left in the checkpoint folders,
   rewrites every ``ModelCheckpoint``'s ``last.ckpt`` after each ``every_n_steps`` training steps whatever
-  its ``monitor`` (Lightning refreshes it only with a top-k save, so a run whose monitored value stops
-  improving would resume from an early step), and on resume applies the optimizer options the module
-  was given (``lr``, ``weight_decay``, ``betas``, ``eps``) to the restored optimizer: the run records and
-  uses one value.
+  its ``monitor``, and again after each validation (Lightning refreshes it only with a top-k save, so a
+  run whose monitored value stops improving would resume from an early step), and on resume applies the
+  optimizer options the module was given (``lr``, ``weight_decay``, ``betas``, ``eps``) to the restored
+  optimizer: the run records and uses one value.
 
 ``python -m rlwg.fit`` adds a ``ResumeGuard`` to every run whose config lists none.
 """
@@ -130,11 +130,19 @@ class ResumeGuard(Callback):
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
     ) -> None:
-        if trainer.global_step % self.every_n_steps:
-            return
+        if trainer.global_step % self.every_n_steps == 0:
+            self._refresh_last(trainer)
+
+    def on_validation_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not trainer.sanity_checking and trainer.state.fn == "fit":
+            self._refresh_last(trainer)  # the state after validation (the monitors' records included)
+
+    def _refresh_last(self, trainer: Trainer) -> None:
         for cb in _checkpoint_callbacks(trainer):
-            if not cb.save_last:
-                continue
+            if not cb.save_last or cb._last_global_step_saved == trainer.global_step:
+                continue  # off, or ModelCheckpoint itself has just written last.ckpt of this step
+            # ModelCheckpoint skips its top-k save at a step it believes saved: keep its bookkeeping
+            step_saved, file_saved = cb._last_global_step_saved, cb._last_checkpoint_saved
             candidates = cb._monitor_candidates(trainer)
             if cb.save_last == "link":  # a link would point at the newest top-k file, an older state
                 cb.last_model_path = cb.last_model_path or cb.format_checkpoint_name(
@@ -143,6 +151,7 @@ class ResumeGuard(Callback):
                 trainer.save_checkpoint(cb.last_model_path, cb.save_weights_only)
             else:
                 cb._save_last_checkpoint(trainer, candidates)
+            cb._last_global_step_saved, cb._last_checkpoint_saved = step_saved, file_saved
 
 
 def _checkpoint_callbacks(trainer: Trainer) -> list[ModelCheckpoint]:

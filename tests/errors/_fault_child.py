@@ -23,8 +23,6 @@ from torch.utils.data import TensorDataset
 from rlwg.data.loader import ResumableDataLoader
 from rlwg.training.checkpointing import ResumeGuard
 
-torch.set_num_threads(1)
-
 
 class Line(L.LightningModule):
     """Least squares of a 4 -> 1 linear map with AdamW; deterministic given the batches."""
@@ -131,6 +129,7 @@ if __name__ == "__main__":
     p.add_argument("--ckpt")
     p.add_argument("--lr", type=float, default=0.05)
     a = p.parse_args()
+    torch.set_num_threads(1)
     if a.what == "fit":
         fit(a.path, a.max_steps, a.kill_at, a.ckpt, a.lr)
     else:
