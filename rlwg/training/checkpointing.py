@@ -9,7 +9,9 @@ honoured.
   its ``monitor``, and again after each validation (Lightning refreshes it only with a top-k save, so a
   run whose monitored value stops improving would resume from an early step), and on resume applies the
   optimizer options the module was given (``lr``, ``weight_decay``, ``betas``, ``eps``) to the restored
-  optimizer: the run records and uses one value.
+  optimizer: the run records and uses one value. A resume whose train loader has another layout than the
+  checkpoint's (batch size, data set size, shuffle, seed, drop_last) is refused: the restored data
+  position would point at other samples.
 
 ``python -m rlwg.fit`` adds a ``ResumeGuard`` to every run whose config lists none.
 """
@@ -98,6 +100,8 @@ class ResumeGuard(Callback):
             raise ValueError(f"ResumeGuard every_n_steps must be an integer >= 1, got {every_n_steps!r}")
         self.every_n_steps = every_n_steps
         self._restored_hparams: dict | None = None
+        self._restored_layout: dict | None = None
+        self._layout: dict | None = None
 
     def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
         if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
@@ -114,7 +118,29 @@ class ResumeGuard(Callback):
     def on_load_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
         self._restored_hparams = dict(checkpoint.get("hyper_parameters") or {})
 
+    def state_dict(self) -> dict:
+        return {"train_loader": self._layout}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._restored_layout = state_dict.get("train_loader")
+
     def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._layout = _loader_layout(trainer.train_dataloader)
+        before, self._restored_layout = self._restored_layout, None
+        changed = {
+            k: (before[k], v)
+            for k, v in (self._layout or {}).items()
+            if k in (before or {}) and before[k] != v
+        }
+        if changed:
+            raise ValueError(
+                "--ckpt_path: the checkpoint's train loader had "
+                + ", ".join(f"{k} = {old!r}" for k, (old, _) in changed.items())
+                + ", this run's has "
+                + ", ".join(f"{k} = {new!r}" for k, (_, new) in changed.items())
+                + ": the restored data position would point at other samples; resume with the checkpoint's "
+                "data settings, or start a new run"
+            )
         if self._restored_hparams is None:
             return
         before, now = self._restored_hparams, pl_module.hparams
@@ -152,6 +178,21 @@ class ResumeGuard(Callback):
             else:
                 cb._save_last_checkpoint(trainer, candidates)
             cb._last_global_step_saved, cb._last_checkpoint_saved = step_saved, file_saved
+
+
+def _loader_layout(loader) -> dict | None:
+    """What a train loader's saved position (epoch, batches) means, for a plain or resumable DataLoader."""
+    if not isinstance(loader, torch.utils.data.DataLoader):
+        return None  # several loaders or an iterable of the user's own: nothing general to compare
+    layout = {"batch_size": loader.batch_size, "drop_last": loader.drop_last}
+    try:
+        layout["num_samples"] = len(loader.dataset)
+    except TypeError:  # an iterable data set
+        pass
+    for key in ("shuffle", "seed"):
+        if hasattr(loader.sampler, key):
+            layout[key] = getattr(loader.sampler, key)
+    return layout
 
 
 def _checkpoint_callbacks(trainer: Trainer) -> list[ModelCheckpoint]:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _fault_child import export, fit
 
 from rlwg.files import TEMP_TAG
 
@@ -24,14 +25,8 @@ def _env(tmpdir: Path) -> dict:
         **os.environ,
         "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
         "TMPDIR": str(tmpdir),
+        "TORCHINDUCTOR_CACHE_DIR": str(tmpdir.parent / "inductor"),  # else torch puts its cache in $TMPDIR
     }
-
-
-def _run(*args, tmpdir: Path, timeout=120) -> None:
-    env = _env(tmpdir)
-    command = [sys.executable, str(CHILD), *map(str, args)]
-    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout)
-    assert done.returncode == 0, done.stderr[-3000:]
 
 
 def _kill_when(marker: Path, *args, tmpdir: Path) -> None:
@@ -57,13 +52,13 @@ def _temps(folder: Path) -> list[Path]:
 
 def test_kill_during_a_checkpoint_write_then_resume_equals_the_uninterrupted_run(tmp_path):
     full, killed, tmpdir = tmp_path / "full", tmp_path / "killed", tmp_path / "tmpdir"
-    _run("fit", full, 6, tmpdir=tmpdir)
+    fit(full, 6, kill_at=None, ckpt=None, lr=0.05)  # the uninterrupted run, in this process
     _kill_when(killed / "stalled", "fit", killed, 6, "--kill-at", 5, tmpdir=tmpdir)
     ckpts = killed / "checkpoints"
     assert _temps(ckpts), "the kill should have hit the write of step 5's checkpoint"
     last = torch.load(ckpts / "last.ckpt", weights_only=False)  # whole: the previous step's
     assert last["global_step"] == 4
-    _run("fit", killed, 6, "--ckpt", ckpts / "last.ckpt", tmpdir=tmpdir)
+    fit(killed, 6, kill_at=None, ckpt=ckpts / "last.ckpt", lr=0.05)  # the next start: resume here
     a, b = torch.load(full / "final.pt"), torch.load(killed / "final.pt")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     assert not _temps(ckpts) and not list(tmpdir.iterdir())  # nothing staged in $TMPDIR either
@@ -75,13 +70,13 @@ def test_kill_during_an_export_then_export_again_equals_the_uninterrupted_export
     from rlwg.models import load_pretrained
 
     full, killed, tmpdir = tmp_path / "full" / "policy", tmp_path / "killed" / "policy", tmp_path / "tmpdir"
-    _run("export", full, tmpdir=tmpdir)
+    export(full, kill=False)  # the uninterrupted export, in this process
     _kill_when(Path(f"{killed}.stalled"), "export", killed, "--kill", tmpdir=tmpdir)
     assert _temps(killed.parent), "the kill should have hit the weights write"
     assert not killed.with_suffix(".safetensors").exists()  # no truncated file under the real name
     with pytest.raises(FileNotFoundError, match="no pretrained world model"):
         load_pretrained(killed)
-    _run("export", killed, tmpdir=tmpdir)
+    export(killed, kill=False)  # the next start: export again, here
     assert not _temps(killed.parent) and not list(tmpdir.iterdir())
     for suffix in (".safetensors", ".json"):
         assert full.with_suffix(suffix).read_bytes() == killed.with_suffix(suffix).read_bytes()

@@ -34,7 +34,7 @@ class HalvingLine(Line):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
-def _fit(root, max_steps, module, *, guard=True, ckpt_path=None, callbacks=()):
+def _fit(root, max_steps, module, *, guard=True, ckpt_path=None, callbacks=(), batch_size=2, seed=3):
     checkpoint = ModelCheckpoint(
         dirpath=root / "checkpoints", monitor="val/reward", mode="max", save_last=True
     )
@@ -51,7 +51,7 @@ def _fit(root, max_steps, module, *, guard=True, ckpt_path=None, callbacks=()):
         callbacks=[checkpoint, *([ResumeGuard()] if guard else []), *callbacks],
         default_root_dir=root,
     )
-    loader = ResumableDataLoader(data(), batch_size=2, shuffle=True, seed=3)
+    loader = ResumableDataLoader(data(), batch_size=batch_size, shuffle=True, seed=seed)
     trainer.fit(
         module, loader, val_dataloaders=ResumableDataLoader(data(), batch_size=2), ckpt_path=ckpt_path
     )
@@ -90,6 +90,16 @@ def test_a_new_lr_on_resume_is_applied_to_the_restored_optimizer(tmp_path, modul
     ckpt = tmp_path / "checkpoints" / "epoch=0-step=2.ckpt"
     _fit(tmp_path / "c", 3, unguarded, guard=False, ckpt_path=ckpt, callbacks=[lrs])
     assert lrs.start == [pytest.approx(0.04 * factor(2))]
+
+
+def test_a_resume_with_another_data_layout_is_refused(tmp_path):
+    _fit(tmp_path, 4, Line())
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    with pytest.raises(ValueError, match="train loader had batch_size = 2, this run's has batch_size = 3"):
+        _fit(tmp_path / "b", 8, Line(), ckpt_path=last, batch_size=3)
+    with pytest.raises(ValueError, match="had seed = 3, this run's has seed = 4"):
+        _fit(tmp_path / "c", 8, Line(), ckpt_path=last, seed=4)
+    _fit(tmp_path / "d", 8, Line(), ckpt_path=last)  # the same layout resumes
 
 
 def test_a_resume_checkpoint_is_checked_before_anything_is_written(tmp_path):
