@@ -144,6 +144,25 @@ def load_safetensors(path: str | os.PathLike) -> dict:
         ) from err
 
 
+def load_torch(path: str | os.PathLike, *, remedy: str = "write or download it again", **kwargs):
+    """``torch.load(path, **kwargs)``; a missing, truncated or corrupt file raises naming it + ``remedy``."""
+    import pickle
+    import zipfile
+
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        return torch.load(path, **kwargs)
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, pickle.UnpicklingError) as err:
+        raise ValueError(
+            f"{path} is not a readable torch file ({type(err).__name__}: {err}); it is truncated or corrupt: "
+            f"{remedy}"
+        ) from err
+
+
 def read_json(path: str | os.PathLike) -> dict:
     """A JSON object from ``path``; unreadable JSON raises naming the file."""
     import json

@@ -139,9 +139,9 @@ def load_world_model(spec: str, device: str | torch.device = "cpu") -> nn.Module
     path = Path(spec)
     if path.suffix != ".ckpt":
         return load_pretrained(spec, device=device)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} not found")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    from rlwg.files import load_torch
+
+    ckpt = load_torch(path, map_location="cpu", weights_only=False)
     if "world_model_config" in ckpt:
         # the module recorded the architecture and its constructor arguments (parametrisation too):
         # rebuild exactly that rather than guess a preset

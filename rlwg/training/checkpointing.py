@@ -19,8 +19,6 @@ honoured.
 from __future__ import annotations
 
 import os
-import zipfile
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -29,7 +27,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.utilities import rank_zero_info
 
-from rlwg.files import atomic_file, remove_stale_temps
+from rlwg.files import atomic_file, load_torch, remove_stale_temps
 
 __all__ = ["AtomicCheckpointIO", "ResumeGuard", "check_resume_checkpoint"]
 
@@ -38,11 +36,9 @@ __all__ = ["AtomicCheckpointIO", "ResumeGuard", "check_resume_checkpoint"]
 OPTIMIZER_OPTIONS = {"lr": "lr", "weight_decay": "weight_decay", "betas": "betas", "eps": "eps"}
 
 
-def _unreadable(path, err: BaseException) -> ValueError:
-    return ValueError(
-        f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); it is truncated or corrupt: "
-        "resume from another one (the ModelCheckpoint folder keeps last.ckpt and the top-k files)"
-    )
+RESUME_REMEDY = (
+    "resume from another checkpoint (the ModelCheckpoint folder keeps last.ckpt and the top-k files)"
+)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -55,12 +51,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             torch.save(checkpoint, tmp)
 
     def load_checkpoint(self, path, map_location=lambda storage, loc: storage, weights_only=None) -> dict:
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"checkpoint {path} does not exist")
-        try:
-            return super().load_checkpoint(path, map_location=map_location, weights_only=weights_only)
-        except (RuntimeError, EOFError, zipfile.BadZipFile, OSError) as err:
-            raise _unreadable(path, err) from err
+        return load_torch(path, remedy=RESUME_REMEDY, map_location=map_location, weights_only=weights_only)
 
 
 def check_resume_checkpoint(path: str | os.PathLike, module: LightningModule) -> None:
@@ -68,13 +59,7 @@ def check_resume_checkpoint(path: str | os.PathLike, module: LightningModule) ->
 
     Reads the file memory-mapped (cheap), before the trainer writes anything for the resumed run.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--ckpt_path {path} does not exist")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", mmap=True, weights_only=False)
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
-        raise _unreadable(path, err) from err
+    checkpoint = load_torch(path, remedy=RESUME_REMEDY, map_location="cpu", mmap=True, weights_only=False)
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint or "loops" not in checkpoint:
         raise ValueError(
             f"{path} is not a Lightning training checkpoint (no 'state_dict' / 'loops'); an exported "

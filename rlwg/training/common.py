@@ -105,7 +105,9 @@ def load_world_model(source: str | Path, *, use_ema: bool = True, device="cpu") 
 
     if not str(source).endswith(".ckpt"):
         return load_pretrained(source, device=device)
-    ckpt = torch.load(str(source), map_location="cpu", weights_only=False)
+    from rlwg.files import load_torch
+
+    ckpt = load_torch(source, map_location="cpu", weights_only=False)
     if "world_model_config" not in ckpt:
         raise ValueError(f"{source} is not an SFT checkpoint of rlwg (no 'world_model_config' entry)")
     config = ckpt["world_model_config"]

@@ -192,3 +192,29 @@ def test_evaluate_refuses_records_whose_settings_are_unknown(tmp_path):
     (out / "run.json").write_text("{half")
     with pytest.raises(SystemExit, match="run.json is not valid JSON"):
         main(["--out", str(out), "--checkpoints", "copy-x0", "--regimes", "seen", "--resume"])
+
+
+def test_a_corrupt_world_model_ckpt_names_its_path(tmp_path):
+    from rlwg.evaluation.methods import load_world_model as load_for_evaluation
+    from rlwg.training.common import load_world_model
+
+    ckpt = tmp_path / "sft.ckpt"
+    torch.save({"state_dict": {}, "world_model_config": {}}, ckpt)
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    for load in (load_world_model, load_for_evaluation):
+        with pytest.raises(ValueError, match=f"{ckpt} is not a readable torch file"):
+            load(str(ckpt))
+
+
+def test_a_corrupt_render_cache_entry_names_its_path(tmp_path):
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    dataset = SyntheticSequenceDataset("seen", "eval", 1, height=16, width=16, cache_dir=tmp_path)
+    dataset[0]
+    (entry,) = tmp_path.rglob("0000000.pt")
+    entry.write_bytes(entry.read_bytes()[:64])
+    with pytest.raises(
+        ValueError, match=f"{entry} is not a readable torch file .*delete it to render it again"
+    ):
+        dataset[0]
+    assert not [p for p in tmp_path.rglob("*") if TEMP_TAG in p.name]

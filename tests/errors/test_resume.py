@@ -110,11 +110,11 @@ def test_a_resume_checkpoint_is_checked_before_anything_is_written(tmp_path):
     broken.write_bytes(good.read_bytes()[:300])
     for path, message in [
         (tmp_path / "missing.ckpt", "missing.ckpt does not exist"),
-        (broken, f"{broken} is not a readable checkpoint .*truncated or corrupt"),
+        (broken, f"{broken} is not a readable torch file .*: resume from another checkpoint"),
     ]:
         with pytest.raises((FileNotFoundError, ValueError), match=message):
             check_resume_checkpoint(path, Line())
-    with pytest.raises(ValueError, match=f"{broken} is not a readable checkpoint"):
+    with pytest.raises(ValueError, match=f"{broken} is not a readable torch file"):
         AtomicCheckpointIO().load_checkpoint(broken)
     weights_only = tmp_path / "weights.ckpt"
     torch.save({"state_dict": Line().state_dict()}, weights_only)
@@ -143,6 +143,6 @@ def test_the_fit_cli_refuses_a_broken_ckpt_path_before_writing_a_logger_folder(t
         f"--trainer.logger.save_dir={tmp_path / 'runs'}",
         f"--ckpt_path={broken}",
     ]
-    with pytest.raises(ValueError, match=f"{broken} is not a readable checkpoint"):
+    with pytest.raises(ValueError, match=f"{broken} is not a readable torch file"):
         main(args)
     assert not (tmp_path / "runs").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["broken.ckpt"]

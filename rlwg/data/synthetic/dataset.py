@@ -10,7 +10,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from rlwg.data.loader import ResumableDataLoader
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
-from rlwg.files import atomic_file, atomic_write_text, remove_stale_temps
+from rlwg.files import atomic_file, atomic_write_text, load_torch, remove_stale_temps
 
 EVAL_REGIMES = ("seen", "counterfactual", "unseen")
 
@@ -70,7 +70,9 @@ class SyntheticSequenceDataset(Dataset):
             raise IndexError(f"index {index} out of range for {self.num_sequences} sequences")
         path = self.cache / f"{index:07d}.pt" if self.cache is not None else None
         if path is not None and path.exists():
-            return torch.load(path, weights_only=True)
+            return load_torch(
+                path, remedy=f"delete it to render it again (or the cache {self.cache})", weights_only=True
+            )
         sample = sample_sequence(self.regime, self.split, index, device=self.device, **self.options)
         if path is not None:
             # a temp of its own per writer (several processes may render the same index at once), renamed
