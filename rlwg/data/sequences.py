@@ -73,8 +73,8 @@ def write_sequence(
     images = _to_uint8_hwc(frames)  # (N, H, W, 3)
     N, H, W, _ = images.shape
     R, t, K = (_as_float64(x, name) for x, name in ((R, "R"), (t, "t"), (K, "K")))
-    if timestamps is None and fps is not None:
-        _check_fps(fps)
+    if fps is not None:
+        _check_fps(fps)  # before it divides the default timestamps
     if timestamps is None:
         timestamps = np.arange(N) / (fps if fps else 1.0)
     timestamps = _as_float64(timestamps, "timestamps")
@@ -116,6 +116,8 @@ def _write_files(folder: Path, images, R, t, K, timestamps, depth, fps, frames_f
 def _to_uint8_hwc(frames) -> np.ndarray:
     x = frames.detach().cpu().numpy() if isinstance(frames, Tensor) else np.asarray(frames)
     if x.ndim == 4 and x.shape[1] == 3 and x.dtype != np.uint8:
+        if not np.isfinite(x).all():
+            raise ValueError("frames hold NaN or inf; frames are (N, 3, H, W) floats in [0, 1]")
         return (np.clip(x, 0.0, 1.0).transpose(0, 2, 3, 1) * 255 + 0.5).astype(np.uint8)
     if x.ndim == 4 and x.shape[-1] == 3 and x.dtype == np.uint8:
         return x
@@ -179,8 +181,6 @@ def _check_write_arguments(folder: Path, N: int, H: int, W: int, depth, fps, met
     """What ``write_sequence`` checks beyond the poses; returns meta.json's content without the frame keys."""
     if N < 1 or H < 1 or W < 1:
         raise ValueError(f"frames must hold at least one frame of at least 1 x 1 pixels, got {(N, H, W)}")
-    if fps is not None:
-        _check_fps(fps)
     if depth is not None and depth.shape != (N, H, W):
         raise ValueError(f"depth must have shape (N, H, W) = {(N, H, W)}, got {depth.shape}")
     meta = dict(meta or {})

@@ -19,26 +19,15 @@ from torch import Tensor
 
 from rlwg.evaluators.protocols import GeometryEstimate
 from rlwg.geometry import consecutive_relative_poses
-from rlwg.ops import dtri_counts, so3_geodesic
+from rlwg.ops import so3_geodesic
+from rlwg.rewards.functional import dtri_reward
 
 
 def self_dtri(est: GeometryEstimate, gamma: float = 0.03) -> Tensor:
-    """Mean over consecutive pairs of DTRI with the estimate's own depths, poses and K: ``(B,)``."""
-    B, T, H, W = est.depth.shape
-    R_rel, t_rel = consecutive_relative_poses(est.R, est.t)  # (B, T-1, 3, 3), (B, T-1, 3)
-    inl, val = dtri_counts(
-        est.depth[:, :-1].reshape(-1, H, W).float(),
-        est.depth[:, 1:].reshape(-1, H, W).float(),
-        R_rel.reshape(-1, 3, 3).float(),
-        t_rel.reshape(-1, 3).float(),
-        est.K[:, :-1].reshape(-1, 3, 3).float(),
-        est.K[:, 1:].reshape(-1, 3, 3).float(),
-        gamma=gamma,
-    )  # (B(T-1),) each
-    ratio = torch.where(
-        val > 0, inl.double() / val.clamp_min(1).double(), torch.zeros_like(val, dtype=torch.double)
-    )
-    return ratio.view(B, T - 1).mean(1).float()
+    """The DTRI reward of the estimate's own depths, poses and K: ``(B,)``, NaN where a pair has no valid
+    pixel (no evidence)."""
+    R_rel, t_rel = consecutive_relative_poses(est.R.float(), est.t.float())  # (B, T-1, 3, 3), (B, T-1, 3)
+    return dtri_reward(est.depth.float(), R_rel, t_rel, est.K.float(), gamma=gamma)  # (B,)
 
 
 def geometry_errors(
@@ -57,7 +46,10 @@ def geometry_errors(
     rel = torch.where(
         ok, (d_est - depth).abs() / depth.clamp_min(1e-6), torch.zeros_like(depth)
     )  # (B, T, H, W)
-    absrel = rel.sum((1, 2, 3)) / ok.sum((1, 2, 3)).clamp_min(1)  # (B,)
+    count = ok.sum((1, 2, 3))  # (B,)
+    absrel = torch.where(
+        count > 0, rel.sum((1, 2, 3)) / count.clamp_min(1), float("nan")
+    )  # (B,) NaN: no evidence
     return {
         "rot_err_last_deg": rot,
         "trans_err_last_frac": trans,
@@ -69,6 +61,7 @@ def geometry_errors(
 
 
 def summarize(errors: Mapping[str, Tensor]) -> dict[str, float]:
-    """Medians of the per-clip rotation and translation errors, means of AbsRel, DTRI and valid."""
+    """Medians of the per-clip rotation and translation errors, means of AbsRel, DTRI and valid, each over the
+    clips with evidence (a NaN clip, no valid pixel, is left out; ``depth_coverage`` says how many)."""
     median = {"rot_err_last_deg", "trans_err_last_frac"}
-    return {k: float(v.median() if k in median else v.mean()) for k, v in errors.items()}
+    return {k: float(v.nanmedian() if k in median else v.nanmean()) for k, v in errors.items()}

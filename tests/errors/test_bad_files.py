@@ -118,6 +118,7 @@ def _nan_at(shape, index):
         ({}, {"depth": np.ones((N, H, W + 1))}, r"depth must have shape \(N, H, W\)"),
         ({}, {"meta": {"num_frames": 99}}, r"meta must not set \['num_frames'\]"),
         ({}, {"meta": {"when": object()}}, "meta must be JSON-serialisable"),
+        ({"frames": np.full((N, 3, H, W), np.nan)}, {}, "frames hold NaN or inf"),
     ],
 )
 def test_write_sequence_checks_everything_before_writing_anything(tmp_path, overrides, kwargs, message):
