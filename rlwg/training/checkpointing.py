@@ -19,6 +19,7 @@ honoured.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -31,11 +32,9 @@ from rlwg.files import atomic_file, load_torch, remove_stale_temps
 
 __all__ = ["AtomicCheckpointIO", "ResumeGuard", "check_resume_checkpoint"]
 
-# Optimizer options a checkpoint's optimizer state carries (so a restored optimizer would keep the old
-# value): the module's hyperparameter name -> the param-group key.
-OPTIMIZER_OPTIONS = {"lr": "lr", "weight_decay": "weight_decay", "betas": "betas", "eps": "eps"}
-
-
+# Optimizer options the restored optimizer state carries (so it would keep the checkpoint's value), each
+# both a module hyperparameter and a param-group key.
+OPTIMIZER_OPTIONS = ("lr", "weight_decay", "betas", "eps")
 RESUME_REMEDY = (
     "resume from another checkpoint (the ModelCheckpoint folder keeps last.ckpt and the top-k files)"
 )
@@ -57,8 +56,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
 def check_resume_checkpoint(path: str | os.PathLike, module: LightningModule) -> None:
     """Raise, naming ``path``, unless it is a readable Lightning checkpoint whose weights fit ``module``.
 
-    Reads the file memory-mapped (cheap), before the trainer writes anything for the resumed run.
+    Reads the file memory-mapped (cheap), before the trainer writes anything for the resumed run. A folder
+    (a distributed checkpoint of ``ModelParallelStrategy``) is left to Lightning's own checks.
     """
+    if Path(path).is_dir():
+        return
     checkpoint = load_torch(path, remedy=RESUME_REMEDY, map_location="cpu", mmap=True, weights_only=False)
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint or "loops" not in checkpoint:
         raise ValueError(
@@ -130,9 +132,9 @@ class ResumeGuard(Callback):
             return
         before, now = self._restored_hparams, pl_module.hparams
         self._restored_hparams = None
-        for name, key in OPTIMIZER_OPTIONS.items():
+        for name in OPTIMIZER_OPTIONS:
             if name in before and name in now and _differ(before[name], now[name]):
-                _apply(trainer, key, before[name], now[name])
+                _apply(trainer, name, before[name], now[name])
                 rank_zero_info(
                     f"resumed with {name} = {now[name]!r} (the checkpoint's run used {before[name]!r}): "
                     "applied to the restored optimizer"
