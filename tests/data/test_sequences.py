@@ -135,7 +135,7 @@ def test_malformed_folders_raise_clear_errors(tmp_path, clip):
 
 @pytest.mark.parametrize(
     "field, pattern",
-    [("t", "t holds NaN or inf"), ("K", "K holds NaN or inf"), ("focal", "zero focal length"),
+    [("t", "t holds NaN or inf"), ("K", "K holds NaN or inf"), ("focal", "focal lengths"),
      ("timestamps", "timestamps")],
 )  # fmt: skip
 def test_non_finite_translations_intrinsics_and_timestamps_are_refused(tmp_path, clip, field, pattern):
