@@ -36,11 +36,17 @@ from rlwg.diffusion import NOISE_FORMS, Trajectory, recompute_transition, rollou
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
-from rlwg.training.common import build_adamw, load_world_model, world_model_config
+from rlwg.training.common import (
+    build_adamw,
+    check_choice,
+    check_number,
+    load_world_model,
+    raise_bad_options,
+    world_model_config,
+)
 from rlwg.training.grpo_loss import (
     KL_FORMS,
     GRPOStepLoss,
-    num_trained_steps,
     trained_steps,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
@@ -804,65 +810,52 @@ def _mix(*parts: int) -> int:
 
 
 def _check_options(args: dict[str, Any]) -> None:
-    """Every option checked at construction, before any model, logger or loader is built."""
-
-    def positive_int(name: str, minimum: int = 1) -> None:
-        v = args[name]
-        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-            raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
-
-    def finite(name: str, low: float, *, low_open: bool) -> None:
-        v = args[name]
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-        ok = ok and (v > low if low_open else v >= low)
-        if not ok:
-            raise ValueError(f"{name} must be a finite number {'>' if low_open else '>='} {low}, got {v!r}")
-
-    positive_int("num_steps")
-    positive_int("val_group_size")
-    num_trained_steps(args["num_steps"], args["timestep_fraction"])  # checks timestep_fraction
-    if args["noise_form"] not in NOISE_FORMS:
-        raise ValueError(f"noise_form must be one of {NOISE_FORMS}, got {args['noise_form']!r}")
-    if args["kl_form"] not in KL_FORMS:
-        raise ValueError(f"kl_form must be one of {KL_FORMS}, got {args['kl_form']!r}")
-    if args["advantage_source"] not in ADVANTAGE_SOURCES:
-        raise ValueError(
-            f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {args['advantage_source']!r}"
-        )
-    finite("lr", 0.0, low_open=False)  # 0: rollouts and rewards without moving the policy (probes)
-    finite("clip_range", 0.0, low_open=True)
-    finite("shift", 0.0, low_open=True)
-    finite("weight_decay", 0.0, low_open=False)
-    finite("cfg_scale", 0.0, low_open=False)
-    if args["adv_clip_max"] is not None:
-        finite("adv_clip_max", 0.0, low_open=True)
-    if args["max_grad_norm"] is not None:
-        finite("max_grad_norm", 0.0, low_open=True)
-    if args["sample_batch_size"] is not None:
-        positive_int("sample_batch_size")
-    if args["group_size"] < 2:
-        raise ValueError(
-            f"group_size must be >= 2 (a group advantage needs several rollouts), got {args['group_size']}"
-        )
-    if args["inner_epochs"] < 1:
-        raise ValueError(f"inner_epochs must be >= 1, got {args['inner_epochs']}")
-    finite("kl_beta", 0.0, low_open=False)
-    if not args["unreadable_weight"] >= 0:
-        raise ValueError(f"unreadable_weight must be >= 0, got {args['unreadable_weight']}")
-    if args["reference_device"] not in ("same", "cpu"):
-        raise ValueError(f"reference_device must be 'same' or 'cpu', got {args['reference_device']!r}")
+    """Every option checked at construction, before any model, logger or loader is built: one
+    ``ValueError`` listing each bad option on its own line."""
+    n = check_number
+    betas = args["betas"]
+    betas_ok = isinstance(betas, (tuple, list)) and len(betas) == 2
+    problems = {
+        "group_size": n(args["group_size"], low=2, integer=True),
+        "num_steps": n(args["num_steps"], low=1, integer=True),
+        "inner_epochs": n(args["inner_epochs"], low=1, integer=True),
+        "val_group_size": n(args["val_group_size"], low=1, integer=True),
+        "noise_period": n(args["noise_period"], low=1, integer=True, allow_none=True),
+        "micro_batch_size": n(args["micro_batch_size"], low=1, integer=True, allow_none=True),
+        "sample_batch_size": n(args["sample_batch_size"], low=1, integer=True, allow_none=True),
+        "seed": n(args["seed"], low=0, integer=True),
+        "start_iteration": n(args["start_iteration"], low=0, integer=True),
+        "timestep_fraction": n(args["timestep_fraction"], low=0, high=1, low_open=True),
+        "shift": n(args["shift"], low=0, low_open=True),
+        "clip_range": n(args["clip_range"], low=0, low_open=True),
+        "eps": n(args["eps"], low=0, low_open=True),
+        # lr 0: rollouts and rewards without moving the policy (probes)
+        "lr": n(args["lr"], low=0),
+        "adv_clip_max": n(args["adv_clip_max"], low=0, low_open=True, allow_none=True),
+        "max_grad_norm": n(args["max_grad_norm"], low=0, low_open=True, allow_none=True),
+        "kl_beta": n(args["kl_beta"], low=0),
+        "unreadable_weight": n(args["unreadable_weight"], low=0),
+        "weight_decay": n(args["weight_decay"], low=0),
+        "cfg_scale": n(args["cfg_scale"], low=0),
+        "betas": None
+        if betas_ok and all(n(b, low=0, high=1, high_open=True) is None for b in betas)
+        else f"must be two numbers in [0, 1), got {betas!r}",
+        "noise_form": check_choice(args["noise_form"], NOISE_FORMS),
+        "kl_form": check_choice(args["kl_form"], KL_FORMS),
+        "advantage_source": check_choice(args["advantage_source"], ADVANTAGE_SOURCES),
+        "timestep_selection": check_choice(args["timestep_selection"], ("first", "random")),
+        "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
+    }
+    eta = args["eta"]
+    problems["eta"] = n(eta, low=0, high=1, low_open=True) and (
+        f"must lie in (0, 1], got {eta!r}: GRPO needs a stochastic sampler (eta = 0 is the ODE)"
+    )
+    raise_bad_options("GRPOModule", problems)
     if args["lora"] is not None and args["reference_device"] != "same":
         raise ValueError(
             "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
             "with its adapters off (no copy), so leave reference_device at 'same'"
         )
-    if args["timestep_selection"] not in ("first", "random"):
-        raise ValueError(
-            f"timestep_selection must be 'first' or 'random', got {args['timestep_selection']!r}"
-        )
-    start = args["start_iteration"]
-    if isinstance(start, bool) or not isinstance(start, int) or start < 0:
-        raise ValueError(f"start_iteration must be an integer >= 0, got {start!r}")
     if args["reference_model"] is not None:
         if args["kl_beta"] == 0:
             raise ValueError(
@@ -874,14 +867,6 @@ def _check_options(args: dict[str, Any]) -> None:
                 "reference_model with lora is not supported: with LoRA the reference is the policy with "
                 "its adapters off; continue a LoRA run from its Lightning checkpoint, or train fully"
             )
-    if args["noise_period"] is not None and args["noise_period"] < 1:
-        raise ValueError(f"noise_period must be >= 1 or None, got {args['noise_period']}")
-    if args["micro_batch_size"] is not None:
-        positive_int("micro_batch_size")
-    if not 0.0 <= args["eta"] <= 1.0 or args["eta"] == 0.0:
-        raise ValueError(
-            f"eta must lie in (0, 1], got {args['eta']}: GRPO needs a stochastic sampler (eta = 0 is the ODE)"
-        )
 
 
 def _concat(parts: Sequence[Trajectory]) -> Trajectory:
