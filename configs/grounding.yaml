@@ -13,8 +13,8 @@
 # steps at eta 1, the first 60 % (6) trained. Settings from the paper's Table 5 where it lists them:
 # G = 8, AdamW (0.1, (0.9, 0.99), 1e-8), bf16, cfg 0. Not in the paper's table, chosen here:
 # clip 1e-4 and KL beta 0.04 with the KL in Flow-GRPO's per-step form (kl_form flow_grpo), the peer
-# these values come from; under the exact transition KL the same beta anchors 4-112x harder on this
-# schedule (rlwg.training.grpo_loss). lr 5e-5, half the paper's 1e-4, for the small world model.
+# these values come from; under the exact transition KL the same beta anchors 12-28x harder over the
+# 6 trained steps of this schedule (rlwg.training.grpo_loss). lr 5e-5, half the paper's 1e-4.
 # The fast path (benchmarks/results/grpo_throughput.md): every context in one sampler call, one update
 # forward per trained step, compiled blocks, only frame 0 of each context rendered.
 seed_everything: 0

@@ -17,8 +17,8 @@ The KL term's scale (``kl_form``). Both transitions are Gaussians with the sampl
 - ``"transition"``: that exact KL of the two one-step transition densities (per element mean);
 - ``"flow_grpo"``: Flow-GRPO's ``kl_loss`` (``train_sd3.py``), which divides by ``2 sigma_t^2`` with no
   ``dt``: ``|dt|`` times the exact KL. On the paper's 35-step shift-3 schedule ``1 / |dt|`` is 39-103 over
-  the 21 trained steps, so a ``beta`` taken from Flow-GRPO (0.04) weighs the KL 39-103 times harder
-  under ``"transition"`` than it does there.
+  the 21 trained steps (12-28 over the first 6 of a 10-step one), so a ``beta`` taken from Flow-GRPO
+  (0.04) weighs the KL that many times harder under ``"transition"`` than it does there.
 
 ``beta_transition = beta_flow_grpo * |dt|`` gives the same term; ``kl_beta`` always multiplies the form
 chosen, and both forms are logged.
