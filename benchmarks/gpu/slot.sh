@@ -12,11 +12,14 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --tar
 T0=$(date +%s)
 SLOT_S=${SLOT_S:-570}        # seconds this script may take in all (the call's limit less the transfers)
 THROUGHPUT=${THROUGHPUT:-1}
+TP_ITERS=${TP_ITERS:-3}      # timed iterations per path
+TP_WARMUP=${TP_WARMUP:-2}    # untimed first iterations (compilation)
+TP_TIMEOUT=${TP_TIMEOUT:-200}
 EXTRA=${EXTRA:-}
 mkdir -p $OUT
 if [ "$THROUGHPUT" = 1 ]; then
-  timeout 200 python3 benchmarks/grpo_throughput.py --size grounding --device cuda --paths today,fast \
-    --iters 3 --warmup 2 --workers 2 --out $OUT/grpo_throughput_cuda.json > $OUT/throughput.log 2>&1
+  timeout $TP_TIMEOUT python3 benchmarks/grpo_throughput.py --size grounding --device cuda --paths today,fast \
+    --iters $TP_ITERS --warmup $TP_WARMUP --workers 2 --out $OUT/grpo_throughput_cuda.json > $OUT/throughput.log 2>&1
   rc=$?
   tail -n 12 $OUT/throughput.log
   if [ $rc -ne 0 ]; then
