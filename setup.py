@@ -2,20 +2,23 @@
 
 A CPU build always; a CUDA build when a CUDA toolkit is found and either a GPU is visible or
 ``FORCE_CUDA=1`` is set (``TORCH_CUDA_ARCH_LIST`` picks the targets, e.g. ``9.0`` for the H100).
-``MAX_JOBS`` is honoured by torch's ninja build. Without a build, ``rlwg.ops`` compiles ``csrc/``
+``MAX_JOBS`` is honoured by torch's ninja build; ``RLWG_BUILD_EXT=0`` builds no extension (a pure
+Python package, e.g. for a quick wheel). Without a build, ``rlwg.ops`` compiles ``csrc/``
 on first import (see ``rlwg/ops/_loader.py``) or falls back to the PyTorch reference.
 """
 
 import glob
 import os
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 
 def _extensions():
     import torch
     from torch.utils.cpp_extension import CUDA_HOME, CppExtension, CUDAExtension
 
+    if os.environ.get("RLWG_BUILD_EXT", "1") == "0":
+        return []
     cpp = sorted(glob.glob(os.path.join("csrc", "*.cpp")) + glob.glob(os.path.join("csrc", "cpu", "*.cpp")))
     cu = sorted(glob.glob(os.path.join("csrc", "cuda", "*.cu")))
     if not cpp:
@@ -52,4 +55,12 @@ def _cmdclass():
     return {"build_ext": BuildExtension.with_options(use_ninja=True)}
 
 
-setup(ext_modules=_extensions(), cmdclass=_cmdclass())
+# configs/ is the source of the shipped configs (the README and CI use configs/NAME.yaml from a clone);
+# a wheel carries them as rlwg/configs, where `python -m rlwg.fit --config NAME` finds them.
+setup(
+    packages=[*find_packages(include=["rlwg*"]), "rlwg.configs"],
+    package_dir={"rlwg.configs": "configs"},
+    package_data={"rlwg": ["weights/*.safetensors", "weights/*.json"], "rlwg.configs": ["*.yaml"]},
+    ext_modules=_extensions(),
+    cmdclass=_cmdclass(),
+)

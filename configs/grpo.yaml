@@ -26,24 +26,30 @@ trainer:
   limit_val_batches: 1
   num_sanity_val_steps: 0
   enable_model_summary: false
+  # every output goes under default_root_dir (--trainer.default_root_dir DIR moves them all); a rerun
+  # into the same folder replaces checkpoints/last.ckpt (the README's resume path), with a warning
   default_root_dir: runs/grpo
+  enable_progress_bar: true
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args:
-        save_dir: runs/grpo
+        save_dir: ${trainer.default_root_dir}
         name: csv
     - class_path: lightning.pytorch.loggers.TensorBoardLogger
       init_args:
-        save_dir: runs/grpo
+        save_dir: ${trainer.default_root_dir}
         name: tensorboard
   callbacks:
+    # one bar over the max_steps iterations with the reward and KL, and a line per iteration's phases
+    - class_path: rlwg.training.callbacks.IterationProgressBar
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        dirpath: runs/grpo/checkpoints
+        dirpath: ${trainer.default_root_dir}/checkpoints
         filename: "grpo-{step}"
         monitor: val/reward
         mode: max
         save_last: true
+        enable_version_counter: false
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:
         # an SFT model's rollouts may fail the evaluator's check already (the first shipped one: about

@@ -1,15 +1,70 @@
-"""``python -m rlwg.fit --config CONFIG.yaml``: the training entry point for every stage.
+"""``python -m rlwg.fit --config CONFIG``: the training entry point for every stage.
 
 One LightningCLI for SFT, GRPO and the evaluator: the config names the LightningModule and the
 LightningDataModule by ``class_path``/``init_args`` (subclass mode), and the Trainer, strategy,
 loggers and callbacks come from the same file. Unknown or ill-typed keys are rejected by
 jsonargparse with the offending key's name.
+
+``CONFIG`` is a path (``configs/grpo.yaml``) or the bare name of a shipped config (``grpo``, ``sft``,
+``evaluator``, ...: the files of the repository's ``configs/``, installed with the package as
+``rlwg/configs``), so a pip install without a clone can run them. Configs are read in jsonargparse's
+``omegaconf+`` mode: ``${trainer.default_root_dir}`` in a value is resolved after the command line,
+so ``--trainer.default_root_dir DIR`` moves the logs, checkpoints and exports derived from it.
 """
 
 from __future__ import annotations
 
+import importlib
+import sys
+from pathlib import Path
+
 from lightning.pytorch import LightningDataModule, LightningModule
+from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.utilities import rank_zero_warn
+
+CONFIG_SUFFIXES = (".yaml", ".yml")
+
+
+def shipped_config_dir() -> Path | None:
+    """Where the shipped configs are: a wheel's ``rlwg/configs``, else the source tree's ``configs/``."""
+    here = Path(__file__).resolve().parent
+    for folder in (here / "configs", here.parent / "configs"):  # installed; a clone or editable install
+        if folder.is_dir():
+            return folder
+    return None
+
+
+def shipped_configs() -> list[str]:
+    folder = shipped_config_dir()
+    return sorted(p.stem for p in folder.glob("*.yaml")) if folder is not None else []
+
+
+def resolve_config(spec: str) -> str:
+    """``spec`` as given when it is a file, else the shipped config of that name (``grpo``, ``grpo.yaml``)."""
+    if Path(spec).is_file():
+        return spec
+    name = Path(spec).name
+    stem = name[: -len(Path(name).suffix)] if name.endswith(CONFIG_SUFFIXES) else name
+    folder = shipped_config_dir()
+    candidate = folder / f"{stem}.yaml" if folder is not None else None
+    # a bare name, or the README's configs/NAME.yaml run outside a clone
+    if candidate is not None and candidate.is_file() and Path(spec).parent in (Path("."), Path("configs")):
+        return str(candidate)
+    raise SystemExit(
+        f"rlwg.fit: --config {spec!r} is neither a file nor a shipped config; "
+        f"shipped configs: {', '.join(shipped_configs()) or 'none found'}"
+    )
+
+
+def _with_resolved_configs(args: list[str]) -> list[str]:
+    out = list(args)
+    for i, arg in enumerate(out):
+        if arg == "--config" and i + 1 < len(out):
+            out[i + 1] = resolve_config(out[i + 1])
+        elif arg.startswith("--config="):
+            out[i] = "--config=" + resolve_config(arg.split("=", 1)[1])
+    return out
 
 
 class RLWGCLI(LightningCLI):
@@ -21,8 +76,45 @@ class RLWGCLI(LightningCLI):
             help="Resume from this Lightning checkpoint (optimizer, RNG and data position included).",
         )
 
+    def before_instantiate_classes(self) -> None:
+        # a config's progress bar callback yields to --trainer.enable_progress_bar false (which
+        # Lightning would otherwise refuse beside a progress bar callback)
+        trainer = self.config.get("trainer")
+        if trainer is None or trainer.get("enable_progress_bar") is not False:
+            return
+        callbacks = trainer.get("callbacks") or []
+        trainer["callbacks"] = [cb for cb in callbacks if not _is_progress_bar(cb)]
+
+
+def _is_progress_bar(callback) -> bool:
+    from lightning.pytorch.callbacks import ProgressBar
+
+    path = getattr(callback, "class_path", None)
+    if not isinstance(path, str):
+        return isinstance(callback, ProgressBar)
+    module, _, name = path.rpartition(".")
+    cls = getattr(importlib.import_module(module), name, None)
+    return isinstance(cls, type) and issubclass(cls, ProgressBar)
+
+
+def _warn_on_earlier_run(cli: RLWGCLI) -> None:
+    """A fresh run into a folder that holds an earlier run's checkpoints replaces its ``last.ckpt``."""
+    if cli.config.get("ckpt_path"):
+        return
+    for cb in cli.trainer.callbacks:
+        if isinstance(cb, ModelCheckpoint) and cb.dirpath and Path(cb.dirpath).is_dir():
+            old = sorted(p.name for p in Path(cb.dirpath).glob("*.ckpt"))
+            if old:
+                rank_zero_warn(
+                    f"{cb.dirpath} holds checkpoints of an earlier run ({', '.join(old[:4])}"
+                    f"{', ...' if len(old) > 4 else ''}); this run writes over them. For a separate run "
+                    "pass --trainer.default_root_dir DIR; to continue that one, --ckpt_path "
+                    f"{Path(cb.dirpath) / 'last.ckpt'}"
+                )
+
 
 def main(args: list[str] | None = None) -> RLWGCLI:
+    args = _with_resolved_configs(sys.argv[1:] if args is None else args)
     cli = RLWGCLI(
         LightningModule,
         LightningDataModule,
@@ -31,8 +123,13 @@ def main(args: list[str] | None = None) -> RLWGCLI:
         run=False,
         args=args,
         save_config_kwargs={"overwrite": True},
-        parser_kwargs={"prog": "python -m rlwg.fit", "description": __doc__.splitlines()[0]},
+        parser_kwargs={
+            "prog": "python -m rlwg.fit",
+            "description": __doc__.splitlines()[0],
+            "parser_mode": "omegaconf+",
+        },
     )
+    _warn_on_earlier_run(cli)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=cli.config.get("ckpt_path"))
     return cli
 

@@ -1,4 +1,7 @@
-"""Callbacks of GRPO post-training: the collapse guard and the before/after table.
+"""Callbacks of post-training: progress, the collapse guard, the before/after table, the rollout strip.
+
+``IterationProgressBar`` is Lightning's tqdm bar counted in optimizer steps (GRPO iterations) of
+``max_steps`` instead of batches of an epoch, with a line per iteration (reward, KL, phase times).
 
 ``CollapseGuard`` watches the paper's failure modes (appendix "Failure Modes"): visual noise grows
 until the 3D evaluator stops reading the rollouts (``invalid_ratio`` rises), the video reward
@@ -15,11 +18,133 @@ from collections.abc import Sequence
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
-__all__ = ["BeforeAfterTable", "CollapseGuard", "RolloutStrip", "format_table", "rollout_figure"]
+__all__ = [
+    "BeforeAfterTable",
+    "CollapseGuard",
+    "IterationProgressBar",
+    "RolloutStrip",
+    "describe_outputs",
+    "format_table",
+    "rollout_figure",
+]
+
+GRPO_LINE_METRICS = {"reward": "reward/sum/mean", "KL": "kl_ref", "unreadable": "invalid_ratio"}
+
+
+def describe_outputs(trainer: Trainer) -> list[str]:
+    """Where a run writes: the checkpoint folder (last and best files once written) and each logger's folder."""
+    lines = []
+    cb = trainer.checkpoint_callback
+    if isinstance(cb, ModelCheckpoint):
+        lines.append(
+            f"checkpoints: {cb.dirpath} (last: {cb.last_model_path or '-'}, best: {cb.best_model_path or '-'})"
+        )
+    for logger in trainer.loggers:
+        kind = {CSVLogger: "CSV", TensorBoardLogger: "TensorBoard"}.get(type(logger), type(logger).__name__)
+        lines.append(f"{kind} logs: {logger.log_dir}")
+    return lines
+
+
+def _scalar(value) -> float | None:
+    value = torch.as_tensor(value)
+    return float(value) if value.numel() == 1 else None
+
+
+class IterationProgressBar(TQDMProgressBar):
+    """One tqdm bar over the run's ``max_steps`` optimizer steps (GRPO iterations), not per epoch.
+
+    Lightning's bar restarts every epoch and counts batches, which reads ``Epoch 3/-2`` for a run
+    bounded by ``max_steps`` whose epoch is one batch. This bar counts ``trainer.global_step`` against
+    ``max_steps`` (no total when only ``max_time`` bounds the run) with the module's progress-bar
+    metrics beside it, and every ``every_n`` steps writes a line with ``line_metrics`` (label ->
+    logged key; default GRPO's reward, KL and unreadable share) and the phase times the module logs
+    as ``sec/<phase>``. It prints where the run writes at the start and, unless a
+    :class:`BeforeAfterTable` does it, at the end.
+    """
+
+    def __init__(
+        self,
+        every_n: int = 1,
+        line_metrics: dict[str, str] | None = None,
+        refresh_rate: int = 1,
+        leave: bool = True,
+    ) -> None:
+        if every_n < 0:
+            raise ValueError(f"every_n must be >= 0 (0: no lines), got {every_n}")
+        super().__init__(refresh_rate=refresh_rate, leave=False)
+        self.every_n = every_n
+        self.line_metrics = dict(GRPO_LINE_METRICS if line_metrics is None else line_metrics)
+        self._keep = leave
+
+    def _total(self, trainer: Trainer) -> int | None:
+        return trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else None
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        bound = f"{trainer.max_steps} iterations" if self._total(trainer) else "until max_time"
+        self.print_line(
+            f"[rlwg] training {type(pl_module).__name__} for {bound}, from iteration {trainer.global_step}"
+        )
+        for line in describe_outputs(trainer):
+            self.print_line(f"[rlwg] {line}")
+        self.train_progress_bar = self.init_train_tqdm()
+        self.train_progress_bar.leave = self._keep
+        self.train_progress_bar.reset(total=self._total(trainer))
+        self.train_progress_bar.n = trainer.global_step
+        self.train_progress_bar.set_description("iteration")
+        self.train_progress_bar.refresh()
+
+    def on_train_epoch_start(self, trainer: Trainer, *_) -> None:
+        pass  # one bar for the whole run
+
+    def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        pass
+
+    def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        bar = self.train_progress_bar
+        if bar is not None and not bar.disable:
+            bar.n = step
+            bar.set_postfix(self.get_metrics(trainer, pl_module), refresh=True)
+        if self.every_n and step % self.every_n == 0:
+            self.print_line(self.iteration_line(trainer))
+
+    def iteration_line(self, trainer: Trainer) -> str:
+        """``iteration k/N: reward ..., KL ... | sample 1.2 s, evaluate ...`` from the logged metrics."""
+        metrics = trainer.callback_metrics
+        total = self._total(trainer)
+        parts = []
+        for label, key in self.line_metrics.items():
+            value = _scalar(metrics[key]) if key in metrics else None
+            if value is not None:
+                parts.append(f"{label} {value:.4g}")
+        phases = [
+            f"{key[4:]} {_scalar(v):.1f} s" for key, v in metrics.items() if key.startswith("sec/") and _scalar(v) is not None
+        ]
+        head = f"iteration {trainer.global_step}" + (f"/{total}" if total else "")
+        return head + ": " + ", ".join(parts) + (" | " + ", ".join(phases) if phases else "")
+
+    def on_validation_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_validation_start(trainer, pl_module)
+        if not trainer.sanity_checking:
+            self.print_line(f"[rlwg] validation at iteration {trainer.global_step}")
+
+    def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not any(isinstance(cb, BeforeAfterTable) for cb in trainer.callbacks):
+            for line in describe_outputs(trainer):
+                self.print_line(f"[rlwg] {line}")
+
+    @rank_zero_only
+    def print_line(self, text: str) -> None:
+        """A line above the bar (or a plain print while no bar is shown)."""
+        bar = self._train_progress_bar
+        if bar is not None and not bar.disable:
+            bar.write(text)
+        else:
+            print(text, flush=True)
 
 
 class CollapseGuard(Callback):
@@ -165,28 +290,28 @@ class BeforeAfterTable(Callback):
     def _measure(self, pl_module: LightningModule) -> dict[str, dict[str, float]]:
         return {r: pl_module.heldout_metrics(r, self.num_sequences) for r in self.regimes}
 
+    def _what(self) -> str:
+        return f"{self.num_sequences} sequences of {', '.join(self.regimes)}"
+
     def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self.before:
+            _print(f"[rlwg] held-out T, R, V, DTRI before training ({self._what()}) ...")
             self.before = self._measure(pl_module)
+            for regime, m in self.before.items():
+                _print(
+                    f"[rlwg]   {regime}: T {m['T']:.4f} m, R {m['R']:.4f} rad, V {m['V']:.4f}, "
+                    f"DTRI {100 * m['DTRI']:.2f} %"
+                )
 
     def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        _print(f"[rlwg] held-out T, R, V, DTRI after training ({self._what()}) ...")
         self.after = self._measure(pl_module)
         lines = [
             "",
             f"GRPO before -> after, {self.num_sequences} held-out sequences per regime:",
             format_table(self.before, self.after),
+            *describe_outputs(trainer),
         ]
-        cb = trainer.checkpoint_callback
-        if isinstance(cb, ModelCheckpoint):
-            lines.append(
-                f"checkpoints: {cb.dirpath} "
-                f"(last: {cb.last_model_path or '-'}, best: {cb.best_model_path or '-'})"
-            )
-        for logger in trainer.loggers:
-            kind = {CSVLogger: "CSV", TensorBoardLogger: "TensorBoard"}.get(
-                type(logger), type(logger).__name__
-            )
-            lines.append(f"{kind} logs: {logger.log_dir}")
         _print("\n".join(lines))
 
     def state_dict(self) -> dict:

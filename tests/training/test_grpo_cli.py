@@ -23,15 +23,15 @@ def _shrunk_config(tmp_path) -> str:
 
 
 def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # the config writes under runs/grpo, relative to the working directory
-    root = tmp_path / "runs" / "grpo"
+    monkeypatch.chdir(tmp_path)  # the config's default root is runs/grpo, relative to the working directory
+    root = tmp_path / "elsewhere"
     cli = main(
         [
             "--config",
             _shrunk_config(tmp_path),
+            f"--trainer.default_root_dir={root}",
             "--trainer.max_steps=2",
             "--trainer.val_check_interval=2",
-            "--trainer.enable_progress_bar=false",
             "--model.init_args.group_size=2",
             "--model.init_args.num_steps=2",
             "--model.init_args.val_group_size=1",
@@ -44,9 +44,16 @@ def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
     out = capsys.readouterr().out
     assert "GRPO before -> after, 1 held-out sequences per regime" in out
     assert "seen" in out and "counterfactual" in out
-    assert "runs/grpo/checkpoints (last: " in out
-    assert "CSV logs:" in out and "TensorBoard logs:" in out
+    # every output follows --trainer.default_root_dir; nothing lands in the config's runs/grpo
+    assert f"{root}/checkpoints (last: " in out
+    assert f"CSV logs: {root}/csv" in out and f"TensorBoard logs: {root}/tensorboard" in out
     assert (root / "checkpoints" / "last.ckpt").is_file()
+    assert not (tmp_path / "runs" / "grpo").exists()
+    # the progress: the held-out table announced before it is measured, a line per iteration of 2
+    assert "held-out T, R, V, DTRI before training (1 sequences of seen, counterfactual)" in out
+    for k in (1, 2):
+        line = next(ln for ln in out.splitlines() if ln.startswith(f"iteration {k}/2: "))
+        assert "reward " in line and "KL " in line and "sample " in line and "update " in line, line
     metrics = next(root.rglob("metrics.csv")).read_text().splitlines()[0].split(",")
     for key in (
         "reward/sum/mean",
