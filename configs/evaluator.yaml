@@ -1,7 +1,10 @@
 # TinyGeometryNet, the embedded 3D evaluator (issue 7), trained on the synthetic world's exact depth
 # and poses:
-#   python -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_dir DIR
-# (writes DIR/tiny_geometry.safetensors + .json; the default export_dir is the shipped rlwg/weights).
+#   python -m rlwg.fit --config configs/evaluator.yaml
+# writes runs/evaluator/weights/tiny_geometry.safetensors + .json (export_dir follows
+# --trainer.default_root_dir; --model.init_args.export_dir DIR puts them elsewhere). A run never writes
+# into the package: shipping new weights is a deliberate step, copying the two files over
+# rlwg/weights/tiny_geometry.* of a clone (after `python -m rlwg.evaluators.report` on them) and committing.
 # The shipped weights (session 4) are this config run for 7 min 15 s with the LR cosine over 425 s, on
 # one NVIDIA H200 beside an SFT run: benchmarks/gpu/evaluator_job.sh, started by
 #   VARIANTS=B EVALUATOR=1 SFT_TIME=00:00:05:45 RENDER_S=75 bash benchmarks/gpu/train_defaults.sh
@@ -33,8 +36,15 @@ trainer:
   num_sanity_val_steps: 0
   log_every_n_steps: 50
   enable_checkpointing: false
-  enable_progress_bar: false
   gradient_clip_val: 1.0
+  default_root_dir: runs/evaluator
+  callbacks:
+    # a bar of the steps (bounded by max_time: a count and its rate) from the first step, a line every
+    # 50 steps; on the CPU the first step waits for the render workers' first clips
+    - class_path: rlwg.training.callbacks.IterationProgressBar
+      init_args:
+        every_n: 50
+        line_metrics: {loss: train/loss, lr: train/lr}
 model:
   class_path: rlwg.training.evaluator.EvaluatorModule
   init_args:
@@ -49,7 +59,7 @@ model:
     render_builders: 2
     render_per_step: 16
     render_queue: 256
-    export_dir: rlwg/weights
+    export_dir: ${trainer.default_root_dir}/weights
     print_every: 250
     init_weights: null  # scratch; tiny_geometry or PATH.safetensors continues an export (see above)
 data:

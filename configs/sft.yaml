@@ -16,7 +16,31 @@ trainer:
   check_val_every_n_epoch: null
   limit_val_batches: 4
   log_every_n_steps: 25
+  # logs, checkpoints and the export all go under default_root_dir (--trainer.default_root_dir DIR)
   default_root_dir: runs/sft
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: ${trainer.default_root_dir}
+        name: csv
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args:
+        save_dir: ${trainer.default_root_dir}
+        name: tensorboard
+  callbacks:
+    # one bar over max_steps, a line with the loss every 100 steps, the output paths at start and end
+    - class_path: rlwg.training.callbacks.IterationProgressBar
+      init_args:
+        every_n: 100
+        line_metrics: {loss: train/loss, lr: train/lr, "val PSNR gain (dB)": val/psnr_gain}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: ${trainer.default_root_dir}/checkpoints
+        filename: "sft-{step}"
+        monitor: val/psnr_gain
+        mode: max
+        save_last: true
+        enable_version_counter: false
 model:
   class_path: rlwg.training.SFTModule
   init_args:
@@ -37,6 +61,9 @@ model:
     ema_decay: 0.999
     val_num_rollouts: 4
     val_num_steps: 10
+    # the sampling weights (EMA) at the end of fit, for load_pretrained / rlwg.evaluate / GRPO's
+    # world_model: DIR/sft_world_model.safetensors + .json
+    export_path: ${trainer.default_root_dir}/sft_world_model
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:

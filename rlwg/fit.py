@@ -113,9 +113,10 @@ def _warn_on_earlier_run(cli: RLWGCLI) -> None:
                 )
 
 
-def main(args: list[str] | None = None) -> RLWGCLI:
+def build_cli(args: list[str] | None = None) -> RLWGCLI:
+    """The parsed and instantiated CLI (trainer, model, data) of ``args``, not yet fitted."""
     args = _with_resolved_configs(sys.argv[1:] if args is None else args)
-    cli = RLWGCLI(
+    return RLWGCLI(
         LightningModule,
         LightningDataModule,
         subclass_mode_model=True,
@@ -129,6 +130,10 @@ def main(args: list[str] | None = None) -> RLWGCLI:
             "parser_mode": "omegaconf+",
         },
     )
+
+
+def main(args: list[str] | None = None) -> RLWGCLI:
+    cli = build_cli(args)
     _warn_on_earlier_run(cli)
     cli.trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=cli.config.get("ckpt_path"))
     return cli

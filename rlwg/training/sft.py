@@ -305,7 +305,8 @@ class SFTModule(L.LightningModule):
             "ema": self.ema is not None,
             "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
         }
-        save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+        weights, _ = save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+        print(f"[rlwg] exported the SFT world model to {weights} (+ .json)", flush=True)
 
 
 def _check_lr_schedule(lr_schedule, schedule_seconds, schedule_steps, min_lr_ratio) -> None:
@@ -364,7 +365,32 @@ EVAL_ROWS = ("seen", "counterfactual", "unseen")
 
 def _stack(dataset, n: int) -> dict[str, torch.Tensor]:
     samples = [dataset[i] for i in range(n)]
-    return {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions")}
+    out = {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions", "R", "t", "K")}
+    out["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples])  # (n,)
+    return out
+
+
+def share_start_frames(seen: dict[str, torch.Tensor], mirrored: dict[str, torch.Tensor]) -> None:
+    """Give the counterfactual sequences the seen ones' start frames, after checking they are the same shot.
+
+    By construction a counterfactual sequence is its seen sequence's scene (same scene seed) seen from
+    the same first camera (pose and ``K``); only its later poses differ. Its frame 0 is a second render
+    of that view, which can differ in the last float bits (a batch of other poses beside it), so what
+    is compared is what defines the view, and the one shared start frame is the seen render.
+    """
+    same = {
+        "scene seeds": torch.equal(seen["scene_seed"], mirrored["scene_seed"]),
+        "first poses": torch.equal(seen["R"][:, 0], mirrored["R"][:, 0])
+        and torch.equal(seen["t"][:, 0], mirrored["t"][:, 0]),
+        "intrinsics": torch.equal(seen["K"], mirrored["K"]),
+    }
+    differ = [name for name, ok in same.items() if not ok]
+    if differ:
+        raise RuntimeError(
+            f"the counterfactual sequences are not the seen sequences' start views: their {', '.join(differ)} "
+            "differ (both must come from the same split and number of sequences)"
+        )
+    mirrored["frames"][:, 0] = seen["frames"][:, 0]
 
 
 def evaluate_regimes(
@@ -386,12 +412,11 @@ def evaluate_regimes(
 
     ae = PixelAutoencoder()
     data = {r: _stack(SyntheticSequenceDataset(r, split, num, cache_dir=cache_dir), num) for r in EVAL_ROWS}
+    share_start_frames(data["seen"], data["counterfactual"])
     data = {r: {k: v.to(device) for k, v in d.items()} for r, d in data.items()}
     model = model.to(device)
     out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], **sampler) for r, d in data.items()}
-    seen, mirrored = data["seen"], data["counterfactual"]
-    if not torch.equal(seen["frames"][:, 0], mirrored["frames"][:, 0]):
-        raise RuntimeError("the counterfactual regime must share the seen regime's start frames")
+    mirrored = data["counterfactual"]
     target = mirrored["frames"][:, 1:]
     control = video_psnr(out["seen"]["video"][:, 1:], target)
     change = (out["counterfactual"]["video"] - out["seen"]["video"])[:, 1:].abs().mean(dim=(1, 2, 3, 4))

@@ -125,33 +125,33 @@ def test_video_psnr_against_numpy():
     assert math.isclose(video_psnr(a, a.clone() + 0.1)[0].item(), 20.0, rel_tol=1e-4)
 
 
-def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path):
+def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path, capsys):
     from rlwg.fit import main
 
-    export = tmp_path / "export" / "sft"
+    root = tmp_path / "run"
     main([
         "--config", str(REPO / "configs" / "sft.yaml"),
         "--trainer.max_steps", "2", "--trainer.val_check_interval", "2", "--trainer.limit_val_batches", "1",
         "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",
-        "--trainer.default_root_dir", str(tmp_path / "run"),
-        "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
-        "--trainer.logger.init_args.save_dir", str(tmp_path / "logs"),
+        "--trainer.default_root_dir", str(root),
         "--data.init_args.height", "8", "--data.init_args.width", "8", "--data.init_args.num_frames", "3",
         "--data.init_args.num_train", "4", "--data.init_args.num_val", "2",
         "--data.init_args.batch_size", "2",
         "--data.init_args.num_workers", "0", "--data.init_args.cache_dir", "null",
         "--model.init_args.val_num_rollouts", "2", "--model.init_args.val_num_steps", "2",
-        "--model.init_args.export_path", str(export),
     ])  # fmt: skip
-    rows = list(csv.DictReader(open(next((tmp_path / "logs").rglob("metrics.csv")))))
+    # the config's checkpoint, logs and export all follow default_root_dir, and the export says where it went
+    export = root / "sft_world_model.safetensors"
+    assert f"exported the SFT world model to {export}" in capsys.readouterr().out
+    rows = list(csv.DictReader(open(next((root / "csv").rglob("metrics.csv")))))
     val = [r for r in rows if r.get("val/psnr_gain")]
     assert (
         val
         and math.isfinite(float(val[-1]["val/psnr"]))
         and math.isfinite(float(val[-1]["val/psnr_copy_x0"]))
     )
-    exported = load_pretrained(export.with_suffix(".safetensors"))
-    from_ckpt = load_world_model(next((tmp_path / "logs").rglob("*.ckpt")))
+    exported = load_pretrained(export)
+    from_ckpt = load_world_model(root / "checkpoints" / "last.ckpt")
     for a, b in zip(exported.state_dict().values(), from_ckpt.state_dict().values()):
         torch.testing.assert_close(a, b.half().float())
 
@@ -165,3 +165,31 @@ def test_shipped_weights_load_and_roll_out():
         model, PixelAutoencoder(), torch.rand(1, 3, 64, 64), torch.zeros(1, 12, 6), num_steps=2, seed=0
     )
     assert traj.video.shape == (1, 13, 3, 64, 64) and torch.isfinite(traj.video).all()
+
+
+def test_counterfactual_start_frames_are_the_seen_ones_checked_by_what_defines_the_view():
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+    from rlwg.training.sft import _stack, share_start_frames
+
+    small = dict(height=16, width=16, num_frames=3)
+    seen = _stack(SyntheticSequenceDataset("seen", "eval", 2, **small), 2)
+    mirrored = _stack(SyntheticSequenceDataset("counterfactual", "eval", 2, **small), 2)
+    # two renders of one view agree to float rounding, not necessarily bit for bit
+    torch.testing.assert_close(mirrored["frames"][:, 0], seen["frames"][:, 0], atol=1e-4, rtol=0)
+    later = mirrored["frames"][:, 1:].clone()
+    share_start_frames(seen, mirrored)
+    assert torch.equal(mirrored["frames"][:, 0], seen["frames"][:, 0])
+    assert torch.equal(mirrored["frames"][:, 1:], later)  # only the start frame is shared
+    other = _stack(SyntheticSequenceDataset("unseen", "eval", 2, **small), 2)
+    with pytest.raises(RuntimeError, match="scene seeds"):
+        share_start_frames(seen, other)
+
+
+def test_regime_table_runs_on_one_sequence_per_regime():
+    from rlwg.training.sft import evaluate_regimes
+
+    rows = evaluate_regimes(load_pretrained("sft_default"), num=1, cache_dir=None, num_steps=1)
+    assert [r["regime"] for r in rows] == [
+        "seen", "counterfactual", "unseen", "mirror_control", "mirror_vs_original_mean_abs_diff"
+    ]  # fmt: skip
+    assert all(torch.isfinite(r.get("psnr", r.get("value"))).all() for r in rows)
