@@ -38,8 +38,10 @@ from rlwg.evaluation.store import ResultStore
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
     "data", "unseen_data", "split", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale",
-    "seed", "evaluator", "dtri_gamma",
+    "seed", "evaluator", "dtri_gamma", "size",
 )  # fmt: skip
+# what a run stored before a setting existed meant
+SETTING_DEFAULTS = {"size": [64, 64]}
 
 
 def _name_spec(text: str) -> tuple[str, str]:
@@ -75,6 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="eval",
         help="synthetic world: 'eval' = held-out scenes of the training families (the data module's test "
         "sets), 'train' = the start frames SFT saw (the paper's seen regime)",
+    )
+    p.add_argument(
+        "--size",
+        nargs=2,
+        type=int,
+        default=[64, 64],
+        metavar=("H", "W"),
+        help="frame size the world model and evaluator read (the shipped ones: 64 64); a --data folder "
+        "of another size is resized to it, K rescaled with it; the synthetic world is rendered at it",
     )
     p.add_argument("--regimes", nargs="+", choices=REGIMES, default=list(REGIMES))
     p.add_argument("--counterfactual", choices=COUNTERFACTUAL_NAMES, default="mirror")
@@ -126,7 +137,7 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
             f"{args.out} already holds a run ({run_file}): pass --resume to continue, or another --out"
         )
     before = json.loads(run_file.read_text())
-    diff = [k for k in FROZEN_SETTINGS if before.get(k) != now[k]]
+    diff = [k for k in FROZEN_SETTINGS if before.get(k, SETTING_DEFAULTS.get(k)) != now[k]]
     clash = [n for n, s in now["checkpoints"].items() if before["checkpoints"].get(n, s) != s]
     if diff or clash:
         raise SystemExit(
@@ -162,6 +173,20 @@ def _geometry_evaluator(spec: str, device: str):
     return load_pretrained(spec, device=device)
 
 
+def resize_notes(sources, size: tuple[int, int]) -> list[str]:
+    """A line per sequence folder whose stored frames are not ``size`` (they are resized, K with them)."""
+    notes, seen = [], set()
+    for source in sources:
+        for seq in getattr(source.base, "sequences", []):  # SequenceFolderDataset's folders
+            if (seq.H, seq.W) != tuple(size) and seq.folder not in seen:
+                seen.add(seq.folder)
+                notes.append(
+                    f"{seq.folder}: frames of {seq.H} x {seq.W} resized to {size[0]} x {size[1]} "
+                    "(anti-aliased; K rescaled with them) for the model and evaluator"
+                )
+    return notes
+
+
 def main(argv: Sequence[str] | None = None) -> Path:
     args = build_parser().parse_args(argv)
     names = [n for n, _ in args.checkpoints]
@@ -174,6 +199,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
     from rlwg.evaluators.proxy_video import ProxyVideoQuality
 
+    height, width = args.size
+    if height < 8 or width < 8:
+        raise SystemExit(f"--size {height} {width}: frames must be at least 8 x 8 pixels")
     sources = build_sources(
         args.data,
         args.regimes,
@@ -181,7 +209,10 @@ def main(argv: Sequence[str] | None = None) -> Path:
         num_sequences=args.num_sequences,
         split=args.split,
         unseen_data=args.unseen_data,
+        options={"height": height, "width": width},
     )
+    for note in resize_notes(sources, (height, width)):
+        print(f"[rlwg.evaluate] {note}", file=sys.stderr)
     methods = [
         build_method(
             n,
@@ -223,8 +254,12 @@ def main(argv: Sequence[str] | None = None) -> Path:
     header = {
         "command": "python -m rlwg.evaluate " + shlex.join(argv if argv is not None else sys.argv[1:]),
         "checkpoints": ", ".join(f"`{n}` = `{s}`" for n, s in args.checkpoints),
-        "data": f"{args.data} (split {args.split}), regimes {', '.join(args.regimes)}, "
-        f"counterfactual = {args.counterfactual}",
+        "data": (
+            f"synthetic world (split {args.split})"
+            if args.data == "synthetic"
+            else f"sequence folder {args.data}" + (f", unseen: {args.unseen_data}" if args.unseen_data else "")
+        )
+        + f", {height} x {width} frames, regimes {', '.join(args.regimes)}, counterfactual = {args.counterfactual}",
         "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
         f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
         "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}",
@@ -241,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         exhibits_dir=args.out / "exhibits",
         header=header,
         draw_figures=not args.no_figures,
+        data=args.data,
     )
     print(f"[rlwg.evaluate] {len(records)} records, report at {report}", file=sys.stderr)
     return report

@@ -33,8 +33,13 @@ def write_outputs(
     exhibits_dir: Path | None = None,
     header: Mapping[str, Any] | None = None,
     draw_figures: bool = True,
+    data: str = "synthetic",
 ) -> Path:
-    """Write the tables, the figures under ``out_dir/figures`` and ``out_dir/report.md``; return its path."""
+    """Write the tables, the figures under ``out_dir/figures`` and ``out_dir/report.md``; return its path.
+
+    ``data`` is what the records were scored on (``"synthetic"`` or a sequence folder): the report
+    says what the truth and the oracle row are for it.
+    """
     out_dir = Path(out_dir)
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -85,18 +90,26 @@ def write_outputs(
     lines = ["# rlwg evaluation report", ""]
     for key, value in (header or {}).items():
         lines.append(f"- **{key}**: {value}")
+    if data == "synthetic":
+        truth = "the true render of the commanded trajectory"
+        truth_title = "Ground truth of the synthetic world: PSNR and SSIM against the true render"
+    else:
+        truth = (
+            f"the recorded frames of {data} (where the command is the recorded one; counterfactual "
+            "commands have no true video, so no oracle row, PSNR or SSIM)"
+        )
+        truth_title = f"Ground truth of {data}: PSNR and SSIM against the recorded frames"
     lines += [
         "",
         "T = -r_trans (m), R = -r_rot (rad), V = r_v, DTRI = r_dtr in %, computed with the training's "
-        "reward code and frozen evaluators. The `oracle` row scores the true render of the commanded "
-        "trajectory: its T and R are the 3D evaluator's own error, the floor under every other row. "
-        "`copy-x0` repeats the context frame.",
+        f"reward code and frozen evaluators. The `oracle` row scores {truth}: its T and R are the 3D "
+        "evaluator's own error, the floor under every other row. `copy-x0` repeats the context frame.",
         "",
     ]
     sections = (
         ("table1", "Table 1: mean over sequences and rollouts"),
         ("table2", "Table 2: mean ± std of T and R over the stochastic rollouts"),
-        ("table_gt", "Ground truth of the synthetic world: PSNR and SSIM against the true render"),
+        ("table_gt", truth_title),
     )
     for name, title in sections:
         if f"{name}.md" in tables:

@@ -186,3 +186,41 @@ def test_resume_refuses_a_changed_evaluator(cli, tmp_path):
     with pytest.raises(SystemExit, match="evaluator's code or weights changed"):
         cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1, evaluator=retrained)
     cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1)  # the same one resumes
+
+
+def test_a_folder_of_another_size_is_resized_and_the_report_names_it(tiny_model, tmp_path, capsys):
+    """Frames of 40 x 48 in a sequence folder reach the model at --size (K rescaled); the report says
+    the truth is the folder's recorded frames, not the synthetic world's render."""
+    from rlwg.data.sequences import write_sequence
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    data = tmp_path / "mydata"
+    for i, seq in enumerate(SyntheticSequenceDataset("seen", "eval", 2, height=40, width=48)):
+        write_sequence(data / f"seq{i}", seq["frames"], seq["R"], seq["t"], seq["K"])
+    out = tmp_path / "out"
+    seen_sizes = []
+
+    def recording_evaluator():
+        net = _evaluator()
+        forward = net.forward
+
+        def spy(video, *a, **k):
+            seen_sizes.append(tuple(video.shape[-2:]))
+            return forward(video, *a, **k)
+
+        net.forward = spy
+        return net
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: recording_evaluator())
+        evaluate_cli.main([
+            "--data", str(data), "--regimes", "seen", "counterfactual", "--size", str(H), str(W),
+            "--checkpoints", f"tiny={tiny_model}", "copy-x0", "--num-sequences", "2", "--rollouts", "1",
+            "--steps", "2", "--out", str(out), "--no-progress", "--no-figures",
+        ])  # fmt: skip
+    assert seen_sizes and set(seen_sizes) == {(H, W)}
+    assert "frames of 40 x 48 resized to 32 x 32" in capsys.readouterr().err
+    report = (out / "report.md").read_text()
+    assert "synthetic world" not in report
+    assert f"Ground truth of {data}: PSNR and SSIM against the recorded frames" in report
+    assert f"sequence folder {data}, 32 x 32 frames" in report
