@@ -115,7 +115,10 @@ def _warn_on_earlier_run(cli: RLWGCLI) -> None:
 
 def build_cli(args: list[str] | None = None) -> RLWGCLI:
     """The parsed and instantiated CLI (trainer, model, data) of ``args``, not yet fitted."""
-    args = _with_resolved_configs(sys.argv[1:] if args is None else args)
+    if args is None:  # the command line itself, so that LightningCLI reads it as its own
+        sys.argv[1:] = _with_resolved_configs(sys.argv[1:])
+    else:
+        args = _with_resolved_configs(args)
     return RLWGCLI(
         LightningModule,
         LightningDataModule,

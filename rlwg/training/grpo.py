@@ -66,8 +66,17 @@ class GRPOModule(L.LightningModule):
             weights (``"tiny_geometry"``).
         rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
         group_size: ``G`` rollouts per context.
-        num_steps, eta, shift, noise_form, cfg_scale, same_noise: the SDE sampler (``rlwg.diffusion``;
-            Table 5: 35 steps, cfg 0).
+        num_steps: steps of the SDE sampler (``rlwg.diffusion``) from noise (``t = 1``) to the video
+            (``t = 0``); Table 5: 35.
+        eta: the sampler's stochasticity, ``sigma_t = eta sqrt(t / (1 - t))`` (``noise_form``
+            ``"flow_grpo"``); 1 is Flow-GRPO's, 0 the deterministic ODE, whose rollouts of a group
+            would not differ.
+        shift: timestep shift of the schedule, ``t' = shift t / (1 + (shift - 1) t)``; above 1 it spends
+            more of the steps at high noise.
+        noise_form: ``"flow_grpo"`` (above) or ``"constant"`` (``sigma_t = eta``, DanceGRPO's form).
+        cfg_scale: classifier-free guidance over the actions (Table 5: 0, none).
+        same_noise: the rollouts of a group start from the same initial noise (the paper) and differ
+            only by the SDE's per-step noise.
         timestep_fraction, timestep_selection: which steps are trained: the first
             ``round(fraction * num_steps)`` (``"first"``, the paper: 21 of 35) or a random subset of that
             size per rollout (``"random"``).
