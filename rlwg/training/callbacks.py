@@ -327,12 +327,14 @@ def _print(text: str) -> None:
 
 
 class RolloutStrip(Callback):
-    """Every ``every_n`` iterations, a figure of the first group's rollouts and their evaluated path.
+    """Every ``every_n`` iterations and at the last one, a figure of the first group's rollouts.
 
-    Left: each rollout's frames side by side (one row per rollout, its summed reward and advantage
-    in the label). Right: the commanded camera path and the 3D evaluator's reading of each rollout,
-    seen from above (x right, z forward, metres). Logged to TensorBoard when a TensorBoardLogger
-    is configured, and written as ``rollouts/iter_<iteration>.png`` under the trainer's log dir.
+    Left: each rollout's frames side by side (one row per rollout, labelled with its rewards, their
+    sum R and its advantage A). Right: the commanded camera path and the 3D evaluator's reading of
+    each rollout, seen from above (x right, z forward, metres). The caption says how A comes from the
+    rewards (eq. 9: each reward z-scored in the group, the weighted sum z-scored again), which is why
+    the order of A can differ from the order of R. Logged to TensorBoard when a TensorBoardLogger is
+    configured, and written as ``rollouts/iter_<iteration>.png`` under the trainer's log dir.
     """
 
     def __init__(self, every_n: int = 10, max_frames: int = 7) -> None:
@@ -347,7 +349,8 @@ class RolloutStrip(Callback):
     ) -> None:
         step = trainer.global_step
         last = getattr(pl_module, "last_rollout", None)
-        if last is None or step % self.every_n != 0 or not trainer.is_global_zero:
+        final = trainer.max_steps is not None and step == trainer.max_steps
+        if last is None or not (step % self.every_n == 0 or final) or not trainer.is_global_zero:
             return
         figure = rollout_figure(last, self.max_frames)
         for logger in trainer.loggers:
@@ -382,10 +385,18 @@ def rollout_figure(last: dict, max_frames: int = 7):
     ax_img.set_xticks(
         [(i + 0.5) * video.shape[4] for i in range(len(frames))], [f"t={int(f)}" for f in frames]
     )
-    summed = sum(last["rewards"].values())  # (G,)
-    ax_img.set_yticks(
-        [(g + 0.5) * video.shape[3] for g in range(G)],
-        [f"R={float(summed[g]):.3f}  A={float(last['advantages'][g]):+.2f}" for g in range(G)],
+    rewards = last["rewards"]
+    summed = sum(rewards.values())  # (G,)
+    labels = []
+    for g in range(G):
+        terms = "  ".join(f"{name} {float(r[g]):.3f}" for name, r in rewards.items())
+        labels.append(f"{terms}\nR={float(summed[g]):.3f}  A={float(last['advantages'][g]):+.2f}")
+    ax_img.set_yticks([(g + 0.5) * video.shape[3] for g in range(G)], labels, fontsize=7)
+    ax_img.set_title(
+        "A (eq. 9): each reward z-scored over the group's readable rollouts, the weighted sum of the "
+        "z-scores z-scored again;\nR is the plain sum of the rewards, so A ranks by relative standing "
+        "in each reward, not by R (NaN: unreadable)",
+        fontsize=7,
     )
     _, t_cmd = actions_to_poses(last["actions"][0])  # (T-1, 3)
     ax_path.plot([0, *t_cmd[:, 0].tolist()], [0, *t_cmd[:, 2].tolist()], "k-", lw=2, label="commanded")

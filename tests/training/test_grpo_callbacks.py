@@ -105,3 +105,21 @@ def test_rollout_strip_writes_figures(tmp_path, toy_flow):
     last = dict(module.last_rollout, evaluated_t=torch.zeros(2, 2, 3))
     fig = rollout_figure(last)
     assert len(fig.axes) == 2
+    assert "eq. 9" in fig.axes[0].get_title()
+    labels = [t.get_text() for t in fig.axes[0].get_yticklabels()]
+    assert all(name in labels[0] for name in last["rewards"]) and "A=" in labels[0]
+
+
+def test_rollout_strip_fires_at_the_last_iteration_of_a_short_run(tmp_path, toy_flow):
+    module = _module(copy.deepcopy(toy_flow), num_steps=2, group_size=2)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        max_steps=3,
+        logger=CSVLogger(tmp_path),
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[RolloutStrip(every_n=10)],
+    )
+    trainer.fit(module, DataLoader(Contexts(4), batch_size=1))
+    assert sorted(p.name for p in tmp_path.rglob("*.png")) == ["iter_000003.png"]
