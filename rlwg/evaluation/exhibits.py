@@ -15,6 +15,11 @@ import numpy as np
 import torch
 
 TRUTH = "truth"
+ODE = " ODE"  # the exhibit name of a model's deterministic (eta 0) rollout, after the method's name
+
+
+def ode_name(method: str) -> str:
+    return method + ODE
 
 
 def to_uint8(video: torch.Tensor) -> np.ndarray:
@@ -76,14 +81,15 @@ class Exhibit:
 
 
 def load_exhibits(folder: Path, methods: list[str], regimes: list[str]) -> list[Exhibit]:
-    """Every saved exhibit of ``regimes``, with the rollouts of those ``methods`` that were saved."""
+    """Every saved exhibit of ``regimes``, with the rollouts of those ``methods`` that were saved (and
+    their ODE rollouts, under :func:`ode_name`)."""
     out = []
     for regime in regimes:
         for path in sorted(folder.glob(f"{regime}_*__{TRUTH}.npz")):
             index = int(path.name[len(regime) + 1 :].split("__")[0])
             with np.load(path) as z:
                 ex = Exhibit(regime, index, z["t_cmd"], z["context"], z["video"] if "video" in z else None)
-            for method in methods:
+            for method in [n for m in methods for n in (m, ode_name(m))]:
                 f = _file(folder, regime, index, method)
                 if f.exists():
                     with np.load(f) as z:

@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from rlwg.evaluation.exhibits import Exhibit
+from rlwg.evaluation.exhibits import Exhibit, ode_name
 from rlwg.evaluation.tables import TABLE1_METRICS, Stat
 
 COLORS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860", "#DA8BC3", "#8C8C8C")
@@ -109,23 +109,37 @@ def read_metrics_csv(path: str | Path) -> dict[str, list[tuple[float, float]]]:
     return dict(series)
 
 
+# what a GRPO run's reward curves show beside its rewards: the KL to the reference and the unreadable share
+CURVE_EXTRAS = ("kl_ref", "invalid_ratio")
+_NOT_CURVES = ("sec/", "sec_per_iter", "/std", "/min", "/max", "zero_std")
+
+
+def curve_columns(columns: Sequence[str], match: str = "reward") -> list[str]:
+    """The panels of :func:`reward_curves`: the columns holding ``match`` that are rewards, not timings
+    (``sec/rewards``) or spreads (``reward/trans/std``); the summed reward first, then the rest sorted,
+    then the KL and the unreadable share when the run logged its rewards and them."""
+    picked = sorted(c for c in set(columns) if match in c and not any(x in c for x in _NOT_CURVES))
+    picked.sort(key=lambda c: (c != "reward/sum/mean", c.startswith("val/"), c))
+    return picked + [c for c in CURVE_EXTRAS if picked and c in columns]
+
+
 def reward_curves(logs: dict[str, str | Path], path: Path, *, match: str = "reward") -> Path | None:
-    """One panel per logged column whose name contains ``match``; one line per training run."""
+    """One panel per quantity of :func:`curve_columns` in any run's log; one line per training run."""
     runs = {name: read_metrics_csv(p) for name, p in logs.items()}
-    columns = sorted({c for series in runs.values() for c in series if match in c})
+    columns = curve_columns([c for series in runs.values() for c in series], match)
     if not columns:
         return None
     ncol = min(3, len(columns))
     nrow = math.ceil(len(columns) / ncol)
-    fig = Figure(figsize=(4.2 * ncol, 3.0 * nrow), layout="constrained")
+    fig = Figure(figsize=(5.0 * ncol, 3.4 * nrow), layout="constrained")
     axes = np.asarray(fig.subplots(nrow, ncol, squeeze=False)).ravel()
     for ax, column in zip(axes, columns):
         for i, (name, series) in enumerate(runs.items()):
             points = sorted(series.get(column, []))
             if points:
                 ax.plot(*zip(*points), color=_color(i), label=name, lw=1.2)
-        ax.set_title(column, fontsize=9)
-        ax.set_xlabel("step")
+        ax.set_title(column, fontsize=10)
+        ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
     for ax in axes[len(columns) :]:
         ax.set_visible(False)
@@ -163,19 +177,26 @@ def trajectory_plot(exhibits: Sequence[Exhibit], path: Path, methods: Sequence[s
 
 
 def _rows(ex: Exhibit, methods: Sequence[str], rollouts_per_method: int) -> list[tuple[str, np.ndarray]]:
+    """``(label, video)`` rows: the truth, then per method its ODE rollout (when saved) and SDE ones."""
     rows = [("truth", ex.truth)] if ex.truth is not None else []
     for method in methods:
+        ode = ex.rollouts.get(ode_name(method), [])
+        if len(ode):
+            rows.append((f"{method} ODE", ode[0]))
         videos = ex.rollouts.get(method, [])
         # a deterministic method (copy-x0) repeats itself: one row says it all
         if len(videos) and all(np.array_equal(videos[0], v) for v in videos[1:]):
-            videos = videos[:1]
+            rows.append((method, videos[0]))
+            continue
+        sde = " SDE" if len(ode) else ""
         for k, video in enumerate(videos[:rollouts_per_method]):
-            rows.append((f"{method} #{k}", video))
+            rows.append((f"{method}{sde} #{k}", video))
     return rows
 
 
 def filmstrip(ex: Exhibit, path: Path, methods: Sequence[str], *, rollouts_per_method: int = 2) -> Path:
-    """Frames left to right; the true render on top, then each method's first rollouts."""
+    """Frames left to right; the true render on top, then per method its ODE rollout (eta 0, when saved:
+    what the model predicts without the SDE's noise) and its first SDE rollouts."""
     rows = _rows(ex, methods, rollouts_per_method)
     if not rows:
         raise ValueError(f"exhibit {ex.regime} #{ex.index} holds neither a true render nor rollouts")
@@ -196,18 +217,34 @@ def filmstrip(ex: Exhibit, path: Path, methods: Sequence[str], *, rollouts_per_m
     return path
 
 
+def _label(text: str, width: int, height: int = 14) -> np.ndarray:
+    """A white ``(height, width, 3)`` strip with ``text`` in black, shrunk to fit the width."""
+    import cv2
+
+    strip = np.full((height, width, 3), 255, np.uint8)
+    scale = 0.35
+    while scale > 0.2 and cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] > width - 2:
+        scale -= 0.025
+    cv2.putText(strip, text, (1, height - 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
 def gif_clip(ex: Exhibit, path: Path, methods: Sequence[str], *, fps: float = 4.0, upscale: int = 2) -> Path:
-    """Side-by-side clip (truth first, then each method's first rollout), nearest-neighbour upscaled."""
+    """Side-by-side clip (truth first, then each method's ODE and first SDE rollout), nearest-neighbour
+    upscaled, each panel labelled above and the frame number in the corner of the first."""
     rows = _rows(ex, methods, 1)
     if not rows:
         raise ValueError(f"exhibit {ex.regime} #{ex.index} holds neither a true render nor rollouts")
-    gap = np.full((rows[0][1].shape[1], 2, 3), 255, np.uint8)
+    H, W = rows[0][1].shape[1:3]
+    gap = np.full((H * upscale + 14, 2, 3), 255, np.uint8)
+    labels = [_label(name, W * upscale) for name, _ in rows]
     frames = []
     for t in range(rows[0][1].shape[0]):
         parts = []
-        for _, video in rows:
-            parts += [video[t], gap]
-        frame = np.concatenate(parts[:-1], axis=1)
-        frames.append(frame.repeat(upscale, 0).repeat(upscale, 1))
+        for r, (_, video) in enumerate(rows):
+            panel = video[t].repeat(upscale, 0).repeat(upscale, 1)
+            title = _label(f"{rows[r][0]}  t={t}", W * upscale) if r == 0 else labels[r]
+            parts += [np.concatenate([title, panel], axis=0), gap]
+        frames.append(np.concatenate(parts[:-1], axis=1))
     iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
     return path

@@ -94,9 +94,13 @@ class ModelMethod:
         self.num_steps, self.eta, self.shift, self.cfg_scale = num_steps, eta, shift, cfg_scale
 
     @torch.no_grad()
-    def __call__(self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int]) -> torch.Tensor:
+    def __call__(
+        self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int], *, eta: float | None = None
+    ) -> torch.Tensor:
+        """``rollouts`` per sequence at the method's ``eta``, or at ``eta`` when given (0: the ODE)."""
         from rlwg.diffusion.rollout import rollout
 
+        eta = self.eta if eta is None else eta
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
         videos = []
         for b, seed in enumerate(seeds):
@@ -108,7 +112,7 @@ class ModelMethod:
                 rollouts,
                 num_steps=self.num_steps,
                 shift=self.shift,
-                eta=self.eta,
+                eta=eta,
                 cfg_scale=self.cfg_scale,
                 seed=int(seed),
             )

@@ -120,7 +120,7 @@ def write_outputs(
         for title, path in made:
             lines += [f"### {title}", "", f"![{title}]({path.relative_to(out_dir).as_posix()})", ""]
     if clips:
-        lines += ["## Clips (truth first, then each method's first rollout)", ""]
+        lines += ["## Clips (truth first, then each model's ODE rollout and first SDE rollout)", ""]
         lines += [f"- [{title}]({path.relative_to(out_dir).as_posix()})" for title, path in clips]
         lines.append("")
     report = out_dir / "report.md"

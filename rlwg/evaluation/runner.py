@@ -18,7 +18,7 @@ import torch
 from tqdm.auto import tqdm
 
 from rlwg.evaluation import exhibits
-from rlwg.evaluation.methods import Method
+from rlwg.evaluation.methods import Method, ModelMethod
 from rlwg.evaluation.scoring import score_rollouts
 from rlwg.evaluation.store import ResultStore
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
@@ -76,6 +76,23 @@ def _records(method: str, regime: str, indices: Sequence[int], rollouts: int, sc
             rec["valid"] = bool(scores["valid"][n])
             records.append(rec)
     return records
+
+
+def _save_ode(method, batch, indices, keep, seeds, regime, folder, geometry_evaluator, video_evaluator, rewards):
+    """One deterministic (eta 0) rollout of each kept sequence, saved as the exhibit ``ode_name(method)``."""
+    rows = [b for b, i in enumerate(indices) if i in keep]
+    sub = collate_rows(batch, rows)
+    video = method(sub, 1, [seeds[b] for b in rows], eta=0.0)  # (n, T, 3, H, W)
+    t_est = score_rollouts(video, sub, 1, geometry_evaluator, video_evaluator, rewards)["t_est"]  # (n, T, 3)
+    for n, b in enumerate(rows):
+        exhibits.save_rollouts(folder, regime, indices[b], exhibits.ode_name(method.name), video[n : n + 1],
+                               t_est[n : n + 1])  # fmt: skip
+
+
+def collate_rows(batch: Mapping[str, Any], rows: Sequence[int]) -> dict[str, Any]:
+    """The sequences ``rows`` of a collated batch, collated the same way."""
+    index = torch.tensor(list(rows), dtype=torch.long)
+    return {k: v[index] if isinstance(v, torch.Tensor) else [v[r] for r in rows] for k, v in batch.items()}
 
 
 def run_evaluation(
@@ -139,6 +156,10 @@ def run_evaluation(
                         exhibits.save_rollouts(
                             exhibits_dir, source.regime, i, method.name, video[rows], scores["t_est"][rows]
                         )
+                if keep and isinstance(method, ModelMethod) and method.eta > 0:
+                    # the SDE's rollouts at eta 1 can look like noise: the figures show the ODE's beside them
+                    _save_ode(method, batch, indices, keep, seeds, source.regime, exhibits_dir, geometry_evaluator,
+                              video_evaluator, rewards)  # fmt: skip
                 store.add(_records(method.name, source.regime, indices, K, scores))
                 bar.update(len(indices))
     bar.close()

@@ -99,6 +99,10 @@ def test_tiny_run_writes_every_file(full_run, world):
     for name in expected:
         assert (out / "figures" / name).stat().st_size > 0, name
         assert f"figures/{name}" in report
+    # the model's ODE rollout of every exhibit sequence is kept beside its SDE ones
+    assert sorted(p.name for p in (out / "exhibits").glob("*__tiny_ODE.npz")) == [
+        f"{regime}_00000__tiny_ODE.npz" for regime in ("counterfactual", "seen", "unseen")
+    ]
     # the oracle method is the true render: PSNR at its cap, SSIM 1, and its T is the evaluator's own error
     oracle = [r for r in records if r["checkpoint"] == "oracle"]
     assert all(r["ssim"] == pytest.approx(1.0) and r["psnr"] == pytest.approx(100.0) for r in oracle)

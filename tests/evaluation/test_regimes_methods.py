@@ -1,5 +1,6 @@
 """Regime sources, the pseudo-checkpoints, checkpoint loading and the figure helpers."""
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
@@ -7,7 +8,7 @@ import torch
 from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import Scene
 from rlwg.evaluation import figures
-from rlwg.evaluation.exhibits import Exhibit, load_exhibits, save_rollouts, save_truth, to_uint8
+from rlwg.evaluation.exhibits import Exhibit, load_exhibits, ode_name, save_rollouts, save_truth, to_uint8
 from rlwg.evaluation.methods import CopyX0, Oracle, build_method, load_world_model
 from rlwg.evaluation.regimes import (
     REGIMES,
@@ -163,6 +164,14 @@ def test_exhibits_round_trip_and_figures(tmp_path):
     for fn, name in ((figures.filmstrip, "f.png"), (figures.gif_clip, "c.gif")):
         assert fn(ex, tmp_path / name, ["m"]).stat().st_size > 0
     assert figures.trajectory_plot([ex], tmp_path / "t.png", ["m"]).stat().st_size > 0
+    # a model's ODE rollout is drawn beside its SDE ones, and every GIF panel is labelled above
+    save_rollouts(tmp_path, "seen", 3, ode_name("m"), video[:1], t_cmd[None])
+    (ex,) = load_exhibits(tmp_path, ["m"], ["seen"])
+    assert [name for name, _ in figures._rows(ex, ["m"], 2)] == ["truth", "m ODE", "m SDE #0", "m SDE #1"]
+    figures.gif_clip(ex, tmp_path / "c2.gif", ["m"], upscale=2)
+    clip = iio.imread(tmp_path / "c2.gif")  # (T, 14 + 2 H, 3 panels x 2 W + gaps, 3)
+    assert clip.shape[:3] == (FRAMES, 14 + 32, 3 * 32 + 2 * 2)
+    assert (clip[:, :14] < 128).any() and (clip[:, :14] > 200).mean() > 0.5  # dark text on a white strip
     empty = Exhibit("seen", 0, t_cmd.numpy(), to_uint8(video[0, 0]), None)
     with pytest.raises(ValueError, match="neither"):
         figures.filmstrip(empty, tmp_path / "e.png", ["m"])
@@ -217,3 +226,15 @@ def test_real_dataset_regimes(sources, tmp_path):
     torch.testing.assert_close(b["actions"], counterfactual_transform("mirror")(a["actions"]))
     torch.testing.assert_close(b["t"], command_poses(b["actions"])[1])
     torch.testing.assert_close(b["frames"][0], a["frames"][0])
+
+
+def test_reward_curves_show_the_rewards_kl_and_unreadable_share_not_timings_or_spreads():
+    logged = [
+        "reward/sum/mean", "reward/trans/mean", "reward/trans/std", "reward/rot/mean", "reward/rot/min",
+        "sec/rewards", "sec/sample", "sec_per_iter", "kl_ref", "invalid_ratio", "grad_norm", "val/reward",
+        "zero_std_ratio",
+    ]  # fmt: skip
+    assert figures.curve_columns(logged) == [
+        "reward/sum/mean", "reward/rot/mean", "reward/trans/mean", "val/reward", "kl_ref", "invalid_ratio"
+    ]  # fmt: skip
+    assert figures.curve_columns(["kl_ref", "sec/rewards"]) == []
