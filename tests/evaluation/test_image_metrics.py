@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlwg.evaluation.image_metrics import PSNR_MAX_DB, gaussian_window, psnr, ssim, video_psnr_ssim
+from rlwg.evaluation.image_metrics import PSNR_MAX_DB, psnr, ssim, video_psnr_ssim
 
 
 def _np_ssim(x: np.ndarray, y: np.ndarray, k: int = 11, sigma: float = 1.5) -> float:
@@ -62,7 +62,8 @@ def test_psnr_reference_and_cap():
     x = torch.rand(2, 5, 3, 8, 8, dtype=torch.float64)
     y = (x + 0.05 * torch.randn_like(x)).clamp(0, 1)
     want = 10 * np.log10(1.0 / ((x - y).numpy() ** 2).mean(axis=(-3, -2, -1)))
-    np.testing.assert_allclose(psnr(x, y).numpy(), want, rtol=1e-12)
+    # torchmetrics converts to dB with a float32 log(10): 1e-6 dB off the float64 answer
+    np.testing.assert_allclose(psnr(x, y).numpy(), want, rtol=1e-7)
     # a uniform error of 0.1 is exactly 20 dB; identical images hit the documented cap
     assert psnr(torch.zeros(1, 3, 4, 4), torch.full((1, 3, 4, 4), 0.1)).item() == pytest.approx(
         20.0, abs=1e-4
@@ -83,15 +84,43 @@ def test_video_scores_skip_the_context_frame():
     torch.testing.assert_close(p, (2 * PSNR_MAX_DB + frame_psnr) / 3)
 
 
-def test_gaussian_window_and_errors():
-    g = gaussian_window(11, 1.5)
-    assert g.sum().item() == pytest.approx(1.0) and torch.equal(g, g.flip(0))
-    assert g[5] / g[6] == pytest.approx(math.exp(1 / (2 * 1.5**2)))
+def test_errors_name_what_is_wrong():
     with pytest.raises(ValueError, match="odd"):
-        gaussian_window(10, 1.5)
+        ssim(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16), kernel_size=10)
+    with pytest.raises(ValueError, match="taps"):
+        ssim(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 16), kernel_size=7)
     with pytest.raises(ValueError, match="one shape"):
         ssim(torch.rand(1, 3, 16, 16), torch.rand(1, 3, 16, 15))
     with pytest.raises(ValueError, match="at least 11"):
         ssim(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8))
     with pytest.raises(ValueError, match="uint8"):
         psnr(torch.zeros(1, 3, 4, 4, dtype=torch.uint8), torch.zeros(1, 3, 4, 4, dtype=torch.uint8))
+
+
+def test_torchmetrics_scores_equal_the_former_implementations_on_rendered_frames():
+    """The numbers before the switch to torchmetrics: the former separable-filter SSIM ('valid' windows,
+    float64) and MSE-based PSNR, written out here, on two rendered clips and a noisy copy of them."""
+    import torch.nn.functional as F
+
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    truth = torch.stack([s["frames"] for s in SyntheticSequenceDataset("seen", "eval", 2, num_frames=3)])
+    gen = torch.Generator().manual_seed(0)
+    pred = (truth + 0.05 * torch.randn(truth.shape, generator=gen)).clamp(0, 1)  # (2, 3, 3, 64, 64)
+    x, y = pred.double().reshape(-1, 3, 64, 64), truth.double().reshape(-1, 3, 64, 64)
+    r = torch.arange(11, dtype=torch.float64) - 5
+    g = torch.exp(-(r**2) / (2 * 1.5**2))
+    g = g / g.sum()
+
+    def blur(z):
+        z = F.conv2d(z, g.view(1, 1, 1, 11).expand(3, 1, 1, 11), groups=3)
+        return F.conv2d(z, g.view(1, 1, 11, 1).expand(3, 1, 11, 1), groups=3)
+
+    mx, my = blur(x), blur(y)
+    vx, vy, cxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    before = (((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))).mean(dim=(1, 2, 3))
+    torch.testing.assert_close(ssim(pred, truth).double().reshape(-1), before, atol=1e-5, rtol=0)
+    torch.testing.assert_close(ssim(pred.double(), truth.double()).reshape(-1), before, atol=1e-12, rtol=0)
+    mse = (x - y).square().mean(dim=(1, 2, 3))
+    torch.testing.assert_close(psnr(pred.double(), truth.double()).reshape(-1), 10 * torch.log10(1 / mse), rtol=1e-7, atol=0)
