@@ -278,6 +278,12 @@ def main(argv: Sequence[str] | None = None) -> Path:
         draw_figures=not args.no_figures,
         data=args.data,
     )
+    from rlwg.evaluation.tables import summarize, table1_rows
+    from rlwg.text_tables import print_table
+
+    header_row, rows = table1_rows(summarize(records), names, args.regimes)
+    if rows:
+        print_table(header_row, rows, title="Table 1: mean over sequences and rollouts (T, R lower; V, DTRI higher)")
     print(f"[rlwg.evaluate] {len(records)} records, report at {report}", file=sys.stderr)
     return report
 

@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from rlwg.text_tables import markdown_table
+
 REGIMES = ("seen", "counterfactual", "unseen")
 
 
@@ -117,12 +119,6 @@ def _cell(stat: Stat | None, spec: MetricSpec, with_std: bool) -> str:
     return f"{mean} ± {_fmt(stat.std * spec.scale, spec.digits)}"
 
 
-def _markdown(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n"
-
-
 def _json_cell(stat: Stat | None, spec: MetricSpec) -> dict[str, Any] | None:
     if stat is None:
         return None
@@ -168,7 +164,7 @@ def metric_table(
                 js[method][g][m.name] = _json_cell(stat, m)
         md_rows.append(md_row)
         csv_rows.append(csv_row)
-    md = _markdown(header, md_rows)
+    md = markdown_table(header, md_rows)
     if within:
         w_header = ["Method"] + [f"{g.capitalize()} σ_rollouts({m.label})" for g in regimes for m in metrics]
         w_rows = []
@@ -185,8 +181,23 @@ def metric_table(
                     )
             w_rows.append(row)
         md += "\nWithin-sequence std (over the rollouts of one context, averaged over contexts):\n\n"
-        md += _markdown(w_header, w_rows)
+        md += markdown_table(w_header, w_rows)
     return md, csv_rows, js
+
+
+def table1_rows(
+    summary: dict[tuple[str, str, str], Stat],
+    methods: Sequence[str] | None = None,
+    regimes: Sequence[str] | None = None,
+) -> tuple[list[str], list[list[str]]]:
+    """Table 1's header and formatted rows (means), for :mod:`rlwg.text_tables`."""
+    methods, regimes = _order(summary, methods, regimes)
+    header = ["Method"] + [f"{g.capitalize()} {m.label} {_arrow(m)}" for g in regimes for m in TABLE1_METRICS]
+    rows = [
+        [method] + [_cell(summary.get((method, g, m.name)), m, False) for g in regimes for m in TABLE1_METRICS]
+        for method in methods
+    ]
+    return header, rows
 
 
 def _unreadable_note(summary: dict, methods: Sequence[str] | None, regimes: Sequence[str] | None) -> str:

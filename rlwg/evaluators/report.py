@@ -22,6 +22,7 @@ from rlwg.data.synthetic import SyntheticSequenceDataset
 from rlwg.evaluators.accuracy import geometry_errors, summarize
 from rlwg.evaluators.corruptions import gaussian_blur, gaussian_noise
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, load_pretrained
+from rlwg.text_tables import markdown_table, print_table
 
 CORRUPTIONS = {
     "clean": lambda v, s: v,
@@ -61,25 +62,30 @@ COLUMNS = ("rot_err_last_deg", "trans_err_last_frac", "depth_absrel", "depth_cov
 
 def markdown(result: dict) -> str:
     """The figures of :func:`main`'s result as markdown tables (one row per regime and condition)."""
-    head = "| evaluator | regime | condition | clips | " + " | ".join(COLUMNS) + " |"
     lines = [
         f"# TinyGeometryNet figures: `{result['weights']}`",
         "",
         f"Device {result['device']}; fresh `eval` clips; pure noise valid fraction "
         f"{result['pure_noise_valid_fraction']:.3f}; meta: {json.dumps(result.get('meta', {}))}",
         "",
-        head,
-        "|" + "---|" * (4 + len(COLUMNS)),
     ]
+    header, rows = table_rows(result)
+    return "\n".join(lines) + "\n" + markdown_table(header, rows, ["left"] * 4 + ["right"] * len(COLUMNS))
+
+
+def table_rows(result: dict) -> tuple[list[str], list[list[str]]]:
+    """Header and rows of the figures: one row per evaluator variant, regime and condition."""
+    header = ["evaluator", "regime", "condition", "clips", *COLUMNS]
     tables = [("shipped (network + refinement)", result["regimes"])]
     if "network_only" in result:
         tables.append(("network only", result["network_only"]))
-    for name, regimes in tables:
-        for regime, rows in regimes.items():
-            for cond, row in rows.items():
-                cells = " | ".join(f"{row[c]:.4f}" for c in COLUMNS)
-                lines.append(f"| {name} | {regime} | {cond} | {result['num_clips']} | {cells} |")
-    return "\n".join(lines) + "\n"
+    rows = [
+        [name, regime, cond, str(result["num_clips"]), *(f"{row[c]:.4f}" for c in COLUMNS)]
+        for name, regimes in tables
+        for regime, conditions in regimes.items()
+        for cond, row in conditions.items()
+    ]
+    return header, rows
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -122,11 +128,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{regime}: {args.num} clips in {time.time() - start:.1f} s")
     noise = torch.rand(args.num, 13, 3, 64, 64, generator=torch.Generator().manual_seed(1)).to(args.device)
     result["pure_noise_valid_fraction"] = float(net(noise).valid.float().mean())
-    print(f"{'regime':8s} {'condition':10s} " + " ".join(f"{c:>19s}" for c in COLUMNS))
-    for name, regimes in (("", result["regimes"]), ("net ", result.get("network_only", {}))):
-        for regime, rows in regimes.items():
-            for cond, row in rows.items():
-                print(f"{name + regime:8s} {cond:10s} " + " ".join(f"{row[c]:19.4f}" for c in COLUMNS))
+    header, rows = table_rows(result)
+    print_table(header, rows, title=f"TinyGeometryNet {weights}", align=["left"] * 4 + ["right"] * len(COLUMNS))
     print(f"pure noise: valid fraction {result['pure_noise_valid_fraction']:.3f}")
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))

@@ -22,6 +22,8 @@ from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 
+from rlwg.text_tables import render
+
 __all__ = [
     "BeforeAfterTable",
     "CollapseGuard",
@@ -258,18 +260,16 @@ def _checkpoint_dir(trainer: Trainer) -> str:
 
 
 def format_table(before: dict[str, dict[str, float]], after: dict[str, dict[str, float]]) -> str:
-    """A plain-text table: one row per regime, ``before -> after`` for T, R, V and DTRI."""
+    """The table as text (``rich``): one row per regime, ``before -> after`` for T, R, V and DTRI."""
     columns = [("T", "T (m) lower"), ("R", "R (rad) lower"), ("V", "V higher"), ("DTRI", "DTRI (%) higher")]
-    head = f"{'regime':<16}" + "".join(f"{label:>26}" for _, label in columns)
-    lines = [head, "-" * len(head)]
+    rows = []
     for regime in before:
-        cells = []
+        cells = [regime]
         for key, _ in columns:
             scale = 100.0 if key == "DTRI" else 1.0
-            b, a = before[regime][key] * scale, after[regime][key] * scale
-            cells.append(f"{b:>11.4f} -> {a:<11.4f}")
-        lines.append(f"{regime:<16}" + "".join(f"{c:>26}" for c in cells))
-    return "\n".join(lines)
+            cells.append(f"{before[regime][key] * scale:.4f} -> {after[regime][key] * scale:.4f}")
+        rows.append(cells)
+    return render(["regime", *(label for _, label in columns)], rows)
 
 
 class BeforeAfterTable(Callback):

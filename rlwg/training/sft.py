@@ -432,9 +432,11 @@ def evaluate_regimes(
 
 
 def main(args: list[str] | None = None) -> None:
-    """``python -m rlwg.training.sft --weights sft_default``: print the regime table (markdown)."""
+    """``python -m rlwg.training.sft --weights sft_default``: PSNR of ODE rollouts per regime vs copy-x_0."""
     import argparse
+    from pathlib import Path
 
+    from rlwg.text_tables import markdown_table, print_table
     from rlwg.training.common import load_world_model
 
     p = argparse.ArgumentParser(prog="python -m rlwg.training.sft", description=main.__doc__)
@@ -446,12 +448,14 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--cfg-scale", type=float, nargs="+", default=[0.0])
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--device", default="cpu", help="where the rollouts run, e.g. cuda")
+    p.add_argument("--markdown", default=None, help="also write the table as Markdown to this file")
     a = p.parse_args(args)
     model = load_world_model(a.weights)
-    print("| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |")
-    print("|---|---|---|---|---|---|")
+    header = ["steps", "cfg", "regime", "PSNR rollout (dB)", "PSNR copy-x_0 (dB)", "gain (dB)"]
+    table = []
     for steps in a.num_steps:
         for cfg in a.cfg_scale:
+            print(f"[rlwg] {a.num} sequences per regime, {steps} ODE steps, cfg {cfg:g} ...", flush=True)
             rows = evaluate_regimes(
                 model,
                 num=a.num,
@@ -464,13 +468,18 @@ def main(args: list[str] | None = None) -> None:
             )
             for row in rows:
                 if "value" in row:
-                    print(f"| {steps} | {cfg:g} | {row['regime']} | {row['value'].mean():.4f} | | |")
+                    table.append([str(steps), f"{cfg:g}", row["regime"], f"{row['value'].mean():.4f}", "", ""])
                     continue
                 gain = row["psnr"] - row["psnr_copy_x0"]
-                print(
-                    f"| {steps} | {cfg:g} | {row['regime']} | {row['psnr'].mean():.2f} | "
-                    f"{row['psnr_copy_x0'].mean():.2f} | {gain.mean():+.2f} ± {gain.std():.2f} |"
-                )
+                table.append([
+                    str(steps), f"{cfg:g}", row["regime"], f"{row['psnr'].mean():.2f}",
+                    f"{row['psnr_copy_x0'].mean():.2f}", f"{gain.mean():+.2f} ± {gain.std():.2f}",
+                ])  # fmt: skip
+    align = ["right", "right", "left", "right", "right", "right"]
+    print_table(header, table, title=f"{a.weights}: {a.num} {a.split} sequences per regime", align=align)
+    if a.markdown:
+        Path(a.markdown).write_text(markdown_table(header, table, align), encoding="utf-8")
+        print(f"[rlwg] wrote {a.markdown}")
 
 
 if __name__ == "__main__":

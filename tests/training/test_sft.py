@@ -185,11 +185,15 @@ def test_counterfactual_start_frames_are_the_seen_ones_checked_by_what_defines_t
         share_start_frames(seen, other)
 
 
-def test_regime_table_runs_on_one_sequence_per_regime():
-    from rlwg.training.sft import evaluate_regimes
+def test_regime_table_command_prints_and_writes_markdown(tmp_path, capsys):
+    from rlwg.training.sft import main
 
-    rows = evaluate_regimes(load_pretrained("sft_default"), num=1, cache_dir=None, num_steps=1)
-    assert [r["regime"] for r in rows] == [
+    md = tmp_path / "sft.md"
+    main(["--num", "1", "--num-steps", "1", "--cache-dir", str(tmp_path / "cache"), "--markdown", str(md)])
+    out = capsys.readouterr().out
+    assert "sft_default: 1 eval sequences per regime" in out and "mirror_control" in out
+    lines = md.read_text().splitlines()
+    assert lines[0] == "| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |"
+    assert [ln.split("|")[3].strip() for ln in lines[2:]] == [
         "seen", "counterfactual", "unseen", "mirror_control", "mirror_vs_original_mean_abs_diff"
     ]  # fmt: skip
-    assert all(torch.isfinite(r.get("psnr", r.get("value"))).all() for r in rows)
