@@ -22,6 +22,7 @@ import sys
 import time
 
 import torch
+import torch.utils.benchmark as benchmark
 
 import rlwg.ops as ops
 from rlwg.ops import reference
@@ -67,26 +68,13 @@ def sync(device: str) -> None:
 
 
 def median_ms(fn, device: str, reps: int, inner: int) -> float:
-    """Median over ``reps`` of the mean time of ``inner`` back-to-back calls (device events on CUDA)."""
+    """Median over ``reps`` of the mean time of ``inner`` back-to-back calls, by ``torch.utils.benchmark``
+    (which synchronises CUDA around each block of calls), on all of torch's threads."""
+    timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=torch.get_num_threads())
     for _ in range(3):
         fn()
     sync(device)
-    times = []
-    for _ in range(reps):
-        if device == "cuda":
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            for _ in range(inner):
-                fn()
-            end.record()
-            end.synchronize()
-            times.append(start.elapsed_time(end) / inner)
-        else:
-            t0 = time.perf_counter()
-            for _ in range(inner):
-                fn()
-            times.append((time.perf_counter() - t0) * 1e3 / inner)
-    return statistics.median(times)
+    return statistics.median(timer.timeit(inner).mean * 1e3 for _ in range(reps))
 
 
 def copy_bandwidth_gbs(device: str, reps: int) -> float:

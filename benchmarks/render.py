@@ -37,7 +37,8 @@ def _cpu_name() -> str:
 
 def _time(fn, args: tuple, device: str, repeats: int) -> list[tuple[float, float]]:
     """``(wall, process CPU)`` milliseconds of ``fn(*args)``, ``repeats`` times (CUDA synchronised around
-    each call). On a shared machine the process CPU time is the steadier figure of the two."""
+    each call). On a shared machine the process CPU time is the steadier figure of the two; it is why this
+    loop is not ``torch.utils.benchmark``'s, which measures wall time only."""
     out = []
     for _ in range(repeats):
         if device == "cuda":

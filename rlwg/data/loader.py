@@ -3,7 +3,12 @@
 Lightning saves and restores the ``state_dict`` of every train loader that has one. This loader
 draws epoch ``e``'s order from ``(seed, e)`` alone and counts the batches it has handed out, so a
 run resumed from a mid-epoch checkpoint continues with exactly the batches an uninterrupted run
-would have seen next (issue 8: "data position saved").
+would have seen next.
+
+Not torchdata's ``StatefulDataLoader``, which restores a position from a saved state: here the order
+of every epoch is a function of ``(seed, epoch)`` alone, so a run continued from an exported policy
+(``GRPOModule(start_iteration=k)``, no checkpoint) sets the position of the uninterrupted run's
+batch ``k`` directly, without rendering the ``k`` batches before it, and no extra dependency is needed.
 """
 
 from __future__ import annotations

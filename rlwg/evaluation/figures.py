@@ -86,7 +86,11 @@ def distributions(
 
 
 def read_metrics_csv(path: str | Path) -> dict[str, list[tuple[float, float]]]:
-    """``{column: [(step, value), ...]}`` of a Lightning CSVLogger ``metrics.csv``; blank cells skipped."""
+    """``{column: [(step, value), ...]}`` of a Lightning CSVLogger ``metrics.csv``; blank cells skipped.
+
+    The standard library's ``csv`` rather than pandas: pandas is only the ``datasets`` extra, and the
+    curves need no more than one pass over the rows.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"training log {path} not found; pass the metrics.csv a CSVLogger wrote")

@@ -58,7 +58,10 @@ def frozen_copy(model: nn.Module) -> nn.Module:
 class EMA(nn.Module):
     """Exponential moving average ``theta_ema <- decay theta_ema + (1 - decay) theta`` of a model.
 
-    A submodule, so its weights travel in the LightningModule's checkpoint.
+    A submodule, so its weights travel in the LightningModule's checkpoint. Not
+    ``torch.optim.swa_utils.AveragedModel``: that one adds an ``n_averaged`` entry to the state dict
+    (so SFT checkpoints written before would no longer load strictly) and counts its own updates,
+    while this warm-up follows the optimizer step that a resumed run restores.
     """
 
     def __init__(self, model: nn.Module, decay: float = 0.999):
