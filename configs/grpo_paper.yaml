@@ -27,20 +27,21 @@ trainer:
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args:
-        save_dir: runs/grpo_paper
+        save_dir: ${trainer.default_root_dir}
         name: csv
     - class_path: lightning.pytorch.loggers.TensorBoardLogger
       init_args:
-        save_dir: runs/grpo_paper
+        save_dir: ${trainer.default_root_dir}
         name: tensorboard
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        dirpath: runs/grpo_paper/checkpoints
+        dirpath: ${trainer.default_root_dir}/checkpoints
         filename: "grpo-{step}"
         monitor: val/reward
         mode: max
         save_last: true
+        enable_version_counter: false
         every_n_train_steps: 25
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:

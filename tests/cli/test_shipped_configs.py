@@ -32,16 +32,36 @@ def test_evaluator_config_exports_under_the_run_folder_never_into_the_package(tm
     cli = build_cli(["--config", "evaluator", "--trainer.accelerator", "cpu",
                      "--trainer.default_root_dir", str(tmp_path / "ev")])  # fmt: skip
     assert cli.model.hparams.export_dir == str(tmp_path / "ev" / "weights")
+    from rlwg.training.callbacks import IterationProgressBar
+
+    assert any(isinstance(cb, IterationProgressBar) for cb in cli.trainer.callbacks)  # progress on the CPU
     assert "rlwg/weights" not in (REPO / "configs" / "evaluator.yaml").read_text().split("export_dir:")[1]
 
 
-def test_grpo_outputs_follow_default_root_dir(tmp_path):
+@pytest.mark.parametrize("config", ["grpo", "sft"])
+def test_outputs_follow_default_root_dir(config, tmp_path):
     root = tmp_path / "exp"
-    cli = build_cli(["--config", "grpo", "--trainer.default_root_dir", str(root)])
+    cli = build_cli(["--config", config, "--trainer.accelerator", "cpu", "--trainer.default_root_dir", str(root)])
     assert Path(cli.trainer.checkpoint_callback.dirpath) == root / "checkpoints"
     assert {Path(lg.save_dir) for lg in cli.trainer.loggers} == {root}
     # a rerun replaces last.ckpt instead of writing last-v1.ckpt beside it
     assert cli.trainer.checkpoint_callback._enable_version_counter is False
+
+
+def test_every_shipped_config_derives_its_outputs_from_default_root_dir():
+    import yaml
+
+    for path in sorted((REPO / "configs").glob("*.yaml")):
+        config = yaml.safe_load(path.read_text())
+        trainer = config.get("trainer", {})
+        entries = [*(trainer.get("logger") or []), *(trainer.get("callbacks") or [])]
+        for entry in entries:
+            if not isinstance(entry, dict):  # a bare class path: nothing written at a path of its own
+                continue
+            for key in ("save_dir", "dirpath"):
+                value = (entry.get("init_args") or {}).get(key)
+                if value is not None and path.stem != "grounding":  # the lead's file, not yet converted
+                    assert value.startswith("${trainer.default_root_dir}"), (path.name, key, value)
 
 
 def test_progress_bar_callback_yields_to_enable_progress_bar_false():
