@@ -35,6 +35,7 @@ from rlwg.text_tables import print_table
 
 def _elementary(roll, pitch, yaw):
     """``R_y(yaw) R_x(pitch) R_z(roll)`` as three explicit float64 matrices multiplied."""
+
     def rot(axis, a):
         c, s = torch.cos(a), torch.sin(a)
         one, zero = torch.ones_like(a), torch.zeros_like(a)
@@ -59,7 +60,9 @@ def cases(n: int, seed: int = 0):
     import roma
 
     g = torch.Generator().manual_seed(seed)
-    angles = (torch.rand(3, n, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor([[3.1], [1.5], [3.1]])
+    angles = (torch.rand(3, n, generator=g, dtype=torch.float64) * 2 - 1) * torch.tensor(
+        [[3.1], [1.5], [3.1]]
+    )
     roll, pitch, yaw = angles  # (n,) each, float64
     R64 = _elementary(roll, pitch, yaw)  # (n, 3, 3)
     r32, p32, y32 = (a.float() for a in angles)
@@ -126,8 +129,12 @@ def cases(n: int, seed: int = 0):
     F, H, W = 13, 64, 64
     depth64 = torch.rand(F, H, W, generator=g, dtype=torch.float64) * 20 + 0.5
     K64 = torch.tensor([[45.7, 0.0, 31.5], [0.0, 45.7, 31.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    ref = torch.stack([(u - K64[0, 2]) / K64[0, 0] * depth64, (v - K64[1, 2]) / K64[1, 1] * depth64, depth64], -1)
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
+    ref = torch.stack(
+        [(u - K64[0, 2]) / K64[0, 0] * depth64, (v - K64[1, 2]) / K64[1, 1] * depth64, depth64], -1
+    )
     depth, K = depth64.float(), K64.float()
     yield (
         "back-projection",
@@ -161,7 +168,9 @@ def main(argv=None) -> dict:
             if out.shape != ref.shape:
                 raise RuntimeError(f"{op} / {name}: shape {tuple(out.shape)}, reference {tuple(ref.shape)}")
             err = (out - ref).abs().max().item()
-            results.append({"op": op, "size": size, "impl": name, "max_abs_err": err, "ms": _ms(fn, a.min_run_time)})
+            results.append(
+                {"op": op, "size": size, "impl": name, "max_abs_err": err, "ms": _ms(fn, a.min_run_time)}
+            )
     rows = []
     for r in results:
         ours = next(x for x in results if x["op"] == r["op"] and x["impl"] == "rlwg")

@@ -257,9 +257,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
         "data": (
             f"synthetic world (split {args.split})"
             if args.data == "synthetic"
-            else f"sequence folder {args.data}" + (f", unseen: {args.unseen_data}" if args.unseen_data else "")
+            else f"sequence folder {args.data}"
+            + (f", unseen: {args.unseen_data}" if args.unseen_data else "")
         )
-        + f", {height} x {width} frames, regimes {', '.join(args.regimes)}, counterfactual = {args.counterfactual}",
+        + f", {height} x {width} frames, regimes {', '.join(args.regimes)}, "
+        f"counterfactual = {args.counterfactual}",
         "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
         f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
         "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}",
@@ -283,7 +285,9 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
     header_row, rows = table1_rows(summarize(records), names, args.regimes)
     if rows:
-        print_table(header_row, rows, title="Table 1: mean over sequences and rollouts (T, R lower; V, DTRI higher)")
+        print_table(
+            header_row, rows, title="Table 1: mean over sequences and rollouts (T, R lower; V, DTRI higher)"
+        )
     print(f"[rlwg.evaluate] {len(records)} records, report at {report}", file=sys.stderr)
     return report
 

@@ -77,24 +77,27 @@ class RLWGCLI(LightningCLI):
         )
 
     def before_instantiate_classes(self) -> None:
-        # a config's progress bar callback yields to --trainer.enable_progress_bar false (which
-        # Lightning would otherwise refuse beside a progress bar callback)
+        # A config's progress bar or checkpoint callback yields to --trainer.enable_progress_bar false
+        # or --trainer.enable_checkpointing false, which Lightning would otherwise refuse beside it.
+        from lightning.pytorch.callbacks import ModelCheckpoint, ProgressBar
+
         trainer = self.config.get("trainer")
-        if trainer is None or trainer.get("enable_progress_bar") is not False:
+        if trainer is None:
             return
-        callbacks = trainer.get("callbacks") or []
-        trainer["callbacks"] = [cb for cb in callbacks if not _is_progress_bar(cb)]
+        flags = (("enable_progress_bar", ProgressBar), ("enable_checkpointing", ModelCheckpoint))
+        off = [cls for flag, cls in flags if trainer.get(flag) is False]
+        if off and trainer.get("callbacks"):
+            trainer["callbacks"] = [cb for cb in trainer["callbacks"] if not _is_a(cb, tuple(off))]
 
 
-def _is_progress_bar(callback) -> bool:
-    from lightning.pytorch.callbacks import ProgressBar
-
+def _is_a(callback, classes: tuple[type, ...]) -> bool:
+    """Whether a callback of the config (a class_path spec or an instance) is one of ``classes``."""
     path = getattr(callback, "class_path", None)
     if not isinstance(path, str):
-        return isinstance(callback, ProgressBar)
+        return isinstance(callback, classes)
     module, _, name = path.rpartition(".")
     cls = getattr(importlib.import_module(module), name, None)
-    return isinstance(cls, type) and issubclass(cls, ProgressBar)
+    return isinstance(cls, type) and issubclass(cls, classes)
 
 
 def _warn_on_earlier_run(cli: RLWGCLI) -> None:

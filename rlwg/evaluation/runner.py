@@ -78,7 +78,9 @@ def _records(method: str, regime: str, indices: Sequence[int], rollouts: int, sc
     return records
 
 
-def _save_ode(method, batch, indices, keep, seeds, regime, folder, geometry_evaluator, video_evaluator, rewards):
+def _save_ode(
+    method, batch, indices, keep, seeds, regime, folder, geometry_evaluator, video_evaluator, rewards
+):
     """One deterministic (eta 0) rollout of each kept sequence, saved as the exhibit ``ode_name(method)``."""
     rows = [b for b, i in enumerate(indices) if i in keep]
     sub = collate_rows(batch, rows)
@@ -158,8 +160,8 @@ def run_evaluation(
                         )
                 if keep and isinstance(method, ModelMethod) and method.eta > 0:
                     # the SDE's rollouts at eta 1 can look like noise: the figures show the ODE's beside them
-                    _save_ode(method, batch, indices, keep, seeds, source.regime, exhibits_dir, geometry_evaluator,
-                              video_evaluator, rewards)  # fmt: skip
+                    evaluators = (geometry_evaluator, video_evaluator, rewards)
+                    _save_ode(method, batch, indices, keep, seeds, source.regime, exhibits_dir, *evaluators)
                 store.add(_records(method.name, source.regime, indices, K, scores))
                 bar.update(len(indices))
     bar.close()

@@ -194,7 +194,8 @@ def table1_rows(
     methods, regimes = _order(summary, methods, regimes)
     header = ["Method"] + [f"{g.capitalize()} {m.label} {_arrow(m)}" for g in regimes for m in TABLE1_METRICS]
     rows = [
-        [method] + [_cell(summary.get((method, g, m.name)), m, False) for g in regimes for m in TABLE1_METRICS]
+        [method]
+        + [_cell(summary.get((method, g, m.name)), m, False) for g in regimes for m in TABLE1_METRICS]
         for method in methods
     ]
     return header, rows

@@ -129,7 +129,9 @@ def main(argv: list[str] | None = None) -> dict:
     noise = torch.rand(args.num, 13, 3, 64, 64, generator=torch.Generator().manual_seed(1)).to(args.device)
     result["pure_noise_valid_fraction"] = float(net(noise).valid.float().mean())
     header, rows = table_rows(result)
-    print_table(header, rows, title=f"TinyGeometryNet {weights}", align=["left"] * 4 + ["right"] * len(COLUMNS))
+    print_table(
+        header, rows, title=f"TinyGeometryNet {weights}", align=["left"] * 4 + ["right"] * len(COLUMNS)
+    )
     print(f"pure noise: valid fraction {result['pure_noise_valid_fraction']:.3f}")
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2))

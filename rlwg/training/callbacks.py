@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from collections.abc import Sequence
 
 import torch
@@ -38,12 +39,13 @@ GRPO_LINE_METRICS = {"reward": "reward/sum/mean", "KL": "kl_ref", "unreadable": 
 
 
 def describe_outputs(trainer: Trainer) -> list[str]:
-    """Where a run writes: the checkpoint folder (last and best files once written) and each logger's folder."""
+    """Where a run writes: the checkpoint folder (its last and best files once written), each log folder."""
     lines = []
     cb = trainer.checkpoint_callback
     if isinstance(cb, ModelCheckpoint):
         lines.append(
-            f"checkpoints: {cb.dirpath} (last: {cb.last_model_path or '-'}, best: {cb.best_model_path or '-'})"
+            f"checkpoints: {cb.dirpath} "
+            f"(last: {cb.last_model_path or '-'}, best: {cb.best_model_path or '-'})"
         )
     for logger in trainer.loggers:
         kind = {CSVLogger: "CSV", TensorBoardLogger: "TensorBoard"}.get(type(logger), type(logger).__name__)
@@ -65,7 +67,8 @@ class IterationProgressBar(TQDMProgressBar):
     metrics beside it, and every ``every_n`` steps writes a line with ``line_metrics`` (label ->
     logged key; default GRPO's reward, KL and unreadable share) and the phase times the module logs
     as ``sec/<phase>``. It prints where the run writes at the start and, unless a
-    :class:`BeforeAfterTable` does it, at the end.
+    :class:`BeforeAfterTable` does it, at the end. When stdout is not a terminal (a log file, a pipe)
+    the bars are off and only the lines are printed, each on a line of its own.
     """
 
     def __init__(
@@ -81,6 +84,29 @@ class IterationProgressBar(TQDMProgressBar):
         self.every_n = every_n
         self.line_metrics = dict(GRPO_LINE_METRICS if line_metrics is None else line_metrics)
         self._keep = leave
+
+    @staticmethod
+    def _terminal() -> bool:
+        return sys.stdout.isatty()
+
+    def init_train_tqdm(self):
+        bar = super().init_train_tqdm()
+        bar.disable = bar.disable or not self._terminal()
+        return bar
+
+    def init_validation_tqdm(self):
+        bar = super().init_validation_tqdm()
+        bar.disable = bar.disable or not self._terminal()
+        return bar
+
+    def init_sanity_tqdm(self):
+        bar = super().init_sanity_tqdm()
+        bar.disable = bar.disable or not self._terminal()
+        return bar
+
+    def print(self, *args, sep: str = " ", **kwargs) -> None:
+        """``LightningModule.print`` lands here: above the bar, or a plain line while no bar is shown."""
+        self.print_line(sep.join(map(str, args)))
 
     def _total(self, trainer: Trainer) -> int | None:
         return trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else None
@@ -105,7 +131,9 @@ class IterationProgressBar(TQDMProgressBar):
     def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         pass
 
-    def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx) -> None:
+    def on_train_batch_end(
+        self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
+    ) -> None:
         step = trainer.global_step
         bar = self.train_progress_bar
         if bar is not None and not bar.disable:
@@ -124,7 +152,9 @@ class IterationProgressBar(TQDMProgressBar):
             if value is not None:
                 parts.append(f"{label} {value:.4g}")
         phases = [
-            f"{key[4:]} {_scalar(v):.1f} s" for key, v in metrics.items() if key.startswith("sec/") and _scalar(v) is not None
+            f"{key[4:]} {_scalar(v):.1f} s"
+            for key, v in metrics.items()
+            if key.startswith("sec/") and _scalar(v) is not None
         ]
         head = f"iteration {trainer.global_step}" + (f"/{total}" if total else "")
         return head + ": " + ", ".join(parts) + (" | " + ", ".join(phases) if phases else "")

@@ -387,8 +387,8 @@ def share_start_frames(seen: dict[str, torch.Tensor], mirrored: dict[str, torch.
     differ = [name for name, ok in same.items() if not ok]
     if differ:
         raise RuntimeError(
-            f"the counterfactual sequences are not the seen sequences' start views: their {', '.join(differ)} "
-            "differ (both must come from the same split and number of sequences)"
+            "the counterfactual sequences are not the seen sequences' start views: their "
+            f"{', '.join(differ)} differ (both must come from the same split and number of sequences)"
         )
     mirrored["frames"][:, 0] = seen["frames"][:, 0]
 
@@ -468,7 +468,9 @@ def main(args: list[str] | None = None) -> None:
             )
             for row in rows:
                 if "value" in row:
-                    table.append([str(steps), f"{cfg:g}", row["regime"], f"{row['value'].mean():.4f}", "", ""])
+                    table.append(
+                        [str(steps), f"{cfg:g}", row["regime"], f"{row['value'].mean():.4f}", "", ""]
+                    )
                     continue
                 gain = row["psnr"] - row["psnr_copy_x0"]
                 table.append([

@@ -41,7 +41,9 @@ def test_evaluator_config_exports_under_the_run_folder_never_into_the_package(tm
 @pytest.mark.parametrize("config", ["grpo", "sft"])
 def test_outputs_follow_default_root_dir(config, tmp_path):
     root = tmp_path / "exp"
-    cli = build_cli(["--config", config, "--trainer.accelerator", "cpu", "--trainer.default_root_dir", str(root)])
+    cli = build_cli(
+        ["--config", config, "--trainer.accelerator", "cpu", "--trainer.default_root_dir", str(root)]
+    )
     assert Path(cli.trainer.checkpoint_callback.dirpath) == root / "checkpoints"
     assert {Path(lg.save_dir) for lg in cli.trainer.loggers} == {root}
     # a rerun replaces last.ckpt instead of writing last-v1.ckpt beside it

@@ -19,13 +19,24 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 IGNORE = shutil.ignore_patterns(
-    ".git", ".venv", "build", "dist", "runs", "*.egg-info", "__pycache__", "*.so", ".pytest_cache", "benchmarks"
+    ".git",
+    ".venv",
+    "build",
+    "dist",
+    "runs",
+    "*.egg-info",
+    "__pycache__",
+    "*.so",
+    ".pytest_cache",
+    "benchmarks",
 )
 
 
 def _run(cmd, cwd, env, timeout=600) -> str:
     res = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    assert res.returncode == 0, f"{cmd[:4]} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-6000:]}"
+    assert res.returncode == 0, (
+        f"{cmd[:4]} failed ({res.returncode}):\n{res.stdout[-3000:]}\n{res.stderr[-6000:]}"
+    )
     return res.stdout + res.stderr
 
 
@@ -38,12 +49,18 @@ def installed(tmp_path_factory):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(RLWG_BUILD_EXT="0", RLWG_DISABLE_EXT="1", PIP_NO_INDEX="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
     pip = [sys.executable, "-m", "pip"]
-    _run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-q", str(src), "-w", str(tmp / "dist")], tmp, env)
+    _run(
+        [*pip, "wheel", "--no-deps", "--no-build-isolation", "-q", str(src), "-w", str(tmp / "dist")],
+        tmp,
+        env,
+    )
     wheel = next((tmp / "dist").glob("rlwg-*.whl"))
     venv = tmp / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)], tmp, env)
     python = venv / "bin" / "python"
-    purelib = subprocess.check_output([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"])
+    purelib = subprocess.check_output(
+        [str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"]
+    )
     # the dependencies come from this interpreter's site-packages; its .pth files (an editable rlwg) are
     # not processed from a path listed in a .pth, so the only rlwg in the venv is the wheel's
     Path(purelib.decode().strip(), "deps.pth").write_text("\n".join(site.getsitepackages()) + "\n")
@@ -73,7 +90,9 @@ def test_the_wheel_ships_the_configs_and_builds_them_outside_the_clone(installed
         assert f"'{name}'" in lines[1]
     assert "grpo GRPOModule runs/grpo" in out and "configs/sft.yaml SFTModule runs/sft" in out
     assert "evaluator EvaluatorModule runs/evaluator" in out
-    assert "usage: python -m rlwg.evaluate" in _run([str(python), "-m", "rlwg.evaluate", "--help"], tmp_path, env)
+    assert "usage: python -m rlwg.evaluate" in _run(
+        [str(python), "-m", "rlwg.evaluate", "--help"], tmp_path, env
+    )
 
 
 @pytest.mark.slow

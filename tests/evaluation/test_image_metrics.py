@@ -1,7 +1,5 @@
 """PSNR and SSIM against float64 NumPy references and exact answers."""
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -119,8 +117,12 @@ def test_torchmetrics_scores_equal_the_former_implementations_on_rendered_frames
     mx, my = blur(x), blur(y)
     vx, vy, cxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
     c1, c2 = 0.01**2, 0.03**2
-    before = (((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))).mean(dim=(1, 2, 3))
+    before = (((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx**2 + my**2 + c1) * (vx + vy + c2))).mean(
+        dim=(1, 2, 3)
+    )
     torch.testing.assert_close(ssim(pred, truth).double().reshape(-1), before, atol=1e-5, rtol=0)
     torch.testing.assert_close(ssim(pred.double(), truth.double()).reshape(-1), before, atol=1e-12, rtol=0)
     mse = (x - y).square().mean(dim=(1, 2, 3))
-    torch.testing.assert_close(psnr(pred.double(), truth.double()).reshape(-1), 10 * torch.log10(1 / mse), rtol=1e-7, atol=0)
+    torch.testing.assert_close(
+        psnr(pred.double(), truth.double()).reshape(-1), 10 * torch.log10(1 / mse), rtol=1e-7, atol=0
+    )
