@@ -18,9 +18,10 @@ import importlib
 import sys
 from pathlib import Path
 
+from jsonargparse import DefaultHelpFormatter
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.utilities import rank_zero_warn
 
 CONFIG_SUFFIXES = (".yaml", ".yml")
@@ -57,6 +58,24 @@ def resolve_config(spec: str) -> str:
     )
 
 
+class HelpFormatter(DefaultHelpFormatter):
+    """jsonargparse's help, with a type's list of known subclasses cut to ``rlwg.models``' when it is
+    long: for an ``nn.Module`` option (``world_model``) it would name every module class torch defines."""
+
+    max_listed = 12
+
+    def _get_help_string(self, action) -> str:
+        text = super()._get_help_string(action)
+        head, sep, tail = text.partition(", known subclasses: ")
+        names = tail[:-1].split(", ") if sep and tail.endswith(")") else []
+        if len(names) <= self.max_listed:
+            return text
+        # rlwg's world models and autoencoders: what these options are given
+        shown = [n for n in names if n.startswith("rlwg.models.") and n.count(".") == 2][: self.max_listed]
+        listed = ", ".join(shown) + (", " if shown else "")
+        return f"{head}, known subclasses: {listed}and {len(names) - len(shown)} more; any class path works)"
+
+
 def _with_resolved_configs(args: list[str]) -> list[str]:
     out = list(args)
     for i, arg in enumerate(out):
@@ -65,6 +84,16 @@ def _with_resolved_configs(args: list[str]) -> list[str]:
         elif arg.startswith("--config="):
             out[i] = "--config=" + resolve_config(arg.split("=", 1)[1])
     return out
+
+
+class RLWGArgumentParser(LightningArgumentParser):
+    """The CLI's parser; the nested parsers of ``--model.help CLASS`` are built by its class, so the
+    help formatter is a default of the class rather than an argument of one instance."""
+
+    def __init__(self, *args, formatter_class=HelpFormatter, **kwargs):
+        import rlwg.models  # noqa: F401  (its classes are the ones the help names)
+
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
 
 class RLWGCLI(LightningCLI):
@@ -130,6 +159,7 @@ def build_cli(args: list[str] | None = None) -> RLWGCLI:
         run=False,
         args=args,
         save_config_kwargs={"overwrite": True},
+        parser_class=RLWGArgumentParser,
         parser_kwargs={
             "prog": "python -m rlwg.fit",
             "description": __doc__.splitlines()[0],

@@ -29,3 +29,19 @@ def test_unknown_or_ill_typed_keys_are_rejected_by_name(extra, needle):
     res = _run(*extra)
     assert res.returncode != 0
     assert needle in res.stderr
+
+
+def test_grpo_help_names_rlwg_models_not_every_torch_module_and_describes_the_sampler():
+    res = _run("--config", "grpo", "--model.help", "rlwg.training.grpo.GRPOModule")
+    assert res.returncode == 0, res.stderr
+    text = " ".join(res.stdout.split())  # the help wraps lines
+    world_model = text.rsplit("--model.world_model WORLD_MODEL", 1)[1].split("--model.", 1)[0]
+    assert "rlwg.models.ActionDiT" in world_model and "more; any class path works" in world_model
+    assert "torch.nn.Linear" not in text
+    for option, words in (
+        ("num_steps", "steps of the SDE sampler"),
+        ("eta", "stochasticity"),
+        ("shift", "shift"),
+    ):
+        described = text.rsplit(f"--model.{option} {option.upper()}", 1)[1].split("(type:", 1)[0]
+        assert words in described, (option, described)
