@@ -85,24 +85,10 @@ class IterationProgressBar(TQDMProgressBar):
         self.line_metrics = dict(GRPO_LINE_METRICS if line_metrics is None else line_metrics)
         self._keep = leave
 
-    @staticmethod
-    def _terminal() -> bool:
-        return sys.stdout.isatty()
-
-    def init_train_tqdm(self):
-        bar = super().init_train_tqdm()
-        bar.disable = bar.disable or not self._terminal()
-        return bar
-
-    def init_validation_tqdm(self):
-        bar = super().init_validation_tqdm()
-        bar.disable = bar.disable or not self._terminal()
-        return bar
-
-    def init_sanity_tqdm(self):
-        bar = super().init_sanity_tqdm()
-        bar.disable = bar.disable or not self._terminal()
-        return bar
+    @property
+    def is_disabled(self) -> bool:
+        """The bars (not the lines) are off where stdout is no terminal: made disabled, they print nothing."""
+        return super().is_disabled or not sys.stdout.isatty()
 
     def print(self, *args, sep: str = " ", **kwargs) -> None:
         """``LightningModule.print`` lands here: above the bar, or a plain line while no bar is shown."""
