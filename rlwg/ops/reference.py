@@ -37,9 +37,10 @@ def _finite_number(x) -> bool:
 
 
 def _check_positive_std(std: torch.Tensor) -> None:
-    # A data-dependent check: skipped while torch.compile traces (it would break the graph); eager calls
-    # and the compiled function's first eager run still see it.
-    if torch.compiler.is_compiling():
+    # A data-dependent check: skipped while torch.compile traces (it would break the graph) and for
+    # accelerator tensors (reading the values back would stall the device queue once per call, every
+    # sampler step; CUDA-graph capture refuses it). CPU tensors, where the check is free, always get it.
+    if torch.compiler.is_compiling() or std.device.type != "cpu":
         return
     bad = ~(torch.isfinite(std) & (std > 0))
     if bool(bad.any()):

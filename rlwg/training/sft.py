@@ -312,7 +312,8 @@ class SFTModule(L.LightningModule):
             "ema": self.ema is not None,
             "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
         }
-        save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+        weights, _ = save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
+        print(f"[rlwg] exported the SFT world model to {weights} (+ .json)", flush=True)
 
 
 def _check_options(args: dict) -> None:
@@ -396,7 +397,32 @@ EVAL_ROWS = ("seen", "counterfactual", "unseen")
 
 def _stack(dataset, n: int) -> dict[str, torch.Tensor]:
     samples = [dataset[i] for i in range(n)]
-    return {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions")}
+    out = {k: torch.stack([s[k] for s in samples]) for k in ("frames", "actions", "R", "t", "K")}
+    out["scene_seed"] = torch.tensor([s["scene_seed"] for s in samples])  # (n,)
+    return out
+
+
+def share_start_frames(seen: dict[str, torch.Tensor], mirrored: dict[str, torch.Tensor]) -> None:
+    """Give the counterfactual sequences the seen ones' start frames, after checking they are the same shot.
+
+    By construction a counterfactual sequence is its seen sequence's scene (same scene seed) seen from
+    the same first camera (pose and ``K``); only its later poses differ. Its frame 0 is a second render
+    of that view, which can differ in the last float bits (a batch of other poses beside it), so what
+    is compared is what defines the view, and the one shared start frame is the seen render.
+    """
+    same = {
+        "scene seeds": torch.equal(seen["scene_seed"], mirrored["scene_seed"]),
+        "first poses": torch.equal(seen["R"][:, 0], mirrored["R"][:, 0])
+        and torch.equal(seen["t"][:, 0], mirrored["t"][:, 0]),
+        "intrinsics": torch.equal(seen["K"], mirrored["K"]),
+    }
+    differ = [name for name, ok in same.items() if not ok]
+    if differ:
+        raise RuntimeError(
+            "the counterfactual sequences are not the seen sequences' start views: their "
+            f"{', '.join(differ)} differ (both must come from the same split and number of sequences)"
+        )
+    mirrored["frames"][:, 0] = seen["frames"][:, 0]
 
 
 def evaluate_regimes(
@@ -418,12 +444,11 @@ def evaluate_regimes(
 
     ae = PixelAutoencoder()
     data = {r: _stack(SyntheticSequenceDataset(r, split, num, cache_dir=cache_dir), num) for r in EVAL_ROWS}
+    share_start_frames(data["seen"], data["counterfactual"])
     data = {r: {k: v.to(device) for k, v in d.items()} for r, d in data.items()}
     model = model.to(device)
     out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], **sampler) for r, d in data.items()}
-    seen, mirrored = data["seen"], data["counterfactual"]
-    if not torch.equal(seen["frames"][:, 0], mirrored["frames"][:, 0]):
-        raise RuntimeError("the counterfactual regime must share the seen regime's start frames")
+    mirrored = data["counterfactual"]
     target = mirrored["frames"][:, 1:]
     control = video_psnr(out["seen"]["video"][:, 1:], target)
     change = (out["counterfactual"]["video"] - out["seen"]["video"])[:, 1:].abs().mean(dim=(1, 2, 3, 4))
@@ -439,9 +464,11 @@ def evaluate_regimes(
 
 
 def main(args: list[str] | None = None) -> None:
-    """``python -m rlwg.training.sft --weights sft_default``: print the regime table (markdown)."""
+    """``python -m rlwg.training.sft --weights sft_default``: PSNR of ODE rollouts per regime vs copy-x_0."""
     import argparse
+    from pathlib import Path
 
+    from rlwg.text_tables import markdown_table, print_table
     from rlwg.training.common import load_world_model
 
     p = argparse.ArgumentParser(prog="python -m rlwg.training.sft", description=main.__doc__)
@@ -453,12 +480,14 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--cfg-scale", type=float, nargs="+", default=[0.0])
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--device", default="cpu", help="where the rollouts run, e.g. cuda")
+    p.add_argument("--markdown", default=None, help="also write the table as Markdown to this file")
     a = p.parse_args(args)
     model = load_world_model(a.weights)
-    print("| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |")
-    print("|---|---|---|---|---|---|")
+    header = ["steps", "cfg", "regime", "PSNR rollout (dB)", "PSNR copy-x_0 (dB)", "gain (dB)"]
+    table = []
     for steps in a.num_steps:
         for cfg in a.cfg_scale:
+            print(f"[rlwg] {a.num} sequences per regime, {steps} ODE steps, cfg {cfg:g} ...", flush=True)
             rows = evaluate_regimes(
                 model,
                 num=a.num,
@@ -471,13 +500,20 @@ def main(args: list[str] | None = None) -> None:
             )
             for row in rows:
                 if "value" in row:
-                    print(f"| {steps} | {cfg:g} | {row['regime']} | {row['value'].mean():.4f} | | |")
+                    table.append(
+                        [str(steps), f"{cfg:g}", row["regime"], f"{row['value'].mean():.4f}", "", ""]
+                    )
                     continue
                 gain = row["psnr"] - row["psnr_copy_x0"]
-                print(
-                    f"| {steps} | {cfg:g} | {row['regime']} | {row['psnr'].mean():.2f} | "
-                    f"{row['psnr_copy_x0'].mean():.2f} | {gain.mean():+.2f} ± {gain.std():.2f} |"
-                )
+                table.append([
+                    str(steps), f"{cfg:g}", row["regime"], f"{row['psnr'].mean():.2f}",
+                    f"{row['psnr_copy_x0'].mean():.2f}", f"{gain.mean():+.2f} ± {gain.std():.2f}",
+                ])  # fmt: skip
+    align = ["right", "right", "left", "right", "right", "right"]
+    print_table(header, table, title=f"{a.weights}: {a.num} {a.split} sequences per regime", align=align)
+    if a.markdown:
+        Path(a.markdown).write_text(markdown_table(header, table, align), encoding="utf-8")
+        print(f"[rlwg] wrote {a.markdown}")
 
 
 if __name__ == "__main__":

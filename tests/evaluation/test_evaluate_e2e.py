@@ -99,6 +99,10 @@ def test_tiny_run_writes_every_file(full_run, world):
     for name in expected:
         assert (out / "figures" / name).stat().st_size > 0, name
         assert f"figures/{name}" in report
+    # the model's ODE rollout of every exhibit sequence is kept beside its SDE ones
+    assert sorted(p.name for p in (out / "exhibits").glob("*__tiny_ODE.npz")) == [
+        f"{regime}_00000__tiny_ODE.npz" for regime in ("counterfactual", "seen", "unseen")
+    ]
     # the oracle method is the true render: PSNR at its cap, SSIM 1, and its T is the evaluator's own error
     oracle = [r for r in records if r["checkpoint"] == "oracle"]
     assert all(r["ssim"] == pytest.approx(1.0) and r["psnr"] == pytest.approx(100.0) for r in oracle)
@@ -186,3 +190,41 @@ def test_resume_refuses_a_changed_evaluator(cli, tmp_path):
     with pytest.raises(SystemExit, match="evaluator's code or weights changed"):
         cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1, evaluator=retrained)
     cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1)  # the same one resumes
+
+
+def test_a_folder_of_another_size_is_resized_and_the_report_names_it(tiny_model, tmp_path, capsys):
+    """Frames of 40 x 48 in a sequence folder reach the model at --size (K rescaled); the report says
+    the truth is the folder's recorded frames, not the synthetic world's render."""
+    from rlwg.data.sequences import write_sequence
+    from rlwg.data.synthetic import SyntheticSequenceDataset
+
+    data = tmp_path / "mydata"
+    for i, seq in enumerate(SyntheticSequenceDataset("seen", "eval", 2, height=40, width=48)):
+        write_sequence(data / f"seq{i}", seq["frames"], seq["R"], seq["t"], seq["K"])
+    out = tmp_path / "out"
+    seen_sizes = []
+
+    def recording_evaluator():
+        net = _evaluator()
+        forward = net.forward
+
+        def spy(video, *a, **k):
+            seen_sizes.append(tuple(video.shape[-2:]))
+            return forward(video, *a, **k)
+
+        net.forward = spy
+        return net
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate_cli, "_geometry_evaluator", lambda *a, **k: recording_evaluator())
+        evaluate_cli.main([
+            "--data", str(data), "--regimes", "seen", "counterfactual", "--size", str(H), str(W),
+            "--checkpoints", f"tiny={tiny_model}", "copy-x0", "--num-sequences", "2", "--rollouts", "1",
+            "--steps", "2", "--out", str(out), "--no-progress", "--no-figures",
+        ])  # fmt: skip
+    assert seen_sizes and set(seen_sizes) == {(H, W)}
+    assert "frames of 40 x 48 resized to 32 x 32" in capsys.readouterr().err
+    report = (out / "report.md").read_text()
+    assert "synthetic world" not in report
+    assert f"Ground truth of {data}: PSNR and SSIM against the recorded frames" in report
+    assert f"sequence folder {data}, 32 x 32 frames" in report
