@@ -5,9 +5,12 @@ and achieved GB/s against the minimal bytes (DTRI: two depth reads per pixel; so
 one angle write per pair; log-prob forward+backward: x and mean read once, the gradient written
 once), next to the device-to-device copy bandwidth measured in the same run. On CUDA each variant is timed
 twice: ``launch`` (plain calls from Python, launch overhead included: what a caller pays) and
-``graph`` (CUDA-graph replays: the GPU work alone). Prints a Markdown table and writes JSON.
+``graph`` (CUDA-graph replays: the GPU work alone); DTRI times both CUDA kernels (``ext`` = flat,
+``ext_tiled``). ``--ncu`` adds an Nsight Compute profile of one call of each extension variant at the
+paper size (speed of light, occupancy, warp stall reasons, memory workload), when ``ncu`` is on the
+PATH. Prints a Markdown table and writes JSON.
 
-    python benchmarks/kernels.py --device cuda --json kernels_cuda.json
+    python benchmarks/kernels.py --device cuda --ncu --json kernels_cuda.json
     python benchmarks/kernels.py --device cpu --no-compile --json kernels_cpu.json
 """
 
@@ -17,7 +20,9 @@ import json
 import math
 import os
 import platform
+import shutil
 import statistics
+import subprocess
 import sys
 import time
 
@@ -35,7 +40,7 @@ class Case:
     label: str
     min_bytes: int
     sets: list  # input sets, used in rotation
-    variants: dict  # "eager" / "compile" / "ext" -> fn(*inputs), or None when skipped
+    variants: dict  # "eager" / "compile" / "ext" (/ "ext_tiled") -> fn(*inputs), or None when skipped
     tags: tuple = ()
 
 
@@ -149,52 +154,67 @@ def dtri_case(device, N, H, W, n_sets, compile_, tag=()):
         K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]]).expand(N, 3, 3).contiguous()
         sets.append(tuple(x.to(device) for x in (ds, dt, R, t, K, K.clone())))
     want = reference.dtri_counts(*sets[0])
-    got = ops.dtri_counts(*sets[0])
-    assert all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)), "extension and reference disagree"
     comp = torch.compile(reference.dtri_counts, dynamic=False) if compile_ else None
     variants = {"eager": reference.dtri_counts, "compile": comp, "ext": ops.dtri_counts}
+    if device == "cuda":
+        variants["ext_tiled"] = lambda *a: ops.dtri_counts(*a, cuda_kernel="tiled")
+    for name in ("ext", "ext_tiled"):
+        if name in variants:
+            got = variants[name](*sets[0])
+            assert all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)), (
+                f"{name} and reference disagree"
+            )
     return Case("dtri_counts", f"{N}x{H}x{W} fp32 nearest", 2 * N * H * W * 4, sets, variants, tag)
 
 
-def so3_case(device, P, n_sets, compile_, tag=()):
+def so3_case(device, P, n_sets, compile_, tag=(), layout="row-major"):
     g = torch.Generator(device="cpu").manual_seed(1)
-    # QR's Q comes back column-major; .contiguous() gives the row-major layout poses have in the pipeline
-    # (the 2026-12-12 H100 run still had column-major inputs: its so3 times include that copy).
-    rot3 = lambda: torch.linalg.qr(torch.randn(P, 3, 3, generator=g))[0].contiguous().to(device)
+
+    # QR's Q comes back column-major; .contiguous() gives the row-major layout poses have in the pipeline.
+    # The kernels read either through the strides (no copy): "column-major" times that case.
+    def rot3():
+        Q = torch.linalg.qr(torch.randn(P, 3, 3, generator=g))[0]  # (P, 3, 3) column-major
+        Q = Q.contiguous() if layout == "row-major" else Q.transpose(1, 2).contiguous().transpose(1, 2)
+        return Q.to(device)
+
     sets = [(rot3(), rot3()) for _ in range(n_sets)]
     torch.testing.assert_close(
         ops.so3_geodesic(*sets[0]), reference.so3_geodesic(*sets[0]), atol=1e-5, rtol=0
     )
     comp = torch.compile(reference.so3_geodesic, dynamic=False) if compile_ else None
     variants = {"eager": reference.so3_geodesic, "compile": comp, "ext": ops.so3_geodesic}
-    return Case("so3_geodesic", f"{P} pairs fp32", P * (2 * 9 * 4 + 4), sets, variants, tag)
+    return Case("so3_geodesic", f"{P} pairs fp32 {layout}", P * (2 * 9 * 4 + 4), sets, variants, tag)
 
 
-def logprob_case(device, shape, dtype, n_sets, compile_, tag=()):
+def logprob_case(device, shape, dtype, n_sets, compile_, tag=(), wrt="mean"):
+    """``wrt="mean"``: the GRPO case, d/d mean only; ``"both"``: d/dx and d/dmean (one fused pass)."""
     g = torch.Generator(device="cpu").manual_seed(2)
     sets = []
     for _ in range(n_sets):
-        x = torch.randn(shape, generator=g).to(device, dtype)
-        mean = (x.float() + 0.3 * torch.randn(shape, generator=g).to(device)).to(dtype).requires_grad_()
+        x = torch.randn(shape, generator=g).to(device, dtype).requires_grad_(wrt == "both")
+        mean = (
+            (x.detach().float() + 0.3 * torch.randn(shape, generator=g).to(device)).to(dtype).requires_grad_()
+        )
         sets.append((x, mean))
     comp = torch.compile(reference.gaussian_logprob, dynamic=False) if compile_ else None
 
     def step(fn):
         def run(x, mean):
-            (grad,) = torch.autograd.grad(fn(x, mean, 0.3).sum(), mean)  # the GRPO case: d/d mean only
-            return grad
+            return torch.autograd.grad(fn(x, mean, 0.3).sum(), (x, mean) if wrt == "both" else (mean,))
 
         return run
 
     numel = math.prod(shape)
     elem = torch.finfo(dtype).bits // 8
-    x0, m0 = sets[0]
+    x0, m0 = sets[0][0].detach(), sets[0][1]
     torch.testing.assert_close(
         ops.gaussian_logprob(x0, m0, 0.3), reference.gaussian_logprob(x0, m0, 0.3), rtol=1e-5, atol=1e-4
     )
     variants = {"eager": step(reference.gaussian_logprob), "compile": step(comp) if comp else None}
     variants["ext"] = step(ops.gaussian_logprob)
     label = f"{'x'.join(map(str, shape))} {str(dtype).replace('torch.', '')}"
+    if wrt == "both":  # x and mean read once, both gradients written once
+        return Case("gaussian_logprob fwd+bwd x,mean", label, 4 * numel * elem, sets, variants, tag)
     return Case("gaussian_logprob fwd+bwd", label, 3 * numel * elem, sets, variants, tag)
 
 
@@ -210,7 +230,11 @@ def cases(device, compile_):
     )
     yield lambda: logprob_case(device, (8, 16, 4, 88, 160), torch.float32, 3 if big else 1, compile_)
     yield lambda: logprob_case(device, (8, 16, 4, 44, 80), torch.bfloat16, 4 if big else 1, compile_)
+    yield lambda: logprob_case(
+        device, (8, 16, 4, 88, 160), torch.bfloat16, 4 if big else 1, compile_, (PAPER,), wrt="both"
+    )
     yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,))
+    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,), layout="column-major")
     yield lambda: so3_case(device, 1 << 16, n_sets, compile_)
 
 
@@ -235,7 +259,12 @@ def main(argv=None) -> int:
     p.add_argument("--json", default="kernels.json", help="where to write the results")
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile column")
     p.add_argument("--budget-s", type=float, default=600.0, help="stop compiling new variants past this time")
+    p.add_argument("--ncu", action="store_true", help="add Nsight Compute profiles (when ncu is on the PATH)")
+    p.add_argument("--profile-op", choices=PROFILE_OPS, help=argparse.SUPPRESS)  # the process ncu profiles
     args = p.parse_args(argv)
+    if args.profile_op:
+        profile_once(args.profile_op)
+        return 0
     dev = args.device
     t_start = time.perf_counter()
     reps, inner = (25, 5) if dev == "cuda" else (3, 1)
@@ -256,6 +285,7 @@ def main(argv=None) -> int:
             "size": case.label,
             "paper_size": PAPER in case.tags,
             "min_bytes": case.min_bytes,
+            "ext_variants": ext_variants(case),
         }
         for mode in modes:
             ms = {}
@@ -271,31 +301,163 @@ def main(argv=None) -> int:
                     ms[name] = None
                     row.setdefault("errors", []).append(f"{mode}/{name}: {type(err).__name__}: {err}"[:300])
             r = {f"{k}_ms": v for k, v in ms.items()}
-            r["x_eager"] = ms["eager"] / ms["ext"] if ms["eager"] and ms["ext"] else None
-            r["x_compile"] = ms["compile"] / ms["ext"] if ms["compile"] and ms["ext"] else None
-            r["ext_gbs"] = case.min_bytes / ms["ext"] / 1e6 if ms["ext"] else None
-            r["copy_frac"] = r["ext_gbs"] / result["copy_gbs"] if r["ext_gbs"] else None
+            for name in ext_variants(case):
+                # "ext" keeps the plain keys (x_eager, ...); other kernels prefix theirs (ext_tiled_x_eager)
+                pre = "" if name == "ext" else f"{name}_"
+                t = ms[name]
+                r[f"{pre}x_eager"] = ms["eager"] / t if ms["eager"] and t else None
+                r[f"{pre}x_compile"] = ms["compile"] / t if ms["compile"] and t else None
+                r[f"{name}_gbs"] = case.min_bytes / t / 1e6 if t else None
+                r[f"{pre}copy_frac"] = r[f"{name}_gbs"] / result["copy_gbs"] if r[f"{name}_gbs"] else None
             row[mode] = r
         result["rows"].append(row)
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
         print(
-            f"{row['op']:26s} {row['size']:28s} " + " ".join(f"{m}: ext {row[m]['ext_ms']} ms" for m in modes)
+            f"{row['op']:26s} {row['size']:28s} "
+            + " ".join(f"{m}: {v} {row[m][f'{v}_ms']} ms" for m in modes for v in row["ext_variants"])
         )
     result["targets"] = []
     for op, key, want in TARGETS[dev]:
         for r in result["rows"]:
             for mode in modes:
-                got = r[mode][key]
-                if r["op"] == op and r["paper_size"] and got is not None:
-                    met = got >= want
-                    result["targets"].append(
-                        dict(op=op, size=r["size"], mode=mode, metric=key, target=want, got=got, met=met)
-                    )
+                for name in r["ext_variants"]:
+                    got = r[mode].get(key if name == "ext" else f"{name}_{key}")
+                    if r["op"] == op and r["paper_size"] and got is not None:
+                        result["targets"].append(
+                            dict(op=op, size=r["size"], mode=mode, kernel=name, metric=key, target=want,
+                                 got=got, met=got >= want)
+                        )  # fmt: skip
+    if args.ncu:
+        result["ncu"] = ncu_profiles(dev, os.path.splitext(args.json)[0] + "_ncu")
     with open(args.json, "w") as f:
         json.dump(result, f, indent=1)
     print(markdown(result))
     return 0
+
+
+def ext_variants(case) -> list:
+    return [name for name in case.variants if name.startswith("ext")]
+
+
+# Nsight Compute: what bounds each kernel. Sections of the "details" page, plus the warp stall reasons
+# (average warps stalled per issued instruction, by reason).
+NCU_SECTIONS = ("SpeedOfLight", "Occupancy", "LaunchStats", "WarpStateStats", "MemoryWorkloadAnalysis")
+NCU_STALLS = r"regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio"
+PROFILE_OPS = ("dtri_counts", "gaussian_logprob", "so3_geodesic")
+
+
+def profile_cases(op: str):
+    """The paper-size case of ``op`` for one profiled call of each extension variant (no compile)."""
+    if op == "dtri_counts":
+        return [dtri_case("cuda", 96, 518, 518, 1, False, (PAPER,))]
+    if op == "gaussian_logprob":
+        return [logprob_case("cuda", (8, 16, 4, 88, 160), torch.bfloat16, 1, False, (PAPER,), wrt=w)
+                for w in ("mean", "both")]  # fmt: skip
+    return [
+        so3_case("cuda", 1 << 20, 1, False, (PAPER,), layout=lay) for lay in ("row-major", "column-major")
+    ]
+
+
+def profile_once(op: str) -> None:
+    """Run under ``ncu --profile-from-start off``: warm each variant up, then profile one call of each."""
+    for case in profile_cases(op):
+        for name in ext_variants(case):
+            fn = case.variants[name]
+            for _ in range(3):
+                fn(*case.sets[0])
+            torch.cuda.synchronize()
+            torch.cuda.profiler.start()
+            fn(*case.sets[0])
+            torch.cuda.synchronize()
+            torch.cuda.profiler.stop()
+
+
+def parse_ncu_csv(text: str) -> list:
+    """``ncu --csv --page details`` -> one dict per profiled kernel launch: name, grid, block, metrics."""
+    import csv
+
+    lines = [ln for ln in text.splitlines() if ln.startswith('"')]
+    kernels: dict = {}
+    for rec in csv.DictReader(lines):
+        k = kernels.setdefault(
+            rec["ID"],
+            {"kernel": rec["Kernel Name"][:160], "grid": rec.get("Grid Size"), "block": rec.get("Block Size"),
+             "metrics": {}},
+        )  # fmt: skip
+        unit = rec.get("Metric Unit") or ""
+        k["metrics"][f"{rec['Section Name']}: {rec['Metric Name']}" + (f" [{unit}]" if unit else "")] = rec[
+            "Metric Value"
+        ]
+    return list(kernels.values())
+
+
+def ncu_profiles(dev: str, stem: str) -> dict:
+    """One ``ncu`` process per op (``--clock-control none``: the card's clocks as found); the raw CSV
+    goes to ``<stem>_<op>.csv``. Skipped, with the reason recorded, when ``ncu`` is not on the PATH."""
+    exe = shutil.which("ncu")
+    if dev != "cuda" or exe is None:
+        return {"skipped": "ncu not on the PATH" if exe is None else "ncu profiles need --device cuda"}
+    out = {"ncu": exe}
+    for op in PROFILE_OPS:
+        base = [exe, "--clock-control", "none", "--profile-from-start", "off", "--csv", "--page", "details"]
+        base += [a for sec in NCU_SECTIONS for a in ("--section", sec)]
+        script = [sys.executable, os.path.abspath(__file__), "--device", "cuda", "--profile-op", op]
+        t0 = time.perf_counter()
+        # retry without the stall metrics if this ncu lacks them
+        for extra in (["--metrics", NCU_STALLS], []):
+            try:
+                proc = subprocess.run(base + extra + script, capture_output=True, text=True, timeout=300)
+            except subprocess.TimeoutExpired:
+                out[op] = {"error": "ncu timed out after 300 s"}
+                break
+            if proc.returncode == 0:
+                break
+        else:
+            out[op] = {"error": f"ncu exit {proc.returncode}: {(proc.stderr or proc.stdout)[-600:]}"}
+        if op in out:
+            continue
+        with open(f"{stem}_{op}.csv", "w") as f:
+            f.write(proc.stdout)
+        out[op] = {"seconds": round(time.perf_counter() - t0, 1), "kernels": parse_ncu_csv(proc.stdout)}
+        print(f"# ncu {op}: {len(out[op]['kernels'])} kernels profiled", flush=True)
+    return out
+
+
+NCU_SUMMARY = (
+    ("Duration", "GPU Speed Of Light Throughput: Duration"),
+    ("memory %", "GPU Speed Of Light Throughput: Memory Throughput"),
+    ("DRAM %", "GPU Speed Of Light Throughput: DRAM Throughput"),
+    ("SM %", "GPU Speed Of Light Throughput: Compute (SM) Throughput"),
+    ("occupancy %", "Occupancy: Achieved Occupancy"),
+    ("regs", "Launch Statistics: Registers Per Thread"),
+)
+
+
+def ncu_markdown(prof: dict) -> list:
+    if not prof or "skipped" in prof:
+        return [f"ncu: {prof.get('skipped', 'not run')}" if prof else "ncu: not run (--ncu)"]
+    lines = ["| op | kernel | " + " | ".join(h for h, _ in NCU_SUMMARY) + " | top stalls |",
+             "|---|---|" + "---:|" * len(NCU_SUMMARY) + "---|"]  # fmt: skip
+    for op in PROFILE_OPS:
+        if "error" in prof.get(op, {}):
+            lines.append(f"| {op} | {prof[op]['error'][:200]} |")
+            continue
+        for k in prof.get(op, {}).get("kernels", []):
+            m = k["metrics"]
+            cell = lambda key, m=m: next((v for name, v in m.items() if name.startswith(key)), "-")
+            stalls = sorted(
+                ((float(v), name.split("stalled_")[1].split("_per_issue")[0]) for name, v in m.items()
+                 if "issue_stalled_" in name and v.replace(".", "", 1).isdigit()), reverse=True,
+            )[:3]  # fmt: skip
+            lines.append(
+                f"| {op} | {k['kernel'][:60]} | "
+                + " | ".join(cell(key) for _, key in NCU_SUMMARY)
+                + " | "
+                + ", ".join(f"{n} {v:.1f}" for v, n in stalls)
+                + " |"
+            )
+    return lines
 
 
 def markdown(result) -> str:
@@ -305,26 +467,37 @@ def markdown(result) -> str:
     lines = [
         f"{name}, torch {hw['torch']}; copy bandwidth {result['copy_gbs']:.0f} GB/s (read + write)",
         "",
-        "| op | size | timing | eager ms | compile ms | ext ms | x eager | x compile | ext GB/s | of copy |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| op | size | timing | kernel | eager ms | compile ms | ext ms | x eager | x compile | ext GB/s "
+        "| of copy |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         for mode in ("launch", "graph"):
             if mode not in r:
                 continue
             m = r[mode]
-            lines.append(
-                f"| {r['op']} | {r['size']}{' (paper)' if r['paper_size'] else ''} | {mode} | "
-                f"{fmt(m['eager_ms'], '.3f')} | {fmt(m['compile_ms'], '.3f')} | {fmt(m['ext_ms'], '.3f')} | "
-                f"{fmt(m['x_eager'], '.1f')} | {fmt(m['x_compile'], '.2f')} | {fmt(m['ext_gbs'], '.0f')} | "
-                f"{fmt(m['copy_frac'] and 100 * m['copy_frac'], '.0f')}% |"
-            )
-    lines += ["", "| target | size | timing | wanted | got | met |", "|---|---|---|---:|---:|---|"]
+            for v in r.get("ext_variants", ["ext"]):
+                pre = "" if v == "ext" else f"{v}_"
+                frac = m[f"{pre}copy_frac"]
+                lines.append(
+                    f"| {r['op']} | {r['size']}{' (paper)' if r['paper_size'] else ''} | {mode} | {v} | "
+                    f"{fmt(m['eager_ms'], '.3f')} | {fmt(m['compile_ms'], '.3f')} | "
+                    f"{fmt(m[f'{v}_ms'], '.3f')} | "
+                    f"{fmt(m[f'{pre}x_eager'], '.1f')} | {fmt(m[f'{pre}x_compile'], '.2f')} | "
+                    f"{fmt(m[f'{v}_gbs'], '.0f')} | {fmt(frac and 100 * frac, '.0f')}% |"
+                )
+    lines += [
+        "",
+        "| target | size | timing | kernel | wanted | got | met |",
+        "|---|---|---|---|---:|---:|---|",
+    ]
     for t in result.get("targets", []):
         lines.append(
-            f"| {t['op']} {t['metric']} | {t['size']} | {t['mode']} | {t['target']} | {t['got']:.2f} | "
-            f"{'yes' if t['met'] else 'NO'} |"
+            f"| {t['op']} {t['metric']} | {t['size']} | {t['mode']} | {t.get('kernel', 'ext')} | "
+            f"{t['target']} | {t['got']:.2f} | {'yes' if t['met'] else 'NO'} |"
         )
+    if "ncu" in result:
+        lines += [""] + ncu_markdown(result["ncu"])
     errors = [e for r in result["rows"] for e in r.get("errors", [])]
     return "\n".join(lines + ([""] + [f"- {e}" for e in errors] if errors else []))
 

@@ -7,7 +7,8 @@
 namespace rlwg {
 
 inline void check_dtri_args(const at::Tensor& ds, const at::Tensor& dt, const at::Tensor& R, const at::Tensor& t,
-                            const at::Tensor& Ks, const at::Tensor& Kt, c10::string_view sampling) {
+                            const at::Tensor& Ks, const at::Tensor& Kt, c10::string_view sampling,
+                            c10::string_view cuda_kernel) {
   TORCH_CHECK(ds.dim() == 3, "rlwg::dtri_counts: depth_src must be (N, H, W), got ", ds.sizes());
   TORCH_CHECK(dt.sizes() == ds.sizes(), "rlwg::dtri_counts: depth_tgt ", dt.sizes(), " must match depth_src ",
               ds.sizes());
@@ -30,6 +31,8 @@ inline void check_dtri_args(const at::Tensor& ds, const at::Tensor& dt, const at
               ds.scalar_type(), ", ", dt.scalar_type(), ")");
   TORCH_CHECK(sampling == "nearest" || sampling == "bilinear",
               "rlwg::dtri_counts: sampling must be 'nearest' or 'bilinear', got '", std::string(sampling), "'");
+  TORCH_CHECK(cuda_kernel == "flat" || cuda_kernel == "tiled",
+              "rlwg::dtri_counts: cuda_kernel must be 'flat' or 'tiled', got '", std::string(cuda_kernel), "'");
   TORCH_CHECK(ds.size(1) < (1 << 24) && ds.size(2) < (1 << 24), "rlwg::dtri_counts: H and W must be < 2^24");
 }
 

@@ -17,9 +17,11 @@ extern "C" PyMODINIT_FUNC RLWG_CONCAT(PyInit_, TORCH_EXTENSION_NAME)(void) {
 
 TORCH_LIBRARY(rlwg, m) {
   // DTRI counts per pair: depths (N, H, W), R (N, 3, 3), t (N, 3), K (N, 3, 3) -> int64 (N,) twice.
+  // cuda_kernel picks the GPU kernel ("flat": one pixel per thread, "tiled": source tiles whose
+  // target footprint is staged in shared memory); both give the same counts, the CPU ignores it.
   m.def(
       "dtri_counts(Tensor depth_src, Tensor depth_tgt, Tensor R, Tensor t, Tensor K_src, Tensor K_tgt, "
-      "float gamma, float min_depth, str sampling) -> (Tensor inliers, Tensor valid)");
+      "float gamma, float min_depth, str sampling, str cuda_kernel=\"flat\") -> (Tensor inliers, Tensor valid)");
   // Geodesic angle of R1 @ R2^T: (P, 3, 3) twice -> (P,), fp32 (fp64 for fp64 inputs).
   m.def("so3_geodesic(Tensor R1, Tensor R2) -> Tensor");
   // Per-row Gaussian log-density over all non-batch dims, x and mean (B, ...), std (B,) in the
@@ -31,4 +33,9 @@ TORCH_LIBRARY(rlwg, m) {
   m.def(
       "gaussian_logprob_backward(Tensor grad, Tensor x, Tensor mean, Tensor std, bool average, float sign) "
       "-> Tensor");
+  // Both gradients of gaussian_logprob in one pass over x and mean: (d log p / d x, d log p / d mean),
+  // the second as gaussian_logprob_backward with sign = 1, the first its negation.
+  m.def(
+      "gaussian_logprob_grads(Tensor grad, Tensor x, Tensor mean, Tensor std, bool average) "
+      "-> (Tensor grad_x, Tensor grad_mean)");
 }

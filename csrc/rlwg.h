@@ -33,40 +33,72 @@ RLWG_HD bool depth_ok(T d) {
   return d > T(0) && d < T(INFINITY);
 }
 
-// One source pixel (row i, column j) of the DTRI test. Returns a bit mask: 1 = valid, 2 = inlier.
-// `load(row, col)` reads the target depth in the arithmetic type T.
-template <typename T, typename Load>
-RLWG_HD int dtri_pixel(T d, int i, int j, const T* p, int H, int W, T gamma, T min_depth, bool bilinear,
-                       const Load& load) {
-  if (!depth_ok(d)) return 0;
+// Where one source pixel lands in the target image: the sample's row and column (the top-left tap for
+// bilinear), the bilinear weights of the +1 neighbours and the expected depth z'.
+template <typename T>
+struct DtriSample {
+  int r, c;
+  T au, av, z;
+};
+
+// The projection half of the DTRI test for source pixel (row i, column j): false when the pixel is
+// invalid before any target depth is read (bad source depth, behind the camera, off the image).
+template <typename T>
+RLWG_HD bool dtri_project(T d, int i, int j, const T* p, int H, int W, T min_depth, bool bilinear,
+                          DtriSample<T>& q) {
+  if (!depth_ok(d)) return false;
   const T X = (T(j) - p[kCx]) / p[kFx] * d;
   const T Y = (T(i) - p[kCy]) / p[kFy] * d;
   const T Z = d;
   const T Xt = p[0] * X + p[1] * Y + p[2] * Z + p[9];
   const T Yt = p[3] * X + p[4] * Y + p[5] * Z + p[10];
   const T z = p[6] * X + p[7] * Y + p[8] * Z + p[11];  // expected depth z'
-  if (!(z > min_depth)) return 0;
+  if (!(z > min_depth)) return false;
   const T u = p[kFxT] * (Xt / z) + p[kCxT];
   const T v = p[kFyT] * (Yt / z) + p[kCyT];
-  T s;
+  q.z = z;
   if (!bilinear) {
     const T uf = rfloor(u + T(0.5)), vf = rfloor(v + T(0.5));
     // The float range test comes before the int cast: far-away projections would overflow it.
-    if (!(uf >= T(0) && uf < T(W) && vf >= T(0) && vf < T(H))) return 0;
-    s = load(int(vf), int(uf));
-    if (!depth_ok(s)) return 0;
+    if (!(uf >= T(0) && uf < T(W) && vf >= T(0) && vf < T(H))) return false;
+    q.r = int(vf);
+    q.c = int(uf);
+    q.au = q.av = T(0);
   } else {
     const T u0 = rfloor(u), v0 = rfloor(v);
-    if (!(u0 >= T(0) && u0 + T(1) < T(W) && v0 >= T(0) && v0 + T(1) < T(H))) return 0;
-    const int c = int(u0), r = int(v0);
-    const T t00 = load(r, c), t01 = load(r, c + 1), t10 = load(r + 1, c), t11 = load(r + 1, c + 1);
-    if (!(depth_ok(t00) && depth_ok(t01) && depth_ok(t10) && depth_ok(t11))) return 0;
-    const T au = u - u0, av = v - v0;
-    const T top = t00 + au * (t01 - t00);
-    const T bottom = t10 + au * (t11 - t10);
-    s = top + av * (bottom - top);
+    if (!(u0 >= T(0) && u0 + T(1) < T(W) && v0 >= T(0) && v0 + T(1) < T(H))) return false;
+    q.r = int(v0);
+    q.c = int(u0);
+    q.au = u - u0;
+    q.av = v - v0;
   }
-  return rabs(s - z) / z < gamma ? 3 : 1;
+  return true;
+}
+
+// The sampling half: 3 = inlier, 1 = valid outlier, 0 = invalid target depth. `load(row, col)` reads
+// the target depth in the arithmetic type T.
+template <typename T, typename Load>
+RLWG_HD int dtri_test(const DtriSample<T>& q, T gamma, bool bilinear, const Load& load) {
+  T s;
+  if (!bilinear) {
+    s = load(q.r, q.c);
+    if (!depth_ok(s)) return 0;
+  } else {
+    const T t00 = load(q.r, q.c), t01 = load(q.r, q.c + 1), t10 = load(q.r + 1, q.c), t11 = load(q.r + 1, q.c + 1);
+    if (!(depth_ok(t00) && depth_ok(t01) && depth_ok(t10) && depth_ok(t11))) return 0;
+    const T top = t00 + q.au * (t01 - t00);
+    const T bottom = t10 + q.au * (t11 - t10);
+    s = top + q.av * (bottom - top);
+  }
+  return rabs(s - q.z) / q.z < gamma ? 3 : 1;
+}
+
+// One source pixel (row i, column j) of the DTRI test. Returns a bit mask: 1 = valid, 2 = inlier.
+template <typename T, typename Load>
+RLWG_HD int dtri_pixel(T d, int i, int j, const T* p, int H, int W, T gamma, T min_depth, bool bilinear,
+                       const Load& load) {
+  DtriSample<T> q;
+  return dtri_project(d, i, j, p, H, W, min_depth, bilinear, q) ? dtri_test(q, gamma, bilinear, load) : 0;
 }
 
 // Geodesic angle of A @ B^T for row-major 3x3 A, B: atan2(|axis part|, trace part), accurate near

@@ -47,8 +47,8 @@ void dtri_rows(const at::Tensor& ds, const at::Tensor& dt, const at::Tensor& par
 std::tuple<at::Tensor, at::Tensor> dtri_counts_cpu(const at::Tensor& depth_src, const at::Tensor& depth_tgt,
                                                    const at::Tensor& R, const at::Tensor& t, const at::Tensor& K_src,
                                                    const at::Tensor& K_tgt, double gamma, double min_depth,
-                                                   c10::string_view sampling) {
-  check_dtri_args(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling);
+                                                   c10::string_view sampling, c10::string_view cuda_kernel) {
+  check_dtri_args(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, cuda_kernel);
   const int64_t N = depth_src.size(0), H = depth_src.size(1);
   const auto acc = opmath_dtype(depth_src.scalar_type());
   const at::Tensor params = dtri_pair_params(R, t, K_src, K_tgt, acc);  // (N, 20)

@@ -74,36 +74,61 @@ std::tuple<at::Tensor, at::Tensor> gaussian_logprob_cpu(const at::Tensor& x_, co
   return {logp, sq};
 }
 
-at::Tensor gaussian_logprob_backward_cpu(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
-                                         const at::Tensor& std_, bool average, double sign) {
+// The gradients of log p w.r.t. mean (d = (x - mean) / std^2, over M when averaged) and, when
+// `with_x`, w.r.t. x (-d), written in one pass over x and mean. `sign` scales the first output
+// (1: d log p / d mean, -1: d log p / d x). grad may be strided (autograd's expanded ones).
+std::vector<at::Tensor> logprob_grads_cpu(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
+                                          const at::Tensor& std_, bool average, double sign, bool with_x) {
   check_logprob_args(x_, mean_, std_);
   const int64_t B = x_.size(0);
   TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::gaussian_logprob_backward: grad must be (", B,
               ",), got ", grad_.sizes());
   const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t M = B > 0 ? x.numel() / B : 0;
-  at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);  // (B, ...)
-  const at::Tensor grad = grad_.to(sd.scalar_type()).contiguous();   // (B,)
+  at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);                          // (B, ...)
+  at::Tensor out_x = with_x ? at::empty_like(x, at::MemoryFormat::Contiguous) : at::Tensor();  // (B, ...)
+  const at::Tensor grad = grad_.to(sd.scalar_type());  // (B,)
   const int64_t chunks = std::max<int64_t>(1, (M + kChunk - 1) / kChunk);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_backward_cpu", [&] {
     using T = at::opmath_type<scalar_t>;
     const scalar_t* px = x.const_data_ptr<scalar_t>();
     const scalar_t* pm = mean.const_data_ptr<scalar_t>();
     const T* pg = grad.const_data_ptr<T>();
+    const int64_t sg = grad.stride(0);
     const T* ps = sd.const_data_ptr<T>();
     scalar_t* po = out.data_ptr<scalar_t>();
+    scalar_t* pox = with_x ? out_x.data_ptr<scalar_t>() : nullptr;
     at::parallel_for(0, B * chunks, 1, [&](int64_t begin, int64_t end) {
       for (int64_t c = begin; c < end; ++c) {
         const int64_t b = c / chunks, lo = b * M + (c % chunks) * kChunk, hi = std::min(b * M + M, lo + kChunk);
-        // d log p / d mean = (x - mean) / std^2, over M when averaged
-        const T k = T(sign) * pg[b] / (ps[b] * ps[b] * (average ? T(M) : T(1)));
-        for (int64_t e = lo; e < hi; ++e) {
-          po[e] = static_cast<scalar_t>(k * (static_cast<T>(px[e]) - static_cast<T>(pm[e])));
+        const T k = T(sign) * pg[b * sg] / (ps[b] * ps[b] * (average ? T(M) : T(1)));
+        if (pox == nullptr) {
+          for (int64_t e = lo; e < hi; ++e) {
+            po[e] = static_cast<scalar_t>(k * (static_cast<T>(px[e]) - static_cast<T>(pm[e])));
+          }
+        } else {
+          for (int64_t e = lo; e < hi; ++e) {
+            const T g = k * (static_cast<T>(px[e]) - static_cast<T>(pm[e]));
+            po[e] = static_cast<scalar_t>(g);
+            pox[e] = static_cast<scalar_t>(-g);
+          }
         }
       }
     });
   });
-  return out;
+  return with_x ? std::vector<at::Tensor>{out, out_x} : std::vector<at::Tensor>{out};
+}
+
+at::Tensor gaussian_logprob_backward_cpu(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mean,
+                                         const at::Tensor& std, bool average, double sign) {
+  return logprob_grads_cpu(grad, x, mean, std, average, sign, false)[0];
+}
+
+std::tuple<at::Tensor, at::Tensor> gaussian_logprob_grads_cpu(const at::Tensor& grad, const at::Tensor& x,
+                                                               const at::Tensor& mean, const at::Tensor& std,
+                                                               bool average) {
+  auto g = logprob_grads_cpu(grad, x, mean, std, average, 1.0, true);
+  return {g[1], g[0]};
 }
 
 }  // namespace
@@ -111,6 +136,7 @@ at::Tensor gaussian_logprob_backward_cpu(const at::Tensor& grad_, const at::Tens
 TORCH_LIBRARY_IMPL(rlwg, CPU, m) {
   m.impl("gaussian_logprob", &gaussian_logprob_cpu);
   m.impl("gaussian_logprob_backward", &gaussian_logprob_backward_cpu);
+  m.impl("gaussian_logprob_grads", &gaussian_logprob_grads_cpu);
 }
 
 }  // namespace rlwg

@@ -1,5 +1,12 @@
-// DTRI counts on the GPU: one thread per source pixel (grid-stride), counts reduced in registers and
-// per block, then one integer atomic per block and count (integer sums are exact in any order).
+// DTRI counts on the GPU, two kernels with the same counts (integer sums are exact in any order):
+// - flat: one thread per source pixel (grid-stride), counts reduced in registers and per block, then
+//   one integer atomic per block and count.
+// - tiled: a block takes 32 x 32 source tiles, 4 rows per thread, so each thread has four
+//   independent source loads and projections in flight. The reprojection is smooth over the image,
+//   so a tile lands on a compact target footprint: the block reduces the bounding box of its samples,
+//   stages that box from the target depth into shared memory with coalesced row loads, and samples
+//   from there; a box too large for the buffer falls back to direct gathers. Counts stay in
+//   registers across a pair's tiles, then one block reduction and one atomic per block and count.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -7,6 +14,8 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
+
+#include <climits>
 
 #include "../checks.h"
 #include "../rlwg.h"
@@ -49,27 +58,151 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
+constexpr int kTile = 32;                               // source tile edge (columns = one warp)
+constexpr int kRowsPerThread = kTile / (kThreads / kTile);  // 4
+constexpr int kFootprint = 4608;                        // staged target elements per block
+
+__device__ __forceinline__ int warp_min(int v) {
+  for (int o = 16; o > 0; o >>= 1) v = min(v, __shfl_xor_sync(0xffffffffu, v, o));
+  return v;
+}
+__device__ __forceinline__ int warp_max(int v) {
+  for (int o = 16; o > 0; o >>= 1) v = max(v, __shfl_xor_sync(0xffffffffu, v, o));
+  return v;
+}
+
+template <typename scalar_t, bool kBilinear>
+__global__ void __launch_bounds__(kThreads)
+    dtri_tiled_kernel(const scalar_t* __restrict__ src, const scalar_t* __restrict__ tgt,
+                      const at::opmath_type<scalar_t>* __restrict__ params, int64_t N, int H, int W, int tiles_x,
+                      int tiles, int64_t sN, int64_t sH, int64_t sW, int64_t tN, int64_t tH, int64_t tW,
+                      at::opmath_type<scalar_t> gamma, at::opmath_type<scalar_t> min_depth,
+                      unsigned long long* __restrict__ counts) {
+  using T = at::opmath_type<scalar_t>;
+  __shared__ T p[kPairParams];
+  __shared__ scalar_t foot[kFootprint];
+  __shared__ int box[4];  // min row, min column, max row, max column of the tile's taps
+  const int tx = threadIdx.x % kTile, ty = threadIdx.x / kTile;
+  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  for (int64_t n = blockIdx.y; n < N; n += gridDim.y) {
+    const scalar_t* s = src + n * sN;
+    const scalar_t* img = tgt + n * tN;
+    int inl = 0, val = 0;
+    for (int tile = blockIdx.x; tile < tiles; tile += gridDim.x) {
+      const int i0 = (tile / tiles_x) * kTile, j = (tile % tiles_x) * kTile + tx;
+      __syncthreads();  // the previous tile's readers of p, box and foot are done
+      if (threadIdx.x < kPairParams) p[threadIdx.x] = params[n * kPairParams + threadIdx.x];
+      if (threadIdx.x == 0) {
+        box[0] = box[1] = INT_MAX;
+        box[2] = box[3] = INT_MIN;
+      }
+      T d[kRowsPerThread];
+#pragma unroll
+      for (int k = 0; k < kRowsPerThread; ++k) {
+        const int i = i0 + ty + k * (kThreads / kTile);
+        d[k] = i < H && j < W ? static_cast<T>(s[i * sH + j * sW]) : T(0);  // 0 is an invalid depth
+      }
+      __syncthreads();
+      DtriSample<T> q[kRowsPerThread];
+      bool ok[kRowsPerThread];
+      int r0 = INT_MAX, c0 = INT_MAX, r1 = INT_MIN, c1 = INT_MIN;
+#pragma unroll
+      for (int k = 0; k < kRowsPerThread; ++k) {
+        const int i = i0 + ty + k * (kThreads / kTile);
+        ok[k] = dtri_project<T>(d[k], i, j, p, H, W, min_depth, kBilinear, q[k]);
+        if (ok[k]) {
+          r0 = min(r0, q[k].r);
+          c0 = min(c0, q[k].c);
+          r1 = max(r1, q[k].r + int(kBilinear));
+          c1 = max(c1, q[k].c + int(kBilinear));
+        }
+      }
+      r0 = warp_min(r0);
+      c0 = warp_min(c0);
+      r1 = warp_max(r1);
+      c1 = warp_max(c1);
+      if (lane == 0 && r0 <= r1) {
+        atomicMin(&box[0], r0);
+        atomicMin(&box[1], c0);
+        atomicMax(&box[2], r1);
+        atomicMax(&box[3], c1);
+      }
+      __syncthreads();
+      const int br = box[0], bc = box[1];
+      const bool any = br <= box[2];  // block-uniform, as is `staged`
+      const int fh = any ? box[2] - br + 1 : 0, fw = any ? box[3] - bc + 1 : 0;
+      const bool staged = any && int64_t(fh) * fw <= kFootprint;
+      if (staged) {
+        for (int rr = warp; rr < fh; rr += kThreads / 32) {
+          const scalar_t* line = img + (br + rr) * tH + bc * tW;
+          for (int cc = lane; cc < fw; cc += 32) foot[rr * fw + cc] = line[cc * tW];
+        }
+      }
+      __syncthreads();
+      auto from_foot = [&](int r, int c) { return static_cast<T>(foot[(r - br) * fw + (c - bc)]); };
+      auto from_global = [&](int r, int c) { return static_cast<T>(img[r * tH + c * tW]); };
+#pragma unroll
+      for (int k = 0; k < kRowsPerThread; ++k) {
+        if (ok[k]) {
+          const int code = staged ? dtri_test<T>(q[k], gamma, kBilinear, from_foot)
+                                  : dtri_test<T>(q[k], gamma, kBilinear, from_global);
+          val += code & 1;
+          inl += code >> 1;
+        }
+      }
+    }
+    __syncthreads();
+    inl = block_sum(inl);
+    __syncthreads();
+    val = block_sum(val);
+    if (threadIdx.x == 0) {
+      atomicAdd(counts + n, static_cast<unsigned long long>(inl));
+      atomicAdd(counts + N + n, static_cast<unsigned long long>(val));
+    }
+  }
+}
+
 std::tuple<at::Tensor, at::Tensor> dtri_counts_cuda(const at::Tensor& depth_src, const at::Tensor& depth_tgt,
                                                     const at::Tensor& R, const at::Tensor& t, const at::Tensor& K_src,
                                                     const at::Tensor& K_tgt, double gamma, double min_depth,
-                                                    c10::string_view sampling) {
-  check_dtri_args(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling);
+                                                    c10::string_view sampling, c10::string_view cuda_kernel) {
+  check_dtri_args(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, cuda_kernel);
   const c10::cuda::CUDAGuard guard(depth_src.device());
   const int64_t N = depth_src.size(0), H = depth_src.size(1), W = depth_src.size(2);
   const auto acc = opmath_dtype(depth_src.scalar_type());
   const at::Tensor params = dtri_pair_params(R, t, K_src, K_tgt, acc);  // (N, 20)
   at::Tensor counts = at::zeros({2, N}, depth_src.options().dtype(at::kLong));  // (2, N) inliers, valid
   if (N * H * W > 0) {
-    const int64_t per_pair = std::min<int64_t>(ceil_div(H * W, kThreads * 4), 4096);
-    const dim3 grid(unsigned(per_pair), unsigned(std::min<int64_t>(N, 65535)));
     const auto stream = c10::cuda::getCurrentCUDAStream();
+    const bool bilinear = sampling == "bilinear";
+    const unsigned pairs = unsigned(std::min<int64_t>(N, 65535));
+    auto* out = reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>());
     AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, depth_src.scalar_type(), "dtri_counts_cuda", [&] {
       using T = at::opmath_type<scalar_t>;
-      dtri_kernel<scalar_t><<<grid, kThreads, 0, stream>>>(
-          depth_src.const_data_ptr<scalar_t>(), depth_tgt.const_data_ptr<scalar_t>(), params.const_data_ptr<T>(), N,
-          int(H), int(W), depth_src.stride(0), depth_src.stride(1), depth_src.stride(2), depth_tgt.stride(0),
-          depth_tgt.stride(1), depth_tgt.stride(2), T(gamma), T(min_depth), sampling == "bilinear",
-          reinterpret_cast<unsigned long long*>(counts.data_ptr<int64_t>()));
+      const scalar_t* ds = depth_src.const_data_ptr<scalar_t>();
+      const scalar_t* dt = depth_tgt.const_data_ptr<scalar_t>();
+      const T* pp = params.const_data_ptr<T>();
+      if (cuda_kernel == "tiled") {
+        const int tiles_x = int(ceil_div(W, kTile));
+        const int tiles = int(ceil_div(H, kTile)) * tiles_x;
+        const dim3 grid(unsigned(std::min<int64_t>(tiles, 65535)), pairs);
+        auto launch = [&](auto kernel) {
+          kernel<<<grid, kThreads, 0, stream>>>(ds, dt, pp, N, int(H), int(W), tiles_x, tiles, depth_src.stride(0),
+                                                depth_src.stride(1), depth_src.stride(2), depth_tgt.stride(0),
+                                                depth_tgt.stride(1), depth_tgt.stride(2), T(gamma), T(min_depth), out);
+        };
+        if (bilinear) {
+          launch(dtri_tiled_kernel<scalar_t, true>);
+        } else {
+          launch(dtri_tiled_kernel<scalar_t, false>);
+        }
+      } else {
+        const int64_t per_pair = std::min<int64_t>(ceil_div(H * W, kThreads * 4), 4096);
+        const dim3 grid(unsigned(per_pair), pairs);
+        dtri_kernel<scalar_t><<<grid, kThreads, 0, stream>>>(
+            ds, dt, pp, N, int(H), int(W), depth_src.stride(0), depth_src.stride(1), depth_src.stride(2),
+            depth_tgt.stride(0), depth_tgt.stride(1), depth_tgt.stride(2), T(gamma), T(min_depth), bilinear, out);
+      }
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   }

@@ -2,7 +2,7 @@
 // (x - mean)^2 over a fixed segment of one row (16-byte loads, fp32 lanes, fixed-order block
 // reduction) into a partial; a second kernel adds a row's partials in order and applies the
 // log-density formula. The segmentation depends only on the shape, so the result is deterministic,
-// with no float atomics. Backward: one pass, 16-byte loads and stores.
+// with no float atomics. Backward: one pass writing one or both gradients, 16-byte loads and stores.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -10,6 +10,8 @@
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
+
+#include <vector>
 
 #include "../checks.h"
 #include "common.cuh"
@@ -63,25 +65,32 @@ __global__ void logprob_final_kernel(const T* __restrict__ partial, int64_t part
   }
 }
 
-template <typename scalar_t, int V>
+// out = sign * d log p / d mean and, when kWithX, out_x = -out (d log p / d x): one read of x and
+// mean for both. grad is read through its stride (autograd passes expanded ones with stride 0).
+template <typename scalar_t, int V, bool kWithX>
 __global__ void __launch_bounds__(kThreads)
-    logprob_backward_kernel(const at::opmath_type<scalar_t>* __restrict__ grad,
+    logprob_backward_kernel(const at::opmath_type<scalar_t>* __restrict__ grad, int64_t grad_stride,
                             const at::opmath_type<scalar_t>* __restrict__ sd, const scalar_t* __restrict__ x,
-                            const scalar_t* __restrict__ m, scalar_t* __restrict__ out, int64_t B, int64_t M,
-                            bool average, at::opmath_type<scalar_t> sign) {
+                            const scalar_t* __restrict__ m, scalar_t* __restrict__ out, scalar_t* __restrict__ out_x,
+                            int64_t B, int64_t M, bool average, at::opmath_type<scalar_t> sign) {
   using T = at::opmath_type<scalar_t>;
   using P = Pack<scalar_t, V>;
   for (int64_t b = blockIdx.y; b < B; b += gridDim.y) {
     // d log p / d mean = (x - mean) / std^2, over M when averaged
-    const T g = sign * grad[b] / (sd[b] * sd[b] * (average ? T(M) : T(1)));
+    const T g = sign * grad[b * grad_stride] / (sd[b] * sd[b] * (average ? T(M) : T(1)));
     const int64_t row = b * M;
     for (int64_t e = (int64_t(blockIdx.x) * kThreads + threadIdx.x) * V; e < M; e += int64_t(gridDim.x) * kThreads * V) {
       const P px = *reinterpret_cast<const P*>(x + row + e);
       const P pm = *reinterpret_cast<const P*>(m + row + e);
-      P po;
+      P po, pox;
 #pragma unroll
-      for (int l = 0; l < V; ++l) po.v[l] = static_cast<scalar_t>(g * (static_cast<T>(px.v[l]) - static_cast<T>(pm.v[l])));
+      for (int l = 0; l < V; ++l) {
+        const T d = g * (static_cast<T>(px.v[l]) - static_cast<T>(pm.v[l]));
+        po.v[l] = static_cast<scalar_t>(d);
+        if constexpr (kWithX) pox.v[l] = static_cast<scalar_t>(-d);
+      }
       *reinterpret_cast<P*>(out + row + e) = po;
+      if constexpr (kWithX) *reinterpret_cast<P*>(out_x + row + e) = pox;
     }
   }
 }
@@ -126,8 +135,9 @@ std::tuple<at::Tensor, at::Tensor> gaussian_logprob_cuda(const at::Tensor& x_, c
   return {logp, sq};
 }
 
-at::Tensor gaussian_logprob_backward_cuda(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
-                                          const at::Tensor& std_, bool average, double sign) {
+// The gradient w.r.t. mean scaled by `sign` and, when `with_x`, the one w.r.t. x, in one pass.
+std::vector<at::Tensor> logprob_grads_cuda(const at::Tensor& grad_, const at::Tensor& x_, const at::Tensor& mean_,
+                                           const at::Tensor& std_, bool average, double sign, bool with_x) {
   check_logprob_args(x_, mean_, std_);
   const int64_t B = x_.size(0);
   TORCH_CHECK(grad_.dim() == 1 && grad_.size(0) == B, "rlwg::gaussian_logprob_backward: grad must be (", B,
@@ -135,30 +145,53 @@ at::Tensor gaussian_logprob_backward_cuda(const at::Tensor& grad_, const at::Ten
   const c10::cuda::CUDAGuard guard(x_.device());
   const at::Tensor x = x_.contiguous(), mean = mean_.contiguous(), sd = std_.contiguous();
   const int64_t M = B > 0 ? x.numel() / B : 0;
-  at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);  // (B, ...)
-  if (B * M == 0) return out;
-  const at::Tensor grad = grad_.to(sd.scalar_type()).contiguous();  // (B,)
+  at::Tensor out = at::empty_like(x, at::MemoryFormat::Contiguous);                          // (B, ...)
+  at::Tensor out_x = with_x ? at::empty_like(x, at::MemoryFormat::Contiguous) : at::Tensor();  // (B, ...)
+  auto result = [&] { return with_x ? std::vector<at::Tensor>{out, out_x} : std::vector<at::Tensor>{out}; };
+  if (B * M == 0) return result();
+  const at::Tensor grad = grad_.to(sd.scalar_type());  // (B,), any stride
   const auto stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, x.scalar_type(), "gaussian_logprob_backward_cuda", [&] {
     using T = at::opmath_type<scalar_t>;
     constexpr int kV = 16 / sizeof(scalar_t);
-    auto launch = [&](auto vec) {
+    auto launch = [&](auto vec, auto both) {
       constexpr int V = decltype(vec)::value;
+      constexpr bool kBoth = decltype(both)::value;
       const int64_t blocks = std::min<int64_t>(ceil_div(M, int64_t(kThreads) * V), 65535);
       const dim3 grid(unsigned(blocks), unsigned(std::min<int64_t>(B, 65535)));
-      logprob_backward_kernel<scalar_t, V><<<grid, kThreads, 0, stream>>>(
-          grad.const_data_ptr<T>(), sd.const_data_ptr<T>(), x.const_data_ptr<scalar_t>(),
-          mean.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), B, M, average, T(sign));
+      logprob_backward_kernel<scalar_t, V, kBoth><<<grid, kThreads, 0, stream>>>(
+          grad.const_data_ptr<T>(), grad.stride(0), sd.const_data_ptr<T>(), x.const_data_ptr<scalar_t>(),
+          mean.const_data_ptr<scalar_t>(), out.data_ptr<scalar_t>(), kBoth ? out_x.data_ptr<scalar_t>() : nullptr,
+          B, M, average, T(sign));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
+    auto with_vec = [&](auto vec) {
+      if (with_x) {
+        launch(vec, std::true_type{});
+      } else {
+        launch(vec, std::false_type{});
+      }
+    };
     if (M % kV == 0 && aligned16(x.const_data_ptr()) && aligned16(mean.const_data_ptr()) &&
-        aligned16(out.const_data_ptr())) {
-      launch(std::integral_constant<int, kV>{});
+        aligned16(out.const_data_ptr()) && (!with_x || aligned16(out_x.const_data_ptr()))) {
+      with_vec(std::integral_constant<int, kV>{});
     } else {
-      launch(std::integral_constant<int, 1>{});
+      with_vec(std::integral_constant<int, 1>{});
     }
   });
-  return out;
+  return result();
+}
+
+at::Tensor gaussian_logprob_backward_cuda(const at::Tensor& grad, const at::Tensor& x, const at::Tensor& mean,
+                                          const at::Tensor& std, bool average, double sign) {
+  return logprob_grads_cuda(grad, x, mean, std, average, sign, false)[0];
+}
+
+std::tuple<at::Tensor, at::Tensor> gaussian_logprob_grads_cuda(const at::Tensor& grad, const at::Tensor& x,
+                                                                const at::Tensor& mean, const at::Tensor& std,
+                                                                bool average) {
+  auto g = logprob_grads_cuda(grad, x, mean, std, average, 1.0, true);
+  return {g[1], g[0]};
 }
 
 }  // namespace
@@ -166,6 +199,7 @@ at::Tensor gaussian_logprob_backward_cuda(const at::Tensor& grad_, const at::Ten
 TORCH_LIBRARY_IMPL(rlwg, CUDA, m) {
   m.impl("gaussian_logprob", &gaussian_logprob_cuda);
   m.impl("gaussian_logprob_backward", &gaussian_logprob_backward_cuda);
+  m.impl("gaussian_logprob_grads", &gaussian_logprob_grads_cuda);
 }
 
 }  // namespace rlwg

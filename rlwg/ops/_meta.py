@@ -11,7 +11,9 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
 
 
 @torch.library.register_fake("rlwg::dtri_counts")
-def _dtri_counts_fake(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling):
+def _dtri_counts_fake(
+    depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling, cuda_kernel="flat"
+):
     N = depth_src.shape[0]
     return depth_src.new_empty((N,), dtype=torch.int64), depth_src.new_empty((N,), dtype=torch.int64)
 
@@ -31,6 +33,11 @@ def _gaussian_logprob_backward_fake(grad, x, mean, std, average, sign):
     return x.new_empty(x.shape)
 
 
+@torch.library.register_fake("rlwg::gaussian_logprob_grads")
+def _gaussian_logprob_grads_fake(grad, x, mean, std, average):
+    return x.new_empty(x.shape), x.new_empty(x.shape)
+
+
 def _logprob_setup(ctx, inputs, output):
     x, mean, std, average = inputs
     _, sq = output
@@ -41,17 +48,16 @@ def _logprob_setup(ctx, inputs, output):
 
 def _logprob_backward(ctx, grad, _grad_sq):
     """log p = -sq / (2 std^2) - M (log std + log(2 pi) / 2) (over M when averaged), so
-    d/dmean = (x - mean) / std^2 = -d/dx (one fused pass each) and d/dstd = sq / std^3 - M / std."""
+    d/dmean = (x - mean) / std^2 = -d/dx (one fused pass for either or both) and
+    d/dstd = sq / std^3 - M / std."""
     x, mean, std, sq = ctx.saved_tensors
     grad_x = grad_mean = grad_std = None
-    if ctx.needs_input_grad[1]:
+    if ctx.needs_input_grad[0] and ctx.needs_input_grad[1]:
+        grad_x, grad_mean = torch.ops.rlwg.gaussian_logprob_grads(grad, x, mean, std, ctx.average)  # (B, ...)
+    elif ctx.needs_input_grad[1]:
         grad_mean = torch.ops.rlwg.gaussian_logprob_backward(grad, x, mean, std, ctx.average, 1.0)  # (B, ...)
-    if ctx.needs_input_grad[0]:
-        grad_x = (
-            -grad_mean
-            if grad_mean is not None
-            else torch.ops.rlwg.gaussian_logprob_backward(grad, x, mean, std, ctx.average, -1.0)
-        )
+    elif ctx.needs_input_grad[0]:
+        grad_x = torch.ops.rlwg.gaussian_logprob_backward(grad, x, mean, std, ctx.average, -1.0)  # (B, ...)
     if ctx.needs_input_grad[2]:
         M = math.prod(x.shape[1:])
         grad_std = grad * (sq / std**3 - M / std) / (M if ctx.average else 1)  # (B,)

@@ -12,6 +12,7 @@ if EXTENSION.source is not None:
 
 _OPS = ("dtri_counts", "so3_geodesic", "gaussian_logprob")  # each public name is also its rlwg:: op
 _DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
+DTRI_CUDA_KERNELS = ("flat", "tiled")
 
 
 def _has_kernel(name: str, device_type: str) -> bool:
@@ -58,18 +59,23 @@ def dtri_counts(
     gamma: float = 0.03,
     min_depth: float = 1e-3,
     sampling: str = "nearest",
+    cuda_kernel: str = "flat",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.
 
-    See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI).
+    See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI). ``cuda_kernel``
+    picks the GPU kernel, ``"flat"`` (one pixel per thread) or ``"tiled"`` (source tiles with their
+    target footprint in shared memory); both give the same counts, and other devices ignore it.
     """
+    if cuda_kernel not in DTRI_CUDA_KERNELS:
+        raise ValueError(f"dtri_counts: cuda_kernel must be one of {DTRI_CUDA_KERNELS}, got {cuda_kernel!r}")
     if not _compiled("dtri_counts", depth_src.device):
         return reference.dtri_counts(
             depth_src, depth_tgt, R, t, K_src, K_tgt, gamma=gamma, min_depth=min_depth, sampling=sampling
         )
     reference.check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling)
     return torch.ops.rlwg.dtri_counts(
-        depth_src, depth_tgt, R, t, K_src, K_tgt, float(gamma), float(min_depth), sampling
+        depth_src, depth_tgt, R, t, K_src, K_tgt, float(gamma), float(min_depth), sampling, cuda_kernel
     )
 
 

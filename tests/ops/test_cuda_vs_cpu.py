@@ -11,21 +11,39 @@ pytestmark = [pytest.mark.gpu, needs_cuda_ext]
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
 @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
-def test_dtri_counts(dtype, sampling, poison):
+@pytest.mark.parametrize("kernel", ["flat", "tiled"])
+def test_dtri_counts(dtype, sampling, kernel, poison):
     gen = torch.Generator().manual_seed(21)
-    ds, dt, R, t, Ks, Kt = random_case(5, 67, 91, gen)
+    ds, dt, R, t, Ks, Kt = random_case(5, 67, 91, gen)  # H, W not multiples of the 32 x 32 tile
     cpu = [ds.to(dtype), dt.to(dtype), R.float(), t.float(), Ks.float(), Kt.float()]
     want = ops.dtri_counts(*cpu, sampling=sampling)
-    got = ops.dtri_counts(*(x.cuda() for x in cpu), sampling=sampling)
+    got = ops.dtri_counts(*(x.cuda() for x in cpu), sampling=sampling, cuda_kernel=kernel)
     assert got[0].is_cuda and got[0].dtype == torch.int64
     assert torch.equal(got[0].cpu(), want[0]) and torch.equal(got[1].cpu(), want[1])
     nc = [x.cuda().transpose(1, 2).contiguous().transpose(1, 2) for x in cpu[:2]] + [
         x.cuda() for x in cpu[2:]
     ]
-    got_nc = ops.dtri_counts(*nc, sampling=sampling)
+    got_nc = ops.dtri_counts(*nc, sampling=sampling, cuda_kernel=kernel)
     assert torch.equal(got_nc[0].cpu(), want[0]) and torch.equal(got_nc[1].cpu(), want[1])
-    empty = ops.dtri_counts(*(x[:0].cuda() for x in cpu))
+    empty = ops.dtri_counts(*(x[:0].cuda() for x in cpu), cuda_kernel=kernel)
     assert empty[0].shape == (0,)
+
+
+@pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
+def test_dtri_tiled_footprints_staged_and_too_large(sampling, poison):
+    """Small motion keeps each tile's target footprint in shared memory; a large sideways move with
+    random depths spreads it beyond the buffer (direct gathers); empty tiles (all points behind the
+    camera) stage nothing. The tiled kernel must count like the CPU in all three."""
+    gen = torch.Generator().manual_seed(26)
+    ds, dt, R, t, Ks, Kt = (x.float() for x in random_case(4, 130, 300, gen))
+    t[1] = torch.tensor([1.5, 0.2, 0.0])  # parallax 200+ px: footprints far over 4608 elements
+    t[2, 2] = -10.0  # behind the camera: no tap anywhere
+    want = ops.dtri_counts(ds, dt, R, t, Ks, Kt, sampling=sampling)
+    assert want[1][0] > 0 and want[1][1] > 0 and want[1][2] == 0
+    args = [x.cuda() for x in (ds, dt, R, t, Ks, Kt)]
+    for kernel in ("flat", "tiled"):
+        got = ops.dtri_counts(*args, sampling=sampling, cuda_kernel=kernel)
+        assert torch.equal(got[0].cpu(), want[0]) and torch.equal(got[1].cpu(), want[1]), kernel
 
 
 def test_so3_geodesic(poison):
@@ -35,6 +53,18 @@ def test_so3_geodesic(poison):
         want = ops.so3_geodesic(R1, R2)
         got = ops.so3_geodesic(R1.cuda(), R2.cuda())
         torch.testing.assert_close(got.cpu(), want, atol=1e-6, rtol=0)
+        # the layouts the kernel reads through strides: column-major (staged), sliced and broadcast
+        col = R1.cuda().transpose(1, 2).contiguous().transpose(1, 2)
+        got_col = torch.ops.rlwg.so3_geodesic(col, R2.cuda().transpose(1, 2).contiguous().transpose(1, 2))
+        torch.testing.assert_close(got_col.cpu(), want, atol=1e-6, rtol=0)
+        big = torch.zeros(10_001, 4, 4, dtype=dtype, device="cuda")
+        big[:, 1:, :3] = R1.cuda()
+        got_sl = torch.ops.rlwg.so3_geodesic(big[:, 1:, :3], R2.cuda())
+        torch.testing.assert_close(got_sl.cpu(), want, atol=1e-6, rtol=0)
+        one = R2[:1].cuda().expand(10_001, 3, 3)
+        torch.testing.assert_close(
+            torch.ops.rlwg.so3_geodesic(R1.cuda(), one).cpu(), ops.so3_geodesic(R1, R2[:1]), atol=1e-6, rtol=0
+        )
     a = random_rotations(6, gen).cuda().requires_grad_()
     b = random_rotations(6, gen).cuda().requires_grad_()
     torch.autograd.gradcheck(ops.so3_geodesic, (a, b))
@@ -74,6 +104,13 @@ def test_gaussian_logprob_gradcheck_and_opcheck():
     torch.library.opcheck(
         bwd, (torch.randn(2).cuda(), x.bfloat16().detach(), m.bfloat16().detach(), sf, False, 1.0)
     )
+    grads = torch.ops.rlwg.gaussian_logprob_grads.default
+    torch.library.opcheck(grads, (torch.randn(2).cuda(), x.float().detach(), m.float().detach(), sf, True))
+    g = torch.randn(1).cuda().expand(2)  # autograd's stride-0 upstream gradient
+    gx, gm = grads(g, x.detach(), m.detach(), s.detach(), False)
+    want = g.double()[:, None, None] * (x - m).detach() / s.detach()[:, None, None] ** 2
+    torch.testing.assert_close(gm, want, rtol=1e-12, atol=0)
+    torch.testing.assert_close(gx, -want, rtol=1e-12, atol=0)
 
 
 def test_compile_fullgraph_inductor():

@@ -174,6 +174,7 @@ def test_noncontiguous_inputs_and_empty_batch(impl, poison):
         (lambda a: {**a, "R": a["R"][:, :2]}, "R must have shape"),
         (lambda a: {**a, "t": a["t"].long()}, "floating-point"),
         (lambda a: {**a, "sampling": "cubic"}, "sampling must be one of"),
+        (lambda a: {**a, "cuda_kernel": "fast"}, "cuda_kernel must be one of"),
         (lambda a: {**a, "depth_src": a["depth_src"][0]}, r"depth_src must be \(N, H, W\)"),
     ],
 )
@@ -200,6 +201,11 @@ def test_opcheck_and_compile():
         torch.library.opcheck(
             torch.ops.rlwg.dtri_counts.default, (ds, dt, R, t, Ks, Kt, 0.03, 1e-3, sampling)
         )
+        torch.library.opcheck(
+            torch.ops.rlwg.dtri_counts.default, (ds, dt, R, t, Ks, Kt, 0.03, 1e-3, sampling, "tiled")
+        )
+    with pytest.raises(RuntimeError, match="cuda_kernel must be 'flat' or 'tiled'"):
+        torch.ops.rlwg.dtri_counts(ds, dt, R, t, Ks, Kt, 0.03, 1e-3, "nearest", "warp")
     import rlwg.ops as ops
 
     def ratio(ds, dt, R, t, Ks, Kt):

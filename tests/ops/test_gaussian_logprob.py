@@ -73,6 +73,30 @@ def test_gradcheck_float64(impl):
         )
 
 
+@needs_ext
+@pytest.mark.parametrize("average", [True, False])
+def test_both_gradients_in_one_op_match_float64(average, poison):
+    """gaussian_logprob_grads writes d/dx and d/dmean in one pass; against the float64 formula, with
+    the stride-0 upstream gradient autograd hands over after a .sum()."""
+    gen = torch.Generator().manual_seed(7)
+    for dtype, tol in ((torch.float32, 1e-6), (torch.float64, 1e-12), (torch.bfloat16, 1e-2)):
+        x = torch.randn(3, 5, 41, generator=gen).to(dtype)
+        mean = torch.randn(3, 5, 41, generator=gen).to(dtype)
+        std = torch.rand(3, generator=gen, dtype=torch.float64) + 0.3
+        acc = torch.float64 if dtype == torch.float64 else torch.float32
+        for grad in (torch.randn(3, generator=gen, dtype=acc), torch.randn(1, dtype=acc).expand(3)):
+            gx, gm = torch.ops.rlwg.gaussian_logprob_grads(grad, x, mean, std.to(acc), average)
+            assert gx.dtype == gm.dtype == dtype and gx.shape == gm.shape == x.shape
+            k = grad.double() / std**2 / (5 * 41 if average else 1)  # (3,)
+            want = k[:, None, None] * (x.double() - mean.double())
+            torch.testing.assert_close(gm.double(), want, rtol=tol, atol=1e-6 * (dtype != torch.float64))
+            torch.testing.assert_close(gx.double(), -want, rtol=tol, atol=1e-6 * (dtype != torch.float64))
+    torch.library.opcheck(
+        torch.ops.rlwg.gaussian_logprob_grads.default,
+        (torch.randn(3, generator=gen), x.float(), mean.float(), std.float(), average),
+    )
+
+
 def test_deterministic_across_runs_and_thread_counts(impl):
     gen = torch.Generator().manual_seed(4)
     x = torch.randn(2, 300_000, generator=gen)

@@ -95,6 +95,47 @@ def test_bad_input_raises_clear_error(impl):
         impl.so3_geodesic(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(3, 3, 3))
 
 
+def _layouts(R: torch.Tensor) -> dict:
+    """The same (P, 3, 3) values in the layouts callers hand over, none of them copied to row-major."""
+    P = R.shape[0]
+    padded = torch.full((P, 4, 4), float("nan"), dtype=R.dtype)
+    padded[:, 1:, :3] = R  # rotations of 4x4 poses, behind a NaN row
+    every_other = torch.full((2 * P, 3, 3), float("nan"), dtype=R.dtype)
+    every_other[::2] = R
+    return {
+        "row-major": R.contiguous(),
+        "column-major": R.transpose(1, 2).contiguous().transpose(1, 2),  # what QR and Fortran give
+        "pose slice": padded[:, 1:, :3],
+        "every other pair": every_other[::2],
+    }
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+def test_strided_inputs_match_float64(impl, dtype, poison):
+    gen = torch.Generator().manual_seed(12)
+    R1, R2 = random_rotations(301, gen, dtype), random_rotations(301, gen, dtype)
+    want = angle64(R1, R2)
+    tol = 3e-2 if dtype == torch.bfloat16 else 2e-6
+    for (n1, A), (n2, B) in zip(_layouts(R1).items(), list(_layouts(R2).items())[::-1]):
+        got = impl.so3_geodesic(A, B)
+        assert (got.double() - want).abs().max() < tol, (n1, n2)
+    one = impl.so3_geodesic(R1, R2[:1].expand(301, 3, 3))  # stride 0 over the pairs
+    assert (one.double() - angle64(R1, R2[:1])).abs().max() < tol
+
+
+@needs_ext
+def test_op_reads_strides_without_a_copy(poison):
+    """The compiled op itself (no wrapper reshaping) on every layout, and opcheck on each."""
+    gen = torch.Generator().manual_seed(13)
+    R1, R2 = random_rotations(65, gen, torch.float32), random_rotations(65, gen, torch.float32)
+    want = angle64(R1, R2)
+    op = torch.ops.rlwg.so3_geodesic.default
+    for name, A in _layouts(R1).items():
+        for _, B in _layouts(R2).items():
+            assert (op(A, B).double() - want).abs().max() < 2e-6, name
+        torch.library.opcheck(op, (A, R2.transpose(1, 2).contiguous().transpose(1, 2)))
+
+
 @needs_ext
 def test_opcheck_and_compile(poison):
     gen = torch.Generator().manual_seed(9)
