@@ -5,10 +5,11 @@ and achieved GB/s against the minimal bytes (DTRI: two depth reads per pixel; so
 one angle write per pair; log-prob forward+backward: x and mean read once, the gradient written
 once), next to the device-to-device copy bandwidth measured in the same run. On CUDA each variant is timed
 twice: ``launch`` (plain calls from Python, launch overhead included: what a caller pays) and
-``graph`` (CUDA-graph replays: the GPU work alone); DTRI times both CUDA kernels (``ext`` = flat,
-``ext_tiled``). ``--ncu`` adds an Nsight Compute profile of one call of each extension variant at the
-paper size (speed of light, occupancy, warp stall reasons, memory workload), when ``ncu`` is on the
-PATH. Prints a Markdown table and writes JSON.
+``graph`` (CUDA-graph replays: the GPU work alone); DTRI times each CUDA kernel (``ext`` = flat,
+``ext_tiled``, ``ext_tiled_gather``). ``--ncu`` adds an Nsight Compute profile of one call of each
+extension variant at the paper size (speed of light, occupancy, warp stall reasons, memory workload)
+when ``ncu`` is on the PATH; ``--ncu-only`` makes just the profiles. Prints a Markdown table and
+writes JSON.
 
     python benchmarks/kernels.py --device cuda --ncu --json kernels_cuda.json
     python benchmarks/kernels.py --device cpu --no-compile --json kernels_cpu.json
@@ -40,8 +41,9 @@ class Case:
     label: str
     min_bytes: int
     sets: list  # input sets, used in rotation
-    variants: dict  # "eager" / "compile" / "ext" (/ "ext_tiled") -> fn(*inputs), or None when skipped
+    variants: dict  # "eager" / "compile" / "ext" (/ "ext_tiled", ...) -> fn(*inputs), or None when skipped
     tags: tuple = ()
+    errors: list = dataclasses.field(default_factory=list)
 
 
 def hardware(device: str) -> dict:
@@ -156,15 +158,19 @@ def dtri_case(device, N, H, W, n_sets, compile_, tag=()):
     want = reference.dtri_counts(*sets[0])
     comp = torch.compile(reference.dtri_counts, dynamic=False) if compile_ else None
     variants = {"eager": reference.dtri_counts, "compile": comp, "ext": ops.dtri_counts}
-    if device == "cuda":
-        variants["ext_tiled"] = lambda *a: ops.dtri_counts(*a, cuda_kernel="tiled")
-    for name in ("ext", "ext_tiled"):
-        if name in variants:
-            got = variants[name](*sets[0])
-            assert all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)), (
-                f"{name} and reference disagree"
-            )
-    return Case("dtri_counts", f"{N}x{H}x{W} fp32 nearest", 2 * N * H * W * 4, sets, variants, tag)
+    got = ops.dtri_counts(*sets[0])
+    assert all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)), "extension and reference disagree"
+    errors = []
+    for kernel in ("tiled", "tiled_gather") if device == "cuda" else ():
+        name = f"ext_{kernel}"
+        variants[name] = lambda *a, k=kernel: ops.dtri_counts(*a, cuda_kernel=k)
+        got = variants[name](*sets[0])
+        if not all(torch.equal(a.cpu(), b.cpu()) for a, b in zip(got, want)):  # reported, not timed
+            head = lambda pair: [c[:4].tolist() for c in pair]
+            errors.append(f"{name} counts {head(got)} != reference {head(want)} (first 4 pairs)")
+            variants[name] = None
+    label = f"{N}x{H}x{W} fp32 nearest"
+    return Case("dtri_counts", label, 2 * N * H * W * 4, sets, variants, tag, errors)
 
 
 def so3_case(device, P, n_sets, compile_, tag=(), layout="row-major"):
@@ -260,12 +266,19 @@ def main(argv=None) -> int:
     p.add_argument("--no-compile", action="store_true", help="skip the torch.compile column")
     p.add_argument("--budget-s", type=float, default=600.0, help="stop compiling new variants past this time")
     p.add_argument("--ncu", action="store_true", help="add Nsight Compute profiles (when ncu is on the PATH)")
+    p.add_argument("--ncu-only", action="store_true", help="only the Nsight Compute profiles, no timings")
     p.add_argument("--profile-op", choices=PROFILE_OPS, help=argparse.SUPPRESS)  # the process ncu profiles
     args = p.parse_args(argv)
     if args.profile_op:
         profile_once(args.profile_op)
         return 0
     dev = args.device
+    if args.ncu_only:
+        prof = {"hardware": hardware(dev), "ncu": ncu_profiles(dev, os.path.splitext(args.json)[0])}
+        with open(args.json, "w") as f:
+            json.dump(prof, f, indent=1)
+        print("\n".join(ncu_markdown(prof["ncu"])))
+        return 0
     t_start = time.perf_counter()
     reps, inner = (25, 5) if dev == "cuda" else (3, 1)
     result = {"hardware": hardware(dev), "command": " ".join([sys.executable] + sys.argv), "rows": []}
@@ -287,6 +300,8 @@ def main(argv=None) -> int:
             "min_bytes": case.min_bytes,
             "ext_variants": ext_variants(case),
         }
+        if case.errors:
+            row["errors"] = list(case.errors)
         for mode in modes:
             ms = {}
             for name, fn in case.variants.items():
@@ -392,7 +407,7 @@ def parse_ncu_csv(text: str) -> list:
     return list(kernels.values())
 
 
-def ncu_profiles(dev: str, stem: str) -> dict:
+def ncu_profiles(dev: str, stem: str, timeout_s: float = 120.0) -> dict:
     """One ``ncu`` process per op (``--clock-control none``: the card's clocks as found); the raw CSV
     goes to ``<stem>_<op>.csv``. Skipped, with the reason recorded, when ``ncu`` is not on the PATH."""
     exe = shutil.which("ncu")
@@ -407,9 +422,11 @@ def ncu_profiles(dev: str, stem: str) -> dict:
         # retry without the stall metrics if this ncu lacks them
         for extra in (["--metrics", NCU_STALLS], []):
             try:
-                proc = subprocess.run(base + extra + script, capture_output=True, text=True, timeout=300)
+                proc = subprocess.run(
+                    base + extra + script, capture_output=True, text=True, timeout=timeout_s
+                )
             except subprocess.TimeoutExpired:
-                out[op] = {"error": "ncu timed out after 300 s"}
+                out[op] = {"error": f"ncu timed out after {timeout_s:.0f} s"}
                 break
             if proc.returncode == 0:
                 break
@@ -434,6 +451,23 @@ NCU_SUMMARY = (
 )
 
 
+def number(text: str):
+    """An ncu metric value ("1,234.5") as a float, None when it is not a number."""
+    try:
+        return float(text.replace(",", ""))
+    except ValueError:
+        return None
+
+
+def ncu_cell(metrics: dict, key: str) -> str:
+    """The value of the first metric named ``key...``, with its unit unless that is %."""
+    for name, value in metrics.items():
+        if name.startswith(key):
+            unit = name[name.rindex("[") + 1 : -1] if name.endswith("]") else "%"
+            return value if unit == "%" else f"{value} {unit}"
+    return "-"
+
+
 def ncu_markdown(prof: dict) -> list:
     if not prof or "skipped" in prof:
         return [f"ncu: {prof.get('skipped', 'not run')}" if prof else "ncu: not run (--ncu)"]
@@ -445,14 +479,13 @@ def ncu_markdown(prof: dict) -> list:
             continue
         for k in prof.get(op, {}).get("kernels", []):
             m = k["metrics"]
-            cell = lambda key, m=m: next((v for name, v in m.items() if name.startswith(key)), "-")
             stalls = sorted(
-                ((float(v), name.split("stalled_")[1].split("_per_issue")[0]) for name, v in m.items()
-                 if "issue_stalled_" in name and v.replace(".", "", 1).isdigit()), reverse=True,
+                ((number(v), name.split("stalled_")[1].split("_per_issue")[0]) for name, v in m.items()
+                 if "issue_stalled_" in name and number(v) is not None), reverse=True,
             )[:3]  # fmt: skip
             lines.append(
                 f"| {op} | {k['kernel'][:60]} | "
-                + " | ".join(cell(key) for _, key in NCU_SUMMARY)
+                + " | ".join(ncu_cell(m, key) for _, key in NCU_SUMMARY)
                 + " | "
                 + ", ".join(f"{n} {v:.1f}" for v, n in stalls)
                 + " |"
@@ -476,7 +509,7 @@ def markdown(result) -> str:
             if mode not in r:
                 continue
             m = r[mode]
-            for v in r.get("ext_variants", ["ext"]):
+            for v in r["ext_variants"]:
                 pre = "" if v == "ext" else f"{v}_"
                 frac = m[f"{pre}copy_frac"]
                 lines.append(

@@ -31,8 +31,9 @@ inline void check_dtri_args(const at::Tensor& ds, const at::Tensor& dt, const at
               ds.scalar_type(), ", ", dt.scalar_type(), ")");
   TORCH_CHECK(sampling == "nearest" || sampling == "bilinear",
               "rlwg::dtri_counts: sampling must be 'nearest' or 'bilinear', got '", std::string(sampling), "'");
-  TORCH_CHECK(cuda_kernel == "flat" || cuda_kernel == "tiled",
-              "rlwg::dtri_counts: cuda_kernel must be 'flat' or 'tiled', got '", std::string(cuda_kernel), "'");
+  TORCH_CHECK(cuda_kernel == "flat" || cuda_kernel == "tiled" || cuda_kernel == "tiled_gather",
+              "rlwg::dtri_counts: cuda_kernel must be 'flat', 'tiled' or 'tiled_gather', got '",
+              std::string(cuda_kernel), "'");
   TORCH_CHECK(ds.size(1) < (1 << 24) && ds.size(2) < (1 << 24), "rlwg::dtri_counts: H and W must be < 2^24");
 }
 

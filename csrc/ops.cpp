@@ -18,7 +18,8 @@ extern "C" PyMODINIT_FUNC RLWG_CONCAT(PyInit_, TORCH_EXTENSION_NAME)(void) {
 TORCH_LIBRARY(rlwg, m) {
   // DTRI counts per pair: depths (N, H, W), R (N, 3, 3), t (N, 3), K (N, 3, 3) -> int64 (N,) twice.
   // cuda_kernel picks the GPU kernel ("flat": one pixel per thread, "tiled": source tiles whose
-  // target footprint is staged in shared memory); both give the same counts, the CPU ignores it.
+  // target footprint is staged in shared memory, "tiled_gather": the same tiles gathering from global
+  // memory); all give the same counts, the CPU ignores it.
   m.def(
       "dtri_counts(Tensor depth_src, Tensor depth_tgt, Tensor R, Tensor t, Tensor K_src, Tensor K_tgt, "
       "float gamma, float min_depth, str sampling, str cuda_kernel=\"flat\") -> (Tensor inliers, Tensor valid)");

@@ -41,14 +41,26 @@ struct DtriSample {
   T au, av, z;
 };
 
-// The projection half of the DTRI test for source pixel (row i, column j): false when the pixel is
-// invalid before any target depth is read (bad source depth, behind the camera, off the image).
+// Normalised source-camera coordinates of column j and row i (X = xn * d, Y = yn * d): shared by
+// every pixel of a column / row, so a kernel can compute each once.
 template <typename T>
-RLWG_HD bool dtri_project(T d, int i, int j, const T* p, int H, int W, T min_depth, bool bilinear,
+RLWG_HD T dtri_xn(int j, const T* p) {
+  return (T(j) - p[kCx]) / p[kFx];
+}
+template <typename T>
+RLWG_HD T dtri_yn(int i, const T* p) {
+  return (T(i) - p[kCy]) / p[kFy];
+}
+
+// The projection half of the DTRI test for a source pixel of depth d at normalised coordinates
+// (xn, yn): false when the pixel is invalid before any target depth is read (bad source depth,
+// behind the camera, off the image).
+template <typename T>
+RLWG_HD bool dtri_project(T d, T xn, T yn, const T* p, int H, int W, T min_depth, bool bilinear,
                           DtriSample<T>& q) {
   if (!depth_ok(d)) return false;
-  const T X = (T(j) - p[kCx]) / p[kFx] * d;
-  const T Y = (T(i) - p[kCy]) / p[kFy] * d;
+  const T X = xn * d;
+  const T Y = yn * d;
   const T Z = d;
   const T Xt = p[0] * X + p[1] * Y + p[2] * Z + p[9];
   const T Yt = p[3] * X + p[4] * Y + p[5] * Z + p[10];
@@ -98,7 +110,10 @@ template <typename T, typename Load>
 RLWG_HD int dtri_pixel(T d, int i, int j, const T* p, int H, int W, T gamma, T min_depth, bool bilinear,
                        const Load& load) {
   DtriSample<T> q;
-  return dtri_project(d, i, j, p, H, W, min_depth, bilinear, q) ? dtri_test(q, gamma, bilinear, load) : 0;
+  if (!depth_ok(d)) return 0;  // before the two divisions of dtri_xn / dtri_yn
+  return dtri_project(d, dtri_xn(j, p), dtri_yn(i, p), p, H, W, min_depth, bilinear, q)
+             ? dtri_test(q, gamma, bilinear, load)
+             : 0;
 }
 
 // Geodesic angle of A @ B^T for row-major 3x3 A, B: atan2(|axis part|, trace part), accurate near

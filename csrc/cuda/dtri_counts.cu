@@ -7,6 +7,7 @@
 //   stages that box from the target depth into shared memory with coalesced row loads, and samples
 //   from there; a box too large for the buffer falls back to direct gathers. Counts stay in
 //   registers across a pair's tiles, then one block reduction and one atomic per block and count.
+// - tiled_gather: the same tiles, each tap gathered from global memory (through L1 / L2), no staging.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -61,6 +62,7 @@ __global__ void __launch_bounds__(kThreads)
 constexpr int kTile = 32;                               // source tile edge (columns = one warp)
 constexpr int kRowsPerThread = kTile / (kThreads / kTile);  // 4
 constexpr int kFootprint = 4608;                        // staged target elements per block
+constexpr int kBatch = 6;                               // footprint loads in flight per thread
 
 __device__ __forceinline__ int warp_min(int v) {
   for (int o = 16; o > 0; o >>= 1) v = min(v, __shfl_xor_sync(0xffffffffu, v, o));
@@ -71,8 +73,10 @@ __device__ __forceinline__ int warp_max(int v) {
   return v;
 }
 
-template <typename scalar_t, bool kBilinear>
-__global__ void __launch_bounds__(kThreads)
+// kStage: sample from the footprint staged in shared memory (else gather each tap from global memory).
+// Four blocks per SM (at most 64 registers) keep 1024 threads, 4096 pixels, in flight per SM.
+template <typename scalar_t, bool kBilinear, bool kStage>
+__global__ void __launch_bounds__(kThreads, 4)
     dtri_tiled_kernel(const scalar_t* __restrict__ src, const scalar_t* __restrict__ tgt,
                       const at::opmath_type<scalar_t>* __restrict__ params, int64_t N, int H, int W, int tiles_x,
                       int tiles, int64_t sN, int64_t sH, int64_t sW, int64_t tN, int64_t tH, int64_t tW,
@@ -83,7 +87,7 @@ __global__ void __launch_bounds__(kThreads)
   __shared__ scalar_t foot[kFootprint];
   __shared__ int box[4];  // min row, min column, max row, max column of the tile's taps
   const int tx = threadIdx.x % kTile, ty = threadIdx.x / kTile;
-  const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
   for (int64_t n = blockIdx.y; n < N; n += gridDim.y) {
     const scalar_t* s = src + n * sN;
     const scalar_t* img = tgt + n * tN;
@@ -106,10 +110,12 @@ __global__ void __launch_bounds__(kThreads)
       DtriSample<T> q[kRowsPerThread];
       bool ok[kRowsPerThread];
       int r0 = INT_MAX, c0 = INT_MAX, r1 = INT_MIN, c1 = INT_MIN;
+      const T xn = dtri_xn<T>(j, p);  // one column per thread: one division for its four pixels
 #pragma unroll
       for (int k = 0; k < kRowsPerThread; ++k) {
         const int i = i0 + ty + k * (kThreads / kTile);
-        ok[k] = dtri_project<T>(d[k], i, j, p, H, W, min_depth, kBilinear, q[k]);
+        ok[k] = depth_ok(d[k]) &&
+                dtri_project<T>(d[k], xn, dtri_yn<T>(i, p), p, H, W, min_depth, kBilinear, q[k]);
         if (ok[k]) {
           r0 = min(r0, q[k].r);
           c0 = min(c0, q[k].c);
@@ -131,11 +137,31 @@ __global__ void __launch_bounds__(kThreads)
       const int br = box[0], bc = box[1];
       const bool any = br <= box[2];  // block-uniform, as is `staged`
       const int fh = any ? box[2] - br + 1 : 0, fw = any ? box[3] - bc + 1 : 0;
-      const bool staged = any && int64_t(fh) * fw <= kFootprint;
+      const bool staged = kStage && any && int64_t(fh) * fw <= kFootprint;
       if (staged) {
-        for (int rr = warp; rr < fh; rr += kThreads / 32) {
-          const scalar_t* line = img + (br + rr) * tH + bc * tW;
-          for (int cc = lane; cc < fw; cc += 32) foot[rr * fw + cc] = line[cc * tW];
+        // Element e = rr * fw + cc of the box goes to foot[e]: consecutive threads read consecutive
+        // columns of a row (coalesced), and each thread issues kBatch independent loads before its
+        // first shared-memory store. (rr, cc) advance by kThreads elements with one carry, no division.
+        const int area = fh * fw;
+        const int step_r = kThreads / fw, step_c = kThreads - step_r * fw;
+        int rr = int(threadIdx.x) / fw, cc = int(threadIdx.x) - rr * fw;
+        for (int e0 = 0; e0 < area; e0 += kBatch * kThreads) {
+          scalar_t v[kBatch];
+#pragma unroll
+          for (int k = 0; k < kBatch; ++k) {
+            if (e0 + k * kThreads + int(threadIdx.x) < area) v[k] = img[(br + rr) * tH + (bc + cc) * tW];
+            rr += step_r;
+            cc += step_c;
+            if (cc >= fw) {
+              cc -= fw;
+              ++rr;
+            }
+          }
+#pragma unroll
+          for (int k = 0; k < kBatch; ++k) {
+            const int e = e0 + k * kThreads + int(threadIdx.x);
+            if (e < area) foot[e] = v[k];
+          }
         }
       }
       __syncthreads();
@@ -182,7 +208,7 @@ std::tuple<at::Tensor, at::Tensor> dtri_counts_cuda(const at::Tensor& depth_src,
       const scalar_t* ds = depth_src.const_data_ptr<scalar_t>();
       const scalar_t* dt = depth_tgt.const_data_ptr<scalar_t>();
       const T* pp = params.const_data_ptr<T>();
-      if (cuda_kernel == "tiled") {
+      if (cuda_kernel != "flat") {
         const int tiles_x = int(ceil_div(W, kTile));
         const int tiles = int(ceil_div(H, kTile)) * tiles_x;
         const dim3 grid(unsigned(std::min<int64_t>(tiles, 65535)), pairs);
@@ -191,10 +217,11 @@ std::tuple<at::Tensor, at::Tensor> dtri_counts_cuda(const at::Tensor& depth_src,
                                                 depth_src.stride(1), depth_src.stride(2), depth_tgt.stride(0),
                                                 depth_tgt.stride(1), depth_tgt.stride(2), T(gamma), T(min_depth), out);
         };
+        const bool stage = cuda_kernel == "tiled";
         if (bilinear) {
-          launch(dtri_tiled_kernel<scalar_t, true>);
+          launch(stage ? dtri_tiled_kernel<scalar_t, true, true> : dtri_tiled_kernel<scalar_t, true, false>);
         } else {
-          launch(dtri_tiled_kernel<scalar_t, false>);
+          launch(stage ? dtri_tiled_kernel<scalar_t, false, true> : dtri_tiled_kernel<scalar_t, false, false>);
         }
       } else {
         const int64_t per_pair = std::min<int64_t>(ceil_div(H * W, kThreads * 4), 4096);

@@ -12,7 +12,7 @@ if EXTENSION.source is not None:
 
 _OPS = ("dtri_counts", "so3_geodesic", "gaussian_logprob")  # each public name is also its rlwg:: op
 _DEVICE_KEYS = {"cpu": "CPU", "cuda": "CUDA"}
-DTRI_CUDA_KERNELS = ("flat", "tiled")
+DTRI_CUDA_KERNELS = ("flat", "tiled", "tiled_gather")
 
 
 def _has_kernel(name: str, device_type: str) -> bool:
@@ -64,8 +64,9 @@ def dtri_counts(
     """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.
 
     See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI). ``cuda_kernel``
-    picks the GPU kernel, ``"flat"`` (one pixel per thread) or ``"tiled"`` (source tiles with their
-    target footprint in shared memory); both give the same counts, and other devices ignore it.
+    picks the GPU kernel: ``"flat"`` (one pixel per thread), ``"tiled"`` (32 x 32 source tiles, four
+    pixels per thread, each tile's target footprint staged in shared memory) or ``"tiled_gather"``
+    (the same tiles gathering from global memory); all give the same counts, other devices ignore it.
     """
     if cuda_kernel not in DTRI_CUDA_KERNELS:
         raise ValueError(f"dtri_counts: cuda_kernel must be one of {DTRI_CUDA_KERNELS}, got {cuda_kernel!r}")

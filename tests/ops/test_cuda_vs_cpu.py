@@ -11,7 +11,7 @@ pytestmark = [pytest.mark.gpu, needs_cuda_ext]
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
 @pytest.mark.parametrize("sampling", ["nearest", "bilinear"])
-@pytest.mark.parametrize("kernel", ["flat", "tiled"])
+@pytest.mark.parametrize("kernel", ["flat", "tiled", "tiled_gather"])
 def test_dtri_counts(dtype, sampling, kernel, poison):
     gen = torch.Generator().manual_seed(21)
     ds, dt, R, t, Ks, Kt = random_case(5, 67, 91, gen)  # H, W not multiples of the 32 x 32 tile
@@ -41,7 +41,7 @@ def test_dtri_tiled_footprints_staged_and_too_large(sampling, poison):
     want = ops.dtri_counts(ds, dt, R, t, Ks, Kt, sampling=sampling)
     assert want[1][0] > 0 and want[1][1] > 0 and want[1][2] == 0
     args = [x.cuda() for x in (ds, dt, R, t, Ks, Kt)]
-    for kernel in ("flat", "tiled"):
+    for kernel in ("flat", "tiled", "tiled_gather"):
         got = ops.dtri_counts(*args, sampling=sampling, cuda_kernel=kernel)
         assert torch.equal(got[0].cpu(), want[0]) and torch.equal(got[1].cpu(), want[1]), kernel
 

@@ -204,7 +204,7 @@ def test_opcheck_and_compile():
         torch.library.opcheck(
             torch.ops.rlwg.dtri_counts.default, (ds, dt, R, t, Ks, Kt, 0.03, 1e-3, sampling, "tiled")
         )
-    with pytest.raises(RuntimeError, match="cuda_kernel must be 'flat' or 'tiled'"):
+    with pytest.raises(RuntimeError, match="cuda_kernel must be 'flat', 'tiled' or 'tiled_gather'"):
         torch.ops.rlwg.dtri_counts(ds, dt, R, t, Ks, Kt, 0.03, 1e-3, "nearest", "warp")
     import rlwg.ops as ops
 
