@@ -62,7 +62,7 @@ __global__ void __launch_bounds__(kThreads)
 constexpr int kTile = 32;                               // source tile edge (columns = one warp)
 constexpr int kRowsPerThread = kTile / (kThreads / kTile);  // 4
 constexpr int kFootprint = 4608;                        // staged target elements per block
-constexpr int kBatch = 6;                               // footprint loads in flight per thread
+constexpr int kBatch = 4;                               // footprint loads in flight per thread
 
 __device__ __forceinline__ int warp_min(int v) {
   for (int o = 16; o > 0; o >>= 1) v = min(v, __shfl_xor_sync(0xffffffffu, v, o));
@@ -74,9 +74,10 @@ __device__ __forceinline__ int warp_max(int v) {
 }
 
 // kStage: sample from the footprint staged in shared memory (else gather each tap from global memory).
-// Four blocks per SM (at most 64 registers) keep 1024 threads, 4096 pixels, in flight per SM.
+// Four blocks per SM (at most 64 registers) keep 1024 threads, 4096 pixels, in flight per SM; the
+// bilinear weights need more registers (three blocks, 85), double arithmetic twice as many (two).
 template <typename scalar_t, bool kBilinear, bool kStage>
-__global__ void __launch_bounds__(kThreads, 4)
+__global__ void __launch_bounds__(kThreads, sizeof(at::opmath_type<scalar_t>) == 8 ? 2 : (kBilinear ? 3 : 4))
     dtri_tiled_kernel(const scalar_t* __restrict__ src, const scalar_t* __restrict__ tgt,
                       const at::opmath_type<scalar_t>* __restrict__ params, int64_t N, int H, int W, int tiles_x,
                       int tiles, int64_t sN, int64_t sH, int64_t sW, int64_t tN, int64_t tH, int64_t tW,
