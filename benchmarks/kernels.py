@@ -225,22 +225,21 @@ def logprob_case(device, shape, dtype, n_sets, compile_, tag=(), wrt="mean"):
 
 
 def cases(device, compile_):
+    """Paper sizes first, so a time budget that runs out skips the smaller sizes."""
     big = device == "cuda"
     n_sets = 3 if big else 1
+    lp_sets = 4 if big else 1
+    paper_lp = (8, 16, 4, 88, 160)
     yield lambda: dtri_case(device, 96 if big else 12, 518, 518, n_sets, compile_, (PAPER,))
+    yield lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,))
+    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,))
+    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,), layout="column-major")
+    yield lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,), wrt="both")
     yield lambda: dtri_case(
         device, 12 if big else 96, 256 if big else 128, 256 if big else 128, n_sets, compile_
     )
-    yield lambda: logprob_case(
-        device, (8, 16, 4, 88, 160), torch.bfloat16, 4 if big else 1, compile_, (PAPER,)
-    )
-    yield lambda: logprob_case(device, (8, 16, 4, 88, 160), torch.float32, 3 if big else 1, compile_)
-    yield lambda: logprob_case(device, (8, 16, 4, 44, 80), torch.bfloat16, 4 if big else 1, compile_)
-    yield lambda: logprob_case(
-        device, (8, 16, 4, 88, 160), torch.bfloat16, 4 if big else 1, compile_, (PAPER,), wrt="both"
-    )
-    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,))
-    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,), layout="column-major")
+    yield lambda: logprob_case(device, paper_lp, torch.float32, 3 if big else 1, compile_)
+    yield lambda: logprob_case(device, (8, 16, 4, 44, 80), torch.bfloat16, lp_sets, compile_)
     yield lambda: so3_case(device, 1 << 16, n_sets, compile_)
 
 

@@ -41,6 +41,9 @@ if [ $ncu_s -gt 0 ] && [ $(left) -gt 40 ]; then
 else
   echo "[job] ncu: not on the PATH or no time left"
 fi
-grep -E "registers|spill" $OUT/ptxas.txt | sort | uniq -c | sort -rn | head -n 8
+echo "ptxas: $(grep -c 'registers' $OUT/ptxas.txt) kernels, $(grep -cE '[1-9][0-9]* bytes spill' $OUT/ptxas.txt) with spills"
+grep -A2 -E "^void .*(dtri_tiled_kernel<float|dtri_kernel<float|so3_kernel<float|logprob_backward_kernel<c10::BFloat16, 8)" \
+  $OUT/ptxas.txt | grep -vE "^--" | sed -E 's/rlwg::\(anonymous namespace\):://; s/\(.*//; s/ptxas info *: //' \
+  | paste - - - | cut -c1-200
 sed -n '/^| op /,$p' $OUT/kernels.log | head -n 60
 tail -n 25 $OUT/ncu.log 2>/dev/null
