@@ -25,7 +25,7 @@ $(VENV)/.installed: pyproject.toml setup.py $(EXT_SOURCES)
 	$(PY) -m pip install -q --upgrade pip
 	@$(PY) -c "import torch" 2>/dev/null || { echo "[rlwg] installing $(TORCH_SPEC)"; $(PY) -m pip install "$(TORCH_SPEC)"; }
 	$(PY) -m pip install -q setuptools wheel pybind11 ninja
-	MAX_JOBS=$(MAX_JOBS) $(PY) -m pip install --no-build-isolation -e ".[dev,cosmos,lora]"
+	MAX_JOBS=$(MAX_JOBS) $(PY) -m pip install --no-build-isolation -e ".[dev,cosmos,lora,datasets]"
 	@touch $@
 
 install: $(VENV)/.installed
