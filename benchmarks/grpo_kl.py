@@ -90,22 +90,35 @@ def run(config: str, kl_form: str, beta: float, iters: int, lr: float | None) ->
     rows = []
     for it in range(iters):
         out = module.grpo_iteration(batch, it, opt, backward=lambda loss: loss.backward())
-        row = {"iteration": it, **{k: out.diag[k] for k in ("kl/transition", "kl/flow_grpo", "delta_mu", "clip_frac")}}
+        row = {
+            "iteration": it,
+            **{k: out.diag[k] for k in ("kl/transition", "kl/flow_grpo", "delta_mu", "clip_frac")},
+        }
         row["grad_norm"] = float(out.grad_norm)
         row["reward"] = module._summed(out.scores)[out.valid].mean().item()
         row.update(term_gradients(module, out))
         rows.append(row)
-        print(f"{kl_form} {it}: " + " ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "iteration"), flush=True)
+        print(
+            f"{kl_form} {it}: " + " ".join(f"{k}={v:.3g}" for k, v in row.items() if k != "iteration"),
+            flush=True,
+        )
     return rows
 
 
 def table(res: dict) -> str:
     cols = ("kl/transition", "kl/flow_grpo", "delta_mu", "clip_frac", "grad_surrogate", "grad_kl")
-    lines = ["| kl_form | iteration | " + " | ".join(cols) + " | KL share of the gradient |", "|---|---:|" + "---:|" * (len(cols) + 1)]
+    lines = [
+        "| kl_form | iteration | " + " | ".join(cols) + " | KL share of the gradient |",
+        "|---|---:|" + "---:|" * (len(cols) + 1),
+    ]
     for form, rows in res.items():
         for r in rows:
             share = r["grad_kl"] / max(r["grad_kl"] + r["grad_surrogate"], 1e-30)
-            lines.append(f"| {form} | {r['iteration']} | " + " | ".join(f"{r[c]:.3g}" for c in cols) + f" | {share:.1%} |")
+            lines.append(
+                f"| {form} | {r['iteration']} | "
+                + " | ".join(f"{r[c]:.3g}" for c in cols)
+                + f" | {share:.1%} |"
+            )
     return "\n".join(lines)
 
 

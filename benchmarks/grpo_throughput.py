@@ -7,7 +7,8 @@ for its batch). Two sizes:
 
 - ``grounding``: ``configs/grounding.yaml`` at the grounding experiment's size, 16 contexts x G 8 = 128
   rollouts, 10 SDE steps, 60 % of them (6) trained;
-- ``demo``: ``configs/grpo.yaml`` as the README's main command runs it (4 contexts x G 4, 10 steps, 3 trained).
+- ``demo``: ``configs/grpo.yaml`` as the README's main command runs it (4 contexts x G 4, 10 steps, 3
+  trained).
 
 Paths (``--paths``, run one after the other in one process, so on one machine and state):
 
@@ -255,9 +256,11 @@ def add_rates(result: dict, rate: float) -> None:
 
 def table(results: list[dict], rate: dict, hardware: str) -> str:
     lines = [
-        f"GRPO iteration throughput on {hardware}; matmul {rate['dtype']} {rate['flops_per_s'] / 1e12:.1f} TFLOP/s (measured)",
+        f"GRPO iteration throughput on {hardware}; matmul {rate['dtype']} "
+        f"{rate['flops_per_s'] / 1e12:.1f} TFLOP/s (measured)",
         "",
-        "| path | size | rollouts/iter | rollouts/s | iter s | data | sample | evaluate | rewards | update | floor s | MFU sample | MFU update | MFU iter | peak mem GB |",
+        "| path | size | rollouts/iter | rollouts/s | iter s | data | sample | evaluate | rewards | update "
+        "| floor s | MFU sample | MFU update | MFU iter | peak mem GB |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:

@@ -34,7 +34,7 @@ trainer:
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger
     init_args:
-      save_dir: runs/grounding
+      save_dir: ${trainer.default_root_dir}
       name: trdv
   callbacks:
     - class_path: rlwg.training.callbacks.CollapseGuard

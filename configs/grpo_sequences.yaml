@@ -25,16 +25,16 @@ trainer:
   logger:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args:
-        save_dir: runs/grpo_sequences
+        save_dir: ${trainer.default_root_dir}
         name: csv
     - class_path: lightning.pytorch.loggers.TensorBoardLogger
       init_args:
-        save_dir: runs/grpo_sequences
+        save_dir: ${trainer.default_root_dir}
         name: tensorboard
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        dirpath: runs/grpo_sequences/checkpoints
+        dirpath: ${trainer.default_root_dir}/checkpoints
         filename: "grpo-{step}"
         monitor: val/reward
         mode: max

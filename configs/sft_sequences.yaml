@@ -35,7 +35,7 @@ model:
     val_num_rollouts: 4
     val_num_steps: 10
     # the weights GRPO starts from (configs/grpo_sequences.yaml): runs/sft_sequences/export.safetensors
-    export_path: runs/sft_sequences/export
+    export_path: ${trainer.default_root_dir}/export
 data:
   class_path: rlwg.data.SequenceDataModule
   init_args:

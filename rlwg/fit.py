@@ -27,6 +27,8 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.utilities import rank_zero_warn
 
+from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
+
 CONFIG_SUFFIXES = (".yaml", ".yml")
 
 
@@ -97,8 +99,6 @@ class RLWGArgumentParser(LightningArgumentParser):
         import rlwg.models  # noqa: F401  (its classes are the ones the help names)
 
         super().__init__(*args, formatter_class=formatter_class, **kwargs)
-
-from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
 
 
 class RLWGCLI(LightningCLI):

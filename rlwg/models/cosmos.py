@@ -35,8 +35,8 @@ first recompute). ``compile_blocks`` runs each block's computation through one `
 function (``dynamic=False``; all blocks share its graph). Both change no module: the blocks stay the
 plain diffusers blocks in ``model.blocks`` (FSDP's ``fully_shard`` and ``checkpoint_wrapper`` apply to
 them as before, in either order with these options, their hooks run eagerly around the compiled
-computation), and the state-dict keys and ``save_pretrained`` output stay the same. Their measured effect at the
-paper's scale is in ``benchmarks/results/cosmos.md``.
+computation), and the state-dict keys and ``save_pretrained`` output stay the same. Their measured
+effect at the paper's scale is in ``benchmarks/results/cosmos.md``.
 """
 
 from __future__ import annotations

@@ -275,36 +275,60 @@ def _checkpoint_dir(trainer: Trainer) -> str:
     return os.path.join(root, "checkpoints")
 
 
-def format_table(before: dict[str, dict[str, float]], after: dict[str, dict[str, float]]) -> str:
-    """The table as text (``rich``): one row per regime, ``before -> after`` for T, R, V and DTRI."""
-    columns = [("T", "T (m) lower"), ("R", "R (rad) lower"), ("V", "V higher"), ("DTRI", "DTRI (%) higher")]
+COLUMNS = (("T", "T (m) lower"), ("R", "R (rad) lower"), ("V", "V higher"), ("DTRI", "DTRI (%) higher"))
+
+
+def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
+    """The table as text (``rich``): a row per regime and model (``results[model][regime][metric]``), each
+    cell the mean and, where the metrics carry ``<metric>_se``, its standard error over the sequences."""
     rows = []
-    for regime in before:
-        cells = [regime]
-        for key, _ in columns:
-            scale = 100.0 if key == "DTRI" else 1.0
-            cells.append(f"{before[regime][key] * scale:.4f} -> {after[regime][key] * scale:.4f}")
-        rows.append(cells)
-    return render(["regime", *(label for _, label in columns)], rows)
+    regimes = list(next(iter(results.values())))
+    for regime in regimes:
+        for label, per_regime in results.items():
+            m = per_regime.get(regime)
+            if m is None:
+                continue
+            cells = [regime, label]
+            for key, _ in COLUMNS:
+                scale = 100.0 if key == "DTRI" else 1.0
+                se = m.get(f"{key}_se", float("nan"))
+                band = f" ± {se * scale:.4f}" if se == se else ""
+                cells.append(f"{m[key] * scale:.4f}{band}")
+            rows.append(cells)
+    return render(["regime", "model", *(label for _, label in COLUMNS)], rows)
 
 
 class BeforeAfterTable(Callback):
     """Evaluate T, R, V, DTRI on held-out sets before and after fit and print the comparison.
 
-    The module provides ``heldout_metrics(regime, num_sequences) -> {"T", "R", "V", "DTRI"}`` (means
-    over the set, fixed sampler seed, so "before" and "after" see the same contexts and noise).
+    The module provides ``heldout_metrics(regime, num_sequences, world_model=None) -> {"T", "R", "V",
+    "DTRI"}`` (means over the set and their standard errors ``"<metric>_se"``, fixed sampler seed, so every
+    row sees the same contexts and noise). The closing table has the model before training (SFT), this
+    run's policy, and ``shipped`` (default ``"grpo_default"``, the shipped GPU-trained GRPO policy, when
+    the package has it; ``None``: no such row), each with the standard error of its means.
     """
 
-    def __init__(self, regimes: Sequence[str] = ("seen", "counterfactual"), num_sequences: int = 4) -> None:
+    def __init__(
+        self,
+        regimes: Sequence[str] = ("seen", "counterfactual"),
+        num_sequences: int = 4,
+        shipped: str | None = "grpo_default",
+    ) -> None:
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be >= 1, got {num_sequences}")
         self.regimes = list(regimes)
         self.num_sequences = num_sequences
+        self.shipped = shipped
         self.before: dict[str, dict[str, float]] = {}
         self.after: dict[str, dict[str, float]] = {}
+        self.shipped_metrics: dict[str, dict[str, float]] = {}
 
-    def _measure(self, pl_module: LightningModule) -> dict[str, dict[str, float]]:
-        return {r: pl_module.heldout_metrics(r, self.num_sequences) for r in self.regimes}
+    def _measure(self, pl_module: LightningModule, world_model=None) -> dict[str, dict[str, float]]:
+        if world_model is None:
+            return {r: pl_module.heldout_metrics(r, self.num_sequences) for r in self.regimes}
+        return {
+            r: pl_module.heldout_metrics(r, self.num_sequences, world_model=world_model) for r in self.regimes
+        }
 
     def _what(self) -> str:
         return f"{self.num_sequences} sequences of {', '.join(self.regimes)}"
@@ -319,13 +343,38 @@ class BeforeAfterTable(Callback):
                     f"DTRI {100 * m['DTRI']:.2f} %"
                 )
 
+    def _shipped_model(self):
+        """The shipped policy, or ``None`` with the reason printed (not shipped in this version)."""
+        if self.shipped is None:
+            return None
+        from rlwg.models import load_pretrained
+
+        try:
+            return load_pretrained(self.shipped)
+        except FileNotFoundError:
+            _print(
+                f"[rlwg] no shipped GPU-trained policy {self.shipped!r} in this version of rlwg: the table "
+                "has SFT and this run only (benchmarks/gpu/LEDGER.md says where the GPU runs stand)"
+            )
+            return None
+
     def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         _print(f"[rlwg] held-out T, R, V, DTRI after training ({self._what()}) ...")
         self.after = self._measure(pl_module)
+        results = {"SFT (before)": self.before, "this run": self.after}
+        shipped = self._shipped_model()
+        if shipped is not None:
+            _print(
+                f"[rlwg] the shipped GPU-trained policy {self.shipped!r} on the same sequences and noise ..."
+            )
+            self.shipped_metrics = self._measure(pl_module, world_model=shipped)
+            results[f"{self.shipped} (shipped, GPU)"] = self.shipped_metrics
         lines = [
             "",
-            f"GRPO before -> after, {self.num_sequences} held-out sequences per regime:",
-            format_table(self.before, self.after),
+            f"GRPO held-out table, {self.num_sequences} sequences per regime, the same contexts and rollout "
+            "noise in every row; ± is the standard error over the sequences (a difference smaller than "
+            "about twice it is noise):",
+            format_table(results),
             *describe_outputs(trainer),
         ]
         _print("\n".join(lines))

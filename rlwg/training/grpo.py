@@ -723,15 +723,36 @@ class GRPOModule(L.LightningModule):
             )
             self.log(f"val/{key}", value, batch_size=n, sync_dist=True, prog_bar=key == "reward")
 
-    def heldout_metrics(self, regime: str, num_sequences: int) -> dict[str, float]:
-        """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``."""
+    def heldout_metrics(
+        self, regime: str, num_sequences: int, world_model: nn.Module | None = None
+    ) -> dict[str, float]:
+        """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``, and each
+        one's standard error over the sequences (``"T_se"``, ...: the std of the per-sequence means over
+        ``sqrt(n)``, the band a newcomer should read a difference against).
+
+        ``world_model`` (default: the policy) scores another model, e.g. a shipped GRPO policy, on the
+        same contexts and rollout noise.
+        """
         batch = self._heldout_batch(regime, num_sequences)
-        out = self.score_contexts(batch, self.hparams.val_group_size, stream=3)
+        policy = self.world_model
+        if world_model is not None:
+            self.world_model = world_model.to(self.device).eval()
+        try:
+            out = self.score_contexts(batch, self.hparams.val_group_size, stream=3)
+        finally:
+            self.world_model = policy
         result = {}
+        G = self.hparams.val_group_size
         for key in ("T", "R", "V", "DTRI"):
             value = out.get(key)
-            finite = value[torch.isfinite(value)] if value is not None else torch.empty(0)
-            result[key] = finite.mean().item() if finite.numel() else float("nan")
+            if value is None:
+                result[key], result[f"{key}_se"] = float("nan"), float("nan")
+                continue
+            per_seq = value.float().view(-1, G).nanmean(dim=1)  # (B,) each sequence's mean over its rollouts
+            per_seq = per_seq[torch.isfinite(per_seq)]
+            result[key] = per_seq.mean().item() if per_seq.numel() else float("nan")
+            n = per_seq.numel()
+            result[f"{key}_se"] = (per_seq.std(correction=1) / math.sqrt(n)).item() if n > 1 else float("nan")
         return result
 
     def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, Any]:

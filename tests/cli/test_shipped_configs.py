@@ -56,13 +56,14 @@ def test_every_shipped_config_derives_its_outputs_from_default_root_dir():
     for path in sorted((REPO / "configs").glob("*.yaml")):
         config = yaml.safe_load(path.read_text())
         trainer = config.get("trainer", {})
-        entries = [*(trainer.get("logger") or []), *(trainer.get("callbacks") or [])]
+        loggers = trainer.get("logger") or []
+        entries = [*(loggers if isinstance(loggers, list) else [loggers]), *(trainer.get("callbacks") or [])]
         for entry in entries:
             if not isinstance(entry, dict):  # a bare class path: nothing written at a path of its own
                 continue
             for key in ("save_dir", "dirpath"):
                 value = (entry.get("init_args") or {}).get(key)
-                if value is not None and path.stem != "grounding":  # the lead's file, not yet converted
+                if value is not None:
                     assert value.startswith("${trainer.default_root_dir}"), (path.name, key, value)
 
 

@@ -64,28 +64,60 @@ def test_guard_stops_and_keeps_last_good_checkpoint(tmp_path, toy_flow):
 
 
 def test_format_table_and_before_after_output(capsys):
-    before = {"seen": {"T": 0.5, "R": 0.2, "V": 0.7, "DTRI": 0.81}}
-    after = {"seen": {"T": 0.25, "R": 0.1, "V": 0.72, "DTRI": 0.9}}
-    table = format_table(before, after)
-    assert "0.5000 -> 0.2500" in table and "81.0000 -> 90.0000" in table
+    before = {"seen": {"T": 0.5, "R": 0.2, "V": 0.7, "DTRI": 0.81, "T_se": 0.05}}
+    after = {"seen": {"T": 0.25, "R": 0.1, "V": 0.72, "DTRI": 0.9, "T_se": 0.04}}
+    shipped = {"seen": {"T": 0.125, "R": 0.05, "V": 0.71, "DTRI": 0.95}}
+    table = format_table({"SFT (before)": before, "this run": after})
+    assert "0.5000 ± 0.0500" in table and "81.0000" in table and "0.2500 ± 0.0400" in table
 
     class Fake:
-        calls = 0
+        calls = []
 
-        def heldout_metrics(self, regime, n):
-            Fake.calls += 1
-            return before["seen"] if Fake.calls == 1 else after["seen"]
+        def heldout_metrics(self, regime, n, world_model=None):
+            Fake.calls.append(world_model)
+            if world_model is not None:
+                return shipped["seen"]
+            return before["seen"] if len(Fake.calls) == 1 else after["seen"]
 
     class FakeTrainer:
         checkpoint_callback = None
         loggers = []
 
-    cb = BeforeAfterTable(regimes=["seen"], num_sequences=3)
+    cb = BeforeAfterTable(regimes=["seen"], num_sequences=3, shipped=None)
     cb.on_fit_start(FakeTrainer(), Fake())
     cb.on_fit_end(FakeTrainer(), Fake())
     out = capsys.readouterr().out
-    assert "3 held-out sequences" in out and "0.5000 -> 0.2500" in out
+    assert "3 sequences per regime" in out and "0.5000 ± 0.0500" in out and "0.2500 ± 0.0400" in out
     assert cb.state_dict() == {"before": before}
+
+    # a shipped policy is scored on the same module (same contexts and noise) and gets its own row
+    Fake.calls = []
+    sentinel = object()
+    cb = BeforeAfterTable(regimes=["seen"], num_sequences=3, shipped="grpo_default")
+    cb._shipped_model = lambda: sentinel
+    cb.on_fit_start(FakeTrainer(), Fake())
+    cb.on_fit_end(FakeTrainer(), Fake())
+    out = capsys.readouterr().out
+    assert Fake.calls == [None, None, sentinel]
+    assert "grpo_default (shipped, GPU)" in out and "0.1250" in out
+
+    # not shipped: said plainly, the table has SFT and this run
+    cb = BeforeAfterTable(regimes=["seen"], num_sequences=3, shipped="no_such_policy")
+    assert cb._shipped_model() is None
+    assert "no shipped GPU-trained policy 'no_such_policy'" in capsys.readouterr().out
+
+
+def test_heldout_standard_error_is_over_sequences(toy_flow):
+    """T_se is the std of the per-sequence means over sqrt(n), checked against a hand computation."""
+    module = _module(copy.deepcopy(toy_flow), group_size=2, val_group_size=2)
+    values = torch.tensor([1.0, 3.0, 2.0, 2.0, 10.0, 12.0])  # 3 sequences x 2 rollouts
+    module._heldout_batch = lambda regime, n: {}
+    module.score_contexts = lambda batch, G, stream: {"T": values, "R": values, "DTRI": values, "V": values}
+    m = module.heldout_metrics("seen", 3)
+    per_seq = [2.0, 2.0, 11.0]
+    mean = sum(per_seq) / 3
+    sd = (sum((x - mean) ** 2 for x in per_seq) / 2) ** 0.5
+    assert abs(m["T"] - mean) < 1e-6 and abs(m["T_se"] - sd / 3**0.5) < 1e-6
 
 
 def test_rollout_strip_writes_figures(tmp_path, toy_flow):
