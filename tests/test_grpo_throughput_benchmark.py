@@ -1,0 +1,78 @@
+"""benchmarks/grpo_throughput.py: the paths it builds and the figures it derives (the GPU run is its own)."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location(
+        "grpo_throughput", ROOT / "benchmarks" / "grpo_throughput.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paths_differ_only_in_the_fast_path_options(bench):
+    today = bench.cli_args("grounding", "today", "cuda", 5, 2)
+    fast = bench.cli_args("grounding", "fast", "cuda", 5, 2)
+    assert (
+        "--model.init_args.sample_batch_size=1" in today and "--model.init_args.micro_batch_size=8" in today
+    )
+    assert "--data.init_args.context_only=true" in fast and "--model.init_args.compile_blocks=true" in fast
+    common = set(today) & set(fast)
+    assert "--data.init_args.batch_size=16" in common and "--model.init_args.num_steps=10" in common
+    cpu = bench.cli_args("demo", "fast", "cpu", 3, 0)
+    assert "--model.init_args.compile_blocks=true" not in cpu and "--trainer.precision=32-true" in cpu
+    with pytest.raises(ValueError, match="unknown path"):
+        bench.cli_args("demo", "slow", "cpu", 3, 0)
+
+
+def test_the_paths_build_through_the_library_cli(bench):
+    """Both paths' argument lists are accepted by rlwg.fit's own CLI and set what they say."""
+    from lightning.pytorch import LightningDataModule, LightningModule
+
+    from rlwg.fit import RLWGCLI
+
+    for path, want in (("today", 1), ("fast", None)):
+        cli = RLWGCLI(
+            LightningModule,
+            LightningDataModule,
+            subclass_mode_model=True,
+            subclass_mode_data=True,
+            run=False,
+            args=bench.cli_args("demo", path, "cpu", 2, 0),
+        )
+        assert cli.model.hparams.sample_batch_size == want
+        assert cli.datamodule.options["context_only"] is (path == "fast")
+
+
+def test_rates_and_table_from_a_measured_result(bench):
+    r = {
+        "path": "fast",
+        "size": "demo",
+        "rollouts_per_iteration": 16,
+        "rollouts_per_s": 2.0,
+        "median_s": {
+            "iteration_s": 7.0,
+            "data": 1.0,
+            "sample": 3.0,
+            "evaluate": 1.0,
+            "rewards": 0.0,
+            "update": 3.0,
+        },
+        "flops": {"sample": 3e12, "update": 6e12, "evaluate": 1e12, "iteration": 10e12},
+        "peak_rss_gb": 1.5,
+    }
+    bench.add_rates(r, 1e12)
+    assert r["floor_s"] == pytest.approx(10.0)
+    assert r["mfu"]["sample"] == pytest.approx(1.0) and r["mfu"]["update"] == pytest.approx(2.0)
+    assert r["mfu"]["iteration"] == pytest.approx(10e12 / (8.0 * 1e12))
+    today = dict(r, path="today", rollouts_per_s=1.0, mfu=r["mfu"], floor_s=r["floor_s"])
+    text = bench.table([today, r], {"dtype": "float32", "flops_per_s": 1e12}, "test CPU")
+    assert "| fast | demo | 16 | 2.0 |" in text and "fast / today rollouts/s: 2.00x" in text
