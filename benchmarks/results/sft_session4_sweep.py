@@ -22,7 +22,7 @@ import torch
 
 import rlwg.training.sft as sft
 from rlwg.evaluators.proxy_video import ProxyVideoQuality
-from rlwg.training.common import load_world_model
+from rlwg.models import load_world_model
 
 
 def run(weights: str, steps: int, cfg: float, num: int, cache_dir: str) -> dict:

@@ -14,7 +14,6 @@ are the same for any ``--batch-size`` and a resumed run repeats an uninterrupted
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -118,54 +117,6 @@ class ModelMethod:
         return traj.video.float().cpu()  # (B*K, T, 3, H, W)
 
 
-def _state_from_lightning(ckpt: dict[str, Any], path: Path) -> list[dict[str, torch.Tensor]]:
-    """Candidate world-model state dicts of a Lightning checkpoint, one per top-level submodule prefix."""
-    state = ckpt.get("state_dict")
-    if not isinstance(state, dict):
-        raise ValueError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
-    prefixes = sorted({k.split(".", 1)[0] for k in state if "." in k})
-    # the policy comes first: GRPO holds it as `world_model`, beside a frozen `reference` copy
-    prefixes.sort(key=lambda p: (p != "world_model", p != "model", p))
-    return [{k[len(p) + 1 :]: v for k, v in state.items() if k.startswith(p + ".")} for p in prefixes]
-
-
-def load_world_model(spec: str, device: str | torch.device = "cpu") -> nn.Module:
-    """A world model from a shipped name (``sft_default``), an exported ``.safetensors`` or a ``.ckpt``.
-
-    A Lightning checkpoint that records ``world_model_config`` (SFTModule, GRPOModule) is rebuilt from it;
-    for an older one every preset of ``ACTIONDIT_PRESETS`` is tried against its weights and the one that
-    loads strictly is used (which cannot tell constructor options such as ``parametrisation`` apart).
-    """
-    from rlwg.models import ACTIONDIT_PRESETS, load_pretrained
-
-    path = Path(spec)
-    if path.suffix != ".ckpt":
-        return load_pretrained(spec, device=device)
-    from rlwg.files import load_torch
-
-    ckpt = load_torch(path, map_location="cpu", weights_only=False)
-    if "world_model_config" in ckpt:
-        # the module recorded the architecture and its constructor arguments (parametrisation too):
-        # rebuild exactly that rather than guess a preset
-        from rlwg.training.common import load_world_model as load_recorded
-
-        return load_recorded(path, device=device)
-    hp = ckpt.get("hyper_parameters", {}) or {}
-    presets = [hp["preset"]] if hp.get("preset") in ACTIONDIT_PRESETS else list(ACTIONDIT_PRESETS)
-    for state in _state_from_lightning(ckpt, path):
-        for preset in presets:
-            model = ACTIONDIT_PRESETS[preset](**(hp.get("model_kwargs") or {}))
-            try:
-                model.load_state_dict({k: v.float() for k, v in state.items()}, strict=True)
-            except RuntimeError:
-                continue
-            return model.to(device).eval()
-    raise ValueError(
-        f"no ActionDiT preset of {sorted(ACTIONDIT_PRESETS)} matches the weights in {path}; export the model "
-        "with rlwg.models.save_pretrained (which records preset and model_kwargs) and pass the .safetensors"
-    )
-
-
 def build_method(
     name: str,
     spec: str,
@@ -176,11 +127,13 @@ def build_method(
     cfg_scale: float,
     device: str | torch.device,
 ) -> Method:
-    """``copy-x0`` / ``oracle`` pseudo-checkpoints, or a world model for :func:`load_world_model`."""
+    """``copy-x0`` / ``oracle`` pseudo-checkpoints, or a world model for ``rlwg.models.load_world_model``."""
     if spec == COPY_X0:
         return CopyX0(name)
     if spec == ORACLE:
         return Oracle(name)
+    from rlwg.models import load_world_model
+
     model = load_world_model(spec, device=device)
     return ModelMethod(
         name, model, num_steps=num_steps, eta=eta, shift=shift, cfg_scale=cfg_scale, device=device

@@ -2,6 +2,7 @@
 
 from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT, ActionDiT_B, ActionDiT_CPU, ActionDiT_S
 from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.models.loading import load_world_model
 from rlwg.models.pretrained import build_world_model, load_pretrained, read_pretrained_config, save_pretrained
 from rlwg.models.protocols import Autoencoder, WorldModel
 
@@ -16,6 +17,7 @@ __all__ = [
     "WorldModel",
     "build_world_model",
     "load_pretrained",
+    "load_world_model",
     "read_pretrained_config",
     "save_pretrained",
 ]

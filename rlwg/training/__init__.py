@@ -14,7 +14,7 @@ _WHERE = {
     "EMA": "rlwg.training.common",
     "build_adamw": "rlwg.training.common",
     "frozen_copy": "rlwg.training.common",
-    "load_world_model": "rlwg.training.common",
+    "load_world_model": "rlwg.models.loading",
     "FlowMatchingLoss": "rlwg.training.sft",
     "SFTModule": "rlwg.training.sft",
     "GRPOModule": "rlwg.training.grpo",

@@ -6,7 +6,6 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Iterable
-from pathlib import Path
 
 import torch
 from torch import nn
@@ -97,29 +96,6 @@ def world_model_config(model: nn.Module) -> dict | None:
     if not isinstance(config, dict):
         return None
     return {"architecture": type(model).__name__, "model_kwargs": config}
-
-
-def load_world_model(source: str | Path, *, use_ema: bool = True, device="cpu") -> nn.Module:
-    """A world model from shipped weights (``"sft_default"``), exported ``.safetensors`` or an SFT ``.ckpt``.
-
-    From a checkpoint the EMA weights are taken when the run kept them and ``use_ema`` is set.
-    """
-    from rlwg.models.pretrained import ARCHITECTURES, load_pretrained
-
-    if not str(source).endswith(".ckpt"):
-        return load_pretrained(source, device=device)
-    from rlwg.files import load_torch
-
-    ckpt = load_torch(source, map_location="cpu", weights_only=False)
-    if "world_model_config" not in ckpt:
-        raise ValueError(f"{source} is not an SFT checkpoint of rlwg (no 'world_model_config' entry)")
-    config = ckpt["world_model_config"]
-    model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
-    state = ckpt["state_dict"]
-    prefix = "ema.module." if use_ema and any(k.startswith("ema.module.") for k in state) else "world_model."
-    model.load_state_dict({k.removeprefix(prefix): v for k, v in state.items() if k.startswith(prefix)})
-    model.requires_grad_(False)
-    return model.to(device).eval()
 
 
 def check_number(

@@ -40,7 +40,6 @@ from rlwg.training.common import (
     build_adamw,
     check_choice,
     check_number,
-    load_world_model,
     raise_bad_options,
     world_model_config,
 )
@@ -782,9 +781,9 @@ def _frozen(module):
 
 
 def _load_world_model(name: str) -> nn.Module:
-    """A preset name builds fresh weights; anything else goes through ``load_world_model`` (shipped
-    names, exported ``.safetensors``, SFT ``.ckpt``), which returns it frozen, so it is thawed here."""
-    from rlwg.models import ACTIONDIT_PRESETS, build_world_model
+    """A preset name builds fresh weights; anything else goes through ``rlwg.models.load_world_model``
+    (shipped names, exported ``.safetensors``, ``.ckpt``), which returns it frozen, so it is thawed here."""
+    from rlwg.models import ACTIONDIT_PRESETS, build_world_model, load_world_model
 
     if name in ACTIONDIT_PRESETS:
         return build_world_model(name)

@@ -284,7 +284,7 @@ class SFTModule(L.LightningModule):
             self.logger.experiment.add_image("val/true_vs_rollout", grid, self.global_step)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
-        # Lets rlwg.training.common.load_world_model rebuild the model from the .ckpt alone.
+        # Lets rlwg.models.load_world_model rebuild the model from the .ckpt alone.
         config = world_model_config(self.world_model)
         if config is not None:
             checkpoint["world_model_config"] = config
@@ -468,8 +468,8 @@ def main(args: list[str] | None = None) -> None:
     import argparse
     from pathlib import Path
 
+    from rlwg.models import load_world_model
     from rlwg.text_tables import markdown_table, print_table
-    from rlwg.training.common import load_world_model
 
     p = argparse.ArgumentParser(prog="python -m rlwg.training.sft", description=main.__doc__)
     p.add_argument("--weights", default="sft_default", help="shipped name, .safetensors or SFT .ckpt")

@@ -196,15 +196,13 @@ def test_evaluate_refuses_records_whose_settings_are_unknown(tmp_path):
 
 
 def test_a_corrupt_world_model_ckpt_names_its_path(tmp_path):
-    from rlwg.evaluation.methods import load_world_model as load_for_evaluation
-    from rlwg.training.common import load_world_model
+    from rlwg.models import load_world_model
 
     ckpt = tmp_path / "sft.ckpt"
     torch.save({"state_dict": {}, "world_model_config": {}}, ckpt)
     ckpt.write_bytes(ckpt.read_bytes()[:100])
-    for load in (load_world_model, load_for_evaluation):
-        with pytest.raises(ValueError, match=f"{ckpt} is not a readable torch file"):
-            load(str(ckpt))
+    with pytest.raises(ValueError, match=f"{ckpt} is not a readable torch file"):
+        load_world_model(str(ckpt))
 
 
 def test_a_corrupt_render_cache_entry_names_its_path(tmp_path):

@@ -9,7 +9,7 @@ from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import Scene
 from rlwg.evaluation import figures
 from rlwg.evaluation.exhibits import Exhibit, load_exhibits, ode_name, save_rollouts, save_truth, to_uint8
-from rlwg.evaluation.methods import CopyX0, Oracle, build_method, load_world_model
+from rlwg.evaluation.methods import CopyX0, Oracle, build_method
 from rlwg.evaluation.regimes import (
     REGIMES,
     RegimeSource,
@@ -20,7 +20,7 @@ from rlwg.evaluation.regimes import (
 )
 from rlwg.evaluation.runner import collate, sequence_seed
 from rlwg.geometry import euler_to_matrix
-from rlwg.models import ActionDiT_CPU
+from rlwg.models import ActionDiT_CPU, load_world_model
 
 H = W = 32
 FRAMES = 4

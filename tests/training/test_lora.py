@@ -351,7 +351,7 @@ def test_resume_repeats_the_uninterrupted_lora_run(tmp_path):
 
 
 def test_merged_export_loads_as_a_plain_model_and_matches(tmp_path):
-    from rlwg.evaluation.methods import load_world_model
+    from rlwg.models import load_world_model
 
     module = _grpo(_tiny_dit(), export_path=str(tmp_path / "grpo_lora"))
     _trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
