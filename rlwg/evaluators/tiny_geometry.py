@@ -30,7 +30,7 @@ from torch import Tensor, nn
 
 from rlwg.evaluators.protocols import GeometryEstimate, check_video
 from rlwg.evaluators.refine import chain, refine_clip
-from rlwg.geometry import backproject, consecutive_relative_poses, project
+from rlwg.geometry import backproject, consecutive_relative_poses, default_intrinsics, project
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
@@ -47,12 +47,6 @@ class TinyGeometryConfig:
     refine_iters: tuple[int, ...] = (8, 8)  # Gauss-Newton iterations per stage of refine_clip; () = off
     valid_ratio: float = 0.6  # photometric_consistency threshold for valid=True
     valid_min_contrast: float = 0.01  # mean |I - unrelated I| below this: a flat video, nothing to read
-
-
-def default_intrinsics(H: int, W: int, hfov_deg: float) -> Tensor:
-    """The synthetic world's camera (ARCHITECTURE.md): ``fx = fy = (W/2)/tan(hfov/2)``, centre ``(W-1)/2``."""
-    f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
-    return torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
 
 
 def rotation_6d_to_matrix(d6: Tensor) -> Tensor:

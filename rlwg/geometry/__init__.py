@@ -5,7 +5,7 @@ as accurate and faster for Euler angles and back-projection, and ties on Umeyama
 """
 
 from rlwg.geometry.alignment import align_scale_lstsq, umeyama
-from rlwg.geometry.camera import backproject, pixel_grid, project
+from rlwg.geometry.camera import backproject, default_intrinsics, pixel_grid, project
 from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler, quaternion_to_matrix
 from rlwg.geometry.se3 import (
     actions_to_poses,
@@ -17,6 +17,7 @@ from rlwg.geometry.se3 import (
 )
 
 __all__ = [
+    "default_intrinsics",
     "actions_to_poses",
     "align_scale_lstsq",
     "backproject",

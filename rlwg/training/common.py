@@ -47,11 +47,18 @@ def build_adamw(
     return torch.optim.AdamW(groups, lr=lr, betas=betas, eps=eps, fused=fused)
 
 
+def freeze(module):
+    """Eval mode and no gradients, in place, for an ``nn.Module`` (a frozen evaluator, a reference
+    policy); any other object (an evaluator that is no module) passes unchanged."""
+    if isinstance(module, nn.Module):
+        module.requires_grad_(False)
+        module.eval()
+    return module
+
+
 def frozen_copy(model: nn.Module) -> nn.Module:
     """A deep copy with gradients off, in eval mode (a reference policy, an EMA shadow)."""
-    clone = copy.deepcopy(model)
-    clone.requires_grad_(False)
-    return clone.eval()
+    return freeze(copy.deepcopy(model))
 
 
 class EMA(nn.Module):

@@ -18,7 +18,6 @@ The math is in :mod:`rlwg.training.grpo_loss`; this module only holds state and 
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -40,6 +39,8 @@ from rlwg.training.common import (
     build_adamw,
     check_choice,
     check_number,
+    freeze,
+    frozen_copy,
     raise_bad_options,
     world_model_config,
 )
@@ -236,9 +237,9 @@ class GRPOModule(L.LightningModule):
 
             autoencoder = PixelAutoencoder()
         self.world_model = world_model.train()
-        self.autoencoder = _frozen(autoencoder)
-        self.geometry_evaluator = _frozen(geometry_evaluator)
-        self.video_evaluator = _frozen(video_evaluator)
+        self.autoencoder = freeze(autoencoder)
+        self.geometry_evaluator = freeze(geometry_evaluator)
+        self.video_evaluator = freeze(video_evaluator)
         if lora is not None:
             lora = as_lora_config(lora)
             self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
@@ -247,9 +248,9 @@ class GRPOModule(L.LightningModule):
         # LoRA it is the policy with its adapters off (reference_mean)
         self.reference = None
         if reference_model is not None:
-            self.reference = _frozen(reference_model)
+            self.reference = freeze(reference_model)
         elif kl_beta > 0 and lora is None:
-            self.reference = _frozen(copy.deepcopy(world_model))
+            self.reference = frozen_copy(world_model)
         self.step_loss = GRPOStepLoss(
             epsilon=clip_range, beta=kl_beta, kl_form=kl_form, adv_clip_max=adv_clip_max
         )
@@ -769,15 +770,6 @@ class GRPOModule(L.LightningModule):
         return {
             k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
         }
-
-
-def _frozen(module):
-    """Eval mode and no gradients for an ``nn.Module``; other evaluator objects pass unchanged."""
-    if isinstance(module, nn.Module):
-        module.eval()
-        for p in module.parameters():
-            p.requires_grad_(False)
-    return module
 
 
 def _load_world_model(name: str) -> nn.Module:

@@ -16,7 +16,7 @@ from rlwg.data.synthetic.regimes import (
     sample_sequence,
     scene_seed,
 )
-from rlwg.data.synthetic.render import default_intrinsics, render
+from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import FAMILIES, SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
 from rlwg.data.synthetic.trajectory import (
     MOTION_STYLES,
@@ -26,6 +26,7 @@ from rlwg.data.synthetic.trajectory import (
     Trajectory,
     sample_trajectory,
 )
+from rlwg.geometry import default_intrinsics
 
 __all__ = [
     "PreloadedSequences",

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import torch
 
 from rlwg.data.counterfactual import COUNTERFACTUALS
-from rlwg.data.synthetic.render import default_intrinsics, render
+from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
 from rlwg.data.synthetic.trajectory import MOTION_STYLES, sample_trajectory
-from rlwg.geometry import actions_to_poses
+from rlwg.geometry import actions_to_poses, default_intrinsics
 
 SPLITS = ("train", "val", "eval")
 SEED_BLOCK = 1_000_000

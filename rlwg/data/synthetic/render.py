@@ -22,14 +22,6 @@ _MAX_RAYS_CPU = 1 << 16  # rays per chunk on a CPU (see render)
 _MAX_RAYS_CUDA = 1 << 23  # on CUDA: only a memory cap
 
 
-def default_intrinsics(H: int, W: int, hfov_deg: float = 70.0) -> Tensor:
-    """``(3, 3)`` intrinsics: ``fx = fy = (W / 2) / tan(hfov / 2)``, principal point on the image centre."""
-    if H <= 0 or W <= 0 or not 0.0 < hfov_deg < 180.0:
-        raise ValueError(f"need H, W > 0 and 0 < hfov_deg < 180, got H={H}, W={W}, hfov_deg={hfov_deg}")
-    f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)
-    return torch.tensor([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
-
-
 def render(
     scene: Scene, R: Tensor, t: Tensor, K: Tensor, H: int, W: int, ssaa: int = 1
 ) -> tuple[Tensor, Tensor]:
