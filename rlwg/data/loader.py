@@ -90,3 +90,27 @@ class ResumableDataLoader(DataLoader):
 
     def load_state_dict(self, state_dict: dict[str, int]) -> None:
         self._epoch, self._done = int(state_dict["epoch"]), int(state_dict["batches"])
+
+
+def train_loader(dataset, *, batch_size: int, seed: int, num_workers: int, trainer=None) -> DataLoader:
+    """The train loader of a datamodule: a ``ResumableDataLoader`` on one process (the epoch order comes
+    from ``seed`` alone and the position inside the epoch is saved in the checkpoint, so a resumed run
+    sees the batches an uninterrupted run would have seen); under several processes a plain shuffled
+    ``DataLoader``, which Lightning shards with its ``DistributedSampler``."""
+    persistent = num_workers > 0
+    if trainer is not None and trainer.world_size > 1:
+        return DataLoader(
+            dataset,
+            batch_size=batch_size,
+            shuffle=True,
+            num_workers=num_workers,
+            persistent_workers=persistent,
+        )
+    return ResumableDataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=True,
+        seed=seed,
+        num_workers=num_workers,
+        persistent_workers=persistent,
+    )

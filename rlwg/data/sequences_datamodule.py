@@ -23,7 +23,7 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from rlwg.data.loader import ResumableDataLoader
+from rlwg.data.loader import train_loader
 from rlwg.data.sequences import SequenceFolderDataset
 
 EVAL_REGIMES = ("seen", "counterfactual", "unseen")
@@ -111,17 +111,12 @@ class SequenceDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         dataset = self._folders(self.root, "train", "seen")
-        trainer = getattr(self, "trainer", None)
-        if trainer is not None and trainer.world_size > 1:
-            # Lightning shards a plain loader with its DistributedSampler
-            return DataLoader(dataset, batch_size=self.batch_size, shuffle=True, num_workers=self.num_workers)
-        return ResumableDataLoader(
+        return train_loader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=True,
             seed=self.shuffle_seed,
             num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
+            trainer=getattr(self, "trainer", None),
         )
 
     def val_dataloader(self) -> DataLoader:

@@ -8,7 +8,7 @@ import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from rlwg.data.loader import ResumableDataLoader
+from rlwg.data.loader import train_loader
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
 from rlwg.files import atomic_file, atomic_write_text, load_torch, remove_stale_temps
 
@@ -194,19 +194,12 @@ class SyntheticDataModule(L.LightningDataModule):
         dataset = self.dataset(self.regime, "train")
         if self.preload:
             dataset = PreloadedSequences(dataset)
-        trainer = getattr(self, "trainer", None)
-        if trainer is not None and trainer.world_size > 1:
-            # Lightning shards a plain loader with its DistributedSampler
-            return self._loader(dataset, shuffle=True)
-        # the epoch order comes from shuffle_seed alone and the position inside the epoch is saved
-        # in the checkpoint, so a resumed run sees the batches an uninterrupted run would have seen
-        return ResumableDataLoader(
+        return train_loader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=True,
             seed=self.shuffle_seed,
             num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
+            trainer=getattr(self, "trainer", None),
         )
 
     def val_dataloader(self) -> DataLoader:
