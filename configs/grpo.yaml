@@ -2,7 +2,7 @@
 #   python -m rlwg.fit --config configs/grpo.yaml
 # The shipped SFT world model (ActionDiT_CPU, pixel space), the shipped TinyGeometryNet, the
 # weight-free video proxy, rewards T + R + DTRI + V; sized for 2 CPU cores (at most 10 minutes).
-# It ends by printing T, R, V, DTRI before -> after on held-out `seen` and `counterfactual`
+# It ends by printing T, R, V, DTRI of SFT, this run (and a shipped grpo_default) on held-out `seen` and `counterfactual`
 # sequences, and where the checkpoints and logs (CSV, TensorBoard) went.
 # Defaults live in rlwg.training.grpo.GRPOModule (paper: AdamW 1e-4 / 0.1 / (0.9, 0.99) / 1e-8,
 # constant LR, first 60 % of the steps trained); this file only says what differs on the CPU.

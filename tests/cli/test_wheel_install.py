@@ -105,7 +105,7 @@ def test_the_wheel_runs_grpo_and_evaluate_outside_the_clone(installed, tmp_path)
         "--model.init_args.noise_period", "null",
         "--data.init_args.num_train", "1", "--data.init_args.batch_size", "1",
     ], tmp_path, env)  # fmt: skip
-    assert "iteration 1/1: reward " in out and "GRPO before -> after" in out
+    assert "iteration 1/1: reward " in out and "GRPO held-out table" in out
     ckpt = tmp_path / "runs" / "grpo" / "checkpoints" / "last.ckpt"
     assert ckpt.is_file(), out[-3000:]
 

@@ -106,7 +106,7 @@ def test_grpo_through_the_cli_on_converted_data(converted, tmp_path, capsys, mon
         "--model.init_args.noise_period=null",
     ])  # fmt: skip
     out = capsys.readouterr().out
-    assert "GRPO before -> after, 1 held-out sequences per regime" in out
+    assert "GRPO held-out table, 1 sequences per regime" in out
     assert "seen" in out and "counterfactual" in out
     assert cli.trainer.global_step == 1
     assert (tmp_path / "runs" / "grpo_sequences" / "checkpoints" / "last.ckpt").is_file()

@@ -42,8 +42,10 @@ def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
         ]
     )
     out = capsys.readouterr().out
-    assert "GRPO before -> after, 1 held-out sequences per regime" in out
-    assert "seen" in out and "counterfactual" in out
+    assert "GRPO held-out table, 1 sequences per regime" in out
+    assert "seen" in out and "counterfactual" in out and "SFT (before)" in out and "this run" in out
+    # this version ships no GPU-trained policy yet, and the table says so instead of inventing a row
+    assert "no shipped GPU-trained policy 'grpo_default'" in out
     # every output follows --trainer.default_root_dir; nothing lands in the config's runs/grpo
     assert f"{root}/checkpoints (last: " in out
     assert f"CSV logs: {root}/csv" in out and f"TensorBoard logs: {root}/tensorboard" in out
