@@ -176,19 +176,9 @@ def matmul_rate(device: torch.device) -> dict:
 
 
 def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers: int) -> dict:
-    from lightning.pytorch import LightningDataModule, LightningModule
+    from rlwg.fit import build_cli
 
-    from rlwg.fit import RLWGCLI
-
-    cli = RLWGCLI(
-        LightningModule,
-        LightningDataModule,
-        subclass_mode_model=True,
-        subclass_mode_data=True,
-        run=False,
-        args=cli_args(size, path, device, warmup + iters, workers),
-        save_config_kwargs={"overwrite": True},
-    )
+    cli = build_cli(cli_args(size, path, device, warmup + iters, workers))  # what python -m rlwg.fit builds
     timer = IterationTimer()
     cli.trainer.callbacks.append(timer)
     if device != "cpu":

@@ -35,19 +35,10 @@ def test_paths_differ_only_in_the_fast_path_options(bench):
 
 def test_the_paths_build_through_the_library_cli(bench):
     """Both paths' argument lists are accepted by rlwg.fit's own CLI and set what they say."""
-    from lightning.pytorch import LightningDataModule, LightningModule
-
-    from rlwg.fit import RLWGCLI
+    from rlwg.fit import build_cli
 
     for path, want in (("today", 1), ("fast", None)):
-        cli = RLWGCLI(
-            LightningModule,
-            LightningDataModule,
-            subclass_mode_model=True,
-            subclass_mode_data=True,
-            run=False,
-            args=bench.cli_args("demo", path, "cpu", 2, 0),
-        )
+        cli = build_cli(bench.cli_args("demo", path, "cpu", 2, 0))
         assert cli.model.hparams.sample_batch_size == want
         assert cli.datamodule.options["context_only"] is (path == "fast")
 
