@@ -19,8 +19,8 @@ for spec in "tr:[trans, rot]" "trd:[trans, rot, dtri]" "trdv:[trans, rot, dtri, 
   # unreadable rollouts of a mixed group penalised; 2 contexts per iteration out of 16
   $PY -m rlwg.fit --config configs/grounding.yaml --trainer.accelerator cpu --trainer.precision 32-true \
     --trainer.max_steps $ITERS --trainer.max_time 00:02:00:00 --model.init_args.rewards "$rewards" \
-    --model.init_args.group_size 4 --model.init_args.num_steps 10 --model.init_args.timestep_fraction 0.3 \
-    --model.init_args.lr 2.5e-5 --model.init_args.unreadable_weight 2.0 \
+    --model.init_args.group_size 4 --model.init_args.sampler.num_steps 10 --model.init_args.update.timestep_fraction 0.3 \
+    --model.init_args.update.lr 2.5e-5 --model.init_args.advantage.unreadable_weight 2.0 \
     --model.init_args.export_path $R/$name --trainer.logger.init_args.save_dir $R \
     --trainer.logger.init_args.name $name --trainer.default_root_dir $R/$name.run \
     --data.init_args.num_train 16 --data.init_args.batch_size 2 --data.init_args.num_workers 1 \

@@ -41,9 +41,10 @@ def build(config: str, kl_form: str, beta: float, lr: float | None) -> GRPOModul
     init = dict(yaml.safe_load(CONFIGS[config].read_text())["model"]["init_args"])
     init.pop("video_evaluator")
     init = {k: v for k, v in init.items() if k not in SKIP}
-    init.update(kl_form=kl_form, kl_beta=beta)
+    update = {**init.get("update", {}), "kl_form": kl_form, "kl_beta": beta}
     if lr is not None:
-        init["lr"] = lr
+        update["lr"] = lr
+    init["update"] = update
     return GRPOModule(**init, video_evaluator=ProxyVideoQuality())
 
 

@@ -37,7 +37,7 @@ def naive_update(module: GRPOModule, traj, advantages, valid, steps) -> None:
     (memory grows with ``k``)."""
     N, S_train = steps.shape
     rows = torch.arange(N, device=steps.device)
-    reference = module.reference_mean if module.hparams.kl_beta > 0 else None
+    reference = module.reference_mean if module.options.update.kl_beta > 0 else None
     total = 0.0
     for j in range(S_train):
         terms = module.step_loss(module.world_model, traj, steps[:, j], rows, advantages, reference)  # (N,)
@@ -96,7 +96,7 @@ def fsdp_iterations(args, num_iterations: int = 3) -> list[dict]:
         video_evaluator=ProxyVideoQuality(),
         rewards=["video"],
         group_size=args.group_size,
-        num_steps=args.num_steps,
+        sampler={"num_steps": args.num_steps},
         activation_checkpointing=args.checkpointing,
     )
     record = Record()
@@ -161,8 +161,8 @@ def main() -> None:
             video_evaluator=ProxyVideoQuality(),
             rewards=["video"],
             group_size=args.group_size,
-            num_steps=args.num_steps,
-            timestep_fraction=k / args.num_steps,
+            sampler={"num_steps": args.num_steps},
+            update={"timestep_fraction": k / args.num_steps},
         ).to(device)
         module.manual_backward = lambda loss: loss.backward()
         opt = module.configure_optimizers()

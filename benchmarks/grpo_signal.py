@@ -125,7 +125,7 @@ def cmd_gradcos(args) -> None:
         scores = module.rewards(traj, train, module.evaluate(traj.video))
         full, _ = group_advantages(scores, G, module.rewards.weights, unreadable_weight=2.0)
         advs = {"full": full.float(), "T": _zscore(scores["trans"], G), "V": _zscore(scores["video"], G)}
-        for k in range(module.hparams.num_steps):
+        for k in range(module.options.sampler.num_steps):
             acc = {kind: [torch.zeros_like(p) for p in params] for kind in advs}
             for lo in range(0, traj.video.shape[0], G):
                 rows, ks = torch.arange(lo, lo + G), torch.full((G,), k)
@@ -141,7 +141,7 @@ def cmd_gradcos(args) -> None:
                 grads.setdefault((kind, k), []).append(torch.cat([g.flatten() for g in acc[kind]]))
         print(f"batch {it} done", flush=True)
     cos = torch.nn.functional.cosine_similarity
-    S = module.hparams.num_steps
+    S = module.options.sampler.num_steps
     for kind in ("full", "T", "V"):
         row = [
             sum(cos(a, b, dim=0).item() for a, b in itertools.combinations(grads[(kind, k)], 2))
@@ -163,7 +163,7 @@ def cmd_gradcos(args) -> None:
     # cosine of about n r2 / (1 + n r2), so this row against the pairwise one says whether r2 is above 0
     if args.batches >= 4:
         half = args.batches // 2
-        trained = trained_steps(S, module.hparams.timestep_fraction, 1)[0].tolist()
+        trained = trained_steps(S, module.options.update.timestep_fraction, 1)[0].tolist()
         for kind in ("full", "T"):
 
             def halves(ks, kind=kind):
@@ -190,8 +190,8 @@ def _window_rollout(module, batch, b, window, seed, G):
     x = torch.randn(shape, generator=torch.Generator().manual_seed(seed)).expand(G, *shape)
     x = torch.cat([ctx, x[:, :, 1:]], 2)  # (G, C, T', h, w)
     gens = _generators(seed, 2, range(G), "cpu")
-    ts = timesteps(module.hparams.num_steps, module.hparams.shift)
-    for k in range(module.hparams.num_steps):
+    ts = timesteps(module.options.sampler.num_steps, module.options.sampler.shift)
+    for k in range(module.options.sampler.num_steps):
         v = predict(model, x, ts[k], ctx, act).float()  # (G, C, T', h, w)
         noise = torch.stack([torch.randn(shape, generator=g) for g in gens])
         step = (

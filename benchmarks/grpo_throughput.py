@@ -56,9 +56,9 @@ SIZES = {
         "config": "configs/grounding.yaml",
         "args": [
             "--data.init_args.batch_size=16",
-            "--model.init_args.num_steps=10",
+            "--model.init_args.sampler.num_steps=10",
             "--model.init_args.group_size=8",
-            "--model.init_args.timestep_fraction=0.6",
+            "--model.init_args.update.timestep_fraction=0.6",
         ],
     },
     "demo": {"config": "configs/grpo.yaml", "args": []},
@@ -89,7 +89,10 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
         args += ["--trainer.accelerator=gpu", "--trainer.devices=1", "--trainer.precision=bf16-mixed"]
     if path == "today":
         group = 8 if size == "grounding" else 4
-        args += ["--model.init_args.sample_batch_size=1", f"--model.init_args.micro_batch_size={group}"]
+        args += [
+            "--model.init_args.sampler.batch_size=1",
+            f"--model.init_args.update.micro_batch_size={group}",
+        ]
     elif path == "fast":
         args += ["--data.init_args.context_only=true"]
         if device != "cpu":
@@ -186,7 +189,7 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
     t0 = time.perf_counter()
     cli.trainer.fit(cli.model, datamodule=cli.datamodule)
     total = time.perf_counter() - t0
-    module, h = cli.model, cli.model.hparams
+    module, h, o = cli.model, cli.model.hparams, cli.model.options
     rows = timer.rows[warmup:]
     if not rows:
         raise RuntimeError(f"{path}: no timed iteration ({len(timer.rows)} ran, warmup {warmup})")
@@ -199,8 +202,8 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
         "path": path,
         "size": size,
         "rollouts_per_iteration": N,
-        "num_steps": h.num_steps,
-        "trained_steps": int(round(h.timestep_fraction * h.num_steps)),
+        "num_steps": o.sampler.num_steps,
+        "trained_steps": int(round(o.update.timestep_fraction * o.sampler.num_steps)),
         "group_size": h.group_size,
         "iterations_timed": len(rows),
         "warmup": warmup,
@@ -223,9 +226,9 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
     except Exception as err:  # the timings stand without a FLOP count; say why
         print(f"[grpo_throughput] FLOP count failed: {err!r}", file=sys.stderr)
         flops = {"world_model_forward": float("nan"), "evaluator_call": float("nan")}
-    S, S_train = h.num_steps, result["trained_steps"]
+    S, S_train = o.sampler.num_steps, result["trained_steps"]
     F = flops["world_model_forward"]
-    ref = 1 if h.kl_beta > 0 else 0
+    ref = 1 if o.update.kl_beta > 0 else 0
     result["flops"] = {
         **flops,
         "sample": S * N * F,

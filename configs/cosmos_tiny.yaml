@@ -44,9 +44,10 @@ model:
     video_evaluator:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
     group_size: 2
-    num_steps: 3
+    sampler:
+      num_steps: 3
     val_group_size: 1
-    # micro_batch_size: 2               # fast: rollouts per forward/backward of the update (default: G)
+    # update: {micro_batch_size: 2}     # fast: rollouts per forward/backward of the update (default: G)
     # activation_checkpointing: false   # fast: the default; true wraps every block in checkpoint_wrapper
 data:
   class_path: rlwg.data.synthetic.SyntheticDataModule

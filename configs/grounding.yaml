@@ -50,12 +50,14 @@ model:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
     rewards: [trans, rot, dtri, video]
     group_size: 8
-    num_steps: 10
-    timestep_fraction: 0.6
-    cfg_scale: 0.0
-    kl_beta: 0.04
-    kl_form: flow_grpo
-    lr: 5.0e-5
+    sampler:
+      num_steps: 10
+      cfg_scale: 0.0
+    update:
+      timestep_fraction: 0.6
+      kl_beta: 0.04
+      kl_form: flow_grpo
+      lr: 5.0e-5
     compile_blocks: true
     export_path: runs/grounding/trdv
     reference_model: null   # null: the KL anchor is world_model as given

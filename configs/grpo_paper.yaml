@@ -58,9 +58,11 @@ model:
       class_path: rlwg.evaluators.proxy_video.ProxyVideoQuality
     rewards: [trans, rot, dtri, video]
     group_size: 8
-    num_steps: 35
-    timestep_fraction: 0.6
-    cfg_scale: 0.0
+    sampler:
+      num_steps: 35
+      cfg_scale: 0.0
+    update:
+      timestep_fraction: 0.6
     offload_evaluators: true
     val_group_size: 8
 data:

@@ -64,19 +64,22 @@ model:
     #   --model.init_args.rewards '[{name: trans, scale: lstsq}, rot, dtri, video]'
     rewards: [trans, rot, dtri, video]
     group_size: 4
-    num_steps: 10
-    # the 3 noisiest of the 10 steps (the paper trains 60 %; 30 % halves the update's cost here)
-    timestep_fraction: 0.3
-    # below the paper's 1e-4: at 5e-5 (16 rollouts per iteration) most held-out rollouts were
-    # unreadable after 6 iterations; at 1e-5 twelve iterations changed little (benchmarks/results/grpo.md)
-    lr: 2.5e-5
-    # an unreadable rollout of a mixed group gets a negative advantage instead of none, so the policy is
-    # not free to drift into videos the evaluator cannot read (rlwg.rewards.advantage)
-    unreadable_weight: 2.0
-    # iterations 18 and 19 replay the contexts and noise of 0 and 1: the first-versus-last 10 % of the
-    # summed reward is a paired comparison (same contexts, same noise), not two independent draws;
-    # with another max_steps set it to max_steps - round(0.1 max_steps), or null for fresh noise throughout
-    noise_period: 18
+    sampler:
+      num_steps: 10
+      # iterations 18 and 19 replay the contexts and noise of 0 and 1: the first-versus-last 10 % of the
+      # summed reward is a paired comparison (same contexts, same noise), not two independent draws;
+      # with another max_steps set it to max_steps - round(0.1 max_steps), or null for fresh noise throughout
+      noise_period: 18
+    advantage:
+      # an unreadable rollout of a mixed group gets a negative advantage instead of none, so the policy is
+      # not free to drift into videos the evaluator cannot read (rlwg.rewards.advantage)
+      unreadable_weight: 2.0
+    update:
+      # the 3 noisiest of the 10 steps (the paper trains 60 %; 30 % halves the update's cost here)
+      timestep_fraction: 0.3
+      # below the paper's 1e-4: at 5e-5 (16 rollouts per iteration) most held-out rollouts were
+      # unreadable after 6 iterations; at 1e-5 twelve iterations changed little (benchmarks/results/grpo.md)
+      lr: 2.5e-5
     val_group_size: 2
 data:
   class_path: rlwg.data.SequenceDataModule

@@ -18,6 +18,7 @@ so ``--trainer.default_root_dir DIR`` moves the logs, checkpoints and exports de
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import sys
 from pathlib import Path
 
@@ -158,6 +159,12 @@ def _warn_on_earlier_run(cli: RLWGCLI) -> None:
 
 def build_cli(args: list[str] | None = None) -> RLWGCLI:
     """The parsed and instantiated CLI (trainer, model, data) of ``args``, not yet fitted."""
+    if importlib.util.find_spec("omegaconf") is None:
+        # without it jsonargparse stops with the bare message "error: 'omegaconf+'"
+        raise SystemExit(
+            "python -m rlwg.fit reads configs in jsonargparse's 'omegaconf+' mode (${...} interpolation), "
+            "which needs omegaconf: pip install 'omegaconf>=2.3' (or pip install -e '.[dev]')"
+        )
     if args is None:  # the command line itself, so that LightningCLI reads it as its own
         sys.argv[1:] = _with_resolved_configs(sys.argv[1:])
     else:

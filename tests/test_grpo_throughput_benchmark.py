@@ -22,11 +22,11 @@ def test_paths_differ_only_in_the_fast_path_options(bench):
     today = bench.cli_args("grounding", "today", "cuda", 5, 2)
     fast = bench.cli_args("grounding", "fast", "cuda", 5, 2)
     assert (
-        "--model.init_args.sample_batch_size=1" in today and "--model.init_args.micro_batch_size=8" in today
+        "--model.init_args.sampler.batch_size=1" in today and "--model.init_args.update.micro_batch_size=8" in today
     )
     assert "--data.init_args.context_only=true" in fast and "--model.init_args.compile_blocks=true" in fast
     common = set(today) & set(fast)
-    assert "--data.init_args.batch_size=16" in common and "--model.init_args.num_steps=10" in common
+    assert "--data.init_args.batch_size=16" in common and "--model.init_args.sampler.num_steps=10" in common
     cpu = bench.cli_args("demo", "fast", "cpu", 3, 0)
     assert "--model.init_args.compile_blocks=true" not in cpu and "--trainer.precision=32-true" in cpu
     with pytest.raises(ValueError, match="unknown path"):
@@ -39,7 +39,7 @@ def test_the_paths_build_through_the_library_cli(bench):
 
     for path, want in (("today", 1), ("fast", None)):
         cli = build_cli(bench.cli_args("demo", path, "cpu", 2, 0))
-        assert cli.model.hparams.sample_batch_size == want
+        assert cli.model.options.sampler.batch_size == want
         assert cli.datamodule.options["context_only"] is (path == "fast")
 
 

@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torch.utils.data import default_collate
 
-from rlwg.diffusion import NOISE_FORMS, Trajectory, recompute_transition, rollout
+from rlwg.diffusion import Trajectory, recompute_transition, rollout
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
@@ -44,17 +44,22 @@ from rlwg.training.common import (
     raise_bad_options,
     world_model_config,
 )
-from rlwg.training.grpo_loss import (
-    KL_FORMS,
-    GRPOStepLoss,
-    trained_steps,
+from rlwg.training.grpo_loss import GRPOStepLoss, trained_steps
+from rlwg.training.grpo_options import (
+    ADVANTAGE_SOURCES,
+    AdvantageOptions,
+    GRPOOptions,
+    SamplerOptions,
+    UpdateOptions,
+    as_options,
+    option_problems,
+    options_dict,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
 
 __all__ = ["GRPOModule"]
 
 RewardSpec = str | dict[str, Any]
-ADVANTAGE_SOURCES = ("group", "random", "negated")
 
 
 @dataclass
@@ -86,41 +91,13 @@ class GRPOModule(L.LightningModule):
             weights (``"tiny_geometry"``).
         rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
         group_size: ``G`` rollouts per context.
-        num_steps: steps of the SDE sampler (``rlwg.diffusion``) from noise (``t = 1``) to the video
-            (``t = 0``); Table 5: 35.
-        eta: the sampler's stochasticity, ``sigma_t = eta sqrt(t / (1 - t))`` (``noise_form``
-            ``"flow_grpo"``); 1 is Flow-GRPO's, 0 the deterministic ODE, whose rollouts of a group
-            would not differ.
-        shift: timestep shift of the schedule, ``t' = shift t / (1 + (shift - 1) t)``; above 1 it spends
-            more of the steps at high noise.
-        noise_form: ``"flow_grpo"`` (above) or ``"constant"`` (``sigma_t = eta``, DanceGRPO's form).
-        cfg_scale: classifier-free guidance over the actions (Table 5: 0, none).
-        same_noise: the rollouts of a group start from the same initial noise (the paper) and differ
-            only by the SDE's per-step noise.
-        timestep_fraction, timestep_selection: which steps are trained: the first
-            ``round(fraction * num_steps)`` (``"first"``, the paper: 21 of 35) or a random subset of that
-            size per rollout (``"random"``).
-        inner_epochs: optimizer steps per batch of rollouts, all against the stored old log-probs.
-        clip_range, adv_clip_max: ``epsilon`` of eq. 10 and the bound on ``|A|``. The log-probs are
-            per-element means, so per-step ratios stay within ~1e-3 of 1 and the clip range is small
-            (Flow-GRPO's 1e-4); with one inner epoch the ratio is exactly 1 and clipping is inert.
-        kl_beta: weight of the KL to the reference policy (0: no reference is kept).
-        kl_form: what the KL term is (``rlwg.training.grpo_loss``): ``"transition"``, the exact KL of
-            the two Gaussian transitions (``||mu - mu_ref||^2 / (2 sigma_t^2 |dt|)``), or
-            ``"flow_grpo"``, Flow-GRPO's per-step form (``/ (2 sigma_t^2)``, i.e. ``|dt|`` times the
-            exact KL). A ``kl_beta`` copied from Flow-GRPO means the same anchoring only under
-            ``"flow_grpo"``; both forms are logged (``kl/transition``, ``kl/flow_grpo``) either way.
-        advantage_source: ``"group"`` (GRPO): the group advantages of eq. 9. ``"random"``: the null
-            control of a grounding experiment: each group's trained rollouts get z-scored standard
-            normals (seeded by ``(seed, iteration, rank)``) instead, so the update has GRPO's size and
-            statistics but no information from the rewards (which are still computed and logged).
-            ``"negated"``: minus the group advantages (a sign test: the update must then lower the
-            rewards it raises under ``"group"``).
-        unreadable_weight: weight of readability as a reward term in the group advantage
-            (``rlwg.rewards.group_advantages``). 0 (CONVENTIONS.md): invalid rollouts get no advantage
-            and no gradient, so nothing pushes the policy away from videos the evaluator cannot read;
-            > 0: in a group that mixes readable and unreadable rollouts the unreadable ones get a
-            negative advantage and are trained on too.
+        sampler: how the rollouts are drawn: ``SamplerOptions`` (steps, eta, shift, noise form, guidance,
+            the noise seed and period, contexts per sampler call) or a dict of its fields.
+        advantage: how a group's rewards become advantages: ``AdvantageOptions`` (group, random null
+            control or negated; the weight of readability; the bound on ``|A|``) or a dict of its fields.
+        update: how the policy is trained on the rollouts: ``UpdateOptions`` (the trained steps, inner
+            epochs, the clip range, the KL's weight and form, AdamW, the gradient clip, rollouts per
+            update forward) or a dict of its fields. ``rlwg.training.grpo_options`` documents each field.
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
         lora: ``None`` (the paper): full fine-tuning against a frozen copy of the model. A
@@ -135,10 +112,10 @@ class GRPOModule(L.LightningModule):
             an SFT ``.ckpt``, or a module): to continue a run from an exported policy, pass that policy
             as ``world_model`` and the model before post-training as ``reference_model``, so the KL
             keeps pointing at it (paper I3). It must have the policy's architecture (class, ``config``,
-            parameter names and shapes, hence latent shape); it needs ``kl_beta > 0`` and no ``lora``.
+            parameter names and shapes, hence latent shape); it needs ``update.kl_beta > 0`` and no ``lora``.
         start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued
             from an exported policy after ``k`` iterations passes ``k``: iteration ``start_iteration + i``
-            then draws the rollout noise, the trained-step selection and the ``noise_period`` pairing
+            then draws the rollout noise, the trained-step selection and the ``sampler.noise_period`` pairing
             of that iteration of the uninterrupted run, and a ``ResumableDataLoader`` (the synthetic
             datamodule's, one process) is advanced by ``k`` batches at the start of ``fit``, so the
             contexts are that run's too. What is not the same as the uninterrupted run: AdamW's moments
@@ -148,26 +125,11 @@ class GRPOModule(L.LightningModule):
             under DDP (a plain loader) the data order restarts at the first batch (a warning says so).
             A Lightning checkpoint (``ckpt_path``) resumes everything exactly instead; a continued run
             may itself be resumed from its checkpoints.
-        lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate.
-        max_grad_norm: gradient-norm clip (``None``: off).
-        sample_batch_size: contexts sampled together in one sampler call (one forward of
-            ``sample_batch_size * G`` rollouts per step); ``None``: every context of the batch at once.
-            Each context's noise is its own (``rollout`` with one seed per context), so the rollouts do
-            not depend on it beyond floating-point summation order.
-        micro_batch_size: rollouts per forward in the update (``None``: those of one sampler call, so
-            the recomputed log-probs of the first update equal the stored ones bit for bit).
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
             place (``nn.Module.compile``: no module is replaced, so state dicts, exports and FSDP2
             are unchanged); fuses the blocks' elementwise work on the GPU.
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
-        seed: base seed of the rollout noise; iteration ``k`` on rank ``r`` draws from ``(seed, k, r)``,
-            so a resumed run repeats an uninterrupted one without saving generator states.
-        noise_period: ``None`` (default): fresh rollout noise every iteration. ``P``: iteration ``k``
-            draws the noise of iteration ``k mod P``, so with the same contexts (one pass of the
-            training set per iteration, or per ``P`` iterations) iterations ``P, P+1, ..`` replay the
-            contexts and noise of ``0, 1, ..``: their summed reward differs from the first ones'
-            only through what training changed (a paired first-versus-last comparison).
         val_group_size: rollouts per context in validation and the held-out tables.
     """
 
@@ -179,34 +141,13 @@ class GRPOModule(L.LightningModule):
         video_evaluator: VideoEvaluator | None = None,
         rewards: Sequence[RewardSpec] = ("trans", "rot", "dtri", "video"),
         group_size: int = 8,
-        num_steps: int = 35,
-        eta: float = 1.0,
-        shift: float = 3.0,
-        noise_form: str = "flow_grpo",
-        cfg_scale: float = 0.0,
-        same_noise: bool = True,
-        timestep_fraction: float = 0.6,
-        timestep_selection: str = "first",
-        inner_epochs: int = 1,
-        clip_range: float = 1e-4,
-        adv_clip_max: float | None = 5.0,
-        kl_beta: float = 0.04,
-        kl_form: str = "transition",
-        advantage_source: str = "group",
-        unreadable_weight: float = 0.0,
+        sampler: SamplerOptions | dict | None = None,
+        advantage: AdvantageOptions | dict | None = None,
+        update: UpdateOptions | dict | None = None,
         reference_device: str = "same",
-        lr: float = 1e-4,
-        weight_decay: float = 0.1,
-        betas: tuple[float, float] = (0.9, 0.99),
-        eps: float = 1e-8,
-        max_grad_norm: float | None = 1.0,
-        sample_batch_size: int | None = None,
-        micro_batch_size: int | None = None,
         compile_blocks: bool = False,
         offload_evaluators: bool = False,
         activation_checkpointing: bool = False,
-        seed: int = 0,
-        noise_period: int | None = None,
         val_group_size: int = 2,
         lora: LoRAConfig | None = None,
         export_path: str | None = None,
@@ -214,11 +155,20 @@ class GRPOModule(L.LightningModule):
         start_iteration: int = 0,
     ) -> None:
         super().__init__()
+        self.options = GRPOOptions(
+            sampler=as_options(SamplerOptions, sampler, "sampler"),
+            advantage=as_options(AdvantageOptions, advantage, "advantage"),
+            update=as_options(UpdateOptions, update, "update"),
+        )
+        _check_options(self.options, locals())
         self.save_hyperparameters(
             ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
         )
+        # the groups as plain dicts in the checkpoint and hparams.yaml (a dict is accepted back)
+        for name in ("sampler", "advantage", "update"):
+            self.hparams[name] = options_dict(getattr(self.options, name))
         self.automatic_optimization = False
-        _check_options(locals())
+        kl_beta = self.options.update.kl_beta
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             world_model = _load_world_model(world_model)
@@ -251,8 +201,12 @@ class GRPOModule(L.LightningModule):
             self.reference = freeze(reference_model)
         elif kl_beta > 0 and lora is None:
             self.reference = frozen_copy(world_model)
+        u = self.options.update
         self.step_loss = GRPOStepLoss(
-            epsilon=clip_range, beta=kl_beta, kl_form=kl_form, adv_clip_max=adv_clip_max
+            epsilon=u.clip_range,
+            beta=u.kl_beta,
+            kl_form=u.kl_form,
+            adv_clip_max=self.options.advantage.clip_max,
         )
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
@@ -299,9 +253,9 @@ class GRPOModule(L.LightningModule):
             fully_shard(net, **kwargs)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        h = self.hparams
+        u = self.options.update
         return build_adamw(
-            self._policy_modules(), lr=h.lr, weight_decay=h.weight_decay, betas=tuple(h.betas), eps=h.eps
+            self._policy_modules(), lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps
         )
 
     def _policy_modules(self) -> list[nn.Module]:
@@ -364,12 +318,12 @@ class GRPOModule(L.LightningModule):
             index = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1).tolist()]
         else:
             index = [self.global_rank * B + b for b in range(B)]
-        return [_mix(self.hparams.seed, stream, step, i) for i in index]
+        return [_mix(self.options.sampler.seed, stream, step, i) for i in index]
 
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
         """``group_size`` SDE rollouts per context of ``batch``; rollout ``i`` is of context ``i // G``."""
-        h = self.hparams
+        s = self.options.sampler
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
         if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
             raise ValueError(
@@ -379,7 +333,7 @@ class GRPOModule(L.LightningModule):
         B = frames.shape[0]
         if len(seeds) != B:
             raise ValueError(f"sample needs one seed per context ({B}), got {len(seeds)}")
-        per_call = h.sample_batch_size or B
+        per_call = s.batch_size or B
         was_training = self.world_model.training
         self.world_model.eval()
         try:
@@ -390,12 +344,12 @@ class GRPOModule(L.LightningModule):
                     frames[lo : lo + per_call, 0],
                     actions[lo : lo + per_call],
                     group_size,
-                    num_steps=h.num_steps,
-                    shift=h.shift,
-                    eta=h.eta,
-                    noise_form=h.noise_form,
-                    cfg_scale=h.cfg_scale,
-                    same_noise=h.same_noise,
+                    num_steps=s.num_steps,
+                    shift=s.shift,
+                    eta=s.eta,
+                    noise_form=s.noise_form,
+                    cfg_scale=s.cfg_scale,
+                    same_noise=s.same_noise,
                     seed=list(seeds[lo : lo + per_call]),
                 )
                 for lo in range(0, B, per_call)
@@ -442,13 +396,11 @@ class GRPOModule(L.LightningModule):
         One backward per (trained step, chunk of rollouts): memory holds one step's graph. The
         diagnostics stay on the device until the end (one host sync per update).
         """
-        h = self.hparams
+        u, per_call = self.options.update, self.options.sampler.batch_size
         N, S_train = steps.shape
         # by default the rollouts of one sampler call per forward: the shapes of the rollout's own
         # forwards, so at the first update the recomputed log-probs equal the stored ones bit for bit
-        chunk = h.micro_batch_size or (
-            N if h.sample_batch_size is None else h.sample_batch_size * traj.group_size
-        )
+        chunk = u.micro_batch_size or (N if per_call is None else per_call * traj.group_size)
         scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 10 over every rollout of this rank
         keys = (
             "loss",
@@ -461,7 +413,7 @@ class GRPOModule(L.LightningModule):
             "delta_mu",
         )
         sums = {key: torch.zeros((), device=self.device) for key in keys}
-        reference = self.reference_mean if h.kl_beta > 0 else None
+        reference = self.reference_mean if u.kl_beta > 0 else None
         chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
         # under FSDP2 the gradients are reduce-scattered once, after the last backward, not after each
         sync = getattr(self.world_model, "set_requires_gradient_sync", None)
@@ -480,10 +432,10 @@ class GRPOModule(L.LightningModule):
                 old = old.to(terms.log_prob.device)  # (c,)
                 sums["loss"] += loss.detach().to(self.device)
                 sums["ratio_mean"] += (terms.ratio * w).sum().to(self.device)
-                outside = ((terms.ratio - 1.0).abs() > h.clip_range).to(torch.float32)  # (c,)
+                outside = ((terms.ratio - 1.0).abs() > u.clip_range).to(torch.float32)  # (c,)
                 sums["clip_frac"] += (outside * w).sum().to(self.device)
                 sums["approx_kl"] += (0.5 * (terms.log_prob - old) ** 2 * w).sum().to(self.device)
-                kl_used = terms.kl_transition if h.kl_form == "transition" else terms.kl_flow_grpo
+                kl_used = terms.kl_transition if u.kl_form == "transition" else terms.kl_flow_grpo
                 sums["kl_ref"] += (kl_used * w).sum().to(self.device)
                 sums["kl/transition"] += (terms.kl_transition * w).sum().to(self.device)
                 sums["kl/flow_grpo"] += (terms.kl_flow_grpo * w).sum().to(self.device)
@@ -505,18 +457,19 @@ class GRPOModule(L.LightningModule):
     ) -> IterationResult:
         """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 9), the update.
 
-        ``iteration`` seeds the rollout noise (through ``noise_period``), the trained steps and the null
-        control's advantages. ``optimizer`` is stepped ``inner_epochs`` times (``zero_grad``, the update,
-        gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
+        ``iteration`` seeds the rollout noise (through ``sampler.noise_period``), the trained steps and the
+        null control's advantages. ``optimizer`` is stepped ``update.inner_epochs`` times (``zero_grad``,
+        the update, gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
         ``"random"``, or ``"negated"``: minus the group advantages, a sign test of the update);
         ``backward`` replaces ``manual_backward`` (a benchmark driving the module without a Trainer).
         Phase wall times are in the result's ``phases``.
         """
-        h = self.hparams
-        source = advantage_source or h.advantage_source
+        s, a, u = self.options.sampler, self.options.advantage, self.options.update
+        G = self.hparams.group_size
+        source = advantage_source or a.source
         if source not in ADVANTAGE_SOURCES:
             raise ValueError(f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
-        noise_iteration = iteration if h.noise_period is None else iteration % h.noise_period
+        noise_iteration = iteration if s.noise_period is None else iteration % s.noise_period
         phases: dict[str, float] = {}
         mark = [time.perf_counter()]
 
@@ -527,27 +480,27 @@ class GRPOModule(L.LightningModule):
             phases[name] = now - mark[0]
             mark[0] = now
 
-        traj = self.sample(batch, h.group_size, self.context_seeds(batch, 0, noise_iteration))
+        traj = self.sample(batch, G, self.context_seeds(batch, 0, noise_iteration))
         lap("sample")
         evaluation = self.evaluate(traj.video)
         lap("evaluate")
         scores = self.rewards(traj, batch, evaluation)  # name -> (N,)
         lap("rewards")
         advantages, stats = group_advantages(
-            scores, h.group_size, self.rewards.weights, unreadable_weight=h.unreadable_weight
+            scores, G, self.rewards.weights, unreadable_weight=a.unreadable_weight
         )  # (N,), eq. 9
         valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
         trained = valid  # (N,) the rollouts whose steps enter the loss
-        if h.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
+        if a.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
             trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
         if source == "random":
             advantages = self.random_advantages(trained, iteration)  # (N,) the null control
         elif source == "negated":
             advantages = -advantages
         N = advantages.shape[0]
-        step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
+        step_gen = torch.Generator().manual_seed(_mix(s.seed, 1, iteration, self.global_rank))
         steps = trained_steps(
-            h.num_steps, h.timestep_fraction, N, selection=h.timestep_selection, generator=step_gen
+            s.num_steps, u.timestep_fraction, N, selection=u.timestep_selection, generator=step_gen
         )
         steps = steps.to(self.device)  # (N, S_train)
         advantages, trained = advantages.to(self.device), trained.to(self.device)
@@ -559,7 +512,7 @@ class GRPOModule(L.LightningModule):
         if backward is not None:
             self.manual_backward = backward
         try:
-            for _ in range(h.inner_epochs):
+            for _ in range(u.inner_epochs):
                 optimizer.zero_grad(set_to_none=True)
                 diag = self._update(traj, advantages, trained, steps)
                 grad_norm = self._clip_gradients()
@@ -573,7 +526,6 @@ class GRPOModule(L.LightningModule):
         )
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        h = self.hparams
         start = time.perf_counter()
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
@@ -611,7 +563,7 @@ class GRPOModule(L.LightningModule):
             batch_size=batch["frames"].shape[0],
         )
         self.last_scores = {name: r.detach().cpu() for name, r in scores.items()}
-        G = h.group_size
+        G = self.hparams.group_size
         self.last_rollout = {
             "video": traj.video[:G].detach().cpu(),
             "actions": traj.actions[:G].detach().cpu(),
@@ -625,7 +577,7 @@ class GRPOModule(L.LightningModule):
     def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
         """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
         rollouts (eq. 9 applied to a reward that is pure noise); 0 for the others."""
-        gen = torch.Generator().manual_seed(_mix(self.hparams.seed, 4, iteration, self.global_rank))
+        gen = torch.Generator().manual_seed(_mix(self.options.sampler.seed, 4, iteration, self.global_rank))
         noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
         noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
         advantages, _ = group_advantages({"noise": noise}, self.hparams.group_size)  # (N,)
@@ -634,8 +586,8 @@ class GRPOModule(L.LightningModule):
     @property
     def iteration(self) -> int:
         """The GRPO iteration of the next (or current) ``training_step``: ``start_iteration`` plus the
-        batches trained on in this run (``inner_epochs`` optimizer steps each)."""
-        return self.hparams.start_iteration + self.global_step // self.hparams.inner_epochs
+        batches trained on in this run (``update.inner_epochs`` optimizer steps each)."""
+        return self.hparams.start_iteration + self.global_step // self.options.update.inner_epochs
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # Lets the evaluation CLI rebuild the exact architecture (parametrisation included) from the
@@ -652,7 +604,7 @@ class GRPOModule(L.LightningModule):
     def export(self, path: str | Path) -> Path:
         """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
         and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
-        h = self.hparams
+        h, o = self.hparams, self.options
         source = h.get("world_model", type(self.world_model).__name__)
         metadata = {
             "stage": "grpo",
@@ -662,18 +614,22 @@ class GRPOModule(L.LightningModule):
             "start_iteration": int(h.start_iteration),
             "source": source,
             # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
-            "reference": h.get("reference_model") or (source if h.kl_beta > 0 else None),
+            "reference": h.get("reference_model") or (source if o.update.kl_beta > 0 else None),
             "lora": h.lora,
             "training": {
                 "rewards": [r if isinstance(r, str) else dict(r) for r in h.rewards],
-                "advantage_source": h.advantage_source,
-                "kl_form": h.kl_form,
-                "kl_beta": h.kl_beta,
-                "lr": h.lr,
+                "advantage_source": o.advantage.source,
+                "kl_form": o.update.kl_form,
+                "kl_beta": o.update.kl_beta,
+                "lr": o.update.lr,
                 "group_size": h.group_size,
-                "seed": h.seed,
+                "seed": o.sampler.seed,
             },
-            "sampling": {"num_steps": h.num_steps, "shift": h.shift, "cfg_scale": h.cfg_scale},
+            "sampling": {
+                "num_steps": o.sampler.num_steps,
+                "shift": o.sampler.shift,
+                "cfg_scale": o.sampler.cfg_scale,
+            },
         }
         return export_merged(self.world_model, path, metadata=metadata)
 
@@ -683,7 +639,7 @@ class GRPOModule(L.LightningModule):
 
     def _clip_gradients(self) -> torch.Tensor:
         params = [p for p in self.policy_parameters() if p.grad is not None]
-        max_norm = self.hparams.max_grad_norm
+        max_norm = self.options.update.max_grad_norm
         norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm is not None else math.inf)
         if hasattr(norm, "full_tensor"):  # a DTensor under FSDP2: the norm over every shard
             norm = norm.full_tensor()
@@ -830,47 +786,17 @@ def _mix(*parts: int) -> int:
     return x & 0x7FFFFFFFFFFFFFFF
 
 
-def _check_options(args: dict[str, Any]) -> None:
+def _check_options(options: GRPOOptions, args: dict[str, Any]) -> None:
     """Every option checked at construction, before any model, logger or loader is built: one
     ``ValueError`` listing each bad option on its own line."""
     n = check_number
-    betas = args["betas"]
-    betas_ok = isinstance(betas, (tuple, list)) and len(betas) == 2
     problems = {
         "group_size": n(args["group_size"], low=2, integer=True),
-        "num_steps": n(args["num_steps"], low=1, integer=True),
-        "inner_epochs": n(args["inner_epochs"], low=1, integer=True),
         "val_group_size": n(args["val_group_size"], low=1, integer=True),
-        "noise_period": n(args["noise_period"], low=1, integer=True, allow_none=True),
-        "micro_batch_size": n(args["micro_batch_size"], low=1, integer=True, allow_none=True),
-        "sample_batch_size": n(args["sample_batch_size"], low=1, integer=True, allow_none=True),
-        "seed": n(args["seed"], low=0, integer=True),
         "start_iteration": n(args["start_iteration"], low=0, integer=True),
-        "timestep_fraction": n(args["timestep_fraction"], low=0, high=1, low_open=True),
-        "shift": n(args["shift"], low=0, low_open=True),
-        "clip_range": n(args["clip_range"], low=0, low_open=True),
-        "eps": n(args["eps"], low=0, low_open=True),
-        # lr 0: rollouts and rewards without moving the policy (probes)
-        "lr": n(args["lr"], low=0),
-        "adv_clip_max": n(args["adv_clip_max"], low=0, low_open=True, allow_none=True),
-        "max_grad_norm": n(args["max_grad_norm"], low=0, low_open=True, allow_none=True),
-        "kl_beta": n(args["kl_beta"], low=0),
-        "unreadable_weight": n(args["unreadable_weight"], low=0),
-        "weight_decay": n(args["weight_decay"], low=0),
-        "cfg_scale": n(args["cfg_scale"], low=0),
-        "betas": None
-        if betas_ok and all(n(b, low=0, high=1, high_open=True) is None for b in betas)
-        else f"must be two numbers in [0, 1), got {betas!r}",
-        "noise_form": check_choice(args["noise_form"], NOISE_FORMS),
-        "kl_form": check_choice(args["kl_form"], KL_FORMS),
-        "advantage_source": check_choice(args["advantage_source"], ADVANTAGE_SOURCES),
-        "timestep_selection": check_choice(args["timestep_selection"], ("first", "random")),
         "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
+        **option_problems(options.sampler, options.advantage, options.update),
     }
-    eta = args["eta"]
-    problems["eta"] = n(eta, low=0, high=1, low_open=True) and (
-        f"must lie in (0, 1], got {eta!r}: GRPO needs a stochastic sampler (eta = 0 is the ODE)"
-    )
     raise_bad_options("GRPOModule", problems)
     if args["lora"] is not None and args["reference_device"] != "same":
         raise ValueError(
@@ -878,10 +804,10 @@ def _check_options(args: dict[str, Any]) -> None:
             "with its adapters off (no copy), so leave reference_device at 'same'"
         )
     if args["reference_model"] is not None:
-        if args["kl_beta"] == 0:
+        if options.update.kl_beta == 0:
             raise ValueError(
-                "reference_model is only the KL anchor, and kl_beta=0 keeps no reference: "
-                "drop reference_model or set kl_beta > 0"
+                "reference_model is only the KL anchor, and update.kl_beta=0 keeps no reference: "
+                "drop reference_model or set update.kl_beta > 0"
             )
         if args["lora"] is not None:
             raise ValueError(

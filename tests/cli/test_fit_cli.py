@@ -45,3 +45,16 @@ def test_grpo_help_names_rlwg_models_not_every_torch_module_and_describes_the_sa
     ):
         described = text.rsplit(f"--model.{option} {option.upper()}", 1)[1].split("(type:", 1)[0]
         assert words in described, (option, described)
+
+
+def test_missing_omegaconf_says_what_to_install(monkeypatch):
+    import importlib.util
+
+    import rlwg.fit as fit
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "omegaconf" else real(name, *a)
+    )
+    with pytest.raises(SystemExit, match=r"needs omegaconf: pip install 'omegaconf>=2.3'"):
+        fit.build_cli(["--config", "configs/grpo.yaml"])

@@ -101,8 +101,8 @@ def test_the_wheel_runs_grpo_and_evaluate_outside_the_clone(installed, tmp_path)
     out = _run([
         str(python), "-m", "rlwg.fit", "--config", "grpo", "--trainer.max_steps", "1",
         "--trainer.limit_val_batches", "0", "--model.init_args.group_size", "2",
-        "--model.init_args.num_steps", "2", "--model.init_args.val_group_size", "1",
-        "--model.init_args.noise_period", "null",
+        "--model.init_args.sampler.num_steps", "2", "--model.init_args.val_group_size", "1",
+        "--model.init_args.sampler.noise_period", "null",
         "--data.init_args.num_train", "1", "--data.init_args.batch_size", "1",
     ], tmp_path, env)  # fmt: skip
     assert "iteration 1/1: reward " in out and "GRPO held-out table" in out

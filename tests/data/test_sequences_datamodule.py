@@ -101,9 +101,9 @@ def test_grpo_through_the_cli_on_converted_data(converted, tmp_path, capsys, mon
         "--data.init_args.height", "32", "--data.init_args.width", "32",
         "--data.init_args.num_train", "2", "--data.init_args.batch_size", "2",
         "--trainer.max_steps=1", "--trainer.val_check_interval=1", "--trainer.enable_progress_bar=false",
-        "--model.init_args.group_size=2", "--model.init_args.num_steps=2",
+        "--model.init_args.group_size=2", "--model.init_args.sampler.num_steps=2",
         "--model.init_args.val_group_size=1",
-        "--model.init_args.noise_period=null",
+        "--model.init_args.sampler.noise_period=null",
     ])  # fmt: skip
     out = capsys.readouterr().out
     assert "GRPO held-out table, 1 sequences per regime" in out

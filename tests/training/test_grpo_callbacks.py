@@ -42,7 +42,7 @@ def test_guard_limits_on_window_means():
 
 
 def test_guard_stops_and_keeps_last_good_checkpoint(tmp_path, toy_flow):
-    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, num_steps=3)
+    module = _module(copy.deepcopy(toy_flow), update={"kl_beta": 0.1}, sampler={"num_steps": 3})
     # the first update has KL 0 (policy = reference), every later one is positive
     guard = CollapseGuard(
         max_invalid_ratio=None, max_video_drop=None, max_kl=1e-12, patience=2, save_every_n=1
@@ -121,7 +121,7 @@ def test_heldout_standard_error_is_over_sequences(toy_flow):
 
 
 def test_rollout_strip_writes_figures(tmp_path, toy_flow):
-    module = _module(copy.deepcopy(toy_flow), num_steps=2, group_size=2)
+    module = _module(copy.deepcopy(toy_flow), group_size=2, sampler={"num_steps": 2})
     trainer = L.Trainer(
         accelerator="cpu",
         max_steps=2,
@@ -143,7 +143,7 @@ def test_rollout_strip_writes_figures(tmp_path, toy_flow):
 
 
 def test_rollout_strip_fires_at_the_last_iteration_of_a_short_run(tmp_path, toy_flow):
-    module = _module(copy.deepcopy(toy_flow), num_steps=2, group_size=2)
+    module = _module(copy.deepcopy(toy_flow), group_size=2, sampler={"num_steps": 2})
     trainer = L.Trainer(
         accelerator="cpu",
         max_steps=3,

@@ -33,7 +33,7 @@ def test_grpo_config_runs_and_prints_the_table(tmp_path, capsys, monkeypatch):
             "--trainer.max_steps=2",
             "--trainer.val_check_interval=2",
             "--model.init_args.group_size=2",
-            "--model.init_args.num_steps=2",
+            "--model.init_args.sampler.num_steps=2",
             "--model.init_args.val_group_size=1",
             "--data.init_args.height=32",
             "--data.init_args.width=32",

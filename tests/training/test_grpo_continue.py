@@ -50,7 +50,11 @@ class _Record(L.Callback):
         self.rows[trainer.global_step - 1]["kl_ref"] = float(trainer.callback_metrics["kl_ref"])
 
 
-OPTIONS = dict(kl_beta=0.1, num_steps=4, group_size=4, timestep_selection="random", timestep_fraction=0.5)
+OPTIONS = dict(
+    group_size=4,
+    update={"kl_beta": 0.1, "timestep_selection": "random", "timestep_fraction": 0.5},
+    sampler={"num_steps": 4},
+)
 
 
 def _fit(module: GRPOModule, iterations: int, loader=None) -> dict[int, dict]:
@@ -106,7 +110,7 @@ def test_continued_run_draws_the_uninterrupted_runs_contexts_noise_and_steps(toy
 @pytest.mark.filterwarnings("ignore:start_iteration=3")
 def test_noise_period_pairing_follows_the_uninterrupted_iteration(toy_flow):
     # the same two contexts every iteration; noise_period 2 pairs iteration 3 with iteration 1
-    options = {**OPTIONS, "noise_period": 2}
+    options = {**OPTIONS, "sampler": {**OPTIONS["sampler"], "noise_period": 2}}
     full = _fit(_module(copy.deepcopy(toy_flow), **options), 4, DataLoader(Contexts(2), batch_size=2))
     continued = _module(
         copy.deepcopy(toy_flow), reference_model=copy.deepcopy(toy_flow), start_iteration=3, **options
@@ -137,8 +141,8 @@ def _dit_module(policy, **kw) -> GRPOModule:
         geometry_evaluator=None,
         rewards=["toy_light"],
         group_size=2,
-        num_steps=2,
         **kw,
+        sampler={"num_steps": 2},
     )
 
 
@@ -185,7 +189,7 @@ def test_default_reference_is_a_copy_of_the_given_policy(tmp_path):
         ({"start_iteration": -1}, "start_iteration"),
         ({"start_iteration": 1.5}, "start_iteration"),
         ({"start_iteration": True}, "start_iteration"),
-        ({"reference_model": "REF", "kl_beta": 0.0}, "kl_beta"),
+        ({"reference_model": "REF", "update": {"kl_beta": 0.0}}, "kl_beta"),
         ({"reference_model": "REF", "lora": {"rank": 4}}, "lora"),
         ({"reference_model": "WIDER"}, "config differs.*dim"),
         ({"reference_model": "TOY"}, "ToyFlow.*architecture"),
@@ -208,6 +212,6 @@ def test_bad_values_raise(tmp_path, kwargs, match):
 
 def test_reference_with_other_parameter_shapes_raises(toy_flow):
     with pytest.raises(ValueError, match="parameters differ from the policy's"):
-        _module(copy.deepcopy(toy_flow), reference_model=ToyFlow(hidden=32), kl_beta=0.1)
+        _module(copy.deepcopy(toy_flow), reference_model=ToyFlow(hidden=32), update={"kl_beta": 0.1})
     with pytest.raises(FileNotFoundError, match="no pretrained world model"):
-        _module(copy.deepcopy(toy_flow), reference_model="no/such/model.safetensors", kl_beta=0.1)
+        _module(copy.deepcopy(toy_flow), reference_model="no/such/model.safetensors", update={"kl_beta": 0.1})

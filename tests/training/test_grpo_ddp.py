@@ -61,7 +61,7 @@ def test_two_process_gloo_matches_one_process(tmp_path, monkeypatch):
     monkeypatch.setenv("MASTER_ADDR", "127.0.0.1")
     torch.manual_seed(0)
     flow = _fit_toy_flow(iters=150)
-    kwargs = dict(kl_beta=0.1, num_steps=4, group_size=4, lr=1e-3)
+    kwargs = dict(group_size=4, update={"kl_beta": 0.1, "lr": 0.001}, sampler={"num_steps": 4})
     one_dir, two_dir = tmp_path / "one", tmp_path / "two"
     one_dir.mkdir()
     two_dir.mkdir()

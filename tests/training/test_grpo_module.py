@@ -10,6 +10,7 @@ import copy
 import lightning as L
 import pytest
 import torch
+from grpo_testing import assert_fsdp2_matches_single_device, cpu_trainer, grpo_module
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
@@ -136,38 +137,17 @@ def _module(world_model, **overrides) -> GRPOModule:
         geometry_evaluator=None,
         rewards=["toy_light"],
         group_size=8,
-        num_steps=8,
-        eta=1.0,
-        shift=1.0,
-        kl_beta=0.0,
-        lr=2e-3,
-        weight_decay=0.0,
-        clip_range=0.2,
-        max_grad_norm=1.0,
+        sampler={"num_steps": 8, "eta": 1.0, "shift": 1.0},
+        update={"kl_beta": 0.0, "lr": 0.002, "weight_decay": 0.0, "clip_range": 0.2, "max_grad_norm": 1.0},
     )
-    kwargs.update(overrides)
-    return GRPOModule(**kwargs)
-
-
-def _trainer(max_steps: int, **kw) -> L.Trainer:
-    return L.Trainer(
-        accelerator="cpu",
-        devices=1,
-        max_steps=max_steps,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        **kw,
-    )
+    return grpo_module(kwargs, **overrides)
 
 
 def test_toy_task_reaches_the_preferred_mode(toy_flow):
     module = _module(copy.deepcopy(toy_flow))
     before = _light_fraction(module)
     assert 0.25 < before < 0.75, f"the fitted toy flow should be bimodal, light fraction {before}"
-    _trainer(40).fit(module, DataLoader(Contexts(64), batch_size=2))
+    cpu_trainer(40).fit(module, DataLoader(Contexts(64), batch_size=2))
     after = _light_fraction(module)
     assert after > 0.9 and after > before + 0.2, (before, after)
 
@@ -177,19 +157,21 @@ def test_unreadable_weight_teaches_the_policy_to_stay_readable(toy_flow):
     # all score the same, so there is no gradient at all and the policy does not move
     excluded = _module(copy.deepcopy(toy_flow), rewards=["toy_light_readable"])
     before = _light_fraction(excluded)
-    _trainer(30).fit(excluded, DataLoader(Contexts(64), batch_size=2))
+    cpu_trainer(30).fit(excluded, DataLoader(Contexts(64), batch_size=2))
     assert _light_fraction(excluded) == before
     for p, q in zip(excluded.world_model.parameters(), toy_flow.parameters()):
         assert torch.equal(p, q)
     # readability as a reward term: the dark (unreadable) rollouts of mixed groups are pushed down
-    scored = _module(copy.deepcopy(toy_flow), rewards=["toy_light_readable"], unreadable_weight=1.0)
-    _trainer(30).fit(scored, DataLoader(Contexts(64), batch_size=2))
+    scored = _module(
+        copy.deepcopy(toy_flow), rewards=["toy_light_readable"], advantage={"unreadable_weight": 1.0}
+    )
+    cpu_trainer(30).fit(scored, DataLoader(Contexts(64), batch_size=2))
     after = _light_fraction(scored)
     assert after > 0.9 and after > before + 0.2, (before, after)
 
 
 def test_first_update_has_ratio_one_and_zero_kl(toy_flow):
-    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1)
+    module = _module(copy.deepcopy(toy_flow), update={"kl_beta": 0.1})
     batch = next(iter(DataLoader(Contexts(4), batch_size=2)))
     traj = module.sample(batch, 8, module.context_seeds(batch, 0, 0))
     from rlwg.diffusion import recompute_transition, transition_log_prob
@@ -251,7 +233,14 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection,
     torch.manual_seed(0)
     policy = copy.deepcopy(toy_flow)
     module = _module(
-        policy, kl_beta=0.5, num_steps=5, timestep_fraction=0.6, timestep_selection=selection, kl_form=kl_form
+        policy,
+        update={
+            "kl_beta": 0.5,
+            "timestep_fraction": 0.6,
+            "timestep_selection": selection,
+            "kl_form": kl_form,
+        },
+        sampler={"num_steps": 5},
     )
     # move the policy away from the reference so that ratio != 1 and the KL is not zero
     with torch.no_grad():
@@ -285,7 +274,7 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection,
         traj_old,
         advantages,
         steps,
-        clip_range=module.hparams.clip_range,
+        clip_range=module.options.update.clip_range,
         beta=0.5,
         ref_model=module.reference,
         kl_form=kl_form,
@@ -296,7 +285,7 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection,
 
 
 def test_invalid_rollouts_contribute_no_gradient(toy_flow):
-    module = _module(copy.deepcopy(toy_flow), kl_beta=0.5, num_steps=4)
+    module = _module(copy.deepcopy(toy_flow), update={"kl_beta": 0.5}, sampler={"num_steps": 4})
     batch = next(iter(DataLoader(Contexts(2), batch_size=1)))
     traj = module.sample(batch, 4, module.context_seeds(batch, 0, 0))
     from rlwg.training.grpo_loss import trained_steps
@@ -325,25 +314,26 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
     "kwargs, match",
     [
         ({"group_size": 1}, "group_size"),
-        ({"eta": 0.0}, "eta"),
+        ({"sampler": {"eta": 0.0}}, "eta"),
         ({"reference_device": "gpu"}, "reference_device"),
-        ({"timestep_selection": "last"}, "timestep_selection"),
-        ({"inner_epochs": 0}, "inner_epochs"),
-        ({"unreadable_weight": -1.0}, "unreadable_weight"),
-        ({"noise_period": 0}, "noise_period"),
-        ({"num_steps": 0}, "num_steps"),
-        ({"timestep_fraction": 0.0}, "timestep_fraction"),
-        ({"timestep_fraction": 1.5}, "timestep_fraction"),
-        ({"noise_form": "cosine"}, "noise_form"),
-        ({"lr": -1e-4}, "lr"),
-        ({"lr": float("nan")}, "lr"),
-        ({"clip_range": 0.0}, "clip_range"),
+        ({"update": {"timestep_selection": "last"}}, "timestep_selection"),
+        ({"update": {"inner_epochs": 0}}, "inner_epochs"),
+        ({"advantage": {"unreadable_weight": -1.0}}, "unreadable_weight"),
+        ({"sampler": {"noise_period": 0}}, "noise_period"),
+        ({"sampler": {"num_steps": 0}}, "num_steps"),
+        ({"update": {"timestep_fraction": 0.0}}, "timestep_fraction"),
+        ({"update": {"timestep_fraction": 1.5}}, "timestep_fraction"),
+        ({"sampler": {"noise_form": "cosine"}}, "noise_form"),
+        ({"update": {"lr": -0.0001}}, "lr"),
+        ({"update": {"lr": float("nan")}}, "lr"),
+        ({"update": {"clip_range": 0.0}}, "clip_range"),
         ({"val_group_size": 0}, "val_group_size"),
-        ({"kl_beta": float("inf")}, "kl_beta"),
-        ({"kl_form": "exact"}, "kl_form"),
-        ({"advantage_source": "shuffled"}, "advantage_source"),
-        ({"sample_batch_size": 0}, "sample_batch_size"),
-        ({"micro_batch_size": 0}, "micro_batch_size"),
+        ({"update": {"kl_beta": float("inf")}}, "kl_beta"),
+        ({"update": {"kl_form": "exact"}}, "kl_form"),
+        ({"advantage": {"source": "shuffled"}}, "advantage.source"),
+        ({"sampler": {"batch_size": 0}}, "sampler.batch_size"),
+        ({"sampler": {"num_step": 10}}, "sampler has no option.*num_step.*num_steps"),
+        ({"update": {"micro_batch_size": 0}}, "micro_batch_size"),
     ],
 )
 def test_bad_options_raise(toy_flow, kwargs, match):
@@ -365,10 +355,15 @@ class _RewardLog(L.Callback):
 def test_noise_period_replays_the_first_iterations_noise(toy_flow):
     # lr 0: the policy stays the SFT one, so a replayed iteration must score exactly what it scored
     # before, and a fresh one (no period) must not
-    def rewards(**kw):
-        module = _module(copy.deepcopy(toy_flow), lr=0.0, num_steps=4, group_size=4, **kw)
+    def rewards(noise_period=None):
+        module = _module(
+            copy.deepcopy(toy_flow),
+            group_size=4,
+            update={"lr": 0.0},
+            sampler={"num_steps": 4, "noise_period": noise_period},
+        )
         log = _RewardLog()
-        trainer = _trainer(5, callbacks=[log])
+        trainer = cpu_trainer(5, callbacks=[log])
         trainer.fit(module, DataLoader(Contexts(2), batch_size=2))  # the same two contexts every iteration
         return [log.rewards[k][0] for k in range(1, 6)]
 
@@ -385,7 +380,9 @@ def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
     from rlwg.data.loader import ResumableDataLoader
 
     def run(max_steps, ckpt_path=None, save=False):
-        module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, num_steps=4, group_size=4)
+        module = _module(
+            copy.deepcopy(toy_flow), group_size=4, update={"kl_beta": 0.1}, sampler={"num_steps": 4}
+        )
         log = _RewardLog()
         callbacks = [log]
         if save:
@@ -418,38 +415,23 @@ def test_resume_repeats_the_uninterrupted_run_bitwise(toy_flow, tmp_path):
 
 @pytest.mark.parametrize("activation_checkpointing", [False, True])
 def test_fsdp2_one_process_matches_single_device(toy_flow, activation_checkpointing, monkeypatch):
-    from lightning.pytorch.strategies import ModelParallelStrategy
-
-    # the strategy starts a one-process group; the environment it leaves must not reach later tests
-    for key in ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK"):
-        monkeypatch.delenv(key, raising=False)
-
-    def run(strategy):
+    def fit(strategy):
         module = _module(
             copy.deepcopy(toy_flow),
-            kl_beta=0.1,
-            num_steps=4,
             activation_checkpointing=activation_checkpointing,
+            update={"kl_beta": 0.1},
+            sampler={"num_steps": 4},
         )
-        _trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(4), batch_size=2))
+        cpu_trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(4), batch_size=2))
         return module
 
-    plain = run("auto")
-    try:
-        sharded = run(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
-    finally:
-        if torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
-    assert type(sharded.world_model).__name__.startswith("FSDP")
-    for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
-        b = b.full_tensor() if hasattr(b, "full_tensor") else b
-        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
+    assert_fsdp2_matches_single_device(fit, monkeypatch)
 
 
 def test_batched_sampling_equals_one_call_per_context(toy_flow):
     batch = next(iter(DataLoader(Contexts(3), batch_size=3)))
-    alone = _module(copy.deepcopy(toy_flow), sample_batch_size=1)
-    together = _module(copy.deepcopy(toy_flow))  # sample_batch_size None: all contexts in one call
+    alone = _module(copy.deepcopy(toy_flow), sampler={"batch_size": 1})
+    together = _module(copy.deepcopy(toy_flow))  # sampler.batch_size None: all contexts in one call
     seeds = alone.context_seeds(batch, 0, 5)
     a, b = alone.sample(batch, 8, seeds), together.sample(batch, 8, seeds)
     assert torch.equal(a.states[0], b.states[0])  # the same noise, drawn per context
@@ -458,7 +440,7 @@ def test_batched_sampling_equals_one_call_per_context(toy_flow):
 
 
 def test_null_control_advantages_are_group_zscored_noise(toy_flow):
-    module = _module(copy.deepcopy(toy_flow), group_size=4, seed=3)
+    module = _module(copy.deepcopy(toy_flow), group_size=4, sampler={"seed": 3})
     trained = torch.tensor([True] * 4 + [True, False, True, True])
     a = module.random_advantages(trained, iteration=7)
     assert torch.equal(a, module.random_advantages(trained, iteration=7))  # seeded by (seed, iteration)
@@ -474,7 +456,12 @@ def test_null_control_ignores_the_rewards(toy_flow):
     batch = next(iter(DataLoader(Contexts(2), batch_size=2)))
 
     def grad(source, negate_reward):
-        module = _module(copy.deepcopy(toy_flow), advantage_source=source, num_steps=4, lr=0.0)
+        module = _module(
+            copy.deepcopy(toy_flow),
+            advantage={"source": source},
+            sampler={"num_steps": 4},
+            update={"lr": 0.0},
+        )
         if negate_reward:
             rewards = module.rewards
             module.rewards = lambda traj, b, ev: {k: -v for k, v in rewards(traj, b, ev).items()}
@@ -495,7 +482,11 @@ def test_export_records_the_training_settings(toy_flow, tmp_path, monkeypatch):
     monkeypatch.setattr(
         grpo_mod, "export_merged", lambda net, path, metadata: captured.update(metadata) or path
     )
-    module = _module(copy.deepcopy(toy_flow), kl_beta=0.1, kl_form="flow_grpo", advantage_source="random")
+    module = _module(
+        copy.deepcopy(toy_flow),
+        update={"kl_beta": 0.1, "kl_form": "flow_grpo"},
+        advantage={"source": "random"},
+    )
     module.export(tmp_path / "policy")
     t = captured["training"]
     assert t["kl_form"] == "flow_grpo" and t["kl_beta"] == 0.1 and t["advantage_source"] == "random"

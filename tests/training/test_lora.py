@@ -10,7 +10,6 @@ import copy
 import re
 from pathlib import Path
 
-import lightning as L
 import pytest
 import torch
 import yaml
@@ -19,6 +18,8 @@ from torch.utils.data import DataLoader, Dataset
 from rlwg.diffusion import recompute_transition
 
 pytest.importorskip("peft")
+
+from grpo_testing import assert_fsdp2_matches_single_device, cpu_trainer, grpo_module  # noqa: E402
 
 from rlwg.diffusion import transition_log_prob  # noqa: E402
 from rlwg.models import ActionDiT, PixelAutoencoder, load_pretrained  # noqa: E402
@@ -205,28 +206,11 @@ def _grpo(world_model, **overrides) -> GRPOModule:
         geometry_evaluator=None,
         rewards=["lora_test_brightness"],
         group_size=4,
-        num_steps=3,
-        shift=1.0,
-        kl_beta=0.5,
-        lr=1e-3,
         lora=_lora(),
+        sampler={"num_steps": 3, "shift": 1.0},
+        update={"kl_beta": 0.5, "lr": 0.001},
     )
-    kwargs.update(overrides)
-    return GRPOModule(**kwargs)
-
-
-def _trainer(max_steps: int, **kw) -> L.Trainer:
-    kw.setdefault("enable_checkpointing", False)
-    return L.Trainer(
-        accelerator="cpu",
-        devices=1,
-        max_steps=max_steps,
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        num_sanity_val_steps=0,
-        **kw,
-    )
+    return grpo_module(kwargs, **overrides)
 
 
 def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
@@ -264,7 +248,7 @@ def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
 def test_two_grpo_iterations_train_only_the_adapters():
     base = _tiny_dit()
     module = _grpo(copy.deepcopy(base))
-    _trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
+    cpu_trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
     assert module.global_step == 2
     assert module.trainer.callback_metrics["kl_ref"] > 0, "iteration 2 sees the policy moved by step 1"
     opt = module.trainer.optimizers[0]
@@ -280,26 +264,12 @@ def test_two_grpo_iterations_train_only_the_adapters():
 
 
 def test_fsdp2_one_process_matches_single_device_with_lora(monkeypatch):
-    from lightning.pytorch.strategies import ModelParallelStrategy
-
-    for key in ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK"):
-        monkeypatch.delenv(key, raising=False)
-
-    def run(strategy):
+    def fit(strategy):
         module = _grpo(_tiny_dit(), activation_checkpointing=True)
-        _trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(), batch_size=1))
+        cpu_trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(), batch_size=1))
         return module
 
-    plain = run("auto")
-    try:
-        sharded = run(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
-    finally:
-        if torch.distributed.is_initialized():
-            torch.distributed.destroy_process_group()
-    assert type(sharded.world_model).__name__.startswith("FSDP")
-    for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
-        b = b.full_tensor() if hasattr(b, "full_tensor") else b
-        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
+    assert_fsdp2_matches_single_device(fit, monkeypatch)
 
 
 def _storage_numel(module: GRPOModule) -> int:
@@ -338,7 +308,7 @@ def test_resume_repeats_the_uninterrupted_lora_run(tmp_path):
         module = _grpo(_tiny_dit())
         callbacks = [ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=1, save_top_k=-1)] if save else []
         loader = ResumableDataLoader(Contexts(), batch_size=1, shuffle=True, seed=3)
-        trainer = _trainer(
+        trainer = cpu_trainer(
             max_steps, callbacks=callbacks, enable_checkpointing=save, default_root_dir=tmp_path
         )
         trainer.fit(module, loader, ckpt_path=ckpt_path)
@@ -354,7 +324,7 @@ def test_merged_export_loads_as_a_plain_model_and_matches(tmp_path):
     from rlwg.models import load_world_model
 
     module = _grpo(_tiny_dit(), export_path=str(tmp_path / "grpo_lora"))
-    _trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
+    cpu_trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
     weights = tmp_path / "grpo_lora.safetensors"
     assert weights.is_file() and has_lora(module.world_model)
     loaded = load_pretrained(weights)

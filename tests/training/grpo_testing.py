@@ -1,0 +1,58 @@
+"""Builders shared by the GRPO tests: a GRPOModule from a test's base options, a quiet CPU trainer, and the
+check that FSDP2 on one process trains exactly what a single device trains."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import lightning as L
+import torch
+
+from rlwg.training.grpo import GRPOModule
+
+GROUPS = ("sampler", "advantage", "update")
+DIST_ENV = ("MASTER_ADDR", "MASTER_PORT", "WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK")
+
+
+def grpo_module(base: dict, **overrides) -> GRPOModule:
+    """``GRPOModule(**base)`` with ``overrides``; an override of an option group (``sampler={...}``) changes
+    only the fields it names, the base's other fields of that group stay."""
+    kwargs = {k: dict(v) if k in GROUPS else v for k, v in base.items()}
+    for key, value in overrides.items():
+        kwargs[key] = {**kwargs.get(key, {}), **value} if key in GROUPS else value
+    return GRPOModule(**kwargs)
+
+
+def cpu_trainer(max_steps: int, **kw) -> L.Trainer:
+    """A one-device CPU trainer that writes nothing and prints nothing unless ``kw`` asks."""
+    kw.setdefault("enable_checkpointing", False)
+    return L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_steps=max_steps,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        **kw,
+    )
+
+
+def assert_fsdp2_matches_single_device(fit: Callable[[object], GRPOModule], monkeypatch) -> None:
+    """``fit(strategy)`` trains a fresh module and returns it; under ``ModelParallelStrategy`` on one process
+    (FSDP2 over the blocks) the trained weights must equal the plain single-device run's."""
+    from lightning.pytorch.strategies import ModelParallelStrategy
+
+    # the strategy starts a one-process group; the environment it leaves must not reach later tests
+    for key in DIST_ENV:
+        monkeypatch.delenv(key, raising=False)
+    plain = fit("auto")
+    try:
+        sharded = fit(ModelParallelStrategy(data_parallel_size=1, tensor_parallel_size=1))
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    assert type(sharded.world_model).__name__.startswith("FSDP")
+    for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
+        b = b.full_tensor() if hasattr(b, "full_tensor") else b
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
