@@ -21,9 +21,8 @@ def bench():
 def test_paths_differ_only_in_the_fast_path_options(bench):
     today = bench.cli_args("grounding", "today", "cuda", 5, 2)
     fast = bench.cli_args("grounding", "fast", "cuda", 5, 2)
-    assert (
-        "--model.init_args.sampler.batch_size=1" in today and "--model.init_args.update.micro_batch_size=8" in today
-    )
+    assert "--model.init_args.sampler.batch_size=1" in today
+    assert "--model.init_args.update.micro_batch_size=8" in today
     assert "--data.init_args.context_only=true" in fast and "--model.init_args.compile_blocks=true" in fast
     common = set(today) & set(fast)
     assert "--data.init_args.batch_size=16" in common and "--model.init_args.sampler.num_steps=10" in common

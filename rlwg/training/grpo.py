@@ -113,18 +113,12 @@ class GRPOModule(L.LightningModule):
             as ``world_model`` and the model before post-training as ``reference_model``, so the KL
             keeps pointing at it (paper I3). It must have the policy's architecture (class, ``config``,
             parameter names and shapes, hence latent shape); it needs ``update.kl_beta > 0`` and no ``lora``.
-        start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued
-            from an exported policy after ``k`` iterations passes ``k``: iteration ``start_iteration + i``
-            then draws the rollout noise, the trained-step selection and the ``sampler.noise_period`` pairing
-            of that iteration of the uninterrupted run, and a ``ResumableDataLoader`` (the synthetic
-            datamodule's, one process) is advanced by ``k`` batches at the start of ``fit``, so the
-            contexts are that run's too. What is not the same as the uninterrupted run: AdamW's moments
-            (and its bias-correction step count) start from zero, so the first updates after the restart
-            have the size of a fresh run's first ones; an fp16 export rounds the policy's weights
-            (relative 2^-11); callbacks' own state (CollapseGuard's baseline window) starts afresh;
-            under DDP (a plain loader) the data order restarts at the first batch (a warning says so).
-            A Lightning checkpoint (``ckpt_path``) resumes everything exactly instead; a continued run
-            may itself be resumed from its checkpoints.
+        start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued from
+            an exported policy after ``k`` iterations passes ``k``: it then draws the rollout noise, trained
+            steps, ``sampler.noise_period`` pairing and (one process, ``ResumableDataLoader``) contexts of
+            the uninterrupted run's iterations ``k, k+1, ..``. AdamW's moments, callbacks' state and the
+            fp16 rounding of an export are not carried over; a Lightning checkpoint (``ckpt_path``)
+            resumes everything exactly instead.
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
             place (``nn.Module.compile``: no module is replaced, so state dicts, exports and FSDP2
             are unchanged); fuses the blocks' elementwise work on the GPU.
@@ -141,9 +135,9 @@ class GRPOModule(L.LightningModule):
         video_evaluator: VideoEvaluator | None = None,
         rewards: Sequence[RewardSpec] = ("trans", "rot", "dtri", "video"),
         group_size: int = 8,
-        sampler: SamplerOptions | dict | None = None,
-        advantage: AdvantageOptions | dict | None = None,
-        update: UpdateOptions | dict | None = None,
+        sampler: SamplerOptions = SamplerOptions(),
+        advantage: AdvantageOptions = AdvantageOptions(),
+        update: UpdateOptions = UpdateOptions(),
         reference_device: str = "same",
         compile_blocks: bool = False,
         offload_evaluators: bool = False,
@@ -168,7 +162,6 @@ class GRPOModule(L.LightningModule):
         for name in ("sampler", "advantage", "update"):
             self.hparams[name] = options_dict(getattr(self.options, name))
         self.automatic_optimization = False
-        kl_beta = self.options.update.kl_beta
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             world_model = _load_world_model(world_model)
@@ -196,12 +189,12 @@ class GRPOModule(L.LightningModule):
             add_lora(self.world_model, lora)
         # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
         # LoRA it is the policy with its adapters off (reference_mean)
+        u = self.options.update
         self.reference = None
         if reference_model is not None:
             self.reference = freeze(reference_model)
-        elif kl_beta > 0 and lora is None:
+        elif u.kl_beta > 0 and lora is None:
             self.reference = frozen_copy(world_model)
-        u = self.options.update
         self.step_loss = GRPOStepLoss(
             epsilon=u.clip_range,
             beta=u.kl_beta,

@@ -98,9 +98,10 @@ class UpdateOptions:
     """How the policy is trained on the rollouts (eq. 10 plus the KL, AdamW).
 
     Args:
-        timestep_fraction, timestep_selection: which steps are trained: the first
-            ``round(fraction * num_steps)`` (``"first"``, the paper: 21 of 35) or a random subset of that
-            size per rollout (``"random"``).
+        timestep_fraction: the share of the sampler's steps that is trained, ``round(fraction * num_steps)``
+            of them (the paper: 21 of 35).
+        timestep_selection: which steps are trained: the first ones (``"first"``, the paper) or a random
+            subset of that size per rollout (``"random"``).
         inner_epochs: optimizer steps per batch of rollouts, all against the stored old log-probs.
         clip_range: ``epsilon`` of eq. 10. The log-probs are per-element means, so per-step ratios stay
             within ~1e-3 of 1 and the clip range is small (Flow-GRPO's 1e-4); with one inner epoch the
@@ -111,8 +112,11 @@ class UpdateOptions:
             Flow-GRPO's per-step form (``/ (2 sigma_t^2)``, i.e. ``|dt|`` times the exact KL). A
             ``kl_beta`` copied from Flow-GRPO means the same anchoring only under ``"flow_grpo"``; both
             forms are logged (``kl/transition``, ``kl/flow_grpo``) either way.
-        lr, weight_decay, betas, eps: AdamW (Table 5 defaults), constant learning rate; ``lr`` 0 draws
-            rollouts and rewards without moving the policy (a probe).
+        lr: AdamW's learning rate (Table 5), constant; 0 draws rollouts and rewards without moving the
+            policy (a probe).
+        weight_decay: AdamW's decoupled weight decay (Table 5).
+        betas: AdamW's moment coefficients (Table 5).
+        eps: AdamW's epsilon.
         max_grad_norm: gradient-norm clip (``None``: off).
         micro_batch_size: rollouts per forward in the update (``None``: those of one sampler call, so the
             recomputed log-probs of the first update equal the stored ones bit for bit).

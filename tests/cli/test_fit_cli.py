@@ -39,11 +39,15 @@ def test_grpo_help_names_rlwg_models_not_every_torch_module_and_describes_the_sa
     assert "rlwg.models.ActionDiT" in world_model and "more; any class path works" in world_model
     assert "torch.nn.Linear" not in text
     for option, words in (
-        ("num_steps", "steps of the SDE sampler"),
-        ("eta", "stochasticity"),
-        ("shift", "shift"),
+        ("sampler.num_steps", "steps of the SDE sampler"),
+        ("sampler.eta", "stochasticity"),
+        ("sampler.shift", "shift"),
+        ("update.lr", "learning rate"),
+        ("update.kl_form", "exact KL"),
+        ("advantage.source", "null control"),
     ):
-        described = text.rsplit(f"--model.{option} {option.upper()}", 1)[1].split("(type:", 1)[0]
+        flag = f"--model.{option} {option.rsplit('.', 1)[1].upper()}"
+        described = text.rsplit(flag, 1)[1].split("(type:", 1)[0]
         assert words in described, (option, described)
 
 
