@@ -92,11 +92,12 @@ for spec in $RUNS; do
       --model.init_args.start_iteration $start)
   fi
   echo "[grounding] $name ($set, seed $seed, $source): iteration $start -> $ITERS" | tee -a $OUT/logs/times.txt
+  # the logger's name is <run>_log: rlwg.fit reads a bare null (the null control's name) as None
   python3 -m rlwg.fit --config configs/grounding.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
     --trainer.max_time $GRPO_TIME --seed_everything $seed --model.init_args.sampler.seed $seed \
     --data.init_args.shuffle_seed $seed --model.init_args.rewards "$rewards" \
     --model.init_args.advantage.source $source --model.init_args.export_path $R/$name \
-    --trainer.logger.init_args.save_dir $R --trainer.logger.init_args.name $name \
+    --trainer.logger.init_args.save_dir $R --trainer.logger.init_args.name ${name}_log \
     --trainer.default_root_dir $R/$name.run "${ARGS[@]}" $EXTRA > $OUT/logs/grpo_$name.log 2>&1 &
   P+=($!); NAMES+=($name)
 done
@@ -109,7 +110,7 @@ for name in ${NAMES[@]+"${NAMES[@]}"}; do
   if [ ! -f $R/$name.json ]; then
     echo "[grounding] $name: no policy exported, see logs/grpo_$name.log" | tee -a $OUT/logs/times.txt; continue
   fi
-  python3 - "$R/$name" "$OUT/state/${name}_fp16" "$STATE/${name}_metrics.csv" "$R/$name/version_0/metrics.csv" \
+  python3 - "$R/$name" "$OUT/state/${name}_fp16" "$STATE/${name}_metrics.csv" "$R/${name}_log/version_0/metrics.csv" \
     "$(done_iterations $STATE/${name}_fp16.json)" "$OUT/state/${name}_metrics.csv" <<'PY'
 import csv, json, sys
 from pathlib import Path
