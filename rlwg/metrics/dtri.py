@@ -8,9 +8,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
-from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update
-from rlwg.ops.reference import SAMPLING_MODES
-from rlwg.rewards.functional import dtri_ratio
+from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, check_dtri_options, dtri_ratio
 
 
 class DTRI(Metric):
@@ -39,12 +37,7 @@ class DTRI(Metric):
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)
-        if not gamma > 0:
-            raise ValueError(f"DTRI gamma must be > 0 (a relative depth tolerance such as 0.03), got {gamma}")
-        if not min_depth >= 0:
-            raise ValueError(f"DTRI min_depth must be >= 0 metres, got {min_depth}")
-        if sampling not in SAMPLING_MODES:
-            raise ValueError(f"DTRI sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        check_dtri_options(gamma, min_depth, sampling, "DTRI")
         self.gamma, self.min_depth, self.sampling, self.per_pair = gamma, min_depth, sampling, per_pair
         if per_pair:
             self.add_state("ratios", default=[], dist_reduce_fx="cat")
@@ -57,7 +50,7 @@ class DTRI(Metric):
     ) -> None:
         check_device(self, depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
         inliers, valid = _dtri_update(
-            depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling
+            depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling, "DTRI"
         )  # (N,), (N,)
         if self.per_pair:
             self.ratios.append(dtri_ratio(inliers, valid))

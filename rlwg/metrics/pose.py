@@ -5,8 +5,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from rlwg.metrics._base import SequenceMeanStd, check_device
-from rlwg.metrics.functional.pose import _rotation_error_update, _translation_error_update
-from rlwg.rewards.functional import SCALE_MODES
+from rlwg.metrics.functional.pose import _rotation_error_update, _translation_error_update, check_scale_mode
 
 
 class TranslationError(SequenceMeanStd):
@@ -14,7 +13,8 @@ class TranslationError(SequenceMeanStd):
 
     ``update(t_est, t_cmd, est_scale=None)`` with ``(B, T, 3)`` translations of the evaluated frames
     (frames 1..T-1 when frame 0 is the shared identity) and the evaluator's per-sequence metric scale
-    ``(B,)`` where it has one. ``scale`` picks the alignment as in :func:`rlwg.rewards.translation_reward`.
+    ``(B,)`` where it has one. ``scale`` picks the alignment as in
+    :func:`rlwg.metrics.functional.translation_scale`.
     """
 
     higher_is_better = False
@@ -22,8 +22,7 @@ class TranslationError(SequenceMeanStd):
 
     def __init__(self, scale: str = "evaluator", return_std: bool = False, **kwargs) -> None:
         super().__init__(return_std=return_std, **kwargs)
-        if scale not in SCALE_MODES:
-            raise ValueError(f"TranslationError scale must be one of {SCALE_MODES}, got {scale!r}")
+        check_scale_mode(scale, "TranslationError")
         self.scale = scale
 
     def update(self, t_est: Tensor, t_cmd: Tensor, est_scale: Tensor | None = None) -> None:

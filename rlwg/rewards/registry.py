@@ -26,9 +26,9 @@ from torch import Tensor
 
 from rlwg.evaluators.protocols import GeometryEstimate, VideoScores
 from rlwg.geometry import actions_to_poses, consecutive_relative_poses
-from rlwg.ops.reference import SAMPLING_MODES
+from rlwg.metrics.functional.dtri import check_dtri_options
+from rlwg.metrics.functional.pose import check_scale_mode
 from rlwg.rewards.functional import (
-    SCALE_MODES,
     dtri_reward,
     rotation_reward,
     translation_reward,
@@ -167,8 +167,7 @@ class TranslationReward:
     higher_is_better = True
 
     def __init__(self, scale: str = "evaluator") -> None:
-        if scale not in SCALE_MODES:
-            raise ValueError(f"TranslationReward scale must be one of {SCALE_MODES}, got {scale!r}")
+        check_scale_mode(scale, "TranslationReward")
         self.scale = scale
 
     def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
@@ -213,14 +212,7 @@ class DTRIReward:
     higher_is_better = True
 
     def __init__(self, gamma: float = 0.03, min_depth: float = 1e-3, sampling: str = "nearest") -> None:
-        if not gamma > 0:
-            raise ValueError(
-                f"DTRIReward gamma must be > 0 (a relative depth tolerance such as 0.03), got {gamma}"
-            )
-        if not min_depth >= 0:
-            raise ValueError(f"DTRIReward min_depth must be >= 0 metres, got {min_depth}")
-        if sampling not in SAMPLING_MODES:
-            raise ValueError(f"DTRIReward sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+        check_dtri_options(gamma, min_depth, sampling, "DTRIReward")
         self.gamma, self.min_depth, self.sampling = gamma, min_depth, sampling
 
     def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:

@@ -1,11 +1,38 @@
-"""Depth temporal reprojection inlier ratio (DTRI) of frame pairs (paper 3.2 (3), CONVENTIONS.md)."""
+"""Depth temporal reprojection inliers (DTRI, paper 3.2 (3), CONVENTIONS.md): the one home of its scores.
+
+``dtri`` scores ``N`` frame pairs, ``dtri_pair_ratios`` the consecutive pairs of each video and
+``sequence_dtri`` their mean per video (``r_dtr``, which the DTRI reward is). A ratio over no valid
+pixel is NaN (no evidence), and a mean over pairs keeps it. Every entry checks its options with
+:func:`check_dtri_options`.
+"""
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
+from rlwg.metrics.functional._checks import check_float
 from rlwg.ops import dtri_counts
-from rlwg.rewards.functional import dtri_ratio
+from rlwg.ops.reference import SAMPLING_MODES
+
+
+def check_dtri_options(gamma: float, min_depth: float, sampling: str, who: str) -> None:
+    """Raise a ValueError naming ``who`` unless ``gamma > 0``, ``min_depth >= 0`` and ``sampling`` is known.
+
+    Every DTRI entry calls it where its options enter: the metric and reward classes when built, the
+    functions when called."""
+    if not gamma > 0:
+        raise ValueError(f"{who} gamma must be > 0 (a relative depth tolerance such as 0.03), got {gamma}")
+    if not min_depth >= 0:
+        raise ValueError(f"{who} min_depth must be >= 0 metres, got {min_depth}")
+    if sampling not in SAMPLING_MODES:
+        raise ValueError(f"{who} sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+
+
+def dtri_ratio(inliers: Tensor, valid: Tensor) -> Tensor:
+    """``DTRI_t = inliers / valid`` of counted pairs, float64, NaN where no pixel is valid (no evidence)."""
+    ratio = inliers.to(torch.float64) / valid.clamp_min(1).to(torch.float64)  # (N,)
+    return torch.where(valid > 0, ratio, torch.full_like(ratio, float("nan")))  # (N,)
 
 
 def _pair_intrinsics(K: Tensor, n: int, name: str) -> Tensor:
@@ -28,15 +55,13 @@ def _dtri_update(
     gamma: float,
     min_depth: float,
     sampling: str,
+    who: str = "dtri",
 ) -> tuple[Tensor, Tensor]:
     """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``."""
     if not isinstance(depth_src, Tensor) or depth_src.ndim != 3:
         got = tuple(depth_src.shape) if isinstance(depth_src, Tensor) else type(depth_src).__name__
         raise ValueError(f"depth_src must be a (N, H, W) tensor of z-depths, got {got}")
-    if not gamma > 0:
-        raise ValueError(f"gamma must be > 0 (a relative depth tolerance such as 0.03), got {gamma}")
-    if not min_depth >= 0:
-        raise ValueError(f"min_depth must be >= 0 metres, got {min_depth}")
+    check_dtri_options(gamma, min_depth, sampling, who)
     n = depth_src.shape[0]
     K_src = _pair_intrinsics(K_src, n, "K_src")  # (N, 3, 3)
     K_tgt = _pair_intrinsics(K_tgt, n, "K_tgt")  # (N, 3, 3)
@@ -74,3 +99,70 @@ def dtri(
     if per_pair:
         return dtri_ratio(inliers, valid).mean().float()
     return _dtri_compute(inliers, valid)
+
+
+def dtri_pair_ratios(
+    depth: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    K: Tensor,
+    *,
+    gamma: float = 0.03,
+    min_depth: float = 1e-3,
+    sampling: str = "nearest",
+) -> Tensor:
+    """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid.
+
+    ``depth (B, T, H, W)`` z-depth; ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)`` carry camera-t points
+    into camera t+1 (``X_{t+1} = R_rel X_t + t_rel``); ``K`` is ``(B, T, 3, 3)`` per frame or ``(B, 3, 3)``
+    / ``(3, 3)`` shared by all frames.
+    """
+    check_float(depth, "depth", "(B, T, H, W)")
+    if depth.ndim != 4 or depth.shape[1] < 2:
+        raise ValueError(f"depth must have shape (B, T, H, W) with T >= 2, got {tuple(depth.shape)}")
+    B, T, H, W = depth.shape
+    P = T - 1
+    if tuple(R_rel.shape) != (B, P, 3, 3) or tuple(t_rel.shape) != (B, P, 3):
+        raise ValueError(
+            f"for depth {tuple(depth.shape)} the pair poses must be R_rel ({B}, {P}, 3, 3) and "
+            f"t_rel ({B}, {P}, 3), "
+            f"got {tuple(R_rel.shape)} and {tuple(t_rel.shape)}"
+        )
+    if K.shape == (3, 3):
+        K = K.expand(B, T, 3, 3)
+    elif K.shape == (B, 3, 3):
+        K = K[:, None].expand(B, T, 3, 3)
+    elif K.shape != (B, T, 3, 3):
+        raise ValueError(f"K must have shape (3, 3), ({B}, 3, 3) or ({B}, {T}, 3, 3), got {tuple(K.shape)}")
+    dtype = depth.dtype
+    inliers, valid = _dtri_update(
+        depth[:, :-1].reshape(B * P, H, W),  # (B*P, H, W)
+        depth[:, 1:].reshape(B * P, H, W),  # (B*P, H, W)
+        R_rel.to(dtype).reshape(B * P, 3, 3),
+        t_rel.to(dtype).reshape(B * P, 3),
+        K[:, :-1].to(dtype).reshape(B * P, 3, 3),
+        K[:, 1:].to(dtype).reshape(B * P, 3, 3),
+        gamma,
+        min_depth,
+        sampling,
+        "dtri_pair_ratios",
+    )  # (B*P,), (B*P,)
+    return dtri_ratio(inliers, valid).to(dtype).reshape(B, P)  # (B, P)  DTRI_t
+
+
+def sequence_dtri(
+    depth: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    K: Tensor,
+    *,
+    gamma: float = 0.03,
+    min_depth: float = 1e-3,
+    sampling: str = "nearest",
+) -> Tensor:
+    """``r_dtr = mean_t DTRI_t`` over the consecutive pairs of ``depth (B, T, H, W)`` -> ``(B,)``.
+
+    Arguments as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no valid pixel.
+    """
+    ratios = dtri_pair_ratios(depth, R_rel, t_rel, K, gamma=gamma, min_depth=min_depth, sampling=sampling)
+    return ratios.mean(dim=1)  # (B,)  r_dtr
