@@ -32,9 +32,9 @@ from rlwg.evaluation.methods import COPY_X0, ORACLE, build_method
 from rlwg.evaluation.regimes import COUNTERFACTUAL_NAMES, REGIMES, build_sources
 from rlwg.evaluation.report import select, write_outputs
 from rlwg.evaluation.runner import RunSettings, run_evaluation
-from rlwg.evaluation.scoring import default_rewards
 from rlwg.evaluation.store import ResultStore
 from rlwg.files import atomic_write_text
+from rlwg.rewards.scores import default_rewards
 
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (

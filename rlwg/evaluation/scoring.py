@@ -1,9 +1,8 @@
 """Score rollouts with the frozen evaluators and the training's own reward code, plus the true-render metrics.
 
-The paper's metrics are the rewards with their sign turned (section 4.4): ``T = -r_trans`` (m),
-``R = -r_rot`` (rad), ``V = r_v`` and ``DTRI = r_dtr`` (stored as a fraction, shown in %). They come from
-``rlwg.rewards.build_rewards`` exactly as GRPO computes them, so a table and a training curve measure the
-same thing. Where the true render of the commanded trajectory is known, PSNR and SSIM against it are added.
+T, R, V and DTRI (DTRI stored as a fraction, shown in %) are ``rlwg.rewards.metric_scores``, the one
+scoring GRPO's validation uses too. Where the true render of the commanded trajectory is known, PSNR and
+SSIM against it are added.
 """
 
 from __future__ import annotations
@@ -16,9 +15,8 @@ import torch
 
 from rlwg.evaluation.image_metrics import video_psnr_ssim
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.registry import Evaluation, RewardSet, build_rewards
-
-METRIC_REWARDS = {"T": "trans", "R": "rot", "V": "video", "DTRI": "dtri"}
+from rlwg.rewards.registry import Evaluation, RewardSet
+from rlwg.rewards.scores import metric_scores
 
 
 @dataclass(frozen=True)
@@ -26,12 +24,6 @@ class _Video:
     """The part of a sampler ``Trajectory`` the rewards read."""
 
     video: torch.Tensor  # (N, T, 3, H, W)
-
-
-def default_rewards(options: Mapping[str, Mapping[str, Any]] | None = None) -> RewardSet:
-    """The four rewards of Table 1 with their training defaults; ``options`` maps a name to its kwargs."""
-    options = options or {}
-    return build_rewards([{"name": n, **dict(options.get(n, {}))} for n in METRIC_REWARDS.values()])
 
 
 @torch.no_grad()
@@ -58,9 +50,8 @@ def score_rollouts(
     geometry = geometry_evaluator(video)
     scores = video_evaluator(video)
     context = {k: batch[k] for k in ("actions", "R", "t", "K") if k in batch}
-    r = rewards(_Video(video), context, Evaluation(geometry=geometry, video=scores))  # name -> (N,)
-    out = {metric: r[name].detach().double().cpu() for metric, name in METRIC_REWARDS.items()}
-    out["T"], out["R"] = -out["T"], -out["R"]
+    metrics = metric_scores(_Video(video), context, Evaluation(geometry=geometry, video=scores), rewards)
+    out = {metric: value.detach().double().cpu() for metric, value in metrics.items()}  # (N,) each
 
     truth = batch["frames"].repeat_interleave(rollouts, dim=0)  # (N, T, 3, H, W)
     has_truth = torch.as_tensor(batch["has_truth"]).bool().repeat_interleave(rollouts)  # (N,)

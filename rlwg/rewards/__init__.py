@@ -1,4 +1,5 @@
-"""Verifiable rewards (paper 3.2), the reward registry and the group advantage (eq. 9)."""
+"""Verifiable rewards (paper 3.2), the reward registry, the metrics read from them and the group advantage
+(eq. 9)."""
 
 from rlwg.rewards.advantage import AdvantageStats, group_advantages
 from rlwg.rewards.functional import (
@@ -25,8 +26,10 @@ from rlwg.rewards.registry import (
     commanded_poses,
     register_reward,
 )
+from rlwg.rewards.scores import METRIC_REWARDS, default_rewards, metric_scores
 
 __all__ = [
+    "METRIC_REWARDS",
     "REWARDS",
     "AdvantageStats",
     "DTRIReward",
@@ -40,10 +43,12 @@ __all__ = [
     "VideoQualityReward",
     "build_rewards",
     "commanded_poses",
+    "default_rewards",
     "dtri_pair_ratios",
     "dtri_ratio",
     "dtri_reward",
     "group_advantages",
+    "metric_scores",
     "register_reward",
     "rotation_reward",
     "translation_reward",

@@ -35,6 +35,7 @@ from rlwg.diffusion import NOISE_FORMS, Trajectory, recompute_transition, rollou
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
+from rlwg.rewards.scores import metric_scores
 from rlwg.training.common import (
     build_adamw,
     check_choice,
@@ -698,16 +699,8 @@ class GRPOModule(L.LightningModule):
         """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each."""
         traj = self.sample(batch, group_size, self.context_seeds(batch, stream, 0))
         evaluation = self.evaluate(traj.video)
-        out = {}
-        if evaluation.geometry is not None:
-            m = self.metric_rewards
-            out["T"] = -m["trans"](traj, batch, evaluation)
-            out["R"] = -m["rot"](traj, batch, evaluation)
-            out["DTRI"] = m["dtri"](traj, batch, evaluation)
-        if evaluation.video is not None:
-            out["V"] = self.metric_rewards["video"](traj, batch, evaluation)
-        scores = self.rewards(traj, batch, evaluation)
-        out["reward"] = self._summed(scores)
+        out = metric_scores(traj, batch, evaluation, self.metric_rewards)
+        out["reward"] = self._summed(self.rewards(traj, batch, evaluation))
         return out
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
