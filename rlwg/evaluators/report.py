@@ -19,9 +19,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from rlwg.data.synthetic import SyntheticSequenceDataset
-from rlwg.evaluators.accuracy import geometry_errors, summarize
 from rlwg.evaluators.corruptions import gaussian_blur, gaussian_noise
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, load_pretrained
+from rlwg.metrics.functional.geometry_accuracy import geometry_errors, summarize
 from rlwg.text_tables import markdown_table, print_table
 
 CORRUPTIONS = {

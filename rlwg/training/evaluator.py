@@ -48,10 +48,10 @@ from torch.utils.data import ConcatDataset, DataLoader
 
 from rlwg.data.synthetic import Scene, SyntheticDataModule, build_sequence, default_intrinsics, render
 from rlwg.data.synthetic.regimes import SEED_BLOCK
-from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryConfig, TinyGeometryNet, save_pretrained
 from rlwg.geometry import backproject, consecutive_relative_poses, project
+from rlwg.metrics.functional.geometry_accuracy import geometry_errors
 from rlwg.training.common import check_choice, check_number, raise_bad_options, warmup_cosine
 
 CLIP_KEYS = ("frames", "depth", "R", "t")

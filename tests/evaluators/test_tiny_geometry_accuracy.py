@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from rlwg.data.synthetic import SyntheticSequenceDataset
-from rlwg.evaluators.accuracy import geometry_errors, summarize
 from rlwg.evaluators.tiny_geometry import TinyGeometryNet, load_pretrained
+from rlwg.metrics.functional.geometry_accuracy import geometry_errors, summarize
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""How well a 3D evaluator reads clips whose true geometry is known (the issue-7 acceptance figures).
+"""How well a 3D evaluator reads clips whose true geometry is known.
 
 Per clip: the geodesic rotation error of the last frame (degrees), the last frame's position error
 as a fraction of the path length (sum of the true per-frame displacements), the depth AbsRel over
@@ -19,15 +19,15 @@ from torch import Tensor
 
 from rlwg.evaluators.protocols import GeometryEstimate
 from rlwg.geometry import consecutive_relative_poses
+from rlwg.metrics.functional.dtri import sequence_dtri
 from rlwg.ops import so3_geodesic
-from rlwg.rewards.functional import dtri_reward
 
 
 def self_dtri(est: GeometryEstimate, gamma: float = 0.03) -> Tensor:
-    """The DTRI reward of the estimate's own depths, poses and K: ``(B,)``, NaN where a pair has no valid
-    pixel (no evidence)."""
+    """DTRI (the DTRI reward) of the estimate's own depths, poses and K: ``(B,)``, NaN where a pair has no
+    valid pixel (no evidence)."""
     R_rel, t_rel = consecutive_relative_poses(est.R.float(), est.t.float())  # (B, T-1, 3, 3), (B, T-1, 3)
-    return dtri_reward(est.depth.float(), R_rel, t_rel, est.K.float(), gamma=gamma)  # (B,)
+    return sequence_dtri(est.depth.float(), R_rel, t_rel, est.K.float(), gamma=gamma)  # (B,)
 
 
 def geometry_errors(
