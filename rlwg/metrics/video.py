@@ -5,7 +5,7 @@ from __future__ import annotations
 from torch import Tensor
 
 from rlwg.metrics._base import SequenceMeanStd, check_device
-from rlwg.metrics.functional.video import _video_quality_update
+from rlwg.metrics.functional.video import _video_quality_update, check_quality_weights
 
 
 class VideoQuality(SequenceMeanStd):
@@ -18,8 +18,7 @@ class VideoQuality(SequenceMeanStd):
 
     def __init__(self, alpha: float = 0.5, beta: float = 0.5, return_std: bool = False, **kwargs) -> None:
         super().__init__(return_std=return_std, **kwargs)
-        if alpha < 0 or beta < 0:
-            raise ValueError(f"VideoQuality alpha and beta must be >= 0, got {alpha} and {beta}")
+        check_quality_weights(alpha, beta, "VideoQuality")
         self.alpha, self.beta = alpha, beta
 
     def update(self, s_vis: Tensor, s_mot: Tensor) -> None:

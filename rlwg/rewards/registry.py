@@ -28,6 +28,7 @@ from rlwg.evaluators.protocols import GeometryEstimate, VideoScores
 from rlwg.geometry import actions_to_poses, consecutive_relative_poses
 from rlwg.metrics.functional.dtri import check_dtri_options
 from rlwg.metrics.functional.pose import check_scale_mode
+from rlwg.metrics.functional.video import check_quality_weights
 from rlwg.rewards.functional import (
     dtri_reward,
     rotation_reward,
@@ -241,8 +242,7 @@ class VideoQualityReward:
     higher_is_better = True
 
     def __init__(self, alpha: float = 0.5, beta: float = 0.5) -> None:
-        if alpha < 0 or beta < 0:
-            raise ValueError(f"VideoQualityReward alpha and beta must be >= 0, got {alpha} and {beta}")
+        check_quality_weights(alpha, beta, "VideoQualityReward")
         self.alpha, self.beta = alpha, beta
 
     def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:

@@ -23,11 +23,12 @@ from rlwg.metrics.functional.pose import (
     translation_error,
     translation_scale,
 )
-from rlwg.metrics.functional.video import sequence_video_quality, video_quality
+from rlwg.metrics.functional.video import check_quality_weights, sequence_video_quality, video_quality
 
 __all__ = [
     "SCALE_MODES",
     "check_dtri_options",
+    "check_quality_weights",
     "check_scale_mode",
     "dtri",
     "dtri_pair_ratios",

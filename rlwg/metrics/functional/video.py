@@ -8,6 +8,14 @@ from rlwg.metrics.functional._checks import check_float
 from rlwg.metrics.functional.pose import _reduce
 
 
+def check_quality_weights(alpha: float, beta: float, who: str) -> None:
+    """Raise a ValueError naming ``who`` unless both weights of ``r_v`` are ``>= 0``."""
+    if alpha < 0 or beta < 0:
+        raise ValueError(
+            f"{who} alpha and beta weigh a convex combination, so must be >= 0; got {alpha}, {beta}"
+        )
+
+
 def sequence_video_quality(s_vis: Tensor, s_mot: Tensor, alpha: float = 0.5, beta: float = 0.5) -> Tensor:
     """``r_v = alpha s_vis + beta s_mot`` from sequence-level scores ``(B,)`` -> ``(B,)``."""
     check_float(s_vis, "s_vis", "(B,)")
@@ -16,8 +24,7 @@ def sequence_video_quality(s_vis: Tensor, s_mot: Tensor, alpha: float = 0.5, bet
         raise ValueError(
             f"s_vis and s_mot must both have shape (B,), got {tuple(s_vis.shape)} and {tuple(s_mot.shape)}"
         )
-    if alpha < 0 or beta < 0:
-        raise ValueError(f"alpha and beta weigh a convex combination, so must be >= 0; got {alpha}, {beta}")
+    check_quality_weights(alpha, beta, "video quality")
     return alpha * s_vis + beta * s_mot  # (B,)  r_v
 
 
