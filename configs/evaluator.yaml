@@ -63,7 +63,7 @@ model:
     print_every: 250
     init_weights: null  # scratch; tiny_geometry or PATH.safetensors continues an export (see above)
 data:
-  class_path: rlwg.training.evaluator.EvaluatorDataModule
+  class_path: rlwg.data.synthetic.EvaluatorDataModule
   init_args:
     regimes: [seen, unseen]
     num_train: 500000

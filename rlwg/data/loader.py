@@ -18,7 +18,7 @@ from collections.abc import Iterator, Sized
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-__all__ = ["ResumableDataLoader", "SeededEpochSampler"]
+__all__ = ["ResumableDataLoader", "SeededEpochSampler", "plain_loader", "train_loader"]
 
 
 class SeededEpochSampler(Sampler[int]):
@@ -92,25 +92,30 @@ class ResumableDataLoader(DataLoader):
         self._epoch, self._done = int(state_dict["epoch"]), int(state_dict["batches"])
 
 
+def plain_loader(dataset, *, batch_size: int, num_workers: int, shuffle: bool = False) -> DataLoader:
+    """A ``DataLoader`` whose workers (if any) live as long as it does: the validation and test loaders of
+    the data modules, and the train loader under several processes."""
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        persistent_workers=num_workers > 0,
+    )
+
+
 def train_loader(dataset, *, batch_size: int, seed: int, num_workers: int, trainer=None) -> DataLoader:
     """The train loader of a datamodule: a ``ResumableDataLoader`` on one process (the epoch order comes
     from ``seed`` alone and the position inside the epoch is saved in the checkpoint, so a resumed run
     sees the batches an uninterrupted run would have seen); under several processes a plain shuffled
     ``DataLoader``, which Lightning shards with its ``DistributedSampler``."""
-    persistent = num_workers > 0
     if trainer is not None and trainer.world_size > 1:
-        return DataLoader(
-            dataset,
-            batch_size=batch_size,
-            shuffle=True,
-            num_workers=num_workers,
-            persistent_workers=persistent,
-        )
+        return plain_loader(dataset, batch_size=batch_size, num_workers=num_workers, shuffle=True)
     return ResumableDataLoader(
         dataset,
         batch_size=batch_size,
         shuffle=True,
         seed=seed,
         num_workers=num_workers,
-        persistent_workers=persistent,
+        persistent_workers=num_workers > 0,
     )

@@ -23,7 +23,7 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from rlwg.data.loader import train_loader
+from rlwg.data.loader import plain_loader, train_loader
 from rlwg.data.sequences import SequenceFolderDataset
 
 EVAL_REGIMES = ("seen", "counterfactual", "unseen")
@@ -101,13 +101,7 @@ class SequenceDataModule(L.LightningDataModule):
         raise ValueError(f"unknown regime {regime!r}; choose from {EVAL_REGIMES}")
 
     def _loader(self, dataset: Dataset) -> DataLoader:
-        return DataLoader(
-            dataset,
-            batch_size=self.batch_size,
-            shuffle=False,
-            num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
-        )
+        return plain_loader(dataset, batch_size=self.batch_size, num_workers=self.num_workers)
 
     def train_dataloader(self) -> DataLoader:
         dataset = self._folders(self.root, "train", "seen")

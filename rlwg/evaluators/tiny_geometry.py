@@ -15,10 +15,15 @@ videos of the synthetic world's pinhole camera (``hfov_deg``), so ``K`` is that 
 ``valid`` (see :func:`photometric_consistency`): a clip is readable when the net's own depth and
 poses explain it, i.e. warping each frame into the next with them leaves a photometric residual well
 below that of unrelated pixels. Pure noise (nothing to explain) and flat frames give ``valid=False``.
+
+Weights travel as an export, ``NAME.safetensors`` (fp16) + ``NAME.json`` (config, provenance):
+:func:`save_pretrained` writes one, :func:`load_pretrained` reads it as the frozen evaluator, and
+:func:`load_init_weights` as the trainable net a training run continues from.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from dataclasses import asdict, dataclass, replace
@@ -262,13 +267,36 @@ def photometric_consistency(
     return ratio.median(1).values, contrast.mean(1)
 
 
+def _read_export_json(meta_path: Path) -> dict:
+    """The json of a TinyGeometryNet export; ``ValueError`` when it has no ``config``."""
+    from rlwg.files import read_json
+
+    meta = read_json(meta_path)
+    if "config" not in meta:
+        hint = " (world-model weights: rlwg.models.load_pretrained reads them)"
+        hint = hint if "architecture" in meta else ""
+        raise ValueError(f"{meta_path} has no 'config': not a TinyGeometryNet export{hint}")
+    return meta
+
+
+def _load_net(weights: Path, meta_path: Path, config: dict) -> TinyGeometryNet:
+    """The fp32 net of ``config`` (the json's) with the export's weights."""
+    from rlwg.files import load_safetensors
+
+    net = TinyGeometryNet(**config)
+    state = {k: v.float() for k, v in load_safetensors(weights).items()}
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(f"{weights} does not match the architecture in {meta_path}: {err}") from err
+    return net
+
+
 def load_pretrained(
     name: str = "tiny_geometry", device: torch.device | str = "cpu", directory: Path | str = WEIGHTS_DIR
 ) -> TinyGeometryNet:
     """The frozen evaluator from ``{directory}/{name}.safetensors`` (+ ``{name}.json``), by default the
     weights shipped in ``rlwg/weights/``."""
-    from rlwg.files import load_safetensors, read_json
-
     weights, meta = Path(directory) / f"{name}.safetensors", Path(directory) / f"{name}.json"
     for path in (weights, meta):
         if not path.is_file():
@@ -276,17 +304,7 @@ def load_pretrained(
                 f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
                 "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
             )
-    config = read_json(meta)
-    if "config" not in config:
-        hint = " (world-model weights: rlwg.models.load_pretrained reads them)"
-        hint = hint if "architecture" in config else ""
-        raise ValueError(f"{meta} has no 'config': not a TinyGeometryNet export{hint}")
-    net = TinyGeometryNet(**config["config"])
-    state = {k: v.float() for k, v in load_safetensors(weights).items()}
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"{weights} does not match the architecture in {meta}: {err}") from err
+    net = _load_net(weights, meta, _read_export_json(meta)["config"])
     return net.eval().requires_grad_(False).to(device)
 
 
@@ -303,3 +321,70 @@ def save_pretrained(net: TinyGeometryNet, name: str, directory: Path, extra: dic
         save_file(state, str(tmp))
     atomic_write_text(directory / f"{name}.json", text)
     return directory / f"{name}.safetensors"
+
+
+# the totals an export of a training run records, summed over a chain of continued runs
+TOTAL_KEYS = ("trained_steps", "train_seconds", "clips_seen")
+
+
+def resolve_init_weights(init_weights: str | Path) -> tuple[Path, Path]:
+    """``(weights.safetensors, weights.json)`` of ``init_weights``: a bare name (no ``/``, no
+    ``.safetensors``, e.g. ``"tiny_geometry"``) names weights shipped in ``rlwg/weights/``; anything
+    else is a path to an exported ``.safetensors`` (or to its stem, ``DIR/tiny_geometry``), its json
+    beside it. Raises ``FileNotFoundError`` naming the missing file."""
+    text = str(init_weights)
+    if not text:
+        raise ValueError("init_weights is empty: give a shipped name or a path to a .safetensors export")
+    if "/" not in text and not text.endswith(".safetensors"):
+        weights = WEIGHTS_DIR / f"{text}.safetensors"
+    else:
+        weights = Path(text) if text.endswith(".safetensors") else Path(f"{text}.safetensors")
+    meta = weights.with_suffix(".json")
+    for path in (weights, meta):
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"init_weights {text!r}: {path} is missing (an export is NAME.safetensors + NAME.json, "
+                "written by EvaluatorModule's export_dir or rlwg.evaluators.tiny_geometry.save_pretrained)"
+            )
+    return weights, meta
+
+
+def _config_dict(config: TinyGeometryConfig | dict) -> dict:
+    """A TinyGeometryConfig (or its json) as a plain dict with tuples as lists, comparable to the json."""
+    d = asdict(TinyGeometryConfig(**config)) if isinstance(config, dict) else asdict(config)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tuple[TinyGeometryNet, dict]:
+    """The trainable (fp32, train mode) :class:`TinyGeometryNet` of an export, and its provenance.
+
+    ``net`` (keyword arguments of :class:`TinyGeometryConfig`): ``None`` takes the architecture from
+    the export's json; otherwise the config it builds (defaults filled in) must equal the export's, else
+    ``ValueError`` naming every differing key with both values. Returns ``(net, info)`` with
+    ``info = {"source", "path", "sha256", "previous": {trained_steps, train_seconds, clips_seen,
+    runs}}``, ``previous`` the totals of the chain up to this export (its ``cumulative`` if it has
+    one, else its own run's figures, else zeros).
+    """
+    weights, meta_path = resolve_init_weights(init_weights)
+    meta = _read_export_json(meta_path)
+    exported = _config_dict(meta["config"])
+    if net is not None:
+        wanted = _config_dict({k: tuple(v) if k == "widths" else v for k, v in net.items()})
+        diff = {k: (wanted[k], exported.get(k)) for k in wanted if wanted[k] != exported.get(k)}
+        if diff:
+            raise ValueError(
+                f"net config differs from the export {meta_path} in "
+                + ", ".join(f"{k} (net {a!r}, export {b!r})" for k, (a, b) in diff.items())
+                + ": leave `net` unset to take the export's architecture"
+            )
+    model = _load_net(weights, meta_path, meta["config"])
+    cumulative = meta.get("cumulative") or {}
+    previous = {k: cumulative.get(k, meta.get(k, 0)) for k in TOTAL_KEYS}
+    previous["runs"] = cumulative.get("runs", 1 if "trained_steps" in meta else 0)
+    info = {
+        "source": str(init_weights),
+        "path": str(weights.resolve()),
+        "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "previous": previous,
+    }
+    return model.train().requires_grad_(True), info

@@ -1,10 +1,11 @@
-"""Helpers shared by the training stages: the paper's AdamW, EMA weights, a warm-up + cosine lr factor,
-loading a world model."""
+"""Helpers shared by the training stages: the paper's AdamW, EMA weights, the learning-rate schedule
+(warm-up, then constant or a cosine over steps or wall-clock seconds), frozen copies, option checks."""
 
 from __future__ import annotations
 
 import copy
 import math
+import time
 from collections.abc import Iterable
 
 import torch
@@ -22,6 +23,101 @@ def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -
     warm = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
     cosine = 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
     return warm * (floor + (1.0 - floor) * cosine)
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+class WallClock:
+    """Seconds of training a wall-clock schedule has seen: ``offset`` (earlier fits, restored from a
+    checkpoint) plus this fit's, counted from :meth:`start` (its first training step)."""
+
+    def __init__(self) -> None:
+        self.offset = 0.0
+        self._start: float | None = None
+
+    def start(self) -> None:
+        """Start counting this fit's seconds; a no-op while counting."""
+        if self._start is None:
+            self._start = time.monotonic()
+
+    def reset(self, offset: float | None = None) -> None:
+        """Stop counting this fit's seconds (the next :meth:`start` begins again); ``offset`` replaces
+        the earlier fits' seconds."""
+        self._start = None
+        if offset is not None:
+            self.offset = offset
+
+    @property
+    def elapsed(self) -> float:
+        now = 0.0 if self._start is None else time.monotonic() - self._start
+        return self.offset + now
+
+
+class LRSchedule:
+    """The learning-rate factor of a training stage at optimizer step ``k``.
+
+    A linear warm-up ``w(k) = min(1, (k + 1) / warmup_steps)`` (1 when ``warmup_steps <= 0``), then
+    ``"constant"``: ``w(k)``; or ``"cosine"``: :func:`warmup_cosine` down to ``min_lr_ratio``, whose
+    progress is ``clock.elapsed / schedule_seconds`` when ``schedule_seconds`` is given (rank 0's clock
+    under DDP), else ``k / schedule_steps``, else ``k`` over the trainer's ``estimated_stepping_batches``.
+    The owning module starts ``clock`` at its first training step.
+    """
+
+    def __init__(
+        self,
+        kind: str = "constant",
+        warmup_steps: int = 0,
+        *,
+        schedule_seconds: float | None = None,
+        schedule_steps: int | None = None,
+        min_lr_ratio: float = 0.02,
+    ):
+        if kind not in LR_SCHEDULES:
+            raise ValueError(f"lr schedule must be one of {LR_SCHEDULES}, got {kind!r}")
+        self.kind, self.warmup_steps, self.min_lr_ratio = kind, warmup_steps, min_lr_ratio
+        self.schedule_seconds, self.schedule_steps = schedule_seconds, schedule_steps
+        self.clock = WallClock()
+
+    def factor(self, step: int, horizon_steps: float | None = None, elapsed_s: float | None = None) -> float:
+        """The factor on ``lr`` at optimizer step ``step``, ``elapsed_s`` seconds into the wall-clock
+        schedule or ``horizon_steps`` the step horizon of the cosine."""
+        if self.kind == "constant":
+            return min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
+        if self.schedule_seconds is not None:
+            progress = elapsed_s / self.schedule_seconds
+        else:
+            progress = step / horizon_steps
+        return warmup_cosine(step, self.warmup_steps, progress, self.min_lr_ratio)
+
+    def configure(self, optimizer: torch.optim.Optimizer, module):
+        """What ``module.configure_optimizers`` returns: ``optimizer`` alone for a constant lr without
+        warm-up, else with a per-step ``LambdaLR`` of :meth:`factor`."""
+        if self.kind == "constant" and self.warmup_steps <= 0:
+            return optimizer
+        horizon = None
+        if self.kind == "cosine" and self.schedule_seconds is None:
+            horizon = self.schedule_steps or module.trainer.estimated_stepping_batches
+            if not math.isfinite(horizon):
+                raise ValueError(
+                    "lr_schedule='cosine' needs a horizon: the trainer's estimated_stepping_batches is "
+                    "infinite (max_steps -1 with max_time only?); set schedule_seconds (e.g. max_time "
+                    "in seconds) or schedule_steps, or give the trainer max_steps"
+                )
+
+        def scale(step: int) -> float:  # a plain function: LambdaLR's state_dict leaves it out
+            elapsed = self.elapsed_s(module._trainer) if self.schedule_seconds is not None else None
+            return self.factor(step, horizon, elapsed)
+
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, scale)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+
+    def elapsed_s(self, trainer=None) -> float:
+        """The clock's seconds; under several processes rank 0's, so that every rank uses one lr."""
+        elapsed = self.clock.elapsed
+        if trainer is not None and trainer.world_size > 1:
+            elapsed = float(trainer.strategy.broadcast(elapsed, src=0))
+        return elapsed
 
 
 def build_adamw(

@@ -4,57 +4,50 @@ Each step takes a batch of rendered sequences (frames, exact z-depth, poses rela
 mirrors half of the clips (horizontal flip with the reflected poses, so the net is not biased to the
 training regime's left turns), degrades the frames as generated video is degraded (colour jitter,
 blur, JPEG, noise), and regresses log-depth, each frame's pose relative to frame 0 and the
-consecutive relative poses (rotation geodesic, translation L1).
+consecutive relative poses (``rlwg.evaluators.losses``: rotation geodesic, translation L1, log-depth
+whole or split into clip scale, frame scale and scale-free shape, and the temporal consistency DTRI
+measures).
 
-The depth loss is split (``depth_loss="split"``, :func:`depth_loss_terms`) into the clip-wide scale
-(mean log error of the clip), the per-frame scale's deviation from it, and the scale-free rest (L1 of
-the log error around the clip mean, plus gradient matching), so that the one number a monocular
-net finds hardest (the metric scale) no longer competes with the frame-to-frame consistency that
-DTRI measures; :func:`temporal_depth_loss` asks the log error itself to stay constant along the true
-correspondences of consecutive frames.
+Data: fresh clips from the CPU render workers of the data loader
+(``rlwg.data.synthetic.EvaluatorDataModule``), plus (``render_threads > 0``) clips rendered on the
+training device by background threads (``rlwg.data.synthetic.DeviceClipSource``), plus a device-side
+replay buffer (``rlwg.training.replay.ClipReplay``) that reuses every rendered clip a few times under fresh
+augmentations. The learning rate warms up, then follows a cosine over ``schedule_seconds`` of wall
+clock or over the trainer's steps (``rlwg.training.common.LRSchedule``, SFT's schedule). At the end of
+fit the net is exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
 
-Data: fresh clips from the CPU render workers of the data loader, plus (``gpu_render_threads > 0``)
-clips rendered on the training device by background threads (:class:`DeviceClipSource`), plus a
-device-side replay buffer that reuses every rendered clip a few times under fresh augmentations, so
-that the GPU does not wait for the renderers. Training is time-bounded (``trainer.max_time``); the
-learning rate follows a cosine over ``schedule_seconds`` of wall-clock time. At the end of fit the
-frozen net is exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
-
-Continuing a run (``init_weights``, :func:`load_init_weights`): a GPU call lasts at most ten minutes,
-so training accumulates across calls by starting each from the previous export (fp16 in the file,
-fp32 in training; the optimizer state starts afresh, and the warm-up + cosine schedule runs again,
-usually with a lower ``lr`` and a short ``warmup_steps``). The export's json then records the weights
-it started from (``init_weights``) and the totals over the whole chain of runs (``cumulative``).
+``init_weights`` continues from an earlier export (``rlwg.evaluators.tiny_geometry.load_init_weights``;
+fp16 in the file, fp32 in training; the optimizer state and the schedule start afresh). The export's
+json then records the weights it started from (``init_weights``) and the totals over the whole chain of
+runs (``cumulative``).
 """
 
 from __future__ import annotations
 
-import collections
-import contextlib
-import hashlib
-import multiprocessing
-import queue
-import random
-import threading
-import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import lightning as L
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.utils.data import ConcatDataset, DataLoader
 
-from rlwg.data.synthetic import Scene, SyntheticDataModule, build_sequence, default_intrinsics, render
+from rlwg.data.synthetic import DeviceClipSource
+from rlwg.data.synthetic.clip_source import CLIP_KEYS
 from rlwg.data.synthetic.regimes import SEED_BLOCK
 from rlwg.evaluators.accuracy import geometry_errors
 from rlwg.evaluators.corruptions import colour_jitter, gaussian_blur, gaussian_noise, jpeg
-from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryConfig, TinyGeometryNet, save_pretrained
-from rlwg.geometry import backproject, consecutive_relative_poses, project
-from rlwg.training.common import check_choice, check_number, raise_bad_options, warmup_cosine
-
-CLIP_KEYS = ("frames", "depth", "R", "t")
+from rlwg.evaluators.losses import depth_loss_terms, geodesic_loss, log_depth_loss, temporal_depth_loss
+from rlwg.evaluators.tiny_geometry import (
+    TOTAL_KEYS,
+    TinyGeometryConfig,
+    TinyGeometryNet,
+    load_init_weights,
+    save_pretrained,
+)
+from rlwg.geometry import consecutive_relative_poses
+from rlwg.training.common import LRSchedule, check_choice, check_number, raise_bad_options
+from rlwg.training.replay import ClipReplay
 
 
 @dataclass(frozen=True)
@@ -72,254 +65,6 @@ class Augment:
     jpeg_quality: tuple[int, int] = (30, 90)
 
 
-def geodesic_loss(R_pred: Tensor, R_true: Tensor, eps: float = 1e-7) -> Tensor:
-    """Rotation angle of ``R_pred R_true^T`` in radians, smoothed at 0 so its gradient stays finite."""
-    M = R_pred @ R_true.transpose(-1, -2)  # (..., 3, 3)
-    w = torch.stack(
-        [M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1
-    )
-    s = 0.5 * (w.pow(2).sum(-1) + eps).sqrt()  # (...) sin(angle)
-    c = 0.5 * (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1)  # (...) cos(angle)
-    return torch.atan2(s, c)
-
-
-def log_depth_loss(log_pred: Tensor, depth: Tensor) -> Tensor:
-    """L1 on log-depth plus L1 on its spatial gradients (sharp, consistent edges) over valid pixels."""
-    ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
-    log_true = torch.where(ok, depth.clamp_min(1e-6).log(), torch.zeros_like(depth))  # (B, T, H, W)
-    err = torch.where(ok, log_pred - log_true, torch.zeros_like(log_pred))  # (B, T, H, W)
-    l1 = err.abs().sum() / ok.sum().clamp_min(1)
-    okx, oky = ok[..., 1:] & ok[..., :-1], ok[..., 1:, :] & ok[..., :-1, :]
-    gx = (err[..., 1:] - err[..., :-1]).abs() * okx  # (B, T, H, W-1)
-    gy = (err[..., 1:, :] - err[..., :-1, :]).abs() * oky  # (B, T, H-1, W)
-    grad = (gx.sum() + gy.sum()) / (okx.sum() + oky.sum()).clamp_min(1)
-    return l1 + grad
-
-
-def _masked_mean(x: Tensor, ok: Tensor, dims: tuple[int, ...]) -> Tensor:
-    """Mean of ``x`` over ``dims`` where ``ok`` (0 where nothing is valid)."""
-    return (x * ok).sum(dims) / ok.sum(dims).clamp_min(1)
-
-
-def depth_loss_terms(log_pred: Tensor, depth: Tensor) -> dict[str, Tensor]:
-    """The log-depth error ``e = log_pred - log depth`` of ``(B, T, H, W)`` maps split into scalars:
-
-    - ``clip_scale``: mean over clips of ``|m_c|``, ``m_c`` the mean of ``e`` over the clip's valid
-      pixels (the clip-wide metric scale, ``exp(m_c)``);
-    - ``frame_scale``: mean over clips and frames of ``|m_ct - m_c|``, ``m_ct`` the frame's mean error
-      (the per-frame scale's drift within a clip);
-    - ``shape``: mean over valid pixels of ``|e - m_c|`` (scale-free relative depth);
-    - ``grad``: L1 of the spatial gradients of ``e`` (as in :func:`log_depth_loss`).
-
-    Pixels with a non-finite or non-positive true depth (sky) are ignored; a clip or frame without a
-    valid pixel contributes zero.
-    """
-    if log_pred.shape != depth.shape or log_pred.dim() != 4:
-        raise ValueError(
-            f"need log_pred and depth of one shape (B, T, H, W), got {log_pred.shape}, {depth.shape}"
-        )
-    ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
-    okf = ok.to(log_pred.dtype)
-    log_true = torch.where(ok, depth.clamp_min(1e-6).log(), torch.zeros_like(depth))  # (B, T, H, W)
-    err = torch.where(ok, log_pred - log_true, torch.zeros_like(log_pred))  # (B, T, H, W)
-    m_clip = _masked_mean(err, okf, (1, 2, 3))  # (B,)
-    m_frame = _masked_mean(err, okf, (2, 3))  # (B, T)
-    has_clip, has_frame = ok.flatten(1).any(1), ok.flatten(2).any(2)  # (B,), (B, T)
-    clip_scale = (m_clip.abs() * has_clip).sum() / has_clip.sum().clamp_min(1)
-    frame_scale = ((m_frame - m_clip[:, None]).abs() * has_frame).sum() / has_frame.sum().clamp_min(1)
-    shape = ((err - m_clip.view(-1, 1, 1, 1)).abs() * okf).sum() / okf.sum().clamp_min(1)
-    okx, oky = ok[..., 1:] & ok[..., :-1], ok[..., 1:, :] & ok[..., :-1, :]
-    gx = (err[..., 1:] - err[..., :-1]).abs() * okx  # (B, T, H, W-1)
-    gy = (err[..., 1:, :] - err[..., :-1, :]).abs() * oky  # (B, T, H-1, W)
-    grad = (gx.sum() + gy.sum()) / (okx.sum() + oky.sum()).clamp_min(1)
-    return {"clip_scale": clip_scale, "frame_scale": frame_scale, "shape": shape, "grad": grad}
-
-
-def temporal_depth_loss(
-    log_pred: Tensor, depth: Tensor, R: Tensor, t: Tensor, K: Tensor, occlusion_tol: float = 0.02
-) -> Tensor:
-    """Frame-to-frame consistency of the predicted depth along the TRUE geometry.
-
-    For each consecutive pair ``(t, t+1)`` every pixel ``p`` of frame ``t`` with a true depth is carried
-    into frame ``t+1`` with the true depth and relative pose (``X' = R_rel X + t_rel``, ``p' = pi(X')``);
-    where frame ``t+1`` truly sees that point (inside the image, all four bilinear neighbours valid, and
-    the true depth there within ``occlusion_tol`` (relative) of ``z'``: not occluded), the loss is the
-    mean of ``|e_{t+1}(p') - e_t(p)|`` with ``e = log_pred - log depth`` (``e_{t+1}`` bilinear at
-    ``p'``). Zero when the prediction is the truth times any per-clip constant; what DTRI asks of a
-    depth map (the next frame's depth agrees with the carried one) up to the pose.
-
-    ``log_pred, depth (B, T, H, W)``, poses relative to frame 0 ``R (B, T, 3, 3), t (B, T, 3)``,
-    intrinsics ``K (3, 3)`` -> scalar.
-    """
-    B, T, H, W = depth.shape
-    if log_pred.shape != depth.shape or R.shape != (B, T, 3, 3) or t.shape != (B, T, 3) or T < 2:
-        raise ValueError(
-            "need log_pred, depth (B, T>=2, H, W), R (B, T, 3, 3), t (B, T, 3); got "
-            f"{tuple(log_pred.shape)}, {tuple(depth.shape)}, {tuple(R.shape)}, {tuple(t.shape)}"
-        )
-    K = K.to(depth.device, torch.float32)
-    ok = depth.isfinite() & (depth > 0)  # (B, T, H, W)
-    log_true = torch.where(ok, depth.clamp_min(1e-6).log(), torch.zeros_like(depth))  # (B, T, H, W)
-    err = torch.where(ok, log_pred.float() - log_true, torch.zeros_like(depth))  # (B, T, H, W)
-    R_rel, t_rel = consecutive_relative_poses(R.float(), t.float())  # (B, T-1, 3, 3), (B, T-1, 3)
-    d0 = torch.where(ok[:, :-1], depth[:, :-1], torch.ones_like(depth[:, :-1]))  # (B, T-1, H, W)
-    X = backproject(d0, K)  # (B, T-1, H, W, 3)
-    X = torch.einsum("btij,bthwj->bthwi", R_rel, X) + t_rel[:, :, None, None]  # (B, T-1, H, W, 3)
-    uv, z = project(X, K)  # (B, T-1, H, W, 2), (B, T-1, H, W)
-    grid = torch.stack([2 * uv[..., 0] / (W - 1) - 1, 2 * uv[..., 1] / (H - 1) - 1], -1)  # (B, T-1, H, W, 2)
-    inside = ok[:, :-1] & (z > 1e-3) & (grid.abs() <= 1).all(-1)  # (B, T-1, H, W)
-    grid = torch.where(inside[..., None], grid, torch.zeros_like(grid)).flatten(0, 1)  # (B(T-1), H, W, 2)
-    nxt = torch.stack(
-        [err[:, 1:], ok[:, 1:].float(), torch.where(ok[:, 1:], depth[:, 1:], torch.zeros_like(depth[:, 1:]))],
-        2,
-    ).flatten(0, 1)  # (B(T-1), 3, H, W): error, validity, true depth of frame t+1
-    s = F.grid_sample(nxt, grid, mode="bilinear", align_corners=True).view(B, T - 1, 3, H, W)
-    seen = inside & (s[:, :, 1] > 1 - 1e-4) & ((s[:, :, 2] - z).abs() <= occlusion_tol * z)  # (B, T-1, H, W)
-    diff = (s[:, :, 0] - err[:, :-1]).abs()  # (B, T-1, H, W)
-    return (diff * seen).sum() / seen.sum().clamp_min(1)
-
-
-def _build_packed(regime: str, split: str, index: int, num_frames: int, fps: float) -> dict:
-    """``build_sequence`` in a builder process, returned as NumPy arrays (cheap to pickle)."""
-    seq = build_sequence(regime, split, index, num_frames=num_frames, fps=fps)
-    scene = {f.name: getattr(seq.scene, f.name) for f in fields(seq.scene)}
-    scene = {k: v.numpy() if isinstance(v, Tensor) else v for k, v in scene.items()}
-    return {"scene": scene, "R": seq.R.numpy(), "t": seq.t.numpy()}
-
-
-def _unpack(packed: dict) -> tuple[Scene, Tensor, Tensor]:
-    scene = {
-        k: v if isinstance(v, (int, float, str)) else torch.from_numpy(v) for k, v in packed["scene"].items()
-    }
-    return Scene(**scene), torch.from_numpy(packed["R"]), torch.from_numpy(packed["t"])
-
-
-def _builder_init() -> None:
-    torch.set_num_threads(1)
-
-
-class DeviceClipSource:
-    """Background threads rendering training clips on ``device`` (CUDA: each on its own high-priority
-    stream; CUDA cannot be used in forked data-loader workers, threads share the trainer's context).
-
-    Each thread draws a random regime of ``regimes`` and a random index in ``index_range`` of the
-    ``split``, builds its scene on the CPU (``build_sequence``; with ``builders > 0`` in that many
-    forked processes, so that the NumPy-heavy scene building does not hold the trainer's GIL) and
-    renders it with the exact renderer, then queues
-    ``{"frames" (T, 3, H, W), "depth" (T, H, W), "R" (T, 3, 3), "t" (T, 3)}`` on ``device``. The
-    queue holds at most ``queue_size`` clips, so the threads idle when the trainer consumes fewer.
-    :meth:`take` never blocks. A failing thread stores its exception in ``error`` and stops (the
-    trainer goes on with the loader's clips).
-    """
-
-    def __init__(
-        self,
-        regimes: tuple[str, ...],
-        device: torch.device | str,
-        *,
-        threads: int = 1,
-        builders: int = 0,
-        queue_size: int = 256,
-        split: str = "train",
-        index_range: tuple[int, int] = (SEED_BLOCK // 2, SEED_BLOCK),
-        options: dict | None = None,
-        seed: int = 0,
-    ):
-        opts = {"height": 64, "width": 64, "num_frames": 13, "fps": 4.0, "hfov_deg": 70.0, "ssaa": 1}
-        opts.update({k: v for k, v in (options or {}).items() if k in opts})
-        lo, hi = index_range
-        if not 0 <= lo < hi <= SEED_BLOCK or threads < 1 or queue_size < 1:
-            raise ValueError(f"need 0 <= lo < hi <= {SEED_BLOCK}, threads >= 1, queue_size >= 1; got "
-                             f"{index_range}, {threads}, {queue_size}")  # fmt: skip
-        self.regimes, self.split, self.index_range, self.options = tuple(regimes), split, (lo, hi), opts
-        self.device = torch.device(device)
-        self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self.error: BaseException | None = None
-        self.rendered = 0
-        self._stop = threading.Event()
-        # fork the builders before any of our threads exists (forking a threaded process is unsafe)
-        self._pool = (
-            multiprocessing.get_context("fork").Pool(builders, initializer=_builder_init)
-            if builders > 0
-            else None
-        )
-        self._threads = [
-            threading.Thread(target=self._run, args=(seed + i,), name=f"clip-render-{i}", daemon=True)
-            for i in range(threads)
-        ]
-        for th in self._threads:
-            th.start()
-
-    def _draw(self, rng: random.Random) -> tuple:
-        """Arguments of :func:`_build_packed` for one random clip."""
-        regime, index = rng.choice(self.regimes), rng.randrange(*self.index_range)
-        return regime, self.split, index, self.options["num_frames"], self.options["fps"]
-
-    def _run(self, seed: int) -> None:
-        o, dev, rng = self.options, self.device, random.Random(seed)
-        try:
-            if dev.type == "cuda":
-                torch.cuda.set_device(dev)
-                context = torch.cuda.stream(torch.cuda.Stream(dev, priority=-1))
-            else:
-                context = contextlib.nullcontext()
-            K = default_intrinsics(o["height"], o["width"], o["hfov_deg"]).to(dev)
-            pending: collections.deque = collections.deque()
-            with context, torch.no_grad():
-                while not self._stop.is_set():
-                    if self._pool is None:
-                        scene, R, t = _unpack(_build_packed(*self._draw(rng)))
-                    else:  # keep 4 scenes in flight per thread
-                        while len(pending) < 4:
-                            pending.append(self._pool.apply_async(_build_packed, self._draw(rng)))
-                        job = pending.popleft()
-                        while not job.ready() and not self._stop.is_set():
-                            job.wait(0.1)
-                        if self._stop.is_set():
-                            break
-                        scene, R, t = _unpack(job.get())
-                    R, t = R.to(dev), t.to(dev)
-                    frames, depth = render(scene, R, t, K, o["height"], o["width"], ssaa=o["ssaa"])
-                    if dev.type == "cuda":
-                        torch.cuda.current_stream(dev).synchronize()  # ready before the trainer reads it
-                    clip = {"frames": frames, "depth": depth, "R": R, "t": t}
-                    while not self._stop.is_set():
-                        try:
-                            self.queue.put(clip, timeout=0.1)
-                            self.rendered += 1
-                            break
-                        except queue.Full:
-                            continue
-        except BaseException as e:  # noqa: BLE001 -- reported by the trainer, which goes on without
-            self.error = e
-
-    def take(self, n: int) -> dict[str, Tensor] | None:
-        """Up to ``n`` queued clips stacked ``(m, ...)`` on ``device`` (``None`` if none is ready)."""
-        clips = []
-        while len(clips) < n:
-            try:
-                clips.append(self.queue.get_nowait())
-            except queue.Empty:
-                break
-        if not clips:
-            return None
-        if self.device.type == "cuda":  # rendered on another stream: keep its memory until ours is done
-            stream = torch.cuda.current_stream(self.device)
-            for c in clips:
-                for v in c.values():
-                    v.record_stream(stream)
-        return {k: torch.stack([c[k] for c in clips]) for k in CLIP_KEYS}
-
-    def close(self, timeout: float = 5.0) -> None:
-        self._stop.set()
-        for th in self._threads:
-            th.join(timeout)
-        if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
-            self._pool = None
-
-
 def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) -> tuple[Tensor, ...]:
     """Horizontally flip the clips where ``flip (B,)``: the reflected world seen along ``R -> S R S``,
     ``t -> S t`` with ``S = diag(-1, 1, 1)`` (CONVENTIONS.md, exact when ``cx = (W - 1) / 2``)."""
@@ -332,101 +77,8 @@ def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) ->
     return frames, depth, R, t
 
 
-class EvaluatorDataModule(SyntheticDataModule):
-    """The synthetic world's ``train`` splits of several ``regimes`` at once (default: seen and unseen
-    scene families and motion styles, so the evaluator, like MapAnything, has seen the whole world it
-    scores), with one validation loader per regime. Their ``eval`` splits stay untouched for the
-    acceptance figures (``python -m rlwg.evaluators.report``).
-    """
-
-    def __init__(self, regimes: tuple[str, ...] = ("seen", "unseen"), **kwargs):
-        super().__init__(regime=regimes[0], **kwargs)
-        self.regimes = tuple(regimes)
-
-    def train_dataloader(self) -> DataLoader:
-        data = ConcatDataset([self.dataset(r, "train") for r in self.regimes])
-        return self._loader(data, shuffle=True)
-
-    def val_dataloader(self) -> list[DataLoader]:
-        return [self._loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]
-
-
-TOTAL_KEYS = ("trained_steps", "train_seconds", "clips_seen")
-
-
-def resolve_init_weights(init_weights: str | Path) -> tuple[Path, Path]:
-    """``(weights.safetensors, weights.json)`` of ``init_weights``: a bare name (no ``/``, no
-    ``.safetensors``, e.g. ``"tiny_geometry"``) names weights shipped in ``rlwg/weights/``; anything
-    else is a path to an exported ``.safetensors`` (or to its stem, ``DIR/tiny_geometry``), its json
-    beside it. Raises ``FileNotFoundError`` naming the missing file."""
-    text = str(init_weights)
-    if not text:
-        raise ValueError("init_weights is empty: give a shipped name or a path to a .safetensors export")
-    if "/" not in text and not text.endswith(".safetensors"):
-        weights = WEIGHTS_DIR / f"{text}.safetensors"
-    else:
-        weights = Path(text) if text.endswith(".safetensors") else Path(f"{text}.safetensors")
-    meta = weights.with_suffix(".json")
-    for path in (weights, meta):
-        if not path.is_file():
-            raise FileNotFoundError(
-                f"init_weights {text!r}: {path} is missing (an export is NAME.safetensors + NAME.json, "
-                "written by EvaluatorModule's export_dir or rlwg.evaluators.tiny_geometry.save_pretrained)"
-            )
-    return weights, meta
-
-
-def _config_dict(config: TinyGeometryConfig | dict) -> dict:
-    """A TinyGeometryConfig (or its json) as a plain dict with tuples as lists, comparable to the json."""
-    d = asdict(TinyGeometryConfig(**config)) if isinstance(config, dict) else asdict(config)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
-
-
-def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tuple[TinyGeometryNet, dict]:
-    """The trainable (fp32, train mode) :class:`TinyGeometryNet` of an export, and its provenance.
-
-    ``net`` (the module's ``net`` argument): ``None`` takes the architecture from the export's json;
-    otherwise the config it builds (defaults filled in) must equal the export's, else ``ValueError``
-    naming every differing key with both values. Returns ``(net, info)`` with
-    ``info = {"source", "path", "sha256", "previous": {trained_steps, train_seconds, clips_seen,
-    runs}}``, ``previous`` the totals of the chain up to this export (its ``cumulative`` if it has
-    one, else its own run's figures, else zeros).
-    """
-    from rlwg.files import load_safetensors, read_json
-
-    weights, meta_path = resolve_init_weights(init_weights)
-    meta = read_json(meta_path)
-    if "config" not in meta:
-        raise ValueError(f"{meta_path} has no 'config': not a TinyGeometryNet export")
-    exported = _config_dict(meta["config"])
-    if net is not None:
-        wanted = _config_dict({k: tuple(v) if k == "widths" else v for k, v in net.items()})
-        diff = {k: (wanted[k], exported.get(k)) for k in wanted if wanted[k] != exported.get(k)}
-        if diff:
-            raise ValueError(
-                f"net config differs from the export {meta_path} in "
-                + ", ".join(f"{k} (net {a!r}, export {b!r})" for k, (a, b) in diff.items())
-                + ": leave `net` unset to take the export's architecture"
-            )
-    model = TinyGeometryNet(**meta["config"])
-    state = {k: v.float() for k, v in load_safetensors(weights).items()}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"{weights} does not match the architecture in {meta_path}: {err}") from err
-    cumulative = meta.get("cumulative") or {}
-    previous = {k: cumulative.get(k, meta.get(k, 0)) for k in TOTAL_KEYS}
-    previous["runs"] = cumulative.get("runs", 1 if "trained_steps" in meta else 0)
-    info = {
-        "source": str(init_weights),
-        "path": str(weights.resolve()),
-        "sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
-        "previous": previous,
-    }
-    return model.train().requires_grad_(True), info
-
-
 DEPTH_LOSSES = ("l1", "split")
+LR_FLOOR = 0.02  # the cosine ends at this fraction of lr
 
 
 def _check_options(args: dict) -> None:
@@ -492,7 +144,11 @@ class EvaluatorModule(L.LightningModule):
         print_every: int = 0,
         init_weights: str | None = None,
     ):
-        """``depth_loss``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"`` (:func:`depth_loss_terms`:
+        """``lr``, ``warmup_steps``, ``schedule_seconds``: a linear warm-up, then a cosine to
+        ``LR_FLOOR * lr`` over ``schedule_seconds`` of wall clock from the first step, else over the
+        trainer's steps (:class:`rlwg.training.common.LRSchedule`).
+
+        ``depth_loss``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"`` (:func:`depth_loss_terms`:
         ``shape + grad + w_clip_scale * clip_scale + w_frame_scale * frame_scale``); ``w_temporal``
         weighs :func:`temporal_depth_loss`. ``batch_total > 0``: every step trains on exactly that many
         clips, the fresh ones topped up from the replay buffer (else ``replay_batch`` replays are
@@ -518,34 +174,16 @@ class EvaluatorModule(L.LightningModule):
                 TinyGeometryConfig(**{k: tuple(v) if k == "widths" else v for k, v in (net or {}).items()})
             )
         self.augment = Augment(**(augment or {}))
-        self._replay: dict[str, Tensor] | None = None
-        self._replay_fill = 0
-        self._start: float | None = None
+        self.replay = ClipReplay(replay_size) if replay_size > 0 else None
+        self.schedule = LRSchedule(
+            "cosine", warmup_steps, schedule_seconds=schedule_seconds, min_lr_ratio=LR_FLOOR
+        )
         self._clips_seen = 0
         self._fresh = {"loader": 0, "device": 0}
         self._source: DeviceClipSource | None = None
         self._history: list[dict] = []
 
     # ----------------------------------------------------------------- data
-    def _remember(self, batch: dict[str, Tensor]) -> None:
-        """Write the batch into the device-side ring buffer of ``replay_size`` clips (frames in fp16)."""
-        size, B = self.hparams.replay_size, batch["frames"].shape[0]
-        if self._replay is None:
-            dtypes = {"frames": torch.float16}
-            self._replay = {
-                k: v.new_empty((size, *v.shape[1:]), dtype=dtypes.get(k, v.dtype)) for k, v in batch.items()
-            }
-            self._replay_next = 0
-        idx = (torch.arange(B, device=self.device) + self._replay_next) % size
-        for k, v in batch.items():
-            self._replay[k][idx] = v.to(self._replay[k].dtype)
-        self._replay_next = (self._replay_next + B) % size
-        self._replay_fill = min(self._replay_fill + B, size)
-
-    def _recall(self, B: int) -> dict[str, Tensor]:
-        idx = torch.randint(0, self._replay_fill, (B,), device=self.device)
-        return {k: v[idx].float() for k, v in self._replay.items()}
-
     def _jpeg_some(self, frames: Tensor) -> Tensor:
         """JPEG a ``jpeg_p`` fraction of the fresh clips, once, on the CPU (replays reuse the result)."""
         a = self.augment
@@ -652,18 +290,22 @@ class EvaluatorModule(L.LightningModule):
                 self._fresh["device"] += extra["frames"].shape[0]
         return fresh
 
+    def on_train_batch_start(self, batch, batch_idx) -> None:
+        self.schedule.clock.start()
+
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        self._schedule()
+        if self._trainer is not None and self.trainer.optimizers:
+            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"])
         fresh = self._fresh_clips(batch)
         with torch.no_grad():
             fresh["frames"] = self._jpeg_some(fresh["frames"])
         parts = [fresh]
-        if self.hparams.replay_size > 0:
-            self._remember(fresh)
+        if self.replay is not None:
+            self.replay.add(fresh)
             n_fresh, h = fresh["frames"].shape[0], self.hparams
             n_replay = max(0, h.batch_total - n_fresh) if h.batch_total > 0 else h.replay_batch
             if n_replay > 0:
-                parts.append(self._recall(n_replay))
+                parts.append(self.replay.sample(n_replay))
         data = {k: torch.cat([p[k] for p in parts]) for k in fresh}
         flip = torch.rand(data["frames"].shape[0], device=self.device) < self.hparams.mirror_p
         frames, depth, R, t = mirror(data["frames"], data["depth"], data["R"], data["t"], flip)
@@ -673,7 +315,7 @@ class EvaluatorModule(L.LightningModule):
         self.log_dict({f"train/{k}": v.detach() for k, v in out.items()}, prog_bar=True)
         self._clips_seen += frames.shape[0]
         if self.hparams.print_every and self.global_step % self.hparams.print_every == 0:
-            elapsed = time.monotonic() - self._start
+            elapsed = self.schedule.clock.elapsed
             row = {k: round(v.item(), 5) for k, v in out.items()}
             rate = self.global_step / max(elapsed, 1e-6)
             src = self._source
@@ -704,21 +346,7 @@ class EvaluatorModule(L.LightningModule):
             {"params": decay, "weight_decay": self.hparams.weight_decay},
             {"params": rest, "weight_decay": 0},
         ]
-        return torch.optim.AdamW(groups, lr=self.hparams.lr, betas=(0.9, 0.99))
-
-    def _schedule(self) -> None:
-        """Linear warm-up, then a cosine to 2% of ``lr`` over wall-clock seconds or over max_steps."""
-        h, step = self.hparams, self.global_step
-        if self._start is None:
-            self._start = time.monotonic()
-        if h.schedule_seconds:
-            progress = (time.monotonic() - self._start) / h.schedule_seconds
-        else:
-            progress = step / max(1, self.trainer.estimated_stepping_batches)
-        scale = warmup_cosine(step, h.warmup_steps, progress, floor=0.02)
-        for group in self.trainer.optimizers[0].param_groups:
-            group["lr"] = h.lr * scale
-        self.log("train/lr", h.lr * scale)
+        return self.schedule.configure(torch.optim.AdamW(groups, lr=self.hparams.lr, betas=(0.9, 0.99)), self)
 
     def on_fit_start(self) -> None:
         # TF32 for the fp32 parts (pose head, pose algebra), except while clips are rendered on this
@@ -741,7 +369,7 @@ class EvaluatorModule(L.LightningModule):
             src = self._source
             run = {
                 "trained_steps": int(self.global_step),
-                "train_seconds": time.monotonic() - (self._start or time.monotonic()),
+                "train_seconds": self.schedule.clock.elapsed,
                 "clips_seen": self._clips_seen,
             }
             info = self._init_info

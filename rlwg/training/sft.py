@@ -9,9 +9,6 @@ that repeats x_0). ``python -m rlwg.fit --config configs/sft.yaml`` runs it.
 
 from __future__ import annotations
 
-import math
-import time
-
 import lightning as L
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
@@ -32,16 +29,16 @@ from rlwg.models import (
 from rlwg.training.common import (
     ADAMW_DEFAULTS,
     EMA,
+    LR_SCHEDULES,
+    LRSchedule,
     build_adamw,
     check_choice,
     check_number,
     raise_bad_options,
-    warmup_cosine,
     world_model_config,
 )
 
 WEIGHTINGS = ("edm", "uniform")
-LR_SCHEDULES = ("constant", "cosine")
 ELAPSED_KEY = "sft_schedule_elapsed_s"  # the wall clock of the lr schedule, in SFT checkpoints
 
 
@@ -164,8 +161,13 @@ class SFTModule(L.LightningModule):
         super().__init__()
         _check_options(locals())
         self.save_hyperparameters(ignore=["world_model", "autoencoder"])
-        self._clock_offset = 0.0  # schedule seconds elapsed before this fit (from a checkpoint)
-        self._clock_start: float | None = None  # time.monotonic() at this fit's first training step
+        self.schedule = LRSchedule(
+            lr_schedule,
+            warmup_steps,
+            schedule_seconds=schedule_seconds,
+            schedule_steps=schedule_steps,
+            min_lr_ratio=min_lr_ratio,
+        )
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
@@ -190,22 +192,7 @@ class SFTModule(L.LightningModule):
     @property
     def schedule_elapsed_s(self) -> float:
         """Wall-clock seconds of training the lr schedule has seen: earlier fits (checkpoint) + this one."""
-        now = 0.0 if self._clock_start is None else time.monotonic() - self._clock_start
-        return self._clock_offset + now
-
-    def lr_scale(self, step: int, horizon_steps: float | None = None) -> float:
-        """The factor on ``lr`` at optimizer step ``step`` (see the class docstring)."""
-        hp = self.hparams
-        if hp.lr_schedule == "constant":
-            return min(1.0, (step + 1) / hp.warmup_steps) if hp.warmup_steps > 0 else 1.0
-        if hp.schedule_seconds is not None:
-            elapsed = self.schedule_elapsed_s
-            if self._trainer is not None and self.trainer.world_size > 1:  # one lr on every rank
-                elapsed = float(self.trainer.strategy.broadcast(elapsed, src=0))
-            progress = elapsed / hp.schedule_seconds
-        else:
-            progress = step / horizon_steps
-        return warmup_cosine(step, hp.warmup_steps, progress, hp.min_lr_ratio)
+        return self.schedule.clock.elapsed
 
     def configure_optimizers(self):
         hp = self.hparams
@@ -216,30 +203,13 @@ class SFTModule(L.LightningModule):
             betas=hp.betas,
             eps=hp.eps,
         )
-        if hp.lr_schedule == "constant" and hp.warmup_steps <= 0:
-            return opt  # the paper: a constant lr, no scheduler
-        horizon = None
-        if hp.lr_schedule == "cosine" and hp.schedule_seconds is None:
-            horizon = hp.schedule_steps or self.trainer.estimated_stepping_batches
-            if not math.isfinite(horizon):
-                raise ValueError(
-                    "lr_schedule='cosine' needs a horizon: the trainer's estimated_stepping_batches is "
-                    "infinite (max_steps -1 with max_time only?); set schedule_seconds (e.g. max_time "
-                    "in seconds) or schedule_steps, or give the trainer max_steps"
-                )
-
-        def scale(step: int) -> float:  # a plain function: LambdaLR's state_dict leaves it out
-            return self.lr_scale(step, horizon)
-
-        schedule = torch.optim.lr_scheduler.LambdaLR(opt, scale)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+        return self.schedule.configure(opt, self)  # the paper's constant lr: the optimizer alone
 
     def on_train_start(self) -> None:
-        self._clock_start = None  # the schedule's clock starts at this fit's first training step
+        self.schedule.clock.reset()  # the schedule's clock starts at this fit's first training step
 
     def on_train_batch_start(self, batch, batch_idx) -> None:
-        if self._clock_start is None:
-            self._clock_start = time.monotonic()
+        self.schedule.clock.start()
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
@@ -297,8 +267,7 @@ class SFTModule(L.LightningModule):
                 f"the checkpoint has no {ELAPSED_KEY!r} (written before the SFT lr schedule stored its "
                 "clock): the wall-clock cosine restarts at 0 seconds"
             )
-        self._clock_offset = float(checkpoint.get(ELAPSED_KEY, 0.0))
-        self._clock_start = None
+        self.schedule.clock.reset(float(checkpoint.get(ELAPSED_KEY, 0.0)))
 
     @rank_zero_only
     def on_fit_end(self) -> None:

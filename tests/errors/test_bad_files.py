@@ -11,11 +11,11 @@ import torch
 from _references import intrinsics
 
 from rlwg.data.sequences import SequenceFolderDataset, SequenceFormatError, write_sequence
+from rlwg.evaluators.tiny_geometry import load_init_weights
 from rlwg.evaluators.tiny_geometry import load_pretrained as load_evaluator
 from rlwg.files import TEMP_TAG, remove_stale_temps, temp_path
 from rlwg.models import ActionDiT, load_pretrained, save_pretrained
 from rlwg.models.pretrained import WEIGHTS_DIR
-from rlwg.training.evaluator import load_init_weights
 
 # ------------------------------------------------------------------------------------------- weights
 

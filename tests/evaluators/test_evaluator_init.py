@@ -13,7 +13,8 @@ import torch
 from safetensors.torch import load_file
 
 from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryNet, save_pretrained
-from rlwg.training.evaluator import EvaluatorDataModule, EvaluatorModule
+from rlwg.data.synthetic import EvaluatorDataModule
+from rlwg.training.evaluator import EvaluatorModule
 
 TINY = {"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16], "image_size": 32}
 

@@ -7,18 +7,18 @@ import time
 import pytest
 import torch
 
-from rlwg.data.synthetic import Scene, SyntheticSequenceDataset, default_intrinsics, render, sample_trajectory
+from rlwg.data.synthetic import (
+    DeviceClipSource,
+    Scene,
+    SyntheticSequenceDataset,
+    default_intrinsics,
+    render,
+    sample_trajectory,
+)
+from rlwg.evaluators.losses import depth_loss_terms, geodesic_loss, log_depth_loss, temporal_depth_loss
 from rlwg.evaluators.tiny_geometry import photometric_consistency, rotation_6d_to_matrix
 from rlwg.geometry import euler_to_matrix
-from rlwg.training.evaluator import (
-    DeviceClipSource,
-    EvaluatorModule,
-    depth_loss_terms,
-    geodesic_loss,
-    log_depth_loss,
-    mirror,
-    temporal_depth_loss,
-)
+from rlwg.training.evaluator import EvaluatorModule, mirror
 
 
 def _clip(seed=5, family="campus", style="robot", H=32, W=32):
@@ -93,12 +93,10 @@ def test_training_step_runs_with_replay_and_all_augmentations():
         replay_batch=3,
         augment={"p": 1.0, "jpeg_p": 1.0},
     )
-    module._schedule = lambda: None  # no trainer attached: the LR schedule needs one
     module.log_dict = module.log = lambda *a, **k: None
-    module._start = 0.0
     loss = module.training_step(batch, 0)
     loss.backward()
-    assert torch.isfinite(loss) and module._replay_fill == 2
+    assert torch.isfinite(loss) and len(module.replay) == 2
     grads = [p.grad for p in module.net.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
 
@@ -248,9 +246,7 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         render_per_step=3,
         render_queue=2,
     )
-    module._schedule = lambda: None  # no trainer attached: the LR schedule needs one
     module.log_dict = module.log = lambda *a, **k: None
-    module._start = 0.0
     sizes = []
     losses = module.losses
     module.losses = lambda frames, *a: sizes.append(frames.shape[0]) or losses(frames, *a)
@@ -263,6 +259,6 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         module._close_source()
     assert module._source.error is None
     assert sizes == [6, 6] and module._fresh["loader"] == 4 and module._fresh["device"] >= 1
-    assert module._replay_fill == 4 + module._fresh["device"]
+    assert len(module.replay) == 4 + module._fresh["device"]
     assert torch.isfinite(loss)
     assert all(torch.isfinite(p.grad).all() for p in module.net.parameters() if p.grad is not None)

@@ -74,7 +74,7 @@ class FakeClock:
 @pytest.fixture
 def clock(monkeypatch):
     fake = FakeClock()
-    monkeypatch.setattr("rlwg.training.sft.time", types.SimpleNamespace(monotonic=fake.monotonic))
+    monkeypatch.setattr("rlwg.training.common.time", types.SimpleNamespace(monotonic=fake.monotonic))
     return fake
 
 

@@ -1,12 +1,16 @@
 """The embedded synthetic navigation world: procedural scenes, an exact ray-casting renderer (RGB and
-z-depth), navigation trajectories, the seen / counterfactual / unseen regimes and their data module."""
+z-depth) filmed as a :class:`RenderOptions` says, navigation trajectories, the seen / counterfactual /
+unseen regimes, their data modules and a threaded clip renderer for training on a device."""
 
+from rlwg.data.synthetic.clip_source import DeviceClipSource
 from rlwg.data.synthetic.dataset import (
     EVAL_REGIMES,
+    EvaluatorDataModule,
     PreloadedSequences,
     SyntheticDataModule,
     SyntheticSequenceDataset,
 )
+from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.regimes import (
     REGIMES,
     Regime,
@@ -29,8 +33,9 @@ from rlwg.data.synthetic.trajectory import (
 from rlwg.geometry import default_intrinsics
 
 __all__ = [
-    "PreloadedSequences",
+    "DeviceClipSource",
     "EVAL_REGIMES",
+    "EvaluatorDataModule",
     "FAMILIES",
     "MOTION_STYLES",
     "REGIMES",
@@ -39,7 +44,9 @@ __all__ = [
     "UNSEEN_FAMILIES",
     "WALK",
     "MotionStyle",
+    "PreloadedSequences",
     "Regime",
+    "RenderOptions",
     "Scene",
     "SequenceSpec",
     "SyntheticDataModule",

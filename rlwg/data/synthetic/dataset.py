@@ -2,13 +2,15 @@
 
 import hashlib
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import lightning as L
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from rlwg.data.loader import train_loader
+from rlwg.data.loader import plain_loader, train_loader
+from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
 from rlwg.files import atomic_file, atomic_write_text, load_torch, remove_stale_temps
 
@@ -16,7 +18,8 @@ EVAL_REGIMES = ("seen", "counterfactual", "unseen")
 
 
 class SyntheticSequenceDataset(Dataset):
-    """``num_sequences`` sequences of ``regime`` / ``split``, rendered on the fly (deterministic per index).
+    """``num_sequences`` sequences of ``regime`` / ``split``, rendered on the fly (deterministic per index)
+    as ``options`` says (``overrides``: fields of it to replace, e.g. ``height=32``).
 
     With ``cache_dir``, each rendered sample is stored as a ``.pt`` file under a folder named by a hash
     of every argument that changes the pixels, and read back on later requests.
@@ -27,17 +30,13 @@ class SyntheticSequenceDataset(Dataset):
         regime: str = "seen",
         split: str = "train",
         num_sequences: int = 1000,
+        options: RenderOptions | None = None,
         *,
-        height: int = 64,
-        width: int = 64,
-        num_frames: int = 13,
-        fps: float = 4.0,
-        hfov_deg: float = 70.0,
-        ssaa: int = 1,
         counterfactual: str | None = None,
         cache_dir: str | Path | None = None,
         device: str = "cpu",
         context_only: bool = False,
+        **overrides,
     ):
         get_regime(regime)
         if split not in SPLITS:
@@ -45,21 +44,14 @@ class SyntheticSequenceDataset(Dataset):
         if not 0 < num_sequences <= SEED_BLOCK:
             raise ValueError(f"num_sequences must be in (0, {SEED_BLOCK}], got {num_sequences}")
         self.regime, self.split, self.num_sequences = regime, split, num_sequences
-        self.options = dict(
-            height=height,
-            width=width,
-            num_frames=num_frames,
-            fps=fps,
-            hfov_deg=hfov_deg,
-            ssaa=ssaa,
-            counterfactual=counterfactual,
-        )
-        if context_only:  # part of the cache key only when set, so existing caches keep their names
-            self.options["context_only"] = True
-        self.device = device
+        self.options = RenderOptions.of(options, **overrides)
+        self.counterfactual, self.context_only, self.device = counterfactual, context_only, device
         self.cache = None
         if cache_dir is not None:
-            key = json.dumps({"regime": regime, "split": split, **self.options}, sort_keys=True)
+            pixels = {**asdict(self.options), "counterfactual": counterfactual}
+            if context_only:  # part of the cache key only when set, so existing caches keep their names
+                pixels["context_only"] = True
+            key = json.dumps({"regime": regime, "split": split, **pixels}, sort_keys=True)
             self.cache = Path(cache_dir) / f"{regime}_{split}_{hashlib.sha1(key.encode()).hexdigest()[:12]}"
             self.cache.mkdir(parents=True, exist_ok=True)
             remove_stale_temps(self.cache)
@@ -76,7 +68,15 @@ class SyntheticSequenceDataset(Dataset):
             return load_torch(
                 path, remedy=f"delete it to render it again (or the cache {self.cache})", weights_only=True
             )
-        sample = sample_sequence(self.regime, self.split, index, device=self.device, **self.options)
+        sample = sample_sequence(
+            self.regime,
+            self.split,
+            index,
+            self.options,
+            counterfactual=self.counterfactual,
+            device=self.device,
+            context_only=self.context_only,
+        )
         if path is not None:
             # a temp of its own per writer (several processes may render the same index at once), renamed
             # into place, so parallel workers never read a half-written file
@@ -123,6 +123,9 @@ class PreloadedSequences(Dataset):
 class SyntheticDataModule(L.LightningDataModule):
     """Train / val loaders of ``regime`` and test loaders of every evaluation regime.
 
+    ``height``, ``width``, ``num_frames``, ``fps``, ``hfov_deg``, ``ssaa``: the fields of the
+    :class:`RenderOptions` (``render_options``) every sequence is filmed with.
+
     ``train`` and ``val`` draw from disjoint scene seeds of ``regime``; the test loaders (``eval`` split,
     ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both. ``render_device="cuda"``
     renders on the GPU (then keep ``num_workers=0``: CUDA does not survive forked workers).
@@ -138,12 +141,12 @@ class SyntheticDataModule(L.LightningDataModule):
         num_train: int = 2000,
         num_val: int = 64,
         num_eval: int = 200,
-        height: int = 64,
-        width: int = 64,
-        num_frames: int = 13,
-        fps: float = 4.0,
-        hfov_deg: float = 70.0,
-        ssaa: int = 1,
+        height: int = RenderOptions.height,
+        width: int = RenderOptions.width,
+        num_frames: int = RenderOptions.num_frames,
+        fps: float = RenderOptions.fps,
+        hfov_deg: float = RenderOptions.hfov_deg,
+        ssaa: int = RenderOptions.ssaa,
         batch_size: int = 8,
         num_workers: int = 0,
         cache_dir: str | None = None,
@@ -161,33 +164,23 @@ class SyntheticDataModule(L.LightningDataModule):
             raise ValueError(
                 "render_device='cuda' needs num_workers=0 (CUDA cannot be used in forked workers)"
             )
+        self.render_options = RenderOptions(height, width, num_frames, fps, hfov_deg, ssaa)
         self.save_hyperparameters()
         self.regime, self.eval_regimes = regime, tuple(eval_regimes)
         self.batch_size, self.num_workers, self.shuffle_seed = batch_size, num_workers, shuffle_seed
         self.preload = preload
         self.num = {"train": num_train, "val": num_val, "eval": num_eval}
+        # the keyword arguments of every SyntheticSequenceDataset this module builds
         self.options = dict(
-            height=height,
-            width=width,
-            num_frames=num_frames,
-            fps=fps,
-            hfov_deg=hfov_deg,
-            ssaa=ssaa,
-            cache_dir=cache_dir,
-            device=render_device,
-            context_only=context_only,
+            options=self.render_options, cache_dir=cache_dir, device=render_device, context_only=context_only
         )
 
     def dataset(self, regime: str, split: str) -> SyntheticSequenceDataset:
         return SyntheticSequenceDataset(regime, split, self.num[split], **self.options)
 
     def _loader(self, dataset: Dataset, shuffle: bool) -> DataLoader:
-        return DataLoader(
-            dataset,
-            batch_size=self.batch_size,
-            shuffle=shuffle,
-            num_workers=self.num_workers,
-            persistent_workers=self.num_workers > 0,
+        return plain_loader(
+            dataset, batch_size=self.batch_size, num_workers=self.num_workers, shuffle=shuffle
         )
 
     def train_dataloader(self) -> DataLoader:
@@ -207,3 +200,22 @@ class SyntheticDataModule(L.LightningDataModule):
 
     def test_dataloader(self) -> list[DataLoader]:
         return [self._loader(self.dataset(name, "eval"), shuffle=False) for name in self.eval_regimes]
+
+
+class EvaluatorDataModule(SyntheticDataModule):
+    """The ``train`` splits of several ``regimes`` at once (default: seen and unseen scene families and
+    motion styles, so that the evaluator trained on it, like MapAnything, has seen the whole world it
+    scores), with one validation loader per regime. Their ``eval`` splits stay untouched for the
+    acceptance figures (``python -m rlwg.evaluators.report``). ``kwargs``: :class:`SyntheticDataModule`'s.
+    """
+
+    def __init__(self, regimes: tuple[str, ...] = ("seen", "unseen"), **kwargs):
+        super().__init__(regime=regimes[0], **kwargs)
+        self.regimes = tuple(regimes)
+
+    def train_dataloader(self) -> DataLoader:
+        data = ConcatDataset([self.dataset(r, "train") for r in self.regimes])
+        return self._loader(data, shuffle=True)
+
+    def val_dataloader(self) -> list[DataLoader]:
+        return [self._loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import torch
 
 from rlwg.data.counterfactual import COUNTERFACTUALS
+from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
 from rlwg.data.synthetic.trajectory import MOTION_STYLES, sample_trajectory
-from rlwg.geometry import actions_to_poses, default_intrinsics
+from rlwg.geometry import actions_to_poses
 
 SPLITS = ("train", "val", "eval")
 SEED_BLOCK = 1_000_000
@@ -73,21 +74,23 @@ def build_sequence(
     regime: str,
     split: str,
     index: int,
+    options: RenderOptions | None = None,
     *,
-    num_frames: int = 13,
-    fps: float = 4.0,
     counterfactual: str | None = None,
+    **overrides,
 ) -> SequenceSpec:
-    """Scene, poses and actions of sample ``index`` of ``split`` in ``regime``.
+    """Scene, poses and actions of sample ``index`` of ``split`` in ``regime``: ``options.num_frames``
+    frames at ``options.fps`` (``overrides``: fields of ``options`` to replace, e.g. ``num_frames=5``).
 
     ``counterfactual`` overrides the regime's counterfactual (a key of ``COUNTERFACTUALS``).
     """
+    options = RenderOptions.of(options, **overrides)
     spec = get_regime(regime)
     seed = scene_seed(regime, split, index)
     cf = counterfactual if counterfactual is not None else spec.counterfactual
     if cf is not None and cf not in COUNTERFACTUALS:
         raise ValueError(f"unknown counterfactual {cf!r}; choose one of {tuple(COUNTERFACTUALS)}")
-    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, num_frames=num_frames, fps=fps)
+    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, options.num_frames, options.fps)
     actions = traj.actions if cf is None else COUNTERFACTUALS[cf](traj.actions)
     R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
     # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.
@@ -101,28 +104,25 @@ def sample_sequence(
     regime: str,
     split: str,
     index: int,
+    options: RenderOptions | None = None,
     *,
-    height: int = 64,
-    width: int = 64,
-    num_frames: int = 13,
-    fps: float = 4.0,
-    hfov_deg: float = 70.0,
-    ssaa: int = 1,
     counterfactual: str | None = None,
     device: str | torch.device = "cpu",
     context_only: bool = False,
+    **overrides,
 ) -> dict:
-    """One sequence sample (the dict of ARCHITECTURE.md), rendered on ``device`` and returned on CPU.
+    """One sequence sample (the dict of ARCHITECTURE.md) filmed with ``options`` (``overrides``: fields
+    to replace, e.g. ``height=32``), rendered on ``device`` and returned on CPU.
 
     ``context_only``: render frame 0 alone (``frames (1, 3, H, W)``, ``depth (1, H, W)``), what GRPO
     reads of a context; poses and actions still cover all ``num_frames``.
     """
-    seq = build_sequence(regime, split, index, num_frames=num_frames, fps=fps, counterfactual=counterfactual)
-    K = default_intrinsics(height, width, hfov_deg)
+    options = RenderOptions.of(options, **overrides)
+    seq = build_sequence(regime, split, index, options, counterfactual=counterfactual)
+    K = options.intrinsics()
     shown = slice(0, 1) if context_only else slice(None)
-    frames, depth = render(
-        seq.scene, seq.R[shown].to(device), seq.t[shown].to(device), K.to(device), height, width, ssaa=ssaa
-    )
+    R, t = seq.R[shown].to(device), seq.t[shown].to(device)  # (T, 3, 3), (T, 3); T = 1 if context_only
+    frames, depth = render(seq.scene, R, t, K.to(device), options.height, options.width, ssaa=options.ssaa)
     return {
         "frames": frames.cpu(),  # (T, 3, H, W)
         "depth": depth.cpu(),  # (T, H, W)

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rlwg.data.synthetic.options import RenderOptions
 from rlwg.geometry import actions_to_poses
 
 
@@ -80,7 +81,11 @@ class Trajectory:
 
 
 def sample_trajectory(
-    style: MotionStyle | str, seed: int, num_frames: int = 13, fps: float = 4.0, substeps: int = 16
+    style: MotionStyle | str,
+    seed: int,
+    num_frames: int = RenderOptions.num_frames,
+    fps: float = RenderOptions.fps,
+    substeps: int = 16,
 ) -> Trajectory:
     """Draw a trajectory of ``num_frames`` frames at ``fps`` from ``style`` and ``seed``."""
     if isinstance(style, str):

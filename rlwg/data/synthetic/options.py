@@ -1,0 +1,64 @@
+"""How the synthetic world is filmed: frame size, clip length and frame rate, field of view, supersampling."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import torch
+
+from rlwg.geometry import default_intrinsics
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """The camera and clip of every synthetic sequence: ``height x width`` frames, ``num_frames`` of them
+    at ``fps``, a pinhole camera of horizontal field of view ``hfov_deg`` (``intrinsics()``), each pixel
+    the mean of ``ssaa x ssaa`` rays.
+
+    Every bad value raises one ``ValueError`` naming each bad option. The datasets, data modules and
+    clip renderers of ``rlwg.data.synthetic`` take their flat keyword arguments through :meth:`of`.
+    """
+
+    height: int = 64
+    width: int = 64
+    num_frames: int = 13  # frame 0 is the context, one action per later frame
+    fps: float = 4.0
+    hfov_deg: float = 70.0
+    ssaa: int = 1
+
+    def __post_init__(self) -> None:
+        bad = [
+            f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
+            for name, low in (("height", 1), ("width", 1), ("num_frames", 2), ("ssaa", 1))
+            if not _is_int(getattr(self, name)) or getattr(self, name) < low
+        ]
+        if not _is_number(self.fps) or not math.isfinite(self.fps) or self.fps <= 0:
+            bad.append(f"fps must be a finite number > 0, got {self.fps!r}")
+        if not _is_number(self.hfov_deg) or not 0 < self.hfov_deg < 180:
+            bad.append(f"hfov_deg must be a number > 0 and < 180, got {self.hfov_deg!r}")
+        if bad:
+            raise ValueError("RenderOptions: " + "; ".join(bad))
+
+    @classmethod
+    def of(cls, base: RenderOptions | None = None, **changes) -> RenderOptions:
+        """``base`` (default: the defaults) with the fields named in ``changes`` replaced."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(changes) - set(names))
+        if unknown:
+            raise ValueError(f"unknown render options {unknown}; RenderOptions has {names}")
+        if base is not None and not isinstance(base, cls):
+            raise ValueError(f"render must be a RenderOptions, got {type(base).__name__}")
+        return replace(base or cls(), **changes)
+
+    def intrinsics(self) -> torch.Tensor:
+        """``(3, 3)`` intrinsics of the camera (``rlwg.geometry.default_intrinsics``)."""
+        return default_intrinsics(self.height, self.width, self.hfov_deg)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
