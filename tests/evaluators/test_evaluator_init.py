@@ -2,18 +2,21 @@
 
 The loaded parameters are compared with the file read independently (safetensors) and with the fp32
 net it was written from (to fp16 rounding); the export's totals are checked by hand-summing the
-per-run figures of a chain of tiny fits."""
+per-run figures of a chain of tiny fits. The learning rate (SFT's schedule) against its closed form."""
 
+import csv
 import hashlib
 import json
+import math
+import types
 
 import lightning as L
 import pytest
 import torch
 from safetensors.torch import load_file
 
-from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryNet, save_pretrained
 from rlwg.data.synthetic import EvaluatorDataModule
+from rlwg.evaluators.tiny_geometry import WEIGHTS_DIR, TinyGeometryNet, save_pretrained
 from rlwg.training.evaluator import EvaluatorModule
 
 TINY = {"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16], "image_size": 32}
@@ -146,3 +149,48 @@ def test_export_metadata_adds_up_over_a_chain_of_runs(tmp_path):
         50.0 + m1["train_seconds"] + m2["train_seconds"]
     )
     assert m2["cumulative"]["runs"] == 3
+
+
+def _reference_lr(lr, k, warmup, progress):
+    """Warm-up ramp times ``0.02 + 0.98 cos^2(pi/2 clamp(progress))`` (a cosine from lr to 2% of it)."""
+    return lr * min(1.0, (k + 1) / warmup) * (0.02 + 0.98 * math.cos(math.pi / 2 * min(1.0, progress)) ** 2)
+
+
+def test_learning_rate_warms_up_then_follows_a_cosine_over_the_trainers_steps(tmp_path):
+    module = EvaluatorModule(net=dict(TINY), lr=2e-3, warmup_steps=3)
+    data = EvaluatorDataModule(
+        regimes=("seen",), num_train=4, height=32, width=32, num_frames=5, batch_size=2
+    )
+    L.Trainer(
+        accelerator="cpu",
+        max_steps=5,
+        logger=L.pytorch.loggers.CSVLogger(tmp_path, name="lr"),
+        log_every_n_steps=1,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+    ).fit(module, datamodule=data)
+    (path,) = tmp_path.rglob("metrics.csv")
+    got = {int(r["step"]): float(r["train/lr"]) for r in csv.DictReader(open(path)) if r.get("train/lr")}
+    assert sorted(got) == list(range(5))
+    for k, lr in got.items():
+        assert lr == pytest.approx(_reference_lr(2e-3, k, 3, k / 5), rel=1e-6), k  # the CSV rounds
+
+
+def test_learning_rate_over_wall_clock_seconds_counts_from_the_first_step(monkeypatch):
+    now = [1000.0]
+    monkeypatch.setattr("rlwg.training.common.time", types.SimpleNamespace(monotonic=lambda: now[0]))
+    module = EvaluatorModule(net=dict(TINY), lr=1e-3, warmup_steps=2, schedule_seconds=50.0)
+    out = module.configure_optimizers()
+    opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
+    assert [g["lr"] for g in opt.param_groups] == [_reference_lr(1e-3, 0, 2, 0.0)] * 2
+    now[0] = 3000.0  # time before the first step does not count
+    module.on_train_batch_start(None, 0)
+    for k, seconds in [(1, 5.0), (2, 20.0), (3, 49.0), (4, 80.0)]:
+        now[0] = 3000.0 + seconds
+        opt.step()
+        sched.step()
+        assert opt.param_groups[0]["lr"] == pytest.approx(_reference_lr(1e-3, k, 2, seconds / 50), rel=1e-12)
+    assert module.schedule.clock.elapsed == 80.0

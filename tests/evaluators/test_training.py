@@ -9,6 +9,7 @@ import torch
 
 from rlwg.data.synthetic import (
     DeviceClipSource,
+    RenderOptions,
     Scene,
     SyntheticSequenceDataset,
     default_intrinsics,
@@ -205,14 +206,16 @@ def _wait_for(source, n, timeout=60.0):
 
 @pytest.mark.parametrize("builders", [0, 1])
 def test_device_clip_source_renders_the_datasets_clip_and_never_blocks(builders):
+    options = RenderOptions(height=24, width=32, num_frames=4, fps=5.0)
     source = DeviceClipSource(
-        ("unseen",), "cpu", threads=1, builders=builders, queue_size=2, index_range=(7, 8)
+        ("unseen",), "cpu", threads=1, builders=builders, queue_size=2, index_range=(7, 8), options=options
     )
     try:
         _wait_for(source, 2)
         got = source.take(5)  # asks for more than there are: returns what is ready
         assert source.error is None and got is not None and 1 <= got["frames"].shape[0] <= 2
-        ref = SyntheticSequenceDataset("unseen", "train", 8)[7]  # the same clip through the dataset
+        assert got["frames"].shape[1:] == (4, 3, 24, 32)
+        ref = SyntheticSequenceDataset("unseen", "train", 8, options)[7]  # the same clip through the dataset
         for k in ("frames", "depth", "R", "t"):
             assert torch.equal(got[k][0], ref[k]), k
     finally:
