@@ -1,4 +1,5 @@
-"""Training stages as LightningModules: SFT (``sft.py``), GRPO (``grpo.py``), the tiny evaluator.
+"""Training stages as LightningModules: SFT (``sft.py``), GRPO (``grpo.py``), the tiny evaluator
+(``evaluator.py``).
 
 The names below are imported lazily (PEP 562), so that ``python -m rlwg.training.sft`` runs its module
 once, as ``__main__``, instead of after a package import that already loaded it.
@@ -12,12 +13,14 @@ from typing import Any
 _WHERE = {
     "ADAMW_DEFAULTS": "rlwg.training.common",
     "EMA": "rlwg.training.common",
+    "LRSchedule": "rlwg.training.common",
     "build_adamw": "rlwg.training.common",
     "frozen_copy": "rlwg.training.common",
     "load_world_model": "rlwg.models.loading",
     "FlowMatchingLoss": "rlwg.training.sft",
     "SFTModule": "rlwg.training.sft",
     "GRPOModule": "rlwg.training.grpo",
+    "EvaluatorModule": "rlwg.training.evaluator",
 }
 
 __all__ = sorted(_WHERE)
