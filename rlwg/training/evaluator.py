@@ -263,7 +263,7 @@ class EvaluatorModule(L.LightningModule):
             builders=self.hparams.render_builders,
             queue_size=self.hparams.render_queue,
             index_range=(lo, SEED_BLOCK),
-            options=getattr(dm, "options", None),
+            options=getattr(dm, "render_options", None),
             seed=int(torch.initial_seed()) % (1 << 30),
         )
 

@@ -3,12 +3,14 @@ the device-side clip renderers give the dataset's clips and feed fixed-size batc
 
 import math
 import time
+import types
 
 import pytest
 import torch
 
 from rlwg.data.synthetic import (
     DeviceClipSource,
+    EvaluatorDataModule,
     RenderOptions,
     Scene,
     SyntheticSequenceDataset,
@@ -236,10 +238,11 @@ def test_device_clip_source_reports_a_failing_renderer_instead_of_raising(builde
 
 
 def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
-    clip = SyntheticSequenceDataset("seen", "train", 1)[0]  # what the loader gives: 13 frames of 64 x 64
-    batch = {k: torch.stack([clip[k], clip[k]]) for k in ("frames", "depth", "R", "t", "K")}
+    data = EvaluatorDataModule(regimes=("seen",), num_train=2, height=32, width=32, num_frames=5)
+    train = data.dataset("seen", "train")  # what the loader gives: 5 frames of 32 x 32
+    batch = {k: torch.stack([train[0][k], train[1][k]]) for k in ("frames", "depth", "R", "t", "K")}
     module = EvaluatorModule(
-        net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16]},
+        net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16], "image_size": 32},
         depth_loss="split",
         w_temporal=1.0,
         replay_size=16,
@@ -249,6 +252,8 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         render_per_step=3,
         render_queue=2,
     )
+    # the renderers film as the trainer's data module does (other clips would not stack with the loader's)
+    module._trainer = types.SimpleNamespace(datamodule=data, optimizers=[])
     module.log_dict = module.log = lambda *a, **k: None
     sizes = []
     losses = module.losses
@@ -260,7 +265,7 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         loss.backward()
     finally:
         module._close_source()
-    assert module._source.error is None
+    assert module._source.error is None and module._source.options == data.render_options
     assert sizes == [6, 6] and module._fresh["loader"] == 4 and module._fresh["device"] >= 1
     assert len(module.replay) == 4 + module._fresh["device"]
     assert torch.isfinite(loss)
