@@ -284,7 +284,7 @@ class EvaluatorModule(L.LightningModule):
                 if extra["frames"].shape[1:] != fresh["frames"].shape[1:]:
                     raise ValueError(
                         f"rendered clips {tuple(extra['frames'].shape[1:])} differ from the loader's "
-                        f"{tuple(fresh['frames'].shape[1:])}: give the renderers the data module's options"
+                        f"{tuple(fresh['frames'].shape[1:])}: film them with the data module's render_options"
                     )
                 fresh = {k: torch.cat([fresh[k], extra[k].float()]) for k in CLIP_KEYS}
                 self._fresh["device"] += extra["frames"].shape[0]
