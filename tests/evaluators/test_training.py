@@ -3,22 +3,25 @@ the device-side clip renderers give the dataset's clips and feed fixed-size batc
 
 import math
 import time
+import types
 
 import pytest
 import torch
 
-from rlwg.data.synthetic import Scene, SyntheticSequenceDataset, default_intrinsics, render, sample_trajectory
+from rlwg.data.synthetic import (
+    DeviceClipSource,
+    EvaluatorDataModule,
+    RenderOptions,
+    Scene,
+    SyntheticSequenceDataset,
+    default_intrinsics,
+    render,
+    sample_trajectory,
+)
+from rlwg.evaluators.losses import depth_loss_terms, geodesic_loss, log_depth_loss, temporal_depth_loss
 from rlwg.evaluators.tiny_geometry import photometric_consistency, rotation_6d_to_matrix
 from rlwg.geometry import euler_to_matrix
-from rlwg.training.evaluator import (
-    DeviceClipSource,
-    EvaluatorModule,
-    depth_loss_terms,
-    geodesic_loss,
-    log_depth_loss,
-    mirror,
-    temporal_depth_loss,
-)
+from rlwg.training.evaluator import EvaluatorModule, mirror
 
 
 def _clip(seed=5, family="campus", style="robot", H=32, W=32):
@@ -93,12 +96,10 @@ def test_training_step_runs_with_replay_and_all_augmentations():
         replay_batch=3,
         augment={"p": 1.0, "jpeg_p": 1.0},
     )
-    module._schedule = lambda: None  # no trainer attached: the LR schedule needs one
     module.log_dict = module.log = lambda *a, **k: None
-    module._start = 0.0
     loss = module.training_step(batch, 0)
     loss.backward()
-    assert torch.isfinite(loss) and module._replay_fill == 2
+    assert torch.isfinite(loss) and len(module.replay) == 2
     grads = [p.grad for p in module.net.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
 
@@ -207,14 +208,16 @@ def _wait_for(source, n, timeout=60.0):
 
 @pytest.mark.parametrize("builders", [0, 1])
 def test_device_clip_source_renders_the_datasets_clip_and_never_blocks(builders):
+    options = RenderOptions(height=24, width=32, num_frames=4, fps=5.0)
     source = DeviceClipSource(
-        ("unseen",), "cpu", threads=1, builders=builders, queue_size=2, index_range=(7, 8)
+        ("unseen",), "cpu", threads=1, builders=builders, queue_size=2, index_range=(7, 8), options=options
     )
     try:
         _wait_for(source, 2)
         got = source.take(5)  # asks for more than there are: returns what is ready
         assert source.error is None and got is not None and 1 <= got["frames"].shape[0] <= 2
-        ref = SyntheticSequenceDataset("unseen", "train", 8)[7]  # the same clip through the dataset
+        assert got["frames"].shape[1:] == (4, 3, 24, 32)
+        ref = SyntheticSequenceDataset("unseen", "train", 8, options)[7]  # the same clip through the dataset
         for k in ("frames", "depth", "R", "t"):
             assert torch.equal(got[k][0], ref[k]), k
     finally:
@@ -235,10 +238,11 @@ def test_device_clip_source_reports_a_failing_renderer_instead_of_raising(builde
 
 
 def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
-    clip = SyntheticSequenceDataset("seen", "train", 1)[0]  # what the loader gives: 13 frames of 64 x 64
-    batch = {k: torch.stack([clip[k], clip[k]]) for k in ("frames", "depth", "R", "t", "K")}
+    data = EvaluatorDataModule(regimes=("seen",), num_train=2, height=32, width=32, num_frames=5)
+    train = data.dataset("seen", "train")  # what the loader gives: 5 frames of 32 x 32
+    batch = {k: torch.stack([train[0][k], train[1][k]]) for k in ("frames", "depth", "R", "t", "K")}
     module = EvaluatorModule(
-        net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16]},
+        net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16], "image_size": 32},
         depth_loss="split",
         w_temporal=1.0,
         replay_size=16,
@@ -248,9 +252,9 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         render_per_step=3,
         render_queue=2,
     )
-    module._schedule = lambda: None  # no trainer attached: the LR schedule needs one
+    # the renderers film as the trainer's data module does (other clips would not stack with the loader's)
+    module._trainer = types.SimpleNamespace(datamodule=data, optimizers=[])
     module.log_dict = module.log = lambda *a, **k: None
-    module._start = 0.0
     sizes = []
     losses = module.losses
     module.losses = lambda frames, *a: sizes.append(frames.shape[0]) or losses(frames, *a)
@@ -261,8 +265,8 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
         loss.backward()
     finally:
         module._close_source()
-    assert module._source.error is None
+    assert module._source.error is None and module._source.options == data.render_options
     assert sizes == [6, 6] and module._fresh["loader"] == 4 and module._fresh["device"] >= 1
-    assert module._replay_fill == 4 + module._fresh["device"]
+    assert len(module.replay) == 4 + module._fresh["device"]
     assert torch.isfinite(loss)
     assert all(torch.isfinite(p.grad).all() for p in module.net.parameters() if p.grad is not None)
