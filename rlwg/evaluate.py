@@ -28,8 +28,9 @@ from pathlib import Path
 
 import torch
 
+from rlwg.data.regime_source import REGIMES
 from rlwg.evaluation.methods import COPY_X0, ORACLE, build_method
-from rlwg.evaluation.regimes import COUNTERFACTUAL_NAMES, REGIMES, build_sources
+from rlwg.evaluation.regimes import COUNTERFACTUAL_NAMES, build_sources
 from rlwg.evaluation.report import select, write_outputs
 from rlwg.evaluation.runner import RunSettings, run_evaluation
 from rlwg.evaluation.scoring import default_rewards

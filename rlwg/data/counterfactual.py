@@ -78,3 +78,10 @@ COUNTERFACTUALS: dict[str, Callable[[Tensor], Tensor]] = {
     "mirror_paper": lambda a: mirror_actions(a, "paper"),
     "reverse_turns": reverse_turns,
 }
+
+
+def counterfactual_transform(name: str) -> Callable[[Tensor], Tensor]:
+    """The transform of :data:`COUNTERFACTUALS` named ``name``; a clear error for any other name."""
+    if name not in COUNTERFACTUALS:
+        raise ValueError(f"unknown counterfactual {name!r}; choose one of {sorted(COUNTERFACTUALS)}")
+    return COUNTERFACTUALS[name]

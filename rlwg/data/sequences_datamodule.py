@@ -5,7 +5,7 @@ Its batches are the synthetic data module's: ``frames (B, T, 3, H, W)``, ``actio
 GRPO configs run on it with only ``data:`` changed (``configs/sft_sequences.yaml``,
 ``configs/grpo_sequences.yaml``).
 
-Splits come from each folder's meta.json ``"split"`` (what ``python -m rlwg.data.convert`` writes):
+Splits come from each folder's meta.json ``"split"`` (what ``python -m rlwg.convert`` writes):
 ``train`` for the train loader, ``eval`` for validation (its first ``num_val`` windows) and the
 held-out regimes. The regimes, as the paper defines them on real data:
 
@@ -23,10 +23,11 @@ from pathlib import Path
 import lightning as L
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from rlwg.data.counterfactual import counterfactual_transform
 from rlwg.data.loader import train_loader
+from rlwg.data.regime_source import REGIMES, RegimeSource
 from rlwg.data.sequences import SequenceFolderDataset
 
-EVAL_REGIMES = ("seen", "counterfactual", "unseen")
 _FOLDER_SPLIT = {"train": "train", "val": "eval", "eval": "eval"}
 
 
@@ -51,23 +52,18 @@ class SequenceDataModule(L.LightningDataModule):
         batch_size: int = 8,
         num_workers: int = 0,
         shuffle_seed: int = 0,
-        eval_regimes: tuple[str, ...] = EVAL_REGIMES,
+        eval_regimes: tuple[str, ...] = REGIMES,
     ):
         super().__init__()
-        from rlwg.data.counterfactual import COUNTERFACTUALS
-
-        if counterfactual not in COUNTERFACTUALS:
-            raise ValueError(
-                f"unknown counterfactual {counterfactual!r}; choose one of {tuple(COUNTERFACTUALS)}"
-            )
-        bad = [r for r in eval_regimes if r not in EVAL_REGIMES]
+        counterfactual_transform(counterfactual)  # a clear error for a bad name before any loading
+        bad = [r for r in eval_regimes if r not in REGIMES]
         if bad:
-            raise ValueError(f"unknown regimes {bad}; choose from {EVAL_REGIMES}")
+            raise ValueError(f"unknown regimes {bad}; choose from {REGIMES}")
         if "unseen" in eval_regimes and unseen_root is None:
             eval_regimes = tuple(r for r in eval_regimes if r != "unseen")
         for name, path in (("root", root), ("unseen_root", unseen_root)):
             if path is not None and not Path(path).is_dir():
-                raise ValueError(f"{name}={path!r} is not a folder (run python -m rlwg.data.convert first)")
+                raise ValueError(f"{name}={path!r} is not a folder (run python -m rlwg.convert first)")
         self.save_hyperparameters()
         self.root, self.unseen_root = root, unseen_root
         self.counterfactual = counterfactual
@@ -85,8 +81,6 @@ class SequenceDataModule(L.LightningDataModule):
 
     def dataset(self, regime: str, split: str) -> Dataset:
         """The windows of ``regime`` in ``split`` as evaluation sequences (``has_truth`` included)."""
-        from rlwg.evaluation.regimes import RegimeSource, counterfactual_transform
-
         if regime == "seen":
             return RegimeSource("seen", self._folders(self.root, split, "seen"))
         if regime == "counterfactual":
@@ -98,7 +92,7 @@ class SequenceDataModule(L.LightningDataModule):
             if self.unseen_root is None:
                 raise ValueError("the unseen regime of real data needs unseen_root (a converted folder)")
             return RegimeSource("unseen", self._folders(self.unseen_root, split, "unseen"))
-        raise ValueError(f"unknown regime {regime!r}; choose from {EVAL_REGIMES}")
+        raise ValueError(f"unknown regime {regime!r}; choose from {REGIMES}")
 
     def _loader(self, dataset: Dataset) -> DataLoader:
         return DataLoader(

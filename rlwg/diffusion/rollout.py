@@ -16,11 +16,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from rlwg.diffusion.schedule import PAPER_NUM_STEPS, timesteps
 from rlwg.diffusion.sde import ode_step, sde_step, sde_transition
+from rlwg.seeds import rollout_seed
 
 CONTEXT_T = 0.0  # flow time of the clean context frame (EDM's sigma_cond ~ 0)
 NUM_CONTEXT_FRAMES = 1  # x_0 is one latent frame for the pixel and the causal video autoencoders
@@ -75,12 +75,8 @@ def predict(
     return cond + cfg_scale * (cond - uncond)  # (N, C, T', h, w)
 
 
-def _derived_seed(seed: int, stream: int, index: int) -> int:
-    return int(np.random.SeedSequence([seed, stream, index]).generate_state(1, np.uint64)[0] >> 1)
-
-
 def _generator(key: tuple[int, int, int], device) -> torch.Generator:
-    return torch.Generator(device=device).manual_seed(_derived_seed(*key))
+    return torch.Generator(device=device).manual_seed(rollout_seed(*key))
 
 
 def _generators(seed: int, stream: int, indices, device) -> list[torch.Generator]:

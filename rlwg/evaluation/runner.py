@@ -8,31 +8,22 @@ numbers: two checkpoints are compared on the same noise) and independent of the 
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 from tqdm.auto import tqdm
 
+from rlwg.data.regime_source import RegimeSource
 from rlwg.evaluation import exhibits
 from rlwg.evaluation.methods import Method, ModelMethod
 from rlwg.evaluation.scoring import score_rollouts
 from rlwg.evaluation.store import ResultStore
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.registry import RewardSet
-
-
-class RegimeSource(Protocol):
-    """The sequences of one regime; ``source[i]`` is an evaluation sequence dict (see ``regimes.py``)."""
-
-    regime: str
-
-    def __len__(self) -> int: ...
-
-    def __getitem__(self, index: int) -> dict[str, Any]: ...
+from rlwg.seeds import sequence_seed
 
 
 @dataclass(frozen=True)
@@ -49,11 +40,6 @@ class RunSettings:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_exhibits < 0:
             raise ValueError(f"num_exhibits must be >= 0, got {self.num_exhibits}")
-
-
-def sequence_seed(seed: int, regime: str, index: int) -> int:
-    """A 63-bit seed of (run seed, regime, sequence index), stable across Python processes."""
-    return (seed * 1_000_003 + zlib.crc32(regime.encode()) * 7_919 + index) % (2**63 - 1)
 
 
 def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

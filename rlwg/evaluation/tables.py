@@ -19,9 +19,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from rlwg.data.regime_source import REGIMES
 from rlwg.text_tables import markdown_table
-
-REGIMES = ("seen", "counterfactual", "unseen")
 
 
 @dataclass(frozen=True)

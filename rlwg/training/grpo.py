@@ -35,6 +35,7 @@ from rlwg.diffusion import NOISE_FORMS, Trajectory, recompute_transition, rollou
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import group_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
+from rlwg.seeds import mix_seed
 from rlwg.training.common import (
     build_adamw,
     check_choice,
@@ -364,7 +365,7 @@ class GRPOModule(L.LightningModule):
             index = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1).tolist()]
         else:
             index = [self.global_rank * B + b for b in range(B)]
-        return [_mix(self.hparams.seed, stream, step, i) for i in index]
+        return [mix_seed(self.hparams.seed, stream, step, i) for i in index]
 
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
@@ -545,7 +546,7 @@ class GRPOModule(L.LightningModule):
         elif source == "negated":
             advantages = -advantages
         N = advantages.shape[0]
-        step_gen = torch.Generator().manual_seed(_mix(h.seed, 1, iteration, self.global_rank))
+        step_gen = torch.Generator().manual_seed(mix_seed(h.seed, 1, iteration, self.global_rank))
         steps = trained_steps(
             h.num_steps, h.timestep_fraction, N, selection=h.timestep_selection, generator=step_gen
         )
@@ -625,7 +626,7 @@ class GRPOModule(L.LightningModule):
     def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
         """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
         rollouts (eq. 9 applied to a reward that is pure noise); 0 for the others."""
-        gen = torch.Generator().manual_seed(_mix(self.hparams.seed, 4, iteration, self.global_rank))
+        gen = torch.Generator().manual_seed(mix_seed(self.hparams.seed, 4, iteration, self.global_rank))
         noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
         noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
         advantages, _ = group_advantages({"noise": noise}, self.hparams.group_size)  # (N,)
@@ -819,15 +820,6 @@ def _blocks(net: nn.Module) -> nn.ModuleList:
             "FSDP2 and activation checkpointing wrap the transformer blocks"
         )
     return blocks
-
-
-def _mix(*parts: int) -> int:
-    """A 63-bit seed from integers (splitmix64 rounds), stable across runs and processes."""
-    x = 0x9E3779B97F4A7C15
-    for p in parts:
-        x = (x ^ (int(p) & 0xFFFFFFFFFFFFFFFF)) * 0xBF58476D1CE4E5B9 & 0xFFFFFFFFFFFFFFFF
-        x ^= x >> 31
-    return x & 0x7FFFFFFFFFFFFFFF
 
 
 def _check_options(args: dict[str, Any]) -> None:

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import rlwg.evaluate as evaluate_cli
-from rlwg.evaluation.regimes import REGIMES, synthetic_sources
+from rlwg.data.regime_source import REGIMES
+from rlwg.evaluation.regimes import synthetic_sources
 from rlwg.evaluation.store import ResultStore
 from rlwg.evaluators.tiny_geometry import TinyGeometryNet
 from rlwg.models import ActionDiT_CPU, save_pretrained

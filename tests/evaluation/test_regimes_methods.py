@@ -5,22 +5,18 @@ import numpy as np
 import pytest
 import torch
 
+from rlwg.data.counterfactual import counterfactual_transform
+from rlwg.data.regime_source import REGIMES, RegimeSource, command_poses
 from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import Scene
 from rlwg.evaluation import figures
 from rlwg.evaluation.exhibits import Exhibit, load_exhibits, ode_name, save_rollouts, save_truth, to_uint8
 from rlwg.evaluation.methods import CopyX0, Oracle, build_method
-from rlwg.evaluation.regimes import (
-    REGIMES,
-    RegimeSource,
-    build_sources,
-    command_poses,
-    counterfactual_transform,
-    synthetic_sources,
-)
-from rlwg.evaluation.runner import collate, sequence_seed
+from rlwg.evaluation.regimes import build_sources, synthetic_sources
+from rlwg.evaluation.runner import collate
 from rlwg.geometry import euler_to_matrix
 from rlwg.models import ActionDiT_CPU, load_world_model
+from rlwg.seeds import sequence_seed
 
 H = W = 32
 FRAMES = 4
