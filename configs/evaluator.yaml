@@ -4,7 +4,7 @@
 # writes runs/evaluator/weights/tiny_geometry.safetensors + .json (export_dir follows
 # --trainer.default_root_dir; --model.init_args.export_dir DIR puts them elsewhere). A run never writes
 # into the package: shipping new weights is a deliberate step, copying the two files over
-# rlwg/weights/tiny_geometry.* of a clone (after `python -m rlwg.evaluators.report` on them) and committing.
+# rlwg/weights/tiny_geometry.* of a clone (after `python -m rlwg.evaluator_report` on them) and committing.
 # The shipped weights (session 4) are this config run for 7 min 15 s with the LR cosine over 425 s, on
 # one NVIDIA H200 beside an SFT run: benchmarks/gpu/evaluator_job.sh, started by
 #   VARIANTS=B EVALUATOR=1 SFT_TIME=00:00:05:45 RENDER_S=75 bash benchmarks/gpu/train_defaults.sh
@@ -13,7 +13,7 @@
 # Fresh clips per step: 2 from the 6 CPU render workers (indices [0, 500000) of each regime's train
 # split) plus up to 16 rendered on the GPU by 2 background threads (indices [500000, 1000000), their
 # scenes built by 2 forked processes); the rest of the 112-clip batch comes from a 24000-clip GPU
-# replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluators.report`
+# replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluator_report`
 # on the exported weights (benchmarks/results/evaluator_session4_report.{json,md}).
 # See benchmarks/results/evaluators.md for the figures of each run.
 # Continuing from exported weights instead of training from scratch (a GPU call is at most 10

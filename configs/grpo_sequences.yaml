@@ -1,5 +1,5 @@
 # GRPO post-training (GrndCtrl) on real navigation data: configs/grpo.yaml with the synthetic world
-# replaced by sequence folders from `python -m rlwg.data.convert` (README, "Your own data"):
+# replaced by sequence folders from `python -m rlwg.convert` (README, "Your own data"):
 #   python -m rlwg.fit --config configs/grpo_sequences.yaml --data.init_args.root data/coda \
 #       --model.init_args.world_model runs/sft_sequences/export.safetensors
 # The before -> after table scores held-out windows (split "eval") as seen and their mirrored actions

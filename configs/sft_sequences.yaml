@@ -1,5 +1,5 @@
 # Supervised fine-tuning of the embedded world model on real navigation data: configs/sft.yaml with
-# the synthetic world replaced by sequence folders from `python -m rlwg.data.convert` (README, "Your
+# the synthetic world replaced by sequence folders from `python -m rlwg.convert` (README, "Your
 # own data"). Point `root` at the converted folder:
 #   python -m rlwg.fit --config configs/sft_sequences.yaml --data.init_args.root data/coda
 # The train loader reads the folders of split "train", validation the first num_val of split "eval".

@@ -31,7 +31,7 @@ def test_render_keeps_every_cell_on_one_line_in_its_column():
 
 
 def test_evaluator_report_tables_share_the_writer():
-    from rlwg.evaluators.report import COLUMNS, markdown, table_rows
+    from rlwg.evaluator_report import COLUMNS, markdown, table_rows
 
     row = dict.fromkeys(COLUMNS, 0.5)
     result = {

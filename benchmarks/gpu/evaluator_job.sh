@@ -26,7 +26,7 @@ INIT=()
 python3 -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_dir $EV \
   --trainer.max_time $EV_TIME --model.init_args.schedule_seconds $EV_SCHEDULE_S "${INIT[@]}" ${EV_ARGS:-} \
   > $EV/fit.log 2>&1
-python3 -m rlwg.evaluators.report --weights $EV/tiny_geometry --num $EV_NUM --workers $EV_WORKERS \
+python3 -m rlwg.evaluator_report --weights $EV/tiny_geometry --num $EV_NUM --workers $EV_WORKERS \
   --compare-network --out $EV/report.json --markdown $EV/report.md >> $EV/fit.log 2>&1
 grep -E "^step|exported|failed|Error|clips in|valid fraction" $EV/fit.log | tail -n 30
 python3 -c "import json, sys; m = json.load(open(sys.argv[1])); print('init_weights', m.get('init_weights')); \

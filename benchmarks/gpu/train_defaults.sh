@@ -86,7 +86,7 @@ sft() {  # name, extra overrides...
     --model.init_args.warmup_steps 300 --model.init_args.val_num_rollouts 8 \
     --model.init_args.export_path $OUT/sft_$name/sft_default "$@" > $OUT/logs/sft_$name.log 2>&1
   (cd $OUT && tar czf sft_$name.tgz sft_$name)
-  python3 -m rlwg.training.sft --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
+  python3 -m rlwg.sft_psnr --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
     --num-steps 10 --cfg-scale 0 7 --device $RDEV --cache-dir /tmp/evalcache > $OUT/logs/psnr_$name.md 2>$OUT/logs/psnr_$name.err
   rm -rf $OUT/sft_$name
 }

@@ -16,10 +16,10 @@ from pathlib import Path
 import torch
 
 import rlwg.evaluators.refine as rf
+from rlwg.evaluator_report import load_clips
 from rlwg.evaluators.accuracy import geometry_errors, summarize
 from rlwg.evaluators.corruptions import gaussian_blur
 from rlwg.evaluators.protocols import GeometryEstimate
-from rlwg.evaluators.report import load_clips
 from rlwg.evaluators.tiny_geometry import load_pretrained, photometric_consistency
 from rlwg.geometry import consecutive_relative_poses
 

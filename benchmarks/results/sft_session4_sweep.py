@@ -1,4 +1,4 @@
-"""Session-4 sampler sweep of the shipped SFT model: the regime table of ``python -m rlwg.training.sft``
+"""Session-4 sampler sweep of the shipped SFT model: the regime table of ``python -m rlwg.sft_psnr``
 plus the proxy video quality of the same rollouts.
 
 For each ``(weights, num_steps, cfg_scale)`` it runs ``rlwg.training.sft.evaluate_regimes`` unchanged

@@ -1,7 +1,7 @@
 """Training stages as LightningModules: SFT (``sft.py``), GRPO (``grpo.py``), the tiny evaluator.
 
-The names below are imported lazily (PEP 562), so that ``python -m rlwg.training.sft`` runs its module
-once, as ``__main__``, instead of after a package import that already loaded it.
+The names below are imported lazily (PEP 562), so that importing one of these modules (``common``,
+say) does not load the others.
 """
 
 from __future__ import annotations

@@ -336,7 +336,7 @@ class EvaluatorDataModule(SyntheticDataModule):
     """The synthetic world's ``train`` splits of several ``regimes`` at once (default: seen and unseen
     scene families and motion styles, so the evaluator, like MapAnything, has seen the whole world it
     scores), with one validation loader per regime. Their ``eval`` splits stay untouched for the
-    acceptance figures (``python -m rlwg.evaluators.report``).
+    acceptance figures (``python -m rlwg.evaluator_report``).
     """
 
     def __init__(self, regimes: tuple[str, ...] = ("seen", "unseen"), **kwargs):

@@ -1,4 +1,4 @@
-"""``python -m rlwg.data.convert coda`` on a CODa-shaped folder with known camera poses."""
+"""``python -m rlwg.convert coda`` on a CODa-shaped folder with known camera poses."""
 
 import json
 import shutil
@@ -9,7 +9,7 @@ import pytest
 from convert_fixtures import CODA_P, CODA_SIZE, frame_colour, red_of, relative, write_coda
 
 import rlwg.data.convert.common as common
-from rlwg.data.convert.__main__ import main
+from rlwg.convert import main
 from rlwg.data.sequences import SequenceFolderDataset
 
 SIZE = (24, 32)

@@ -1,4 +1,4 @@
-"""``python -m rlwg.data.convert scand`` on ROS1 bags written with rosbags' own writer, known poses."""
+"""``python -m rlwg.convert scand`` on ROS1 bags written with rosbags' own writer, known poses."""
 
 import json
 import re
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from convert_fixtures import SCAND_K, frame_colour, red_of, write_scand_bag
 
-from rlwg.data.convert.__main__ import main
+from rlwg.convert import main
 from rlwg.data.convert.scand import BODY_TO_OPTICAL
 from rlwg.data.sequences import SequenceFolderDataset
 

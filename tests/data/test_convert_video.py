@@ -1,4 +1,4 @@
-"""``python -m rlwg.data.convert video`` on an MP4 written by cv2.VideoWriter with a TUM trajectory."""
+"""``python -m rlwg.convert video`` on an MP4 written by cv2.VideoWriter with a TUM trajectory."""
 
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from convert_fixtures import frame_offset, relative, write_video
 
-from rlwg.data.convert.__main__ import main
+from rlwg.convert import main
 from rlwg.data.sequences import SequenceFolderDataset
 
 INTRINSICS = ("40", "41", "31.5", "23.5")

@@ -10,8 +10,8 @@ import torch
 import yaml
 from convert_fixtures import write_coda, write_video
 
+from rlwg.convert import main as convert
 from rlwg.data import SequenceDataModule
-from rlwg.data.convert.__main__ import main as convert
 from rlwg.data.counterfactual import mirror_actions
 from rlwg.data.synthetic import SyntheticDataModule
 

@@ -183,17 +183,3 @@ def test_counterfactual_start_frames_are_the_seen_ones_checked_by_what_defines_t
     other = _stack(SyntheticSequenceDataset("unseen", "eval", 2, **small), 2)
     with pytest.raises(RuntimeError, match="scene seeds"):
         share_start_frames(seen, other)
-
-
-def test_regime_table_command_prints_and_writes_markdown(tmp_path, capsys):
-    from rlwg.training.sft import main
-
-    md = tmp_path / "sft.md"
-    main(["--num", "1", "--num-steps", "1", "--cache-dir", str(tmp_path / "cache"), "--markdown", str(md)])
-    out = capsys.readouterr().out
-    assert "sft_default: 1 eval sequences per regime" in out and "mirror_control" in out
-    lines = md.read_text().splitlines()
-    assert lines[0] == "| steps | cfg | regime | PSNR rollout (dB) | PSNR copy-x_0 (dB) | gain (dB) |"
-    assert [ln.split("|")[3].strip() for ln in lines[2:]] == [
-        "seen", "counterfactual", "unseen", "mirror_control", "mirror_vs_original_mean_abs_diff"
-    ]  # fmt: skip

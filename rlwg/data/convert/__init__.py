@@ -1,6 +1,6 @@
 """Converters from datasets as they are downloaded to the sequence folders of ``rlwg.data.sequences``.
 
-``python -m rlwg.data.convert {coda,scand,video} ...`` (see ``__main__``); one module per source
+The program is ``python -m rlwg.convert {coda,scand,video} ...`` (``rlwg/convert.py``); one module per source
 (``coda``, ``scand``, ``video``) turns its layout into a :class:`Recording`, and
 :func:`convert_recording` (``common``) cuts it into 13-frame windows, splits, resizes and writes them.
 """

@@ -1,10 +1,10 @@
-"""``python -m rlwg.data.convert {coda,scand,video} ... --out DIR``: a downloaded dataset -> sequence folders.
+"""``python -m rlwg.convert {coda,scand,video} ... --out DIR``: a downloaded dataset -> sequence folders.
 
 ::
 
-    python -m rlwg.data.convert coda ROOT --sequence N --out DIR
-    python -m rlwg.data.convert scand BAG --out DIR [--intrinsics FX FY CX CY]
-    python -m rlwg.data.convert video VIDEO TRAJECTORY --intrinsics FX FY CX CY --out DIR
+    python -m rlwg.convert coda ROOT --sequence N --out DIR
+    python -m rlwg.convert scand BAG --out DIR [--intrinsics FX FY CX CY]
+    python -m rlwg.convert video VIDEO TRAJECTORY --intrinsics FX FY CX CY --out DIR
 
 each with ``--fps F``, ``--size H W``, ``--max-sequences N --seed S``. ``DIR`` then holds one sequence
 folder per 13-frame window (``SequenceFolderDataset(DIR)`` reads them, ``split`` in each meta.json)
@@ -38,7 +38,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m rlwg.data.convert", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m rlwg.convert", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="source", required=True)
     coda = sub.add_parser("coda", help="UT Campus Object Dataset: one sequence of a CODa download")
     coda.add_argument(
@@ -116,8 +116,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
             rec, args.out, options, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr)
         )
     except (ConversionError, ValueError) as err:
-        raise SystemExit(f"rlwg.data.convert {args.source}: {err}") from err
-    print(f"[rlwg.data.convert] manifest: {manifest}", file=sys.stderr)
+        raise SystemExit(f"rlwg.convert {args.source}: {err}") from err
+    print(f"[rlwg.convert] manifest: {manifest}", file=sys.stderr)
     return manifest
 
 

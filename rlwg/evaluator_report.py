@@ -1,4 +1,4 @@
-"""``python -m rlwg.evaluators.report``: the issue-7 acceptance figures of a 3D evaluator.
+"""``python -m rlwg.evaluator_report``: the acceptance figures of a 3D evaluator.
 
 Scores TinyGeometryNet (shipped weights, or ``--weights DIR/NAME``) on fresh clips of the synthetic
 world's ``eval`` split (seeds disjoint from every training split) per regime, clean and under blur and
@@ -89,7 +89,7 @@ def table_rows(result: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m rlwg.evaluators.report", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m rlwg.evaluator_report", description=__doc__.splitlines()[0])
     p.add_argument(
         "--weights", default=str(WEIGHTS_DIR / "tiny_geometry"), help="DIR/NAME of NAME.safetensors"
     )

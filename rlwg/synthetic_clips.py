@@ -1,4 +1,4 @@
-"""Look at the synthetic world: ``python -m rlwg.data.synthetic --regime seen --out clip.gif``.
+"""Look at the synthetic world: ``python -m rlwg.synthetic_clips --regime seen --out clip.gif``.
 
 Writes, for a few sequences of a regime: an animated GIF of the frames beside their depth maps
 (``--out``, if it ends in ``.gif``), PNG strips of all frames and depths (``<stem>_strip.png``) and a
@@ -61,7 +61,7 @@ def plot_topdown(ax, scene: Scene, sample: dict) -> None:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m rlwg.data.synthetic", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m rlwg.synthetic_clips", description=__doc__.splitlines()[0])
     p.add_argument("--regime", default="seen", choices=tuple(REGIMES))
     p.add_argument("--split", default="eval", choices=SPLITS)
     p.add_argument("--out", default="clip.gif", help="a .gif (animation + PNGs) or a .png (strips + plot)")
