@@ -12,7 +12,10 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-PROGRAMS = ("fit", "evaluate", "convert", "evaluator_report", "sft_psnr", "synthetic_clips")
+# the programs: the modules directly in rlwg/ that run as __main__ (tests/test_layering.py keeps them there)
+PROGRAMS = tuple(
+    p.stem for p in sorted((ROOT / "rlwg").glob("*.py")) if 'if __name__ == "__main__":' in p.read_text()
+)
 DOCUMENTED = ("README.md", "Makefile", "pyproject.toml", "docs/*.md", "configs/*.yaml", "rlwg/**/*.py",
               "benchmarks/**/*.md", "benchmarks/**/*.py", "benchmarks/**/*.sh")  # fmt: skip
 
@@ -31,6 +34,7 @@ def documented_commands() -> dict[str, list[str]]:
 def test_every_documented_command_is_a_program():
     commands = documented_commands()
     assert {"rlwg.fit", "rlwg.evaluate", "rlwg.convert"} <= set(commands)  # the scan reads the files
+    assert {"fit", "evaluate", "convert"} <= set(PROGRAMS)
     wrong = {m: where for m, where in commands.items() if m.removeprefix("rlwg.") not in PROGRAMS}
     assert not wrong, f"documented commands that are not programs of rlwg/ (PROGRAMS): {wrong}"
 
