@@ -126,7 +126,8 @@ def commanded_poses(context: Mapping[str, Any], n: int, like: Tensor) -> tuple[T
 
     The command is ``context["actions"]`` (what the world model was conditioned on, so counterfactual
     actions are scored against themselves); without actions, frames ``1:`` of ``context["R"]`` and
-    ``context["t"]``. Returned on ``like``'s device and dtype.
+    ``context["t"]``. Returned on ``like``'s device and dtype. (``rlwg.data.regime_source.command_poses``
+    is one sequence's poses of all ``T`` frames, frame 0 the identity, from its actions alone.)
     """
     if "actions" in context:
         actions = torch.as_tensor(context["actions"])
