@@ -26,7 +26,7 @@ def documented_commands() -> dict[str, list[str]]:
     for pattern in DOCUMENTED:
         for path in sorted(ROOT.glob(pattern)):
             for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-                for module in re.findall(r"python3? -m (rlwg[\w.]*)", line):
+                for module in re.findall(r"python3? -m (rlwg(?:\.\w+)+)", line):
                     found.setdefault(module, []).append(f"{path.relative_to(ROOT)}:{n}")
     return found
 
