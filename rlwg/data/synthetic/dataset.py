@@ -206,7 +206,7 @@ class EvaluatorDataModule(SyntheticDataModule):
     """The ``train`` splits of several ``regimes`` at once (default: seen and unseen scene families and
     motion styles, so that the evaluator trained on it, like MapAnything, has seen the whole world it
     scores), with one validation loader per regime. Their ``eval`` splits stay untouched for the
-    acceptance figures (``python -m rlwg.evaluators.report``). ``kwargs``: :class:`SyntheticDataModule`'s.
+    acceptance figures (``python -m rlwg.evaluator_report``). ``kwargs``: :class:`SyntheticDataModule`'s.
     """
 
     def __init__(self, regimes: tuple[str, ...] = ("seen", "unseen"), **kwargs):
