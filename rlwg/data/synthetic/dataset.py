@@ -10,11 +10,10 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from rlwg.data.loader import plain_loader, train_loader
+from rlwg.data.regime_source import REGIMES as EVAL_REGIMES  # the evaluation regimes, one tuple
 from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
 from rlwg.files import atomic_file, atomic_write_text, load_torch, remove_stale_temps
-
-EVAL_REGIMES = ("seen", "counterfactual", "unseen")
 
 
 class SyntheticSequenceDataset(Dataset):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from rlwg.data.counterfactual import COUNTERFACTUALS
+from rlwg.data.counterfactual import counterfactual_transform
 from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.render import render
 from rlwg.data.synthetic.scene import SEEN_FAMILIES, UNSEEN_FAMILIES, Scene
@@ -88,10 +88,9 @@ def build_sequence(
     spec = get_regime(regime)
     seed = scene_seed(regime, split, index)
     cf = counterfactual if counterfactual is not None else spec.counterfactual
-    if cf is not None and cf not in COUNTERFACTUALS:
-        raise ValueError(f"unknown counterfactual {cf!r}; choose one of {tuple(COUNTERFACTUALS)}")
+    transform = None if cf is None else counterfactual_transform(cf)
     traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, options.num_frames, options.fps)
-    actions = traj.actions if cf is None else COUNTERFACTUALS[cf](traj.actions)
+    actions = traj.actions if transform is None else transform(traj.actions)
     R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
     # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.
     path = torch.cat([traj.ground_path, traj.ground_path * torch.tensor([-1.0, 1.0])])
