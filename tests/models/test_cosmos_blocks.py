@@ -277,9 +277,12 @@ def test_config_fast_setting_names_real_options():
     config = yaml.safe_load("\n".join(lines))
     module_args = config["model"]["init_args"]
     model_args = module_args["world_model"]["init_args"]
-    assert model_args["compile_blocks"] is True and module_args["micro_batch_size"] == 2
+    assert model_args["compile_blocks"] is True and module_args["update"]["micro_batch_size"] == 2
     for cls, args in ((CosmosActionWorldModel, model_args), (grpo.GRPOModule, module_args)):
         assert set(args) <= set(inspect.signature(cls.__init__).parameters), cls
+    from rlwg.training.grpo_options import UpdateOptions
+
+    UpdateOptions(**module_args["update"])  # the fast update option is a real field
     parser = jsonargparse.ArgumentParser()
     parser.add_class_arguments(CosmosActionWorldModel, "wm")
     parsed = parser.parse_args(
