@@ -157,12 +157,13 @@ class GRPOModule(L.LightningModule):
             update=as_options(UpdateOptions, update, "update"),
         )
         _check_options(self.options, locals())
+        # the groups as plain dicts in the checkpoint and the loggers' hparams (a dict is accepted back);
+        # save_hyperparameters reads these locals
+        o = self.options
+        sampler, advantage, update = (options_dict(g) for g in (o.sampler, o.advantage, o.update))
         self.save_hyperparameters(
             ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
         )
-        # the groups as plain dicts in the checkpoint and hparams.yaml (a dict is accepted back)
-        for name in ("sampler", "advantage", "update"):
-            self.hparams[name] = options_dict(getattr(self.options, name))
         self.automatic_optimization = False
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model

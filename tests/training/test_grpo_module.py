@@ -491,3 +491,17 @@ def test_export_records_the_training_settings(toy_flow, tmp_path, monkeypatch):
     t = captured["training"]
     assert t["kl_form"] == "flow_grpo" and t["kl_beta"] == 0.1 and t["advantage_source"] == "random"
     assert t["rewards"] == ["toy_light"] and t["group_size"] == 8 and t["seed"] == 0
+
+
+def test_hyperparameters_hold_the_option_groups_as_plain_dicts(toy_flow):
+    import dataclasses
+
+    module = _module(copy.deepcopy(toy_flow), sampler={"num_steps": 3})
+    for hparams in (module.hparams, module.hparams_initial):  # what checkpoints and loggers store
+        assert hparams["sampler"] == dataclasses.asdict(module.options.sampler)
+        assert hparams["sampler"]["num_steps"] == 3 and hparams["sampler"]["shift"] == 1.0
+        assert isinstance(hparams["update"], dict) and isinstance(hparams["advantage"], dict)
+    again = GRPOModule(
+        **{**module.hparams, "world_model": copy.deepcopy(toy_flow), "geometry_evaluator": None}
+    )
+    assert again.options == module.options  # a checkpoint's dicts build the same options
