@@ -85,7 +85,7 @@ def per_sequence(records: list[dict]) -> dict:
     for key, seqs in acc.items():
         out[key] = {}
         for index, cell in seqs.items():
-            row = {m: (sum(v) / len(v) if v else None) for m, v in ((m, cell[m]) for m in METRICS)}
+            row = {m: (sum(cell[m]) / len(cell[m]) if cell[m] else None) for m in METRICS}
             row["unreadable"] = cell["bad"] / cell["n"]
             out[key][index] = row
     return out

@@ -1,7 +1,12 @@
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 import pytest
 import torch
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 def pytest_collection_modifyitems(config, items):
@@ -20,3 +25,22 @@ def pytest_collection_modifyitems(config, items):
 def _seed_everything():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture
+def load_benchmark():
+    """``load_benchmark("grpo_step")``: the script ``benchmarks/grpo_step.py`` as a module (registered in
+    ``sys.modules`` while the test runs, as dataclasses need), so tests call the benchmark's own code."""
+    loaded = []
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"benchmarks_{name}", BENCHMARKS / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module
+        loaded.append(spec.name)
+        spec.loader.exec_module(module)
+        return module
+
+    yield load
+    for name in loaded:
+        sys.modules.pop(name, None)

@@ -1,26 +1,13 @@
 """benchmarks/grounding_paired.py: paired differences over sequences against hand-computed answers."""
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _load():
-    spec = importlib.util.spec_from_file_location(
-        "grounding_paired", ROOT / "benchmarks" / "grounding_paired.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_t_quantiles_match_the_standard_table():
-    gp = _load()
+def test_t_quantiles_match_the_standard_table(load_benchmark):
+    gp = load_benchmark("grounding_paired")
     # Student t 0.975 quantiles from a printed table (independent of the code's table and expansion)
     for df, want in [(1, 12.706), (4, 2.776), (12, 2.179), (20, 2.086), (40, 2.021), (120, 1.980)]:
         assert gp.t975(df) == pytest.approx(want, abs=1.5e-3), df
@@ -39,8 +26,8 @@ def _record(method, index, rollout, T, valid=True):
     }
 
 
-def test_paired_differences_by_hand(tmp_path):
-    gp = _load()
+def test_paired_differences_by_hand(tmp_path, load_benchmark):
+    gp = load_benchmark("grounding_paired")
     records = []
     for i, (ref, a, b) in enumerate([(2.0, 1.0, 1.0), (4.0, 3.0, 2.0), (6.0, 6.0, None)]):
         records += [_record("sft", i, 0, ref), _record("sft", i, 1, ref)]
@@ -61,8 +48,8 @@ def test_paired_differences_by_hand(tmp_path):
     assert d["R"]["mean"] == pytest.approx(0.0) and d["DTRI"]["mean"] == pytest.approx(0.0)
 
 
-def test_unknown_reference_is_a_clear_error(tmp_path):
-    gp = _load()
+def test_unknown_reference_is_a_clear_error(tmp_path, load_benchmark):
+    gp = load_benchmark("grounding_paired")
     path = tmp_path / "results.jsonl"
     path.write_text(json.dumps(_record("sft", 0, 0, 1.0)))
     with pytest.raises(SystemExit):

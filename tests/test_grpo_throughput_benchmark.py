@@ -1,21 +1,11 @@
 """benchmarks/grpo_throughput.py: the paths it builds and the figures it derives (the GPU run is its own)."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location(
-        "grpo_throughput", ROOT / "benchmarks" / "grpo_throughput.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+@pytest.fixture
+def bench(load_benchmark):
+    return load_benchmark("grpo_throughput")
 
 
 def test_paths_differ_only_in_the_fast_path_options(bench):

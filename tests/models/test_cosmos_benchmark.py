@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.util
 import json
 import os
 import subprocess
@@ -20,14 +19,9 @@ pytest.importorskip("diffusers")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("grpo_step_bench", ROOT / "benchmarks" / "grpo_step.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
+@pytest.fixture
+def bench(load_benchmark):
+    return load_benchmark("grpo_step")
 
 
 def test_flops_match_torch_flop_counter_on_tiny_cpu(bench):

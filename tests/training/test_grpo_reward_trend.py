@@ -2,25 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location(
-        "grpo_reward_trend", ROOT / "benchmarks" / "grpo_reward_trend.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_windows_match_hand_means(tmp_path):
+def test_windows_match_hand_means(tmp_path, load_benchmark):
     # 10 iterations logged out of order, a validation row without rewards, and one unreadable iteration (nan)
     lines = ["epoch,step,reward/sum/mean,reward/trans/mean,invalid_ratio,kl_ref,val/reward"]
     sums = [-10, -8, -6, -4, float("nan"), -2, -1, 0, 1, 3]
@@ -28,7 +15,7 @@ def test_windows_match_hand_means(tmp_path):
         lines.append(f"0,{step},{sums[step]},{sums[step] / 2},0.25,1e-4,")
     lines.append("0,9,,,,,-5.0")
     (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
-    t = _module().trend(str(tmp_path / "metrics.csv"))
+    t = load_benchmark("grpo_reward_trend").trend(str(tmp_path / "metrics.csv"))
     assert t["first"]["reward/sum/mean"] == -10 and t["last"]["reward/sum/mean"] == 3  # 10 % of 10 = 1
     assert t["first"]["iterations"] == 1 and t["second_half"]["iterations"] == 5
     assert t["first_half"]["reward/sum/mean"] == pytest.approx((-10 - 8 - 6 - 4) / 4)  # nan skipped
@@ -37,7 +24,7 @@ def test_windows_match_hand_means(tmp_path):
     assert t["last"]["invalid_ratio"] == 0.25 and math.isclose(t["last"]["kl_ref"], 1e-4)
 
 
-def test_log_without_training_rows_is_refused(tmp_path):
+def test_log_without_training_rows_is_refused(tmp_path, load_benchmark):
     (tmp_path / "metrics.csv").write_text("epoch,step,val/reward\n0,0,-1.0\n")
     with pytest.raises(ValueError, match="no logged training iterations"):
-        _module().trend(str(tmp_path / "metrics.csv"))
+        load_benchmark("grpo_reward_trend").trend(str(tmp_path / "metrics.csv"))
