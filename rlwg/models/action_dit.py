@@ -10,6 +10,12 @@ Conditioning follows Cosmos-Predict2's action-conditioned Video2World model:
   timestep embedding and, through a second projection, to every block's adaLN modulation;
 - dropped actions (classifier-free guidance) use a learned null embedding instead.
 Tokens are one spatial patch of one latent frame, so noise level and action stay per frame.
+
+With ``camera_rays`` the commanded pose also reaches every token: each latent pixel's viewing ray
+in camera-0 coordinates, as Pluecker coordinates ``(d, t x d)`` of the pose the actions command,
+is patchified like the video and added to the patch embedding (CameraCtrl's per-pixel camera
+conditioning). The projection starts at zero, so a model grown with rays computes what it computed
+before until training moves it.
 """
 
 from __future__ import annotations
@@ -20,10 +26,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rlwg.geometry.camera import default_intrinsics, pixel_grid
+from rlwg.geometry.se3 import actions_to_poses
 from rlwg.models.protocols import check_world_model_inputs
 
 ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
 PARAMETRISATIONS = ("velocity", "context_edm")
+# Constructor options that only add zero-initialised modules: exported weights without them load into a
+# model built with them and compute the same function (rlwg.models.load_pretrained's ``grow``).
+GROWABLE_OPTIONS = {"camera_rays": True}
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -97,6 +108,31 @@ class ActionEmbedder(nn.Module):
         if action_mask is not None:
             emb = torch.where(action_mask[:, None, None], emb, self.null.to(emb.dtype))  # (B, T', D)
         return emb, self.to_modulation(emb)  # (B, T', D), (B, T', M)
+
+
+def pluecker_rays(actions: torch.Tensor, latent_frames: int, h: int, w: int, hfov_deg: float) -> torch.Tensor:
+    """Per-pixel viewing rays of the commanded poses as Pluecker coordinates ``(B, 6, T', h, w)``.
+
+    Latent frame 0 is the context (identity pose); latent frame ``i`` takes the pose of its last pixel
+    frame, action ``i r - 1`` for ``r = (T - 1) / (T' - 1)`` pixel frames per latent frame. A pixel's
+    ray through a pinhole of horizontal field of view ``hfov_deg`` (``default_intrinsics``) has unit
+    direction ``d = R_t K^-1 (u, v, 1)`` in camera-0 coordinates and moment ``m = t_t x d``, the same
+    for every point on the ray (``X x d = m`` for ``X = t_t + s d``).
+    """
+    B, n = actions.shape[:2]
+    r = n // (latent_frames - 1)
+    R, t = actions_to_poses(actions.float()[:, r - 1 :: r])  # (B, T'-1, 3, 3), (B, T'-1, 3)
+    eye = torch.eye(3, device=actions.device).expand(B, 1, 3, 3)
+    R = torch.cat([eye, R], dim=1)  # (B, T', 3, 3)
+    t = torch.cat([t.new_zeros(B, 1, 3), t], dim=1)  # (B, T', 3)
+    K = default_intrinsics(h, w, hfov_deg).to(actions.device)
+    u, v = pixel_grid(h, w, device=actions.device)  # (h, w)
+    d_cam = torch.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], torch.ones_like(u)], dim=-1)
+    d_cam = F.normalize(d_cam.reshape(h * w, 3), dim=-1)  # (hw, 3)
+    d = torch.einsum("btij,nj->btni", R, d_cam)  # (B, T', hw, 3)
+    m = torch.cross(t[:, :, None].expand_as(d), d, dim=-1)  # (B, T', hw, 3)
+    rays = torch.cat([d, m], dim=-1)  # (B, T', hw, 6)
+    return rays.permute(0, 3, 1, 2).reshape(B, 6, latent_frames, h, w)  # (B, 6, T', h, w)
 
 
 class Attention(nn.Module):
@@ -207,6 +243,8 @@ class ActionDiT(nn.Module):
         temporal_compression: int = 1,
         parametrisation: str = "velocity",
         residual_std: float = 0.5,
+        camera_rays: bool = False,
+        ray_hfov_deg: float = 70.0,
     ):
         super().__init__()
         # The constructor arguments, so that exported weights can rebuild the model (pretrained.py).
@@ -214,7 +252,8 @@ class ActionDiT(nn.Module):
             latent_channels=latent_channels, patch_size=patch_size, dim=dim, depth=depth, heads=heads,
             mlp_ratio=mlp_ratio, attention=attention, adaln_rank=adaln_rank, action_dim=action_dim,
             spatial_compression=spatial_compression, temporal_compression=temporal_compression,
-            parametrisation=parametrisation, residual_std=residual_std,
+            parametrisation=parametrisation, residual_std=residual_std, camera_rays=camera_rays,
+            ray_hfov_deg=ray_hfov_deg,
         )  # fmt: skip
         if attention not in ATTENTION_AXES:
             raise ValueError(f"attention must be one of {sorted(ATTENTION_AXES)}, got {attention!r}")
@@ -222,6 +261,12 @@ class ActionDiT(nn.Module):
             raise ValueError(f"parametrisation must be one of {PARAMETRISATIONS}, got {parametrisation!r}")
         if not residual_std > 0:
             raise ValueError(f"residual_std must be > 0, got {residual_std}")
+        if not isinstance(camera_rays, bool):
+            raise ValueError(f"camera_rays must be true or false, got {camera_rays!r}")
+        if not 0 < ray_hfov_deg < 180:
+            raise ValueError(f"ray_hfov_deg must be > 0 and < 180 (degrees), got {ray_hfov_deg}")
+        self.camera_rays = camera_rays
+        self.ray_hfov_deg = float(ray_hfov_deg)
         self.parametrisation = parametrisation
         self.residual_std = float(residual_std)
         self.latent_channels = latent_channels
@@ -233,6 +278,8 @@ class ActionDiT(nn.Module):
         axes = ATTENTION_AXES[attention]
         # +1 input channel: the frame-replacement mask (1 on context frames), as Cosmos' condition mask.
         self.patch_embed = nn.Linear((latent_channels + 1) * patch_size**2, dim)
+        # 6 Pluecker channels per latent pixel, patchified like the video
+        self.ray_embed = nn.Linear(6 * patch_size**2, dim) if camera_rays else None
         self.t_embedder = TimestepEmbedder(dim)
         self.blocks = nn.ModuleList(
             ActionDiTBlock(dim, heads, mlp_ratio, axes, adaln_rank) for _ in range(depth)
@@ -244,7 +291,8 @@ class ActionDiT(nn.Module):
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
-        """DiT's init; every residual branch, the action modulation and the output start at zero.
+        """DiT's init; every residual branch, the action modulation, the ray embedding and the output
+        start at zero.
 
         With adaLN-Zero each block starts as the identity and the model predicts v = 0, so training
         begins from a stable function and the action pathway grows from nothing.
@@ -260,6 +308,7 @@ class ActionDiT(nn.Module):
         zero = [block.adaLN_modulation[-1] for block in self.blocks]
         zero += [self.final_layer.adaLN_modulation[-1], self.final_layer.linear]
         zero += [self.action_embedder.to_modulation[-1]]
+        zero += [self.ray_embed] if self.ray_embed is not None else []
         for linear in zero:
             nn.init.zeros_(linear.weight)
             nn.init.zeros_(linear.bias)
@@ -333,6 +382,12 @@ class ActionDiT(nn.Module):
         tokens = self.patch_embed(self.patchify(x).to(self.patch_embed.weight.dtype))  # (B, T', N, D)
         pos = sincos_position_3d(Tl, h // p, w // p, self.dim, device=x.device)  # (T', N, D)
         tokens = tokens + pos.to(tokens.dtype)  # (B, T', N, D)
+        if self.ray_embed is not None:
+            rays = pluecker_rays(actions, Tl, h, w, self.ray_hfov_deg)  # (B, 6, T', h, w)
+            ray_tokens = self.ray_embed(self.patchify(rays).to(tokens.dtype))  # (B, T', N, D)
+            if action_mask is not None:  # dropped actions drop their rays too
+                ray_tokens = ray_tokens * action_mask[:, None, None, None].to(tokens.dtype)
+            tokens = tokens + ray_tokens  # (B, T', N, D)
         a, a_mod = self.action_embedder(actions, Tl, action_mask)  # (B, T', D), (B, T', M)
         c = self.t_embedder(sigma) + a  # (B, T', D)
         for block in self.blocks:

@@ -15,7 +15,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from rlwg.files import atomic_file, atomic_write_text, load_safetensors, read_json
-from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT
+from rlwg.models.action_dit import ACTIONDIT_PRESETS, GROWABLE_OPTIONS, ActionDiT
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 ARCHITECTURES = {"ActionDiT": ActionDiT}
@@ -83,14 +83,38 @@ def read_pretrained_config(name_or_path: str | Path = "sft_default") -> dict:
 
 
 def load_pretrained(
-    name_or_path: str | Path = "sft_default", *, device: str | torch.device = "cpu", dtype=torch.float32
+    name_or_path: str | Path = "sft_default",
+    *,
+    device: str | torch.device = "cpu",
+    dtype=torch.float32,
+    grow: dict | None = None,
 ) -> nn.Module:
-    """The world model of a shipped name (``"sft_default"``) or an exported path, in eval mode."""
+    """The world model of a shipped name (``"sft_default"``) or an exported path, in eval mode.
+
+    ``grow`` turns on constructor options that only add zero-initialised modules (``GROWABLE_OPTIONS``,
+    e.g. ``{"camera_rays": True}``): the saved weights load into the larger model, which computes the
+    same function as the saved one until it is trained.
+    """
     weights, config_path = _resolve(name_or_path)
     config = read_pretrained_config(name_or_path)
-    model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
+    grow = dict(grow or {})
+    bad = {k: v for k, v in grow.items() if GROWABLE_OPTIONS.get(k, object()) != v}
+    if bad:
+        raise ValueError(
+            f"grow={bad} is not an option that only adds modules; growable options: {GROWABLE_OPTIONS}"
+        )
+    kwargs = {**config["model_kwargs"], **grow}
+    model = ARCHITECTURES[config["architecture"]](**kwargs)
+    new = [k for k in grow if config["model_kwargs"].get(k) != grow[k]]
+    state = {k: v.to(dtype) for k, v in load_safetensors(weights).items()}
     try:
-        model.load_state_dict({k: v.to(dtype) for k, v in load_safetensors(weights).items()})
+        missing, unexpected = model.load_state_dict(state, strict=not new)
     except RuntimeError as err:  # missing / unexpected keys or shapes: the pair does not belong together
         raise ValueError(f"{weights} does not match the architecture in {config_path}: {err}") from err
+    added = {name.split(".", 1)[0] for name in missing}
+    if unexpected or not added <= {"ray_embed"}:
+        raise ValueError(
+            f"{weights} does not match the architecture in {config_path} grown with {grow}: "
+            f"missing {sorted(missing)}, unexpected {sorted(unexpected)}"
+        )
     return model.to(device=device, dtype=dtype).eval()

@@ -21,6 +21,7 @@ from rlwg.diffusion.rollout import CONTEXT_T, DEFAULT_SHIFT, NUM_CONTEXT_FRAMES
 from rlwg.diffusion.schedule import CPU_NUM_STEPS
 from rlwg.models import (
     ACTIONDIT_PRESETS,
+    GROWABLE_OPTIONS,
     PixelAutoencoder,
     build_world_model,
     load_pretrained,
@@ -108,8 +109,9 @@ class SFTModule(L.LightningModule):
     Args:
         world_model: a ``WorldModel``, a preset name of ``ACTIONDIT_PRESETS`` (fresh weights), or the
             name or path of exported weights to fine-tune (``rlwg.models.load_pretrained``).
-        world_model_kwargs: constructor overrides for a preset (e.g. ``parametrisation``); an
-            error for exported weights, whose architecture is fixed.
+        world_model_kwargs: constructor overrides for a preset (e.g. ``parametrisation``). For exported
+            weights only options that add zero-initialised modules (``GROWABLE_OPTIONS``, e.g.
+            ``{camera_rays: true}``) are accepted: the weights are grown into that architecture.
         autoencoder: frozen; default ``PixelAutoencoder``.
         lr, weight_decay, betas, eps: AdamW (paper defaults).
         warmup_steps: linear warm-up of the learning rate, ``min(1, (k + 1) / warmup_steps)`` at
@@ -172,14 +174,14 @@ class SFTModule(L.LightningModule):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
                 world_model = build_world_model(world_model, world_model_kwargs)
-            elif world_model_kwargs:
+            elif set(world_model_kwargs or {}) - set(GROWABLE_OPTIONS):
                 raise ValueError(
                     f"world_model_kwargs {sorted(world_model_kwargs)} only apply to a preset "
                     f"({sorted(ACTIONDIT_PRESETS)}); {world_model!r} names exported weights, whose "
-                    "architecture is fixed"
+                    f"architecture is fixed except for the options that add modules: {GROWABLE_OPTIONS}"
                 )
             else:
-                world_model = load_pretrained(world_model).train()
+                world_model = load_pretrained(world_model, grow=world_model_kwargs).train()
         self.world_model = world_model
         self.autoencoder = (autoencoder or PixelAutoencoder()).requires_grad_(False)
         self.loss_fn = FlowMatchingLoss(weighting, loss_scale, sigma_data, p_mean, p_std)

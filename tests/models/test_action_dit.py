@@ -282,3 +282,73 @@ def test_context_edm_round_trips_through_save_pretrained(tmp_path):
         torch.testing.assert_close(loaded(x, sigma, ctx, actions), model(x, sigma, ctx, actions))
     with pytest.raises(ValueError, match="parametrisation"):
         ActionDiT(parametrisation="x0")
+
+
+def test_pluecker_rays_hold_every_point_of_the_commanded_ray():
+    # Independent of the implementation: a pixel at depth z in camera t lies at X = R_t z K^-1 p + t_t in
+    # camera 0 (CONVENTIONS.md), and every point X of a Pluecker line (d, m) has X x d = m.
+    from rlwg.geometry import actions_to_poses, default_intrinsics
+    from rlwg.models.action_dit import pluecker_rays
+
+    torch.manual_seed(0)
+    B, T, h, w = 2, 13, 8, 12
+    actions = torch.randn(B, T - 1, 6, dtype=torch.float64) * 0.4
+    rays = pluecker_rays(actions, T, h, w, hfov_deg=70.0).double()  # (B, 6, T, h, w)
+    assert rays.shape == (B, 6, T, h, w)
+    d, m = rays[:, :3], rays[:, 3:]
+    assert torch.allclose(d.norm(dim=1), torch.ones(B, T, h, w, dtype=torch.float64), atol=1e-5)
+    assert m[:, :, 0].abs().max() < 1e-6  # the context camera sits at the origin
+    R, t = actions_to_poses(actions)  # (B, 12, 3, 3), (B, 12, 3)
+    K = default_intrinsics(h, w, 70.0).double()
+    for b, frame, i, j in [(0, 1, 0, 0), (1, 5, 7, 11), (0, 12, 3, 6), (1, 9, 4, 2)]:
+        z = 0.5 + 3 * torch.rand(1, dtype=torch.float64)
+        p = torch.tensor([j, i, 1.0], dtype=torch.float64)
+        X = R[b, frame - 1] @ (z * torch.linalg.solve(K, p)) + t[b, frame - 1]
+        assert torch.allclose(torch.linalg.cross(X, d[b, :, frame, i, j]), m[b, :, frame, i, j], atol=1e-5)
+        direction = (X - t[b, frame - 1]) / (X - t[b, frame - 1]).norm()
+        assert torch.allclose(direction, d[b, :, frame, i, j], atol=1e-5)
+
+
+def test_pluecker_rays_take_the_last_pose_of_each_latent_frame():
+    from rlwg.models.action_dit import pluecker_rays
+
+    actions = torch.zeros(1, 12, 6)
+    actions[0, 3::4, 0] = torch.tensor([1.0, 2.0, 3.0])  # x of pixel frames 4, 8, 12
+    rays = pluecker_rays(actions, 4, 2, 2, hfov_deg=60.0)  # 4 latent frames of 4 pixel frames
+    moments = rays[0, 3:, :, 0, 0]  # (3, 4): t x d with t = (x, 0, 0)
+    d = rays[0, :3, :, 0, 0]
+    for k, x in enumerate([0.0, 1.0, 2.0, 3.0]):
+        expected = torch.linalg.cross(torch.tensor([x, 0.0, 0.0]), d[:, k])
+        assert torch.allclose(moments[:, k], expected, atol=1e-6)
+
+
+def test_camera_rays_grow_exported_weights_without_changing_the_function(tmp_path):
+    base = _randomise(ActionDiT(patch_size=8, dim=48, depth=2, heads=2))
+    save_pretrained(base, tmp_path / "base", dtype=torch.float32)
+    grown = load_pretrained(tmp_path / "base", grow={"camera_rays": True})
+    assert grown.camera_rays and grown.config["camera_rays"] is True
+    x, sigma, ctx, actions = _inputs()
+    with torch.no_grad():
+        assert torch.equal(grown(x, sigma, ctx, actions), base(x, sigma, ctx, actions))
+        grown.ray_embed.weight.normal_(0, 0.05)
+        moved = grown(x, sigma, ctx, actions)
+        assert (moved - base(x, sigma, ctx, actions)).abs().max() > 1e-3  # the rays now act
+        # a dropped action drops its rays: the grown model's unconditional output is the base model's
+        keep = torch.tensor([True, False])
+        out = grown(x, sigma, ctx, actions, action_mask=keep)
+        ref = base(x, sigma, ctx, actions, action_mask=keep)
+        assert torch.allclose(out[1], ref[1], atol=1e-6) and not torch.allclose(out[0], ref[0], atol=1e-3)
+    save_pretrained(grown, tmp_path / "grown", dtype=torch.float32)  # the grown model round-trips
+    again = load_pretrained(tmp_path / "grown")
+    with torch.no_grad():
+        assert torch.equal(again(x, sigma, ctx, actions), moved)
+
+
+def test_grow_refuses_options_that_change_the_function(tmp_path):
+    save_pretrained(ActionDiT(patch_size=8, dim=48, depth=1, heads=2), tmp_path / "m")
+    with pytest.raises(ValueError, match="only adds modules"):
+        load_pretrained(tmp_path / "m", grow={"dim": 64})
+    with pytest.raises(ValueError, match="only adds modules"):
+        load_pretrained(tmp_path / "m", grow={"camera_rays": False})
+    with pytest.raises(ValueError, match="camera_rays must be true or false"):
+        ActionDiT(camera_rays="yes")

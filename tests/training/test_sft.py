@@ -183,3 +183,16 @@ def test_counterfactual_start_frames_are_the_seen_ones_checked_by_what_defines_t
     other = _stack(SyntheticSequenceDataset("unseen", "eval", 2, **small), 2)
     with pytest.raises(RuntimeError, match="scene seeds"):
         share_start_frames(seen, other)
+
+
+def test_sft_grows_shipped_weights_with_camera_rays_and_refuses_other_kwargs():
+    module = SFTModule(world_model="sft_default", world_model_kwargs={"camera_rays": True}, ema_decay=None)
+    shipped = load_pretrained("sft_default")
+    grown = module.world_model
+    assert grown.camera_rays and torch.count_nonzero(grown.ray_embed.weight) == 0
+    shared = {k: v for k, v in grown.state_dict().items() if not k.startswith("ray_embed.")}
+    assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in shared.items())
+    trained = [p for m in grown.trainable_modules() for p in m.parameters() if p.requires_grad]
+    assert any(p is grown.ray_embed.weight for p in trained)
+    with pytest.raises(ValueError, match="architecture is fixed except"):
+        SFTModule(world_model="sft_default", world_model_kwargs={"dim": 64})
