@@ -9,6 +9,8 @@ that repeats x_0). ``python -m rlwg.fit --config configs/sft.yaml`` runs it.
 
 from __future__ import annotations
 
+import sys
+
 import lightning as L
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
@@ -25,6 +27,7 @@ from rlwg.models import (
     PixelAutoencoder,
     build_world_model,
     load_pretrained,
+    read_pretrained_config,
     save_pretrained,
 )
 from rlwg.training.common import (
@@ -279,12 +282,39 @@ class SFTModule(L.LightningModule):
         metadata = {
             "stage": "sft",
             "global_step": int(self.global_step),
+            "total_steps": int(self.global_step) + self._source_steps(),
             "source": hp.get("world_model", type(self.world_model).__name__),
             "ema": self.ema is not None,
             "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
+            "training": self._training_record(),
         }
         weights, _ = save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
         print(f"[rlwg] exported the SFT world model to {weights} (+ .json)", flush=True)
+
+    def _source_steps(self) -> int:
+        """Optimizer steps the weights had before this fit: the ``total_steps`` (or ``global_step``) of
+        the export it started from, 0 for a fresh preset or a module passed in."""
+        source = self.hparams.get("world_model")
+        if not isinstance(source, str) or source in ACTIONDIT_PRESETS:
+            return 0
+        config = read_pretrained_config(source)
+        return int(config.get("total_steps", config.get("global_step", 0)))
+
+    def _training_record(self) -> dict:
+        """What made the export: this fit's steps, batch, distinct clips, wall clock, device and command."""
+        trainer = self.trainer
+        loader = trainer.train_dataloader
+        device = self.device
+        return {
+            "steps": int(self.global_step),
+            "batch_size": getattr(loader, "batch_size", None),
+            "train_clips": len(loader.dataset) if loader is not None else None,
+            "train_seconds": round(self.schedule_elapsed_s, 1),
+            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else device.type,
+            "precision": str(trainer.precision),
+            "world_model_kwargs": self.hparams.get("world_model_kwargs"),
+            "command": " ".join(["python -m rlwg.fit", *sys.argv[1:]]),
+        }
 
 
 def _check_options(args: dict) -> None:

@@ -1,4 +1,5 @@
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -150,6 +151,11 @@ def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path, capsys):
         and math.isfinite(float(val[-1]["val/psnr"]))
         and math.isfinite(float(val[-1]["val/psnr_copy_x0"]))
     )
+    record = json.loads(export.with_suffix(".json").read_text())
+    assert record["global_step"] == record["total_steps"] == 2  # a fresh preset: no earlier steps
+    training = record["training"]
+    assert training["steps"] == 2 and training["batch_size"] == 2 and training["train_clips"] == 4
+    assert training["device"] == "cpu" and training["train_seconds"] > 0
     exported = load_pretrained(export)
     from_ckpt = load_world_model(root / "checkpoints" / "last.ckpt")
     for a, b in zip(exported.state_dict().values(), from_ckpt.state_dict().values()):
