@@ -3,10 +3,11 @@
 One GRPO iteration is ``GRPOModule.training_step`` run by a Lightning Trainer built by ``rlwg.fit``'s own
 CLI from a shipped config (no copy of the step): sample (the SDE rollouts), evaluate (the frozen
 evaluators), rewards, update (the per-step loss, backward and AdamW), and data (the time the step waited
-for its batch). Two sizes:
+for its batch). Three sizes:
 
 - ``grounding``: ``configs/grounding.yaml`` at the grounding experiment's size, 16 contexts x G 8 = 128
   rollouts, 10 SDE steps, 60 % of them (6) trained;
+- ``grounding512``: the same with 64 contexts, 512 rollouts per update;
 - ``demo``: ``configs/grpo.yaml`` as the README's main command runs it (4 contexts x G 4, 10 steps, 3
   trained).
 
@@ -63,6 +64,11 @@ SIZES = {
     },
     "demo": {"config": "configs/grpo.yaml", "args": []},
 }
+# the size a null-control-flat update needs: 64 contexts x G 8 = 512 rollouts per update
+SIZES["grounding512"] = {
+    "config": SIZES["grounding"]["config"],
+    "args": ["--data.init_args.batch_size=64", *SIZES["grounding"]["args"][1:]],
+}
 
 PHASES = ("data", "sample", "evaluate", "rewards", "update")
 
@@ -88,7 +94,7 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
     else:
         args += ["--trainer.accelerator=gpu", "--trainer.devices=1", "--trainer.precision=bf16-mixed"]
     if path == "today":
-        group = 8 if size == "grounding" else 4
+        group = 8 if size.startswith("grounding") else 4
         args += [
             "--model.init_args.sampler.batch_size=1",
             f"--model.init_args.update.micro_batch_size={group}",

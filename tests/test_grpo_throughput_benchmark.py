@@ -16,6 +16,9 @@ def test_paths_differ_only_in_the_fast_path_options(bench):
     assert "--data.init_args.context_only=true" in fast and "--model.init_args.compile_blocks=true" in fast
     common = set(today) & set(fast)
     assert "--data.init_args.batch_size=16" in common and "--model.init_args.sampler.num_steps=10" in common
+    big = bench.cli_args("grounding512", "today", "cuda", 5, 2)  # 64 contexts x G 8, otherwise the same
+    assert "--data.init_args.batch_size=64" in big and "--data.init_args.batch_size=16" not in big
+    assert set(big) - {"--data.init_args.batch_size=64"} == set(today) - {"--data.init_args.batch_size=16"}
     cpu = bench.cli_args("demo", "fast", "cpu", 3, 0)
     assert "--model.init_args.compile_blocks=true" not in cpu and "--trainer.precision=32-true" in cpu
     with pytest.raises(ValueError, match="unknown path"):
