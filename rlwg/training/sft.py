@@ -212,6 +212,8 @@ class SFTModule(L.LightningModule):
 
     def on_train_start(self) -> None:
         self.schedule.clock.reset()  # the schedule's clock starts at this fit's first training step
+        device = self.device  # recorded now: by on_fit_end the module may be back on the CPU
+        self._train_device = torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
 
     def on_train_batch_start(self, batch, batch_idx) -> None:
         self.schedule.clock.start()
@@ -304,13 +306,12 @@ class SFTModule(L.LightningModule):
         """What made the export: this fit's steps, batch, distinct clips, wall clock, device and command."""
         trainer = self.trainer
         loader = trainer.train_dataloader
-        device = self.device
         return {
             "steps": int(self.global_step),
             "batch_size": getattr(loader, "batch_size", None),
             "train_clips": len(loader.dataset) if loader is not None else None,
             "train_seconds": round(self.schedule_elapsed_s, 1),
-            "device": torch.cuda.get_device_name(device) if device.type == "cuda" else device.type,
+            "device": getattr(self, "_train_device", None),
             "precision": str(trainer.precision),
             "world_model_kwargs": self.hparams.get("world_model_kwargs"),
             "command": " ".join(["python -m rlwg.fit", *sys.argv[1:]]),
