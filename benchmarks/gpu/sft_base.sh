@@ -2,15 +2,15 @@
 # One GPU call for the SFT base (issue "a world model worth grounding") and the throughput figure:
 #   1. benchmarks/grpo_throughput.py at the grounding size (today's path beside the fast one), while CPU
 #      renderers (niced) fill the seen/train clip cache; GPU renderers join once the benchmark is done;
-#   2. SFT variants side by side on the same clips for SFT_TIME each (VARIANTS, below), each exported
+#   2. SFT variants side by side on the same clips for the rest of the slot (VARIANTS, below), each exported
 #      fp16 and packed as soon as it ends;
 #   3. python -m rlwg.evaluate on the exports, the shipped sft_default, copy-x0 and the oracle: seen and
 #      counterfactual, EVAL_SEQ held-out sequences x 4 rollouts, 10 SDE steps, the same seed for all.
 # Run from the repo root on the device machine with $OUT set and .whl carried:
-#   SLOT_S=560 bash benchmarks/gpu/sft_base.sh
+#   SLOT_S=550 bash benchmarks/gpu/sft_base.sh
 # Variants (name:init:lr:rays): init is a shipped name or an export carried in the tree; rays=1 grows the
 # weights with camera_rays (rlwg.models.ActionDiT). CPU smoke run (about 3 minutes on 2 cores):
-#   OUT=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu THROUGHPUT=0 SFT_TIME=00:00:00:30 \
+#   OUT=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu THROUGHPUT=0 SFT_S=40 SFT_WORKERS=1 \
 #     RENDER_S=15 CPU_RENDERERS=2 GPU_RENDERERS=0 BATCH=4 EVAL_SEQ=2 EVAL_DEVICE=cpu VARIANTS="R:sft_default:1.5e-4:1" \
 #     bash benchmarks/gpu/sft_base.sh
 set -u
@@ -23,17 +23,19 @@ T0=$(date +%s)
 SLOT_S=${SLOT_S:-560}
 THROUGHPUT=${THROUGHPUT:-1}
 TP_TIMEOUT=${TP_TIMEOUT:-170}
-RENDER_S=${RENDER_S:-200}          # CPU renderers' budget from the start; GPU renderers fill the rest of it
+RENDER_S=${RENDER_S:-150}          # CPU renderers' budget from the start; GPU renderers fill the rest of it
 CPU_RENDERERS=${CPU_RENDERERS:-10}
 GPU_RENDERERS=${GPU_RENDERERS:-3}
-SFT_TIME=${SFT_TIME:-00:00:04:10}
+EVAL_S=${EVAL_S:-90}               # kept for the evaluation at the end; SFT gets what is left after the renders
+SFT_WORKERS=${SFT_WORKERS:-6}      # loader workers per SFT run (clips are read from the cache, not preloaded:
+                                   # preloading 14509 clips in three runs had not finished after 2 minutes)
 ACCEL=${ACCEL:-gpu}
 PREC=${PREC:-bf16-mixed}
 RDEV=${RDEV:-cuda}
 BATCH=${BATCH:-256}
 EVAL_SEQ=${EVAL_SEQ:-48}
 EVAL_DEVICE=${EVAL_DEVICE:-cuda}
-VARIANTS=${VARIANTS:-"B:sft_default:1.5e-4:0 R:sft_default:1.5e-4:1 R3:sft_default:3e-4:1"}
+VARIANTS=${VARIANTS:-"B:sft_default:3e-4:0 R:sft_default:3e-4:1"}
 CACHE=${CACHE:-/tmp/cache}
 mkdir -p $OUT/logs
 elapsed() { echo $(( $(date +%s) - T0 )); }
@@ -52,7 +54,7 @@ if [ "$THROUGHPUT" = 1 ]; then
     --iters 3 --warmup 2 --workers 2 --out $OUT/logs/grpo_throughput_cuda.json > $OUT/logs/throughput.log 2>&1
   echo "[sft_base] throughput benchmark rc $? after $(elapsed) s"; tail -n 14 $OUT/logs/throughput.log
 fi
-left=$(( RENDER_S - $(elapsed) ))
+left=$(( RENDER_S - $(elapsed) - 15 ))  # a GPU renderer's start and last clip take about 15 s
 for (( j = 0; j < GPU_RENDERERS; j++ )); do
   [ $left -gt 5 ] || break
   python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $left --device $RDEV \
@@ -64,9 +66,13 @@ wait "${R[@]}"
 N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count)
 echo "[sft_base] $N contiguous clips cached after $(elapsed) s" | tee -a $OUT/logs/render.log
 
-# 2. the SFT variants side by side
-IFS=: read -r _d _h _m _s <<< "$SFT_TIME"
-SCHED_S=$(( 10#$_h * 3600 + 10#$_m * 60 + 10#$_s - 20 ))
+# 2. the SFT variants side by side, for what the slot leaves after the renders, the runs' start (about 25 s),
+# their export and the evaluation: a run stopped by the call's limit would bring nothing back
+SFT_S=${SFT_S:-$(( SLOT_S - $(elapsed) - 40 - EVAL_S ))}
+[ "$SFT_S" -gt 30 ] || { echo "[sft_base] only $SFT_S s left for SFT: stopped"; exit 1; }
+SFT_TIME=$(printf "00:00:%02d:%02d" $(( SFT_S / 60 )) $(( SFT_S % 60 )))
+SCHED_S=$(( SFT_S - 10 ))
+echo "[sft_base] SFT for $SFT_TIME" | tee -a $OUT/logs/render.log
 sft() {  # name init lr rays
   local name=$1 init=$2 lr=$3 rays=$4 grow=null
   [ "$rays" = 1 ] && grow='{"camera_rays": true}'
@@ -75,10 +81,10 @@ sft() {  # name init lr rays
     --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
     --trainer.val_check_interval 500 --trainer.enable_progress_bar false \
     --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
-    --data.init_args.num_train $N --data.init_args.preload true --data.init_args.batch_size $BATCH \
-    --data.init_args.num_workers 2 --data.init_args.cache_dir $CACHE \
+    --data.init_args.num_train $N --data.init_args.batch_size $BATCH \
+    --data.init_args.num_workers $SFT_WORKERS --data.init_args.cache_dir $CACHE \
     --model.init_args.world_model $init --model.init_args.world_model_kwargs "$grow" --model.init_args.sigma_data 0.5 \
-    --model.init_args.lr $lr --model.init_args.warmup_steps 200 --model.init_args.val_num_rollouts 8 \
+    --model.init_args.lr $lr --model.init_args.warmup_steps 100 --model.init_args.val_num_rollouts 8 \
     --model.init_args.lr_schedule cosine --model.init_args.schedule_seconds $SCHED_S \
     --model.init_args.export_path $OUT/sft_$name/sft_$name > $OUT/logs/sft_$name.log 2>&1
   echo "[sft_base] SFT $name rc $? after $(elapsed) s"
@@ -95,7 +101,7 @@ done
 wait "${S[@]}"
 
 # 3. the evaluation, bounded by what is left of the slot
-left=$(( SLOT_S - $(elapsed) - 15 ))
+left=$(( SLOT_S - $(elapsed) - 10 ))
 echo "[sft_base] evaluation with $left s left"
 timeout $left python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
   --regimes seen counterfactual --num-sequences $EVAL_SEQ --rollouts 4 --steps 10 --eta 1 --batch-size 16 \
