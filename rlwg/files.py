@@ -10,6 +10,7 @@ rlwg calls it on its destination folder before writing.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import re
 import shutil
@@ -108,6 +109,10 @@ def atomic_folder(destination: str | os.PathLike) -> Iterator[Path]:
     block ends. An existing ``dest`` is moved aside first and deleted after the swap, so at every
     instant ``dest`` is the old folder, absent, or the new one, never a half-written mix."""
     dest = Path(destination)
+    if dest.exists() and not dest.is_dir():
+        raise NotADirectoryError(
+            f"{dest} is a file, not a folder: a folder write would replace it; remove it or give another path"
+        )
     dest.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(dest.parent)
     tmp = temp_path(dest)
@@ -127,8 +132,20 @@ def atomic_folder(destination: str | os.PathLike) -> Iterator[Path]:
     _fsync_dir(dest.parent)
 
 
-def load_safetensors(path: str | os.PathLike) -> dict:
-    """The tensors of a ``.safetensors`` file; a missing, truncated or corrupt file raises naming it."""
+def sha256_file(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_safetensors(path: str | os.PathLike, *, sha256: str | None = None, recorded_in=None) -> dict:
+    """The tensors of a ``.safetensors`` file; a missing, truncated or corrupt file raises naming it.
+
+    ``sha256``: the digest recorded when the file was written (``recorded_in`` names where, for the
+    message); a file whose bytes differ is refused."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -136,16 +153,53 @@ def load_safetensors(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
     try:
-        return load_file(str(path))
+        tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as err:
         raise ValueError(
             f"{path} is not a readable .safetensors file ({err}); it is truncated or corrupt "
             "(an interrupted copy or export?): export or download it again"
         ) from err
+    if sha256 is not None and sha256_file(path) != sha256:
+        where = f" in {recorded_in}" if recorded_in else ""
+        raise ValueError(
+            f"{path} is damaged or was replaced: its SHA-256 is not the one recorded{where} when it was "
+            "written (a bad copy, a disk fault, or weights of another export); export or download it again"
+        )
+    return tensors
+
+
+# (resolved path, size, mtime) of the torch files whose CRC-32s this process has checked
+_CHECKED: set[tuple[str, int, int]] = set()
+
+
+def check_zip_crc(path: str | os.PathLike, *, remedy: str = "write or download it again") -> None:
+    """Raise, naming ``path`` and the damaged entry, unless every entry of the zip archive ``path`` (what
+    ``torch.save`` writes) has the CRC-32 recorded when it was written. ``torch.load`` does not check
+    them, so flipped bytes would load as other numbers. A file that is not a zip archive is left to its
+    loader; a file checked once by this process, unchanged since, is not read again."""
+    import zipfile
+
+    path = Path(path)
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if key in _CHECKED or not zipfile.is_zipfile(path):
+        return
+    try:
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                with archive.open(info) as entry:
+                    while entry.read(1 << 24):
+                        pass
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError) as err:
+        raise ValueError(
+            f"{path} is damaged: {err} (its bytes are not the ones written; a bad copy or disk): {remedy}"
+        ) from err
+    _CHECKED.add(key)
 
 
 def load_torch(path: str | os.PathLike, *, remedy: str = "write or download it again", **kwargs):
-    """``torch.load(path, **kwargs)``; a missing, truncated or corrupt file raises naming it + ``remedy``."""
+    """``torch.load(path, **kwargs)`` after :func:`check_zip_crc`; a missing, truncated, corrupt or
+    damaged file raises naming it + ``remedy``."""
     import pickle
     import zipfile
 
@@ -154,6 +208,7 @@ def load_torch(path: str | os.PathLike, *, remedy: str = "write or download it a
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
+    check_zip_crc(path, remedy=remedy)
     try:
         return torch.load(path, **kwargs)
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, pickle.UnpicklingError) as err:

@@ -6,7 +6,9 @@ Layout, one folder per sequence::
     <sequence>/
       meta.json     {"format": "rlwg-sequence", "version": 1, "num_frames": N, "height": H, "width": W,
                      "frames": "png" | "mp4" | "npz", "pose_frame": "first" | "world",
-                     "fps": float (optional), "source": str (optional), ...free-form keys}
+                     "fps": float > 0 (optional), "split": lower-case str (optional),
+                     "metric_scale": bool (optional), "sha256": {file: SHA-256} (written by
+                     write_sequence), "source": str (optional), ...free-form keys}
       frames/       000000.png ... (N images, RGB)            if "frames" == "png"
       frames.mp4    N frames                                   if "frames" == "mp4" (lossy)
       frames.npz    key "frames": (N, H, W, 3) uint8           if "frames" == "npz"
@@ -20,10 +22,12 @@ yield NaN depth maps (invalid everywhere).
 
 ``write_sequence`` checks everything it is given before it writes a byte, and writes the folder
 atomically (a temp folder beside it, renamed into place), so a failed or killed write leaves the
-previous folder or none. Reading checks the same rules and names the file at fault.
+previous folder or none; meta.json records the SHA-256 of every other file it wrote, which
+:func:`sequence_damage` checks. Reading checks the same rules and names the file and the field at fault.
 """
 
 import json
+import math
 import zipfile
 import zlib
 from pathlib import Path
@@ -35,7 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from rlwg.files import atomic_folder
+from rlwg.files import atomic_folder, sha256_file
 from rlwg.geometry import compose, invert, poses_to_actions
 
 FORMAT, VERSION = "rlwg-sequence", 1
@@ -80,7 +84,7 @@ def write_sequence(
     timestamps = _as_float64(timestamps, "timestamps")
     if depth is not None:
         depth = _as_float64(depth, "depth").astype(np.float32)
-    _check_poses(R, t, K, timestamps, N, "arguments")
+    _check_poses(R, t, K, timestamps, N, "arguments", size=(H, W))
     info = _check_write_arguments(Path(folder), N, H, W, depth, fps, meta)
     info |= {"frames": frames_format, "pose_frame": pose_frame}
     with atomic_folder(folder) as tmp:
@@ -110,7 +114,37 @@ def _write_files(folder: Path, images, R, t, K, timestamps, depth, fps, frames_f
     np.savez(folder / "poses.npz", R=R, t=t, K=K, timestamps=timestamps)
     if depth is not None:
         np.savez_compressed(folder / "depth.npz", depth=depth)
+    info = info | {"sha256": _file_hashes(folder)}
     (folder / "meta.json").write_text(json.dumps(info, indent=2))
+
+
+def _file_hashes(folder: Path) -> dict[str, str]:
+    """``{relative path: SHA-256}`` of every file in ``folder`` but meta.json."""
+    files = sorted(p for p in folder.rglob("*") if p.is_file() and p.name != "meta.json")
+    return {p.relative_to(folder).as_posix(): sha256_file(p) for p in files}
+
+
+def sequence_damage(folder: str | Path) -> str | None:
+    """What is wrong with a written sequence folder, or ``None`` when every file ``write_sequence``
+    wrote is there with the SHA-256 that meta.json records (and nothing else is)."""
+    folder = Path(folder)
+    try:
+        meta = _read_meta(folder / "meta.json")
+    except SequenceFormatError as err:
+        return str(err)
+    recorded = meta.get("sha256")
+    if not isinstance(recorded, dict) or not recorded:
+        return f"{folder / 'meta.json'}: no 'sha256' record of the folder's files"
+    found = _file_hashes(folder)
+    for name, digest in sorted(recorded.items()):
+        if name not in found:
+            return f"{folder / name} is missing"
+        if found[name] != digest:
+            return f"{folder / name} differs from the SHA-256 recorded in meta.json"
+    extra = sorted(set(found) - set(recorded))
+    if extra:
+        return f"{folder / extra[0]} was not written with the sequence"
+    return None
 
 
 def _to_uint8_hwc(frames) -> np.ndarray:
@@ -129,7 +163,17 @@ def _to_uint8_hwc(frames) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- validation
 # The rules a sequence obeys, shared by write_sequence (before anything is written) and the reader.
 
-RESERVED_META = ("format", "version", "num_frames", "height", "width", "frames", "pose_frame", "fps")
+RESERVED_META = (
+    "format",
+    "version",
+    "num_frames",
+    "height",
+    "width",
+    "frames",
+    "pose_frame",
+    "fps",
+    "sha256",
+)
 
 
 def _as_float64(x, name: str) -> np.ndarray:
@@ -148,9 +192,11 @@ def _first_bad(mask: np.ndarray) -> int:
     return int(np.flatnonzero(mask.reshape(len(mask), -1).any(axis=1))[0])
 
 
-def _check_poses(R, t, K, timestamps, N: int, where) -> None:
-    """R proper rotations, t and K finite, K ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``,
-    timestamps finite and strictly increasing; raises naming ``where`` and the first frame at fault."""
+def _check_poses(R, t, K, timestamps, N: int, where, *, size: tuple[int, int]) -> None:
+    """R proper rotations, t and K finite, K ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with ``fx, fy > 0``
+    and the principal point inside the ``size = (H, W)`` frame (``-0.5 <= cx <= W - 0.5``, the same for
+    ``cy``), timestamps finite and strictly increasing; raises naming ``where`` and the first frame at
+    fault."""
     if R.shape != (N, 3, 3) or t.shape != (N, 3):
         raise SequenceFormatError(
             f"{where}: R must be ({N}, 3, 3) and t ({N}, 3), got {R.shape} and {t.shape}"
@@ -173,6 +219,15 @@ def _check_poses(R, t, K, timestamps, N: int, where) -> None:
     form = np.abs(Ks[:, [0, 1, 2, 2, 2], [1, 0, 0, 1, 2]] - np.array([0, 0, 0, 0, 1])).max()
     if form > 1e-6:
         raise SequenceFormatError(f"{where}: K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
+    H, W = size
+    for axis, name, extent in ((0, "cx", W), (1, "cy", H)):
+        c = Ks[:, axis, 2]
+        outside = (c < -0.5) | (c > extent - 0.5)
+        if outside.any():
+            raise SequenceFormatError(
+                f"{where}: K's principal point {name} = {c[outside][0]:g} lies outside the "
+                f"{W} x {H} frames (-0.5 .. {extent - 0.5:g}): K is for other frames"
+            )
     if timestamps.shape != (N,) or not np.isfinite(timestamps).all() or (np.diff(timestamps) <= 0).any():
         raise SequenceFormatError(f"{where}: timestamps must be ({N},), finite and strictly increasing")
 
@@ -224,39 +279,74 @@ def _meta_size(meta: dict, key: str, meta_path: Path) -> int:
     return value
 
 
+def _read_meta(meta_path: Path) -> dict:
+    """meta.json as a dict with its typed fields checked; every error names the file and the field."""
+    if not meta_path.is_file():
+        raise SequenceFormatError(
+            f"{meta_path.parent}: missing meta.json (see rlwg.data.sequences for the layout)"
+        )
+    try:
+        meta = json.loads(meta_path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise SequenceFormatError(f"{meta_path}: not UTF-8 text ({err})") from err
+    except json.JSONDecodeError as err:
+        raise SequenceFormatError(f"{meta_path}: not valid JSON ({err})") from err
+    if not isinstance(meta, dict):
+        raise SequenceFormatError(f"{meta_path}: must hold a JSON object, got {type(meta).__name__}")
+    missing = {"format", "num_frames", "height", "width", "frames", "pose_frame"} - set(meta)
+    if missing:
+        raise SequenceFormatError(f"{meta_path}: missing keys {sorted(missing)}")
+    version = meta.get("version", VERSION)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise SequenceFormatError(f"{meta_path}: 'version' must be an integer, got {version!r}")
+    if meta["format"] != FORMAT or version > VERSION:
+        raise SequenceFormatError(f"{meta_path}: format must be {FORMAT!r} version <= {VERSION}")
+    if meta["frames"] not in FRAME_FORMATS or meta["pose_frame"] not in POSE_FRAMES:
+        raise SequenceFormatError(
+            f"{meta_path}: 'frames' must be one of {FRAME_FORMATS} and 'pose_frame' one of {POSE_FRAMES}"
+        )
+    fps = meta.get("fps")
+    if fps is not None and (
+        isinstance(fps, bool) or not isinstance(fps, (int, float)) or not (math.isfinite(fps) and fps > 0)
+    ):
+        raise SequenceFormatError(f"{meta_path}: 'fps' must be a number > 0 (frames per second), got {fps!r}")
+    split = meta.get("split")
+    if split is not None and (not isinstance(split, str) or not split or split != split.strip().lower()):
+        raise SequenceFormatError(
+            f"{meta_path}: 'split' must be a lower-case name such as 'train' or 'eval', got {split!r}"
+        )
+    if "metric_scale" in meta and not isinstance(meta["metric_scale"], bool):
+        raise SequenceFormatError(
+            f"{meta_path}: 'metric_scale' must be true or false, got {meta['metric_scale']!r}"
+        )
+    return meta
+
+
 class _SequenceFolder:
     """One validated sequence folder; frames are decoded on demand."""
 
     def __init__(self, folder: Path):
         self.folder = folder
         meta_path = folder / "meta.json"
-        if not meta_path.is_file():
-            raise SequenceFormatError(f"{folder}: missing meta.json (see rlwg.data.sequences for the layout)")
-        try:
-            self.meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as err:
-            raise SequenceFormatError(f"{meta_path}: not valid JSON ({err})") from err
-        missing = {"format", "num_frames", "height", "width", "frames", "pose_frame"} - set(self.meta)
-        if missing:
-            raise SequenceFormatError(f"{meta_path}: missing keys {sorted(missing)}")
-        if self.meta["format"] != FORMAT or self.meta.get("version", VERSION) > VERSION:
-            raise SequenceFormatError(f"{meta_path}: format must be {FORMAT!r} version <= {VERSION}")
-        if self.meta["frames"] not in FRAME_FORMATS or self.meta["pose_frame"] not in POSE_FRAMES:
-            raise SequenceFormatError(
-                f"{meta_path}: 'frames' must be one of {FRAME_FORMATS} and 'pose_frame' one of {POSE_FRAMES}"
-            )
+        self.meta = _read_meta(meta_path)
         sizes = ("num_frames", "height", "width")
         self.N, self.H, self.W = (_meta_size(self.meta, k, meta_path) for k in sizes)
         poses_path = folder / "poses.npz"
         if not poses_path.is_file():
             raise SequenceFormatError(f"{folder}: missing poses.npz (R, t, K, timestamps)")
         poses = _read_npz(poses_path, ("R", "t", "K"), optional=("timestamps",))
-        self.R, self.t, self.K = (poses[k].astype(np.float64) for k in ("R", "t", "K"))
         fps = self.meta.get("fps") or 1.0
-        self.timestamps = (
-            poses["timestamps"].astype(np.float64) if "timestamps" in poses else np.arange(self.N) / fps
+        if "timestamps" not in poses:
+            poses["timestamps"] = np.arange(self.N) / fps
+        for key, value in poses.items():
+            if value.dtype.kind not in "biuf":
+                raise SequenceFormatError(
+                    f"{poses_path}: {key!r} must be numbers, got an array of {value.dtype}"
+                )
+        self.R, self.t, self.K, self.timestamps = (
+            poses[k].astype(np.float64) for k in ("R", "t", "K", "timestamps")
         )
-        _check_poses(self.R, self.t, self.K, self.timestamps, self.N, poses_path)
+        _check_poses(self.R, self.t, self.K, self.timestamps, self.N, poses_path, size=(self.H, self.W))
         self.frame_source = {
             "png": folder / "frames",
             "mp4": folder / "frames.mp4",
@@ -370,6 +460,13 @@ class SequenceFolderDataset(Dataset):
             raise ValueError("give both height and width to resize, or neither")
         folders = [Path(p) for p in root] if isinstance(root, list) else self._discover(Path(root))
         self.sequences = _select_split([_SequenceFolder(f) for f in folders], split, root)
+        sizes = {(s.H, s.W): s.folder for s in self.sequences}
+        if height is None and len(sizes) > 1:
+            (a, fa), (b, fb) = list(sizes.items())[:2]
+            raise SequenceFormatError(
+                f"{fa} has {a[1]} x {a[0]} frames but {fb} {b[1]} x {b[0]}: a batch needs one size; "
+                "pass height and width to resize them all"
+            )
         self.num_frames, self.frame_step = num_frames, frame_step
         self.window_step = window_step or (num_frames - 1) * frame_step
         self.size = (height, width) if height is not None else None

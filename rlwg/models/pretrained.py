@@ -1,8 +1,10 @@
 """Shipped world-model weights: ``safetensors`` for the tensors, a JSON beside it for the architecture.
 
 ``rlwg/weights/<name>.safetensors`` holds the (EMA) weights, stored in half precision to keep the
-package small; ``<name>.json`` holds ``{"architecture", "model_kwargs", "dtype", ...}`` plus
-whatever the exporter recorded (preset, sampling defaults, training command, metrics).
+package small; ``<name>.json`` holds ``{"architecture", "model_kwargs", "dtype", "weights_sha256", ...}``
+plus whatever the exporter recorded (preset, sampling defaults, training command, metrics).
+``weights_sha256`` is the SHA-256 of the ``.safetensors`` file: a loader refuses weights whose bytes
+differ (a damaged copy, or the weights of another export beside this ``.json``).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from rlwg.files import atomic_file, atomic_write_text, load_safetensors, read_json
+from rlwg.files import atomic_file, atomic_write_text, load_safetensors, read_json, sha256_file
 from rlwg.models.action_dit import ACTIONDIT_PRESETS, ActionDiT
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -49,7 +51,8 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, Path]:
 def save_pretrained(
     model: nn.Module, path: str | Path, *, metadata: dict | None = None, dtype: torch.dtype = torch.float16
 ) -> tuple[Path, Path]:
-    """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json``; returns both paths.
+    """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json`` (with the weights'
+    ``weights_sha256``); returns both paths.
 
     Each file is written to a temp beside it and renamed into place (``rlwg.files``), the weights
     first: an interrupted export leaves the previous pair, or no pair, never a truncated file.
@@ -61,10 +64,11 @@ def save_pretrained(
     tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in model.state_dict().items()}
     config = {"architecture": name, "model_kwargs": model.config, "dtype": str(dtype).removeprefix("torch.")}
     config.update(metadata or {})
-    text = json.dumps(config, indent=2, sort_keys=True) + "\n"  # fails here, before any file, if not JSON
+    json.dumps(config)  # fails here, before any file, if not JSON
     with atomic_file(stem.with_suffix(".safetensors")) as tmp:
         save_file(tensors, str(tmp))
-    atomic_write_text(stem.with_suffix(".json"), text)
+        config["weights_sha256"] = sha256_file(tmp)
+    atomic_write_text(stem.with_suffix(".json"), json.dumps(config, indent=2, sort_keys=True) + "\n")
     return stem.with_suffix(".safetensors"), stem.with_suffix(".json")
 
 
@@ -90,7 +94,8 @@ def load_pretrained(
     config = read_pretrained_config(name_or_path)
     model = ARCHITECTURES[config["architecture"]](**config["model_kwargs"])
     try:
-        model.load_state_dict({k: v.to(dtype) for k, v in load_safetensors(weights).items()})
+        state = load_safetensors(weights, sha256=config.get("weights_sha256"), recorded_in=config_path)
+        model.load_state_dict({k: v.to(dtype) for k, v in state.items()})
     except RuntimeError as err:  # missing / unexpected keys or shapes: the pair does not belong together
         raise ValueError(f"{weights} does not match the architecture in {config_path}: {err}") from err
     return model.to(device=device, dtype=dtype).eval()

@@ -4,6 +4,8 @@ honoured.
 - :class:`AtomicCheckpointIO` writes each checkpoint to a temp file beside it and renames it into place
   (``rlwg.files``), so a kill mid-write leaves the previous checkpoint intact and no temp elsewhere
   (Lightning's default stages the bytes in ``$TMPDIR``); loading names the file when it is unreadable.
+  Each entry of the archive carries the CRC-32 of its bytes, written with it and checked before a
+  resume or a load reads it (:func:`rlwg.files.check_zip_crc`): a damaged checkpoint is refused.
 - :class:`ResumeGuard` installs that IO, deletes the temps a killed run left in the checkpoint folders,
   rewrites every ``ModelCheckpoint``'s ``last.ckpt`` after each ``every_n_steps`` training steps whatever
   its ``monitor``, and again after each validation (Lightning refreshes it only with a top-k save, so a
@@ -46,17 +48,24 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
         if storage_options is not None:
             raise TypeError(f"{type(self).__name__} takes no storage_options, got {storage_options!r}")
-        with atomic_file(path) as tmp:
-            torch.save(checkpoint, tmp)
+        crc = torch.serialization.get_crc32_options()
+        torch.serialization.set_crc32_options(True)  # the content check of every load needs them
+        try:
+            with atomic_file(path) as tmp:
+                torch.save(checkpoint, tmp)
+        finally:
+            torch.serialization.set_crc32_options(crc)
 
     def load_checkpoint(self, path, map_location=lambda storage, loc: storage, weights_only=None) -> dict:
         return load_torch(path, remedy=RESUME_REMEDY, map_location=map_location, weights_only=weights_only)
 
 
 def check_resume_checkpoint(path: str | os.PathLike, module: LightningModule) -> None:
-    """Raise, naming ``path``, unless it is a readable Lightning checkpoint whose weights fit ``module``.
+    """Raise, naming ``path``, unless it is a readable, undamaged Lightning checkpoint whose weights fit
+    ``module``.
 
-    Reads the file memory-mapped (cheap), before the trainer writes anything for the resumed run. A folder
+    Checks every entry's CRC-32 (one read of the file), then reads it memory-mapped, before the trainer
+    writes anything for the resumed run. A folder
     (a distributed checkpoint of ``ModelParallelStrategy``) is left to Lightning's own checks.
     """
     if Path(path).is_dir():

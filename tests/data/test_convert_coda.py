@@ -110,7 +110,7 @@ def _break(root: Path, what: str) -> str:
         return r"timestamps/3.txt: no frame timestamp lies within 0.05 s of a pose of .*dense/3.txt"
     if what == "unreadable_image":
         (root / "2d_rect" / "cam0" / "3" / "2d_rect_cam0_3_20.jpg").write_bytes(b"\xff\xd8 truncated")
-        return r"2d_rect_cam0_3_20.jpg: unreadable image"
+        return r"2d_rect_cam0_3_20.jpg: truncated JPEG \(no end-of-image marker\)"
     if what == "missing_calibration":
         (calib / "calib_cam0_intrinsics.yaml").unlink()
         return r"calib_cam0_intrinsics.yaml: calibration file is missing"
@@ -163,5 +163,5 @@ def test_interrupted_conversion_resumes_to_the_same_manifest(coda, tmp_path, mon
     assert len(calls) == 2  # the finished sequence was not rewritten
     assert manifest == reference
     assert list((out / ".partial").iterdir()) == []
-    with pytest.raises(SystemExit, match=r"other settings .*'seed': \(0, 5\)"):
+    with pytest.raises(SystemExit, match=r"other options or inputs \(before -> now: --seed: 0 -> 5\); use the"):
         _convert(root, out, "--seed", "5")

@@ -89,7 +89,7 @@ def test_spot_bag_without_camera_info_needs_intrinsics(tmp_path):
         ),
         (
             dict(broken_image=5),
-            r"/camera/rgb/image_raw/compressed message 6: the compressed image cannot be decoded",
+            r"/camera/rgb/image_raw/compressed message 6: the image cannot be decoded",
         ),
     ],
 )

@@ -92,9 +92,9 @@ def load(
     if pose_path is None:
         tried = ", ".join(str(root / "poses" / f / f"{seq}.txt") for f in folders)
         raise ConversionError(f"no pose file for sequence {seq}: tried {tried}")
-    table = read_table(pose_path, 8, "pose (ts x y z qw qx qy qz)")
+    table, lines = read_table(pose_path, 8, "pose (ts x y z qw qx qy qz)")
     pose_ts = table[:, 0]
-    check_increasing(pose_ts, pose_path)
+    check_increasing(pose_ts, pose_path, lines)
     R_lidar = rotations_from_quaternions(table[:, 4:8], str(pose_path))  # (P, 3, 3) os1 -> world
     t_lidar = check_positions(table[:, 1:4], str(pose_path))  # (P, 3)
 
@@ -112,11 +112,15 @@ def load(
     rect = np.eye(4)
     rect[:3, :3] = R_rect.T  # rectified camera -> raw camera
     check_rigid(rect, f"{int_path} (rectification_matrix)")
-    K = intrinsics(P[0, 0], P[1, 1], P[0, 2], P[1, 2], str(int_path))
+    size = None  # (h, w) of the rectified images, where the calibration says
+    if isinstance(info.get("image_height"), int) and isinstance(info.get("image_width"), int):
+        size = (info["image_height"], info["image_width"])
+    K = intrinsics(P[0, 0], P[1, 1], P[0, 2], P[1, 2], str(int_path), size)
 
     ts_path = root / "timestamps" / f"{seq}.txt"
-    frame_ts = read_table(ts_path, 1, "frame timestamp")[:, 0]
-    check_increasing(frame_ts, ts_path)
+    frame_table, lines = read_table(ts_path, 1, "frame timestamp")
+    frame_ts = frame_table[:, 0]
+    check_increasing(frame_ts, ts_path, lines)
     pick, ok = nearest(pose_ts, frame_ts, tolerance)
     if not ok.any():
         raise ConversionError(
@@ -129,9 +133,12 @@ def load(
     if not image_dir.is_dir():
         raise ConversionError(f"{image_dir}: image folder is missing")
 
+    def image_path(i: int) -> Path:
+        return image_dir / f"2d_rect_{camera}_{seq}_{frames[i]}.jpg"
+
     def read(indices):
         for i in indices:
-            yield i, read_image(image_dir / f"2d_rect_{camera}_{seq}_{frames[i]}.jpg")
+            yield i, read_image(image_path(i))
 
     return Recording(
         name=f"coda_{seq}_{camera}",
@@ -143,4 +150,14 @@ def load(
         meta={"source": "coda", "metric_scale": True, "poses": pose_path.relative_to(root).as_posix()},
         dropped=int((~ok).sum()),
         frame_ids=frames,
+        options={"sequence": seq, "camera": camera, "poses": poses, "tolerance": tolerance},
+        inputs={
+            "poses": pose_path,
+            "timestamps": ts_path,
+            "extrinsics": ext_path,
+            "intrinsics": int_path,
+            "images": image_dir,
+        },  # fmt: skip
+        size=size,
+        frame_label=lambda i: str(image_path(i)),
     )

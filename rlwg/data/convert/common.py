@@ -7,6 +7,11 @@ per frame, and a way to read the frames in order); :func:`convert_recording` doe
 window becomes one sequence folder of ``rlwg.data.sequences`` (``pose_frame = "first"``: poses relative
 to the window's first frame), written into ``DIR/.partial/`` and renamed into ``DIR`` once complete,
 so ``DIR`` never holds a half-written sequence and a rerun skips the finished ones.
+
+What made a recording's sequences is recorded in ``DIR/.plans/<recording>.json`` and in each sequence's
+meta.json (``"conversion"``): every option (the common ones and the converter's own) and the SHA-256 of
+every input file. A rerun into ``DIR`` with other options or other inputs is refused; a finished sequence
+whose files no longer have the SHA-256s its meta.json records is written again.
 """
 
 from __future__ import annotations
@@ -22,11 +27,13 @@ import cv2
 import numpy as np
 import torch
 
-from rlwg.data.sequences import write_sequence
+from rlwg.data.sequences import sequence_damage, write_sequence
+from rlwg.files import atomic_write_text, sha256_file
 from rlwg.geometry import quaternion_to_matrix
 
 PARTIAL = ".partial"  # temp folders of sequences being written; one level down, so no dataset sees them
-PLANS = ".plans"  # each recording's settings, so a rerun with other settings is refused
+PLANS = ".plans"  # each recording's options and inputs, so a rerun with others is refused
+PLAN_FORMAT, PLAN_VERSION = "rlwg-conversion-plan", 2
 MANIFEST = "manifest.json"
 SPLITS = ("train", "eval")
 
@@ -44,7 +51,10 @@ class Recording:
     strictly increasing. ``frames(indices)`` yields ``(index, RGB uint8 (h, w, 3))`` for the given
     indices, in any order (the writer completes a window when its last frame arrives), and raises
     :class:`ConversionError` naming an unreadable image. ``meta`` goes to every sequence's meta.json
-    (``metric_scale`` says whether ``t`` is in metres).
+    (``metric_scale`` says whether ``t`` is in metres). ``options``: the converter's own options (JSON
+    values) and ``inputs``: ``{role: path}`` of the files (or folders) the recording is read from, both
+    recorded so a rerun with others is refused. ``size``: ``(h, w)`` of the frames ``K`` is for, where
+    the converter knows it before reading a frame; ``frame_label(index)`` names a frame in messages.
     """
 
     name: str
@@ -56,9 +66,18 @@ class Recording:
     meta: dict = field(default_factory=dict)
     dropped: int = 0  # source frames left out because no pose matched them
     frame_ids: np.ndarray | None = None  # the dataset's own frame numbers (default 0..N-1)
+    options: dict = field(default_factory=dict)
+    inputs: dict[str, Path] = field(default_factory=dict)
+    size: tuple[int, int] | None = None
+    frame_label: Callable[[int], str] | None = None
 
     def ids(self) -> np.ndarray:
         return np.arange(len(self.timestamps)) if self.frame_ids is None else np.asarray(self.frame_ids)
+
+    def label(self, index: int) -> str:
+        if self.frame_label is not None:
+            return self.frame_label(index)
+        return f"{self.name}: frame {int(self.ids()[index])}"
 
 
 @dataclass(frozen=True)
@@ -75,8 +94,8 @@ class Options:
     frames_format: str = "png"
 
     def __post_init__(self):
-        if self.fps is not None and not self.fps > 0:
-            raise ValueError(f"--fps must be positive, got {self.fps}")
+        if self.fps is not None and not (np.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"--fps must be a finite number > 0, got {self.fps}")
         if len(self.size) != 2 or min(self.size) < 1:
             raise ValueError(f"--size must be two positive integers H W, got {self.size}")
         if self.num_frames < 2:
@@ -152,21 +171,45 @@ def nearest(source: np.ndarray, query: np.ndarray, tolerance: float) -> tuple[np
     return pick, np.abs(source[pick] - query) <= tolerance
 
 
-def intrinsics(fx: float, fy: float, cx: float, cy: float, where: str) -> np.ndarray:
+def intrinsics(
+    fx: float, fy: float, cx: float, cy: float, where: str, size: tuple[int, int] | None = None
+) -> np.ndarray:
+    """``K`` of pixel intrinsics, checked: finite, ``fx, fy > 0``, and (``size = (h, w)`` of the frames they
+    are for, where known) the principal point inside the frame (:func:`check_intrinsics_fit`)."""
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    if not np.isfinite(K).all() or min(abs(fx), abs(fy)) < 1e-9:
+    if not np.isfinite(K).all() or not min(fx, fy) > 0:
         raise ConversionError(
-            f"{where}: intrinsics fx={fx} fy={fy} cx={cx} cy={cy} need finite, non-zero focals"
+            f"{where}: intrinsics fx={fx} fy={fy} cx={cx} cy={cy} need finite values and focal lengths > 0 "
+            "pixels"
         )
+    if size is not None:
+        check_intrinsics_fit(K, size, where)
     return K
 
 
-def read_table(path: Path, columns: int, what: str) -> np.ndarray:
-    """A whitespace-separated numeric text file as ``(rows, columns)`` float64."""
+def check_intrinsics_fit(K: np.ndarray, size: tuple[int, int], where: str) -> None:
+    """Raise unless the principal point of ``K`` lies inside frames of ``size = (h, w)`` pixels
+    (``-0.5 <= cx <= w - 0.5``, the same for ``cy``): intrinsics of other frames otherwise."""
+    h, w = size
+    cx, cy = K[0, 2], K[1, 2]
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        raise ConversionError(
+            f"{where}: the principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside the {w} x {h} pixel "
+            "frames: these intrinsics are for frames of another size; give the intrinsics of these frames"
+        )
+
+
+def read_table(path: Path, columns: int, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """A whitespace-separated numeric text file as ``(rows, columns)`` float64 and the file's 1-based line
+    number of each row (blank and ``#`` lines are skipped)."""
     if not path.is_file():
         raise ConversionError(f"{path}: {what} file is missing")
-    rows = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    rows, lines = [], []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise ConversionError(f"{path}: not a text file ({err})") from err
+    for n, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         parts = line.split()
@@ -176,18 +219,23 @@ def read_table(path: Path, columns: int, what: str) -> np.ndarray:
             rows.append([float(p) for p in parts])
         except ValueError as err:
             raise ConversionError(f"{path}: line {n}: {err}") from err
+        lines.append(n)
     if not rows:
         raise ConversionError(f"{path}: no {what} rows")
-    return np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64), np.asarray(lines)
 
 
-def check_increasing(ts: np.ndarray, path: Path) -> None:
+def check_increasing(ts: np.ndarray, path: Path, lines: np.ndarray) -> None:
+    """Raise, naming the file's line, unless the timestamps ``ts`` (read from ``lines``) are finite and
+    strictly increasing."""
     bad = ~np.isfinite(ts)
     if bad.any():
-        raise ConversionError(f"{path}: line {int(np.flatnonzero(bad)[0]) + 1}: timestamp is NaN or inf")
+        raise ConversionError(f"{path}: line {int(lines[np.flatnonzero(bad)[0]])}: timestamp is NaN or inf")
     back = np.flatnonzero(np.diff(ts) <= 0)
     if len(back):
-        raise ConversionError(f"{path}: line {int(back[0]) + 2}: timestamps must be strictly increasing")
+        raise ConversionError(
+            f"{path}: line {int(lines[back[0] + 1])}: timestamps must be strictly increasing"
+        )
 
 
 # ------------------------------------------------------------------------------- frames and windows
@@ -247,29 +295,55 @@ def resize_to(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[
     return np.ascontiguousarray(resized[y0 : y0 + H, x0 : x0 + W]), K2
 
 
+def decode_image(data: bytes, where: str) -> np.ndarray:
+    """JPEG or PNG bytes as RGB uint8, or a :class:`ConversionError` naming ``where``. A JPEG without its
+    end marker or a PNG without its end chunk is refused: OpenCV decodes a cut file into a frame whose
+    missing part is grey."""
+    body = data.rstrip(b"\x00")
+    if data[:2] == b"\xff\xd8" and not body.endswith(b"\xff\xd9"):
+        raise ConversionError(f"{where}: truncated JPEG (no end-of-image marker); the file is cut short")
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in body[-12:]:
+        raise ConversionError(f"{where}: truncated PNG (no IEND chunk); the file is cut short")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    if img is None:
+        raise ConversionError(f"{where}: the image cannot be decoded (not a valid JPEG or PNG)")
+    return img[..., ::-1]
+
+
 def read_image(path: Path) -> np.ndarray:
     """An image file as RGB uint8, or a :class:`ConversionError` naming it."""
     if not path.is_file():
         raise ConversionError(f"{path}: image file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ConversionError(f"{path}: unreadable image (not a valid JPEG/PNG, or truncated)")
-    return img[..., ::-1]
+    return decode_image(path.read_bytes(), str(path))
 
 
 # ------------------------------------------------------------------------------------------ writing
 
 
-def _hash(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def source_rate(timestamps: np.ndarray) -> float:
+    """The frame rate of a recording: one over its median frame step."""
+    return 1.0 / float(np.median(np.diff(timestamps))) if len(timestamps) > 1 else float("inf")
 
 
-def _plan(rec: Recording, options: Options, wins: list[np.ndarray], parts: dict[str, list[int]]) -> dict:
-    settings = {
+def input_identity(inputs: dict[str, Path]) -> dict[str, dict]:
+    """``{role: {"name", "sha256"}}`` of each input file; a folder's ``sha256`` covers the names and
+    bytes of all its files (``"files"``: how many)."""
+    identity = {}
+    for role, path in sorted(inputs.items()):
+        path = Path(path)
+        if path.is_dir():
+            h = hashlib.sha256()
+            files = sorted(p for p in path.rglob("*") if p.is_file())
+            for f in files:
+                h.update(f"{f.relative_to(path).as_posix()}\0{sha256_file(f)}\n".encode())
+            identity[role] = {"name": path.name, "files": len(files), "sha256": h.hexdigest()}
+        else:
+            identity[role] = {"name": path.name, "sha256": sha256_file(path)}
+    return identity
+
+
+def _settings(options: Options) -> dict:
+    return {
         "fps": options.fps,
         "size": list(options.size),
         "num_frames": options.num_frames,
@@ -279,24 +353,78 @@ def _plan(rec: Recording, options: Options, wins: list[np.ndarray], parts: dict[
         "seed": options.seed,
         "frames_format": options.frames_format,
     }
+
+
+def _plan(rec: Recording, options: Options, wins: list[np.ndarray], parts: dict[str, list[int]]) -> dict:
     ids = rec.ids()
     sequences = {f"{rec.name}_{int(ids[wins[w][0]]):07d}": split for split in SPLITS for w in parts[split]}
-    return {"recording": rec.name, "settings": settings, "sequences": dict(sorted(sequences.items()))}
+    conversion = {
+        "settings": _settings(options),
+        "source_options": json.loads(json.dumps(rec.options)),  # lists, as read back from JSON
+        "inputs": input_identity(rec.inputs),
+    }
+    return {
+        "format": PLAN_FORMAT,
+        "version": PLAN_VERSION,
+        "recording": rec.name,
+        **conversion,
+        "sequences": dict(sorted(sequences.items())),
+    }
 
 
-def _check_plan(path: Path, plan: dict) -> None:
+def _conversion(plan: dict) -> dict:
+    """What made a recording's sequences: its settings, the converter's options, the inputs' hashes."""
+    return {k: plan.get(k) for k in ("settings", "source_options", "inputs")}
+
+
+def _read_plan(path: Path) -> dict:
+    try:
+        plan = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConversionError(
+            f"{path}: not valid JSON ({err}): the record of an earlier conversion is damaged; delete it "
+            "(the finished sequences are checked against their own records) or use another --out"
+        ) from err
+    if not isinstance(plan, dict) or not isinstance(plan.get("settings"), dict):
+        raise ConversionError(f"{path}: not a conversion record; delete it or use another --out")
+    return plan
+
+
+def _differences(before: dict, now: dict) -> list[str]:
+    """``"what: before -> now"`` for each option or input that differs between two conversions."""
+    out = []
+    for group, label in (("settings", "--"), ("source_options", "--"), ("inputs", "input ")):
+        a, b = before.get(group) or {}, now.get(group) or {}
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) == b.get(key):
+                continue
+            if group == "inputs":
+                old, new = (
+                    x.get("sha256", "?")[:12] if isinstance(x, dict) else x for x in (a.get(key), b.get(key))
+                )
+                name = (b.get(key) or a.get(key) or {}).get("name", key)
+                out.append(f"{label}{key} {name}: sha256 {old}.. -> {new}..")
+            else:
+                out.append(f"{label}{key.replace('_', '-')}: {a.get(key)!r} -> {b.get(key)!r}")
+    return out
+
+
+def _check_plan(path: Path, plan: dict, out: Path) -> None:
+    """Refuse, in one line, a conversion into ``out`` whose options or inputs differ from those the
+    recording's earlier conversion there recorded."""
     if not path.is_file():
         return
-    before = json.loads(path.read_text())
-    if before["settings"] != plan["settings"]:
-        diff = {
-            k: (before["settings"].get(k), v)
-            for k, v in plan["settings"].items()
-            if before["settings"].get(k) != v
-        }
-        raise SystemExit(
-            f"{path.parent.parent}: recording {plan['recording']!r} was converted with other settings "
-            f"(before, now): {diff}; use the same options or another --out"
+    before = _read_plan(path)
+    if before.get("format") != PLAN_FORMAT or before.get("version") != PLAN_VERSION:
+        raise ConversionError(
+            f"{out}: recording {plan['recording']!r} was converted by an earlier rlwg that recorded neither "
+            "its inputs nor all its options, so a rerun cannot tell whether they match; use another --out"
+        )
+    diff = _differences(_conversion(before), _conversion(plan))
+    if diff:
+        raise ConversionError(
+            f"{out}: recording {plan['recording']!r} was converted with other options or inputs "
+            f"(before -> now: {'; '.join(diff)}); use the same ones, or another --out"
         )
 
 
@@ -306,8 +434,13 @@ def write_manifest(out: Path) -> Path:
     sequences = {}
     recordings = {}
     for plan_file in sorted((out / PLANS).glob("*.json")):
-        plan = json.loads(plan_file.read_text())
-        recordings[plan["recording"]] = {"settings": plan["settings"], **plan.get("stats", {})}
+        plan = _read_plan(plan_file)
+        recordings[plan["recording"]] = {
+            "settings": plan["settings"],
+            "source_options": plan.get("source_options"),
+            "inputs": plan.get("inputs"),
+            **plan.get("stats", {}),
+        }
         for name, split in plan["sequences"].items():
             folder = out / name
             if not (folder / "meta.json").is_file():
@@ -319,24 +452,55 @@ def write_manifest(out: Path) -> Path:
                 "recording": plan["recording"],
                 "num_frames": meta["num_frames"],
                 "source_frames": meta.get("source_frames"),
-                "sha256": {p.relative_to(folder).as_posix(): _hash(p) for p in files},
+                "sha256": {p.relative_to(folder).as_posix(): sha256_file(p) for p in files},
             }
     counts = {s: sum(v["split"] == s for v in sequences.values()) for s in SPLITS}
     manifest = {"format": "rlwg-manifest", "version": 1, "counts": counts, "recordings": recordings}
     manifest["sequences"] = dict(sorted(sequences.items()))
-    tmp = out / f".{MANIFEST}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    tmp.replace(out / MANIFEST)
-    return out / MANIFEST
+    return atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+
+
+def _first_frame_size(rec: Recording, index: int) -> tuple[int, int]:
+    for _, image in rec.frames([index]):
+        return tuple(image.shape[:2])
+    raise ConversionError(f"{rec.label(index)}: the frame reader gave no image")
+
+
+def _finished(out: Path, name: str, conversion: dict, log) -> bool:
+    """Whether ``out/name`` is a whole sequence of this conversion; a folder of another one is refused, a
+    damaged one is reported (and written again by the caller)."""
+    folder = out / name
+    if not folder.exists():
+        return False
+    problem = sequence_damage(folder)
+    if problem is None:
+        made_by = json.loads((folder / "meta.json").read_text()).get("conversion")
+        if made_by != conversion:
+            raise ConversionError(
+                f"{folder}: made by another conversion than this one (before -> now: "
+                f"{'; '.join(_differences(made_by or {}, conversion)) or 'no record'}); use another --out"
+            )
+        return True
+    log(f"[rlwg.data.convert] {name} is damaged ({problem}); writing it again")
+    return False
 
 
 def convert_recording(
     rec: Recording, out: str | Path, options: Options, *, progress: bool = True, log=print
 ) -> Path:
-    """Cut ``rec`` into windows, write the planned sequence folders ``out`` lacks, update the manifest."""
+    """Cut ``rec`` into windows, write the planned sequence folders ``out`` lacks (or holds damaged),
+    update the manifest. Everything is checked before the first file is written."""
     from tqdm.auto import tqdm
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConversionError(f"--out {out} is a file; give a folder (it is created)")
+    rate = source_rate(rec.timestamps)
+    if options.fps is not None and options.fps > rate * (1 + 1e-3):
+        raise ConversionError(
+            f"{rec.name}: --fps {options.fps:g} is above the source's frame rate ({rate:.4g} fps, the median "
+            f"step of its timestamps); give --fps {rate:.4g} or less, or leave it out"
+        )
     kept = subsample(rec.timestamps, options.fps)
     wins = windows(rec.timestamps, kept, options.num_frames)
     if not wins:
@@ -347,17 +511,19 @@ def convert_recording(
     parts = split_windows(len(wins), options)
     plan = _plan(rec, options, wins, parts)
     plan["stats"] = {"frames": len(rec.timestamps), "dropped_frames": rec.dropped, "windows": len(wins)}
+    conversion = _conversion(plan)
+    ids = rec.ids()
+    by_start = {f"{rec.name}_{int(ids[w[0]]):07d}": w for w in wins}
+    size = rec.size or _first_frame_size(rec, int(by_start[next(iter(plan["sequences"]))][0]))
+    check_intrinsics_fit(rec.K, size, f"{rec.name}: intrinsics")
     plans = out / PLANS
-    plans.mkdir(parents=True, exist_ok=True)
-    _check_plan(plans / f"{rec.name}.json", plan)
-    (plans / f"{rec.name}.json").write_text(json.dumps(plan, indent=1, sort_keys=True) + "\n")
+    _check_plan(plans / f"{rec.name}.json", plan, out)
+    todo = [(name, by_start[name], split) for name, split in plan["sequences"].items()]
+    todo = [x for x in todo if not _finished(out, x[0], conversion, log)]
+    atomic_write_text(plans / f"{rec.name}.json", json.dumps(plan, indent=1, sort_keys=True) + "\n")
     partial = out / PARTIAL
     for stale in partial.glob(f"{rec.name}_*"):  # left by an interrupted run
         shutil.rmtree(stale)
-    ids = rec.ids()
-    by_start = {f"{rec.name}_{int(ids[w[0]]):07d}": w for w in wins}
-    todo = [(name, by_start[name], split) for name, split in plan["sequences"].items()]
-    todo = [x for x in todo if not (out / x[0] / "meta.json").is_file()]
     done = len(plan["sequences"]) - len(todo)
     log(
         f"[rlwg.data.convert] {rec.name}: {len(rec.timestamps)} frames "
@@ -374,13 +540,21 @@ def convert_recording(
         K_out = None
         bar = tqdm(total=len(todo), desc=rec.name, unit="seq", disable=not progress)
         for index, image in rec.frames(needed):
+            if image.shape[:2] != size:
+                raise ConversionError(
+                    f"{rec.label(index)}: {image.shape[1]} x {image.shape[0]} pixels, the recording's "
+                    f"frames (and its intrinsics) are {size[1]} x {size[0]}; a frame of another camera or a "
+                    "damaged file"
+                )
             small, K_out = resize_to(image, rec.K, options.size)
             k = owner[index]
             pending.setdefault(k, {})[index] = small
             name, w, split = todo[k]
             if len(pending[k]) == len(w):
                 images = pending.pop(k)
-                _write_window(out, partial, name, rec, w, [images[int(i)] for i in w], K_out, split, options)
+                _write_window(
+                    out, partial, name, rec, w, [images[int(i)] for i in w], K_out, split, options, conversion
+                )
                 bar.update(1)
         bar.close()
         if pending:
@@ -390,7 +564,7 @@ def convert_recording(
 
 
 def _write_window(
-    out: Path, partial: Path, name: str, rec: Recording, w: np.ndarray, images, K, split, options
+    out: Path, partial: Path, name: str, rec: Recording, w: np.ndarray, images, K, split, options, conversion
 ) -> None:
     R, t = relative_to_first(rec.R[w], rec.t[w])  # (T, 3, 3), (T, 3)
     tmp = partial / name
@@ -402,6 +576,7 @@ def _write_window(
         "split": split,
         "source_frames": [int(i) for i in rec.ids()[w]],
         "source_start_time": float(rec.timestamps[w[0]]),
+        "conversion": conversion,
     }
     write_sequence(
         tmp,
@@ -415,4 +590,12 @@ def _write_window(
         pose_frame="first",
         meta=meta,
     )
-    tmp.rename(out / name)  # atomic: the folder appears in DIR only once complete
+    final = out / name
+    if final.exists():  # a damaged finished sequence: moved out of DIR first, deleted once replaced
+        aside = partial / f"{name}.damaged"
+        shutil.rmtree(aside, ignore_errors=True)
+        final.rename(aside)
+        tmp.rename(final)
+        shutil.rmtree(aside)
+    else:
+        tmp.rename(final)  # atomic: the folder appears in DIR only once complete

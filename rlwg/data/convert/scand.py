@@ -24,12 +24,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from rlwg.data.convert.common import (
     ConversionError,
     Recording,
+    decode_image,
     intrinsics,
     nearest,
     rotations_from_quaternions,
@@ -179,8 +179,8 @@ def load(
         K = intrinsics(*intrinsics_px, "--intrinsics")
         K_source = "command line"
     elif K_info is not None:
-        K = intrinsics(K_info[0, 0], K_info[1, 1], K_info[0, 2], K_info[1, 2], f"{bag}: {info_topic}")
         K_source, K_size = info_topic, (info_size if 0 not in info_size else None)
+        K = intrinsics(K_info[0, 0], K_info[1, 1], K_info[0, 2], K_info[1, 2], f"{bag}: {info_topic}", K_size)
     else:
         raise ConversionError(
             f"{bag}: no camera_info on {info_topic}; pass --intrinsics FX FY CX CY (pixels)"
@@ -219,18 +219,14 @@ def load(
             for k, (c, _, raw) in enumerate(_messages(r, conn)):
                 if k not in wanted:
                     continue
-                data = np.frombuffer(r.deserialize(raw, c.msgtype).data, np.uint8)
-                img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-                if img is None:
-                    raise ConversionError(
-                        f"{bag}: {image_topic} message {k + 1}: the compressed image cannot be decoded"
-                    )
+                data = np.asarray(r.deserialize(raw, c.msgtype).data, np.uint8).tobytes()
+                img = decode_image(data, f"{bag}: {image_topic} message {k + 1}")
                 if K_size is not None and img.shape[:2] != tuple(K_size):
                     raise ConversionError(
                         f"{bag}: {image_topic} message {k + 1} is {img.shape[1]} x {img.shape[0]} pixels, "
                         f"{info_topic} is for {K_size[1]} x {K_size[0]}; pass --intrinsics for these images"
                     )
-                yield slot[k], img[..., ::-1]
+                yield slot[k], img
 
     return Recording(
         name=f"scand_{bag.stem}",
@@ -251,4 +247,14 @@ def load(
         },
         dropped=int((~keep).sum()),
         frame_ids=frame_msgs,
+        options={
+            "intrinsics": None if intrinsics_px is None else [float(x) for x in intrinsics_px],
+            "image_topic": image_topic,
+            "odom_topic": odom_topic,
+            "info_topic": info_topic,
+            "tolerance": tolerance,
+        },
+        inputs={"bag": bag},
+        size=K_size,
+        frame_label=lambda i: f"{bag}: {image_topic} message {int(frame_msgs[i]) + 1}",
     )

@@ -30,8 +30,8 @@ from rlwg.data.convert.common import (
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``timestamps (N,)``, camera -> world ``R (N, 3, 3)``, ``t (N, 3)`` of a TUM trajectory file."""
-    table = read_table(path, 8, "TUM pose (ts tx ty tz qx qy qz qw)")
-    check_increasing(table[:, 0], path)
+    table, lines = read_table(path, 8, "TUM pose (ts tx ty tz qx qy qz qw)")
+    check_increasing(table[:, 0], path, lines)
     q_wxyz = table[:, [7, 4, 5, 6]]
     return (
         table[:, 0],
@@ -53,6 +53,7 @@ def load(
     """The frames of ``video`` with the poses of the TUM file ``trajectory``; ``intrinsics_px`` =
     ``(fx, fy, cx, cy)`` in pixels of the video. ``tolerance`` defaults to half a frame period."""
     video, trajectory = Path(video), Path(trajectory)
+    intrinsics(*intrinsics_px, "--intrinsics")  # the focal lengths, before any file is read
     if trajectory_time not in ("seconds", "frames"):
         raise ValueError(f"trajectory_time must be 'seconds' or 'frames', got {trajectory_time!r}")
     if not video.is_file():
@@ -62,6 +63,7 @@ def load(
         raise ConversionError(f"{video}: OpenCV cannot open this video (unknown container or codec)")
     video_fps = fps or cap.get(cv2.CAP_PROP_FPS)
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    size = (int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)))
     cap.release()
     if not video_fps or not np.isfinite(video_fps) or video_fps <= 0:
         raise ConversionError(f"{video}: the container gives no frame rate; pass --video-fps")
@@ -80,7 +82,7 @@ def load(
             "check --time-offset / --trajectory-time"
         )
     frames = np.flatnonzero(ok)
-    K = intrinsics(*intrinsics_px, "--intrinsics")
+    K = intrinsics(*intrinsics_px, "--intrinsics", size if min(size) > 0 else None)
 
     def read(indices):
         wanted = [int(frames[i]) for i in indices]
@@ -112,4 +114,14 @@ def load(
         meta={"source": "video", "metric_scale": False, "video": video.name, "trajectory": trajectory.name},
         dropped=int((~ok).sum()),
         frame_ids=frames,
+        options={
+            "intrinsics": [float(x) for x in intrinsics_px],
+            "video_fps": fps,
+            "time_offset": time_offset,
+            "trajectory_time": trajectory_time,
+            "tolerance": tolerance,
+        },
+        inputs={"video": video, "trajectory": trajectory},
+        size=size if min(size) > 0 else None,
+        frame_label=lambda i: f"{video}: frame {int(frames[i])}",
     )
