@@ -163,5 +163,5 @@ def test_interrupted_conversion_resumes_to_the_same_manifest(coda, tmp_path, mon
     assert len(calls) == 2  # the finished sequence was not rewritten
     assert manifest == reference
     assert list((out / ".partial").iterdir()) == []
-    with pytest.raises(SystemExit, match=r"other options or inputs \(before -> now: --seed: 0 -> 5\); use the"):
+    with pytest.raises(SystemExit, match=r"other options or inputs \(before -> now: --seed: 0 -> 5\)"):
         _convert(root, out, "--seed", "5")
