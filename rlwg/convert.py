@@ -9,7 +9,8 @@
 each with ``--fps F``, ``--size H W``, ``--max-sequences N --seed S``. ``DIR`` then holds one sequence
 folder per 13-frame window (``SequenceFolderDataset(DIR)`` reads them, ``split`` in each meta.json)
 and ``manifest.json``. Several recordings may go into one ``DIR``; a stopped conversion rerun with
-the same options continues where it stopped.
+the same options and inputs continues where it stopped (and writes a damaged sequence again), a rerun
+with other options or inputs is refused.
 """
 
 from __future__ import annotations
@@ -117,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
     except (ConversionError, ValueError) as err:
         raise SystemExit(f"rlwg.convert {args.source}: {err}") from err
+    except OSError as err:  # an --out that cannot be written (read-only, full, not a folder)
+        raise SystemExit(f"rlwg.convert {args.source}: {err.strerror}: {err.filename}") from err
     print(f"[rlwg.convert] manifest: {manifest}", file=sys.stderr)
     return manifest
 
