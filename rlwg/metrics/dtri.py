@@ -19,7 +19,8 @@ class DTRI(Metric):
     By default the inlier and valid pixel counts are summed (across processes too) and ``compute()``
     is their ratio; ``per_pair=True`` keeps each pair's ratio and returns their mean, the paper's
     ``r_dtr = mean_t DTRI_t``. No evidence is NaN, as for the pose metrics: ``compute()`` before any
-    pair, with no valid pixel pooled, or (``per_pair``) with a pair of no valid pixel.
+    pair, with no valid pixel pooled, or (``per_pair``) with a pair of no valid pixel. A pair whose pose or
+    intrinsics hold NaN or inf, or a focal length <= 0, is refused (``ValueError``).
     """
 
     higher_is_better = True
@@ -49,7 +50,7 @@ class DTRI(Metric):
         self, depth_src: Tensor, depth_tgt: Tensor, R: Tensor, t: Tensor, K_src: Tensor, K_tgt: Tensor
     ) -> None:
         check_device(self, depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
-        inliers, valid = _dtri_update(
+        inliers, valid, _ = _dtri_update(
             depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling, "DTRI"
         )  # (N,), (N,)
         if self.per_pair:

@@ -82,16 +82,21 @@ def dtri_counts(
 
 
 def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
-    """Geodesic angle in ``[0, pi]`` of ``R1 @ R2^T`` (``(..., 3, 3)`` each, broadcast), differentiable."""
+    """Geodesic angle in ``[0, pi]`` of ``R1 @ R2^T`` (``(..., 3, 3)`` each, broadcast), differentiable.
+
+    NaN where either matrix holds NaN or inf: such a matrix is no rotation, so it has no angle."""
     reference.check_tensors("so3_geodesic", R1=R1)
     if not _compiled("so3_geodesic", R1.device):
-        return reference.so3_geodesic(R1, R2)
-    reference.check_so3_inputs(R1, R2)
-    batch = torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
-    dtype = torch.promote_types(R1.dtype, R2.dtype)
-    A = R1.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
-    B = R2.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
-    return torch.ops.rlwg.so3_geodesic(A, B).reshape(batch)  # (...)
+        angle = reference.so3_geodesic(R1, R2)  # (...)
+    else:
+        reference.check_so3_inputs(R1, R2)
+        batch = torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
+        dtype = torch.promote_types(R1.dtype, R2.dtype)
+        A = R1.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+        B = R2.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+        angle = torch.ops.rlwg.so3_geodesic(A, B).reshape(batch)  # (...)
+    finite = torch.isfinite(R1).flatten(-2).all(-1) & torch.isfinite(R2).flatten(-2).all(-1)  # (...)
+    return torch.where(finite, angle, float("nan"))  # (...)
 
 
 def gaussian_logprob(x: torch.Tensor, mean: torch.Tensor, std, *, reduction: str = "mean") -> torch.Tensor:

@@ -66,6 +66,7 @@ def _as_matrix(rewards: Tensor | Mapping[str, Tensor]) -> tuple[Tensor, list[str
         for name, col in zip(names, columns):
             if col.ndim != 1:
                 raise ValueError(f"reward {name!r} must have shape (N,), got {tuple(col.shape)}")
+            _check_real(col, f"reward {name!r}")
         devices = {n: str(c.device) for n, c in zip(names, columns)}
         if len(set(devices.values())) > 1:
             raise ValueError(
@@ -82,7 +83,14 @@ def _as_matrix(rewards: Tensor | Mapping[str, Tensor]) -> tuple[Tensor, list[str
         )
     if rewards.ndim != 2 or rewards.shape[1] == 0:
         raise ValueError(f"rewards must have shape (N, K) with K >= 1, got {tuple(rewards.shape)}")
+    _check_real(rewards, "rewards")
     return rewards, [f"r{k}" for k in range(rewards.shape[1])]
+
+
+def _check_real(x: Tensor, name: str) -> None:
+    """A reward is a real number: a complex one would enter the means as its real part alone."""
+    if x.is_complex():
+        raise ValueError(f"{name} must hold real numbers, got dtype {x.dtype}; a reward is a real score")
 
 
 def _as_weights(weights: Sequence[float] | Mapping[str, float] | None, names: list[str]) -> Tensor:

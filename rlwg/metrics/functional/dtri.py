@@ -4,6 +4,11 @@
 ``sequence_dtri`` their mean per video (``r_dtr``, which the DTRI reward is). A ratio over no valid
 pixel is NaN (no evidence), and a mean over pairs keeps it. Every entry checks its options with
 :func:`check_dtri_options`.
+
+A pair's pose and intrinsics must describe a camera: finite ``R``, ``t``, ``K`` with focal lengths
+``fx, fy > 0``. ``dtri`` and the ``DTRI`` metric refuse a pair that does not (a pooled count would
+otherwise quietly become the other pairs' alone); ``dtri_pair_ratios`` and ``sequence_dtri``, which score
+an evaluator's reading of rollouts, give such a pair NaN (no evidence: the rollout is invalid).
 """
 
 from __future__ import annotations
@@ -45,6 +50,15 @@ def _pair_intrinsics(K: Tensor, n: int, name: str) -> Tensor:
     return K
 
 
+def _usable_pairs(R: Tensor, t: Tensor, K_src: Tensor, K_tgt: Tensor) -> dict[str, Tensor]:
+    """Per check, ``(N,)`` True where a pair passes it: finite ``R``, ``t``, ``K``s, focal lengths > 0."""
+    checks = {f"{name} holds NaN or inf": torch.isfinite(x).flatten(1).all(dim=1) for name, x in
+              (("R", R), ("t", t), ("K_src", K_src), ("K_tgt", K_tgt))}  # fmt: skip
+    for name, K in (("K_src", K_src), ("K_tgt", K_tgt)):
+        checks[f"{name}'s focal lengths fx, fy must be > 0 pixels"] = (K[:, 0, 0] > 0) & (K[:, 1, 1] > 0)
+    return checks
+
+
 def _dtri_update(
     depth_src: Tensor,
     depth_tgt: Tensor,
@@ -56,8 +70,11 @@ def _dtri_update(
     min_depth: float,
     sampling: str,
     who: str = "dtri",
-) -> tuple[Tensor, Tensor]:
-    """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``."""
+    strict: bool = True,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``, and
+    ``usable (N,)``: the pair's pose and intrinsics describe a camera. ``strict`` raises, naming ``who``
+    and the first such pair, unless every pair is usable."""
     if not isinstance(depth_src, Tensor) or depth_src.ndim != 3:
         got = tuple(depth_src.shape) if isinstance(depth_src, Tensor) else type(depth_src).__name__
         raise ValueError(f"depth_src must be a (N, H, W) tensor of z-depths, got {got}")
@@ -65,9 +82,20 @@ def _dtri_update(
     n = depth_src.shape[0]
     K_src = _pair_intrinsics(K_src, n, "K_src")  # (N, 3, 3)
     K_tgt = _pair_intrinsics(K_tgt, n, "K_tgt")  # (N, 3, 3)
-    return dtri_counts(
+    inliers, valid = dtri_counts(
         depth_src, depth_tgt, R, t, K_src, K_tgt, gamma=gamma, min_depth=min_depth, sampling=sampling
     )  # (N,), (N,)
+    checks = _usable_pairs(R, t, K_src, K_tgt)
+    usable = torch.stack(list(checks.values())).all(dim=0)  # (N,)
+    if strict and not bool(usable.all()):
+        for problem, ok in checks.items():
+            if not bool(ok.all()):
+                k = int((~ok).nonzero()[0, 0])
+                raise ValueError(
+                    f"{who}: pair {k}: {problem}; a pair without a camera pose and intrinsics has no DTRI "
+                    "(leave out the pairs the evaluator could not read)"
+                )
+    return inliers, valid, usable
 
 
 def _dtri_compute(inliers: Tensor, valid: Tensor) -> Tensor:
@@ -95,7 +123,7 @@ def dtri(
     averages the per-pair ratios, as the paper's ``r_dtr = mean_t DTRI_t`` does. Returns a 0-dim float32,
     NaN where there is no evidence (no valid pixel at all; with ``per_pair``, in some pair).
     """
-    inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
+    inliers, valid, _ = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
     if per_pair:
         return dtri_ratio(inliers, valid).mean().float()
     return _dtri_compute(inliers, valid)
@@ -111,7 +139,8 @@ def dtri_pair_ratios(
     min_depth: float = 1e-3,
     sampling: str = "nearest",
 ) -> Tensor:
-    """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid.
+    """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid
+    or the pair's pose or intrinsics describe no camera (NaN, inf, a focal length <= 0).
 
     ``depth (B, T, H, W)`` z-depth; ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)`` carry camera-t points
     into camera t+1 (``X_{t+1} = R_rel X_t + t_rel``); ``K`` is ``(B, T, 3, 3)`` per frame or ``(B, 3, 3)``
@@ -135,7 +164,7 @@ def dtri_pair_ratios(
     elif K.shape != (B, T, 3, 3):
         raise ValueError(f"K must have shape (3, 3), ({B}, 3, 3) or ({B}, {T}, 3, 3), got {tuple(K.shape)}")
     dtype = depth.dtype
-    inliers, valid = _dtri_update(
+    inliers, valid, usable = _dtri_update(
         depth[:, :-1].reshape(B * P, H, W),  # (B*P, H, W)
         depth[:, 1:].reshape(B * P, H, W),  # (B*P, H, W)
         R_rel.to(dtype).reshape(B * P, 3, 3),
@@ -146,8 +175,10 @@ def dtri_pair_ratios(
         min_depth,
         sampling,
         "dtri_pair_ratios",
-    )  # (B*P,), (B*P,)
-    return dtri_ratio(inliers, valid).to(dtype).reshape(B, P)  # (B, P)  DTRI_t
+        strict=False,
+    )  # (B*P,), (B*P,), (B*P,)
+    ratio = torch.where(usable, dtri_ratio(inliers, valid), float("nan"))  # (B*P,)
+    return ratio.to(dtype).reshape(B, P)  # (B, P)  DTRI_t
 
 
 def sequence_dtri(
