@@ -19,6 +19,7 @@ import argparse
 import hashlib
 import importlib
 import json
+import math
 import platform
 import shlex
 import sys
@@ -196,11 +197,26 @@ def resize_notes(sources, size: tuple[int, int]) -> list[str]:
     return notes
 
 
+def _sequence_count(sources, asked: int) -> str:
+    """How many sequences each regime was evaluated on: ``asked``, or fewer where a source has fewer."""
+    counts = {s.regime: min(asked, len(s)) for s in sources}
+    if set(counts.values()) == {asked}:
+        return str(asked)
+    return ", ".join(f"{r} {n}" for r, n in counts.items()) + f" (asked {asked}, fewer available)"
+
+
 def main(argv: Sequence[str] | None = None) -> Path:
     args = build_parser().parse_args(argv)
     names = [n for n, _ in args.checkpoints]
     if len(set(names)) != len(names):
         raise SystemExit(f"checkpoint names must be unique, got {names}")
+    for option in ("eta", "shift", "cfg_scale", "dtri_gamma"):  # NaN would mark every record invalid
+        if not math.isfinite(getattr(args, option)):
+            raise SystemExit(
+                f"--{option.replace('_', '-')} must be a finite number, got {getattr(args, option)}"
+            )
+    if args.out.exists() and not args.out.is_dir():
+        raise SystemExit(f"--out {args.out} is a file; give a folder (it is created)")
     settings = RunSettings(args.num_sequences, args.rollouts, args.batch_size, args.seed, args.num_exhibits)
     run_file = args.out / "run.json"
     run_record = _check_resume(args, run_file)
@@ -248,8 +264,11 @@ def main(argv: Sequence[str] | None = None) -> Path:
             "use another --out"
         )
     # written once everything loaded, so a typo in a checkpoint path leaves no run behind
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_file, json.dumps(run_record, indent=2, sort_keys=True) + "\n")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(run_file, json.dumps(run_record, indent=2, sort_keys=True) + "\n")
+    except OSError as err:
+        raise SystemExit(f"--out {args.out} cannot be written ({err.strerror}: {err.filename})") from None
     store = ResultStore(args.out / "results.jsonl")
     generated = run_evaluation(
         methods,
@@ -276,7 +295,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
         + f", {height} x {width} frames, regimes {', '.join(args.regimes)}, "
         f"counterfactual = {args.counterfactual}",
-        "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
+        "sampling": f"{_sequence_count(sources, args.num_sequences)} sequences x {args.rollouts} rollouts, "
+        f"{args.steps} steps, "
         f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
         "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}"
         + ("; T after least-squares scale alignment (the data has no metric scale)" if scale_free else ""),
