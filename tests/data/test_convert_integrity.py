@@ -151,6 +151,22 @@ def test_an_out_that_is_a_file_is_refused_and_kept(tmp_path, walk):
     assert out.read_text() == "notes"
 
 
+def test_an_out_that_cannot_be_created_is_named(tmp_path, walk):
+    (tmp_path / "file").write_text("notes")
+    _refused(lambda: _video(*walk, tmp_path / "file" / "out"), "rlwg.convert video: Not a directory")
+
+
+def test_a_foreign_folder_of_a_sequence_name_is_kept(tmp_path, walk):
+    out = tmp_path / "out"
+    manifest = json.loads(_video(*walk, out).read_text())
+    folder = out / sorted(manifest["sequences"])[0]
+    shutil.rmtree(folder)
+    folder.mkdir()
+    (folder / "notes.txt").write_text("keep me")
+    _refused(lambda: _video(*walk, out), f"{folder} exists and is not a sequence folder")
+    assert (folder / "notes.txt").read_text() == "keep me"
+
+
 def test_a_damaged_plan_names_its_file(tmp_path, walk):
     out = tmp_path / "out"
     _video(*walk, out)

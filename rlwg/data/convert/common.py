@@ -472,6 +472,12 @@ def _finished(out: Path, name: str, conversion: dict, log) -> bool:
     folder = out / name
     if not folder.exists():
         return False
+    sequence_files = ("meta.json", "poses.npz", "frames", "frames.npz", "frames.mp4")
+    if not any((folder / f).exists() for f in sequence_files):
+        raise ConversionError(
+            f"{folder} exists and is not a sequence folder, but a sequence of this name is to be written "
+            "there; move it away or use another --out"
+        )
     problem = sequence_damage(folder)
     if problem is None:
         made_by = json.loads((folder / "meta.json").read_text()).get("conversion")
