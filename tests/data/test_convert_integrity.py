@@ -167,6 +167,16 @@ def test_a_foreign_folder_of_a_sequence_name_is_kept(tmp_path, walk):
     assert (folder / "notes.txt").read_text() == "keep me"
 
 
+def test_a_folder_of_an_earlier_rlwg_is_refused(tmp_path, walk):
+    out = tmp_path / "out"
+    _video(*walk, out)
+    plan = out / ".plans" / "video_walk.json"
+    record = json.loads(plan.read_text())
+    old = {k: record[k] for k in ("recording", "settings", "sequences", "stats")}  # what it used to record
+    plan.write_text(json.dumps(old))
+    _refused(lambda: _video(*walk, out), "converted by an earlier rlwg that recorded neither its inputs")
+
+
 def test_a_damaged_plan_names_its_file(tmp_path, walk):
     out = tmp_path / "out"
     _video(*walk, out)

@@ -405,7 +405,8 @@ def _differences(before: dict, now: dict) -> list[str]:
                 name = (b.get(key) or a.get(key) or {}).get("name", key)
                 out.append(f"{label}{key} {name}: sha256 {old}.. -> {new}..")
             else:
-                out.append(f"{label}{key.replace('_', '-')}: {a.get(key)!r} -> {b.get(key)!r}")
+                option = {"frames_format": "frames"}.get(key, key).replace("_", "-")
+                out.append(f"{label}{option}: {a.get(key)!r} -> {b.get(key)!r}")
     return out
 
 
