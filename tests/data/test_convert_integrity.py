@@ -214,3 +214,31 @@ def test_the_converted_splits_are_what_the_manifest_says(tmp_path, walk):
         ds = SequenceFolderDataset(out, split=split)
         names = sorted(s.folder.name for s in ds.sequences)
         assert names == sorted(n for n, e in manifest["sequences"].items() if e["split"] == split)
+
+
+def test_a_size_whose_crop_cuts_the_principal_point_away_is_refused_before_any_output(tmp_path, walk):
+    out = tmp_path / "out"
+    # cx = 5 lies in the 64 x 48 source, but a 48 x 48 centre crop starts at column 8
+    _refused(
+        lambda: main(
+            [
+                "video",
+                str(walk[0]),
+                str(walk[1]),
+                "--intrinsics",
+                "40",
+                "41",
+                "5",
+                "23.5",
+                "--out",
+                str(out),
+                "--size",
+                "48",
+                "48",
+                "--no-progress",
+            ]
+        ),  # fmt: skip
+        "intrinsics after --size 48 48",
+        "principal point (cx, cy) = (-3, 23.5)",
+    )
+    assert not out.exists()

@@ -283,16 +283,29 @@ def resize_to(image: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[
     and the ``K`` of the result (pixel centres: ``u' + 0.5 = s (u + 0.5) - crop``)."""
     h, w = image.shape[:2]
     H, W = size
+    (rh, rw), (y0, x0) = _cover(image.shape[:2], size)
+    interp = cv2.INTER_AREA if max(H / h, W / w) < 1 else cv2.INTER_LINEAR
+    resized = cv2.resize(image, (rw, rh), interpolation=interp)
+    return np.ascontiguousarray(resized[y0 : y0 + H, x0 : x0 + W]), resized_intrinsics(K, (h, w), size)
+
+
+def _cover(source: tuple[int, int], size: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The scaled size ``(rh, rw)`` of a ``source = (h, w)`` frame that covers ``size`` keeping its aspect,
+    and the top-left ``(y0, x0)`` of the centre crop."""
+    (h, w), (H, W) = source, size
     s = max(H / h, W / w)
     rh, rw = max(H, round(h * s)), max(W, round(w * s))
-    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-    resized = cv2.resize(image, (rw, rh), interpolation=interp)
-    y0, x0 = (rh - H) // 2, (rw - W) // 2
-    sx, sy = rw / w, rh / h
+    return (rh, rw), ((rh - H) // 2, (rw - W) // 2)
+
+
+def resized_intrinsics(K: np.ndarray, source: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """``K`` of :func:`resize_to`'s output for frames of ``source = (h, w)``."""
+    (rh, rw), (y0, x0) = _cover(source, size)
+    sx, sy = rw / source[1], rh / source[0]
     K2 = K.astype(np.float64).copy()
     K2[0, 0], K2[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5 - x0
     K2[1, 1], K2[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5 - y0
-    return np.ascontiguousarray(resized[y0 : y0 + H, x0 : x0 + W]), K2
+    return K2
 
 
 def decode_image(data: bytes, where: str) -> np.ndarray:
@@ -523,6 +536,12 @@ def convert_recording(
     by_start = {f"{rec.name}_{int(ids[w[0]]):07d}": w for w in wins}
     size = rec.size or _first_frame_size(rec, int(by_start[next(iter(plan["sequences"]))][0]))
     check_intrinsics_fit(rec.K, size, f"{rec.name}: intrinsics")
+    check_intrinsics_fit(
+        resized_intrinsics(rec.K, size, options.size),
+        options.size,
+        f"{rec.name}: intrinsics after --size {options.size[0]} {options.size[1]} (the centre crop cuts "
+        "the principal point away; give a --size of the source's aspect)",
+    )
     plans = out / PLANS
     _check_plan(plans / f"{rec.name}.json", plan, out)
     todo = [(name, by_start[name], split) for name, split in plan["sequences"].items()]
