@@ -3,7 +3,7 @@
 Each row is one operation at the batch size the library uses it at (CPU, float32, ``--threads``
 torch threads); the reference of each is independent of all three implementations:
 
-- Euler -> matrix (CONVENTIONS.md: ``R_y(yaw) R_x(pitch) R_z(roll)``): the product of the three
+- Euler -> matrix (docs/conventions.md: ``R_y(yaw) R_x(pitch) R_z(roll)``): the product of the three
   elementary rotation matrices in float64; roma: ``euler_to_rotmat("YXZ", (yaw, pitch, roll))``
   (intrinsic axes).
 - matrix -> Euler: the float64 angles the matrices were built from (``|pitch| < 1.5``, away from

@@ -66,7 +66,7 @@ def contexts(regime: str = "seen", split: str = "train", cache_dir: str | None =
 
 
 def _zscore(x: torch.Tensor, G: int) -> torch.Tensor:
-    """Within-group z-score of one reward ``(N,)``, invalid rollouts 0 (eq. 9 for a single term)."""
+    """Within-group z-score of one reward ``(N,)``, invalid rollouts 0 (eq. 10 for a single term)."""
     adv, _ = group_advantages({"r": x}, G)
     return adv
 

@@ -28,7 +28,7 @@ encoding and rollout decoding. Measured:
   compiled.
 
 The update here backpropagates every trained step as soon as its loss exists (what
-``GRPOModule._update`` does): the summed loss of eq. 10 is a sum over steps, so the gradient is the
+``GRPOModule._update`` does): the summed loss of eq. 11 is a sum over steps, so the gradient is the
 same as the keep-all-graph version while only one step's graph is alive.
 
 ``--budget-s`` bounds the whole process: phases that would not fit are skipped, and at the budget a
@@ -353,7 +353,7 @@ def stand_in_rewards(video: torch.Tensor) -> dict[str, torch.Tensor]:
 
 
 def step_loss(policy, reference, traj, k: int, rows: slice, advantages, s: Setting) -> torch.Tensor:
-    """The library's per-step loss (``GRPOStepLoss``: eq. 10 plus ``beta`` KL) of step ``k`` for rollouts
+    """The library's per-step loss (``GRPOStepLoss``: eq. 11 plus ``beta`` KL) of step ``k`` for rollouts
     ``rows``, summed and scaled by ``1 / (N S_train)`` as ``GRPOModule`` scales it."""
     loss_fn = GRPOStepLoss(epsilon=s.clip_range, beta=s.kl_beta)
     idx = torch.arange(rows.start, rows.stop, device=traj.states.device)  # (n,)
@@ -765,7 +765,7 @@ def run(
     with clock(out, "rollout"):
         traj = do_rollout(s)
     out["rollout_vae_s"] = timed_ae.seconds
-    advantages, _ = group_advantages(stand_in_rewards(traj.video), N)  # (N,) eq. 9
+    advantages, _ = group_advantages(stand_in_rewards(traj.video), N)  # (N,) eq. 10
     advantages = advantages.to(device)
     rate = out["matmul_tflops"] * 1e12
     sampling_s = out["rollout_s"] - out["rollout_vae_s"]

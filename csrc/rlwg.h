@@ -1,5 +1,5 @@
 // Per-element math shared by the CPU and CUDA kernels, so both devices compute the same float
-// operations in the same order as rlwg/ops/reference.py (CONVENTIONS.md: pixel centres at integer
+// operations in the same order as rlwg/ops/reference.py (docs/conventions.md: pixel centres at integer
 // coordinates, nearest = floor(u + 0.5), the DTRI validity rules).
 #pragma once
 

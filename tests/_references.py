@@ -7,7 +7,7 @@ import torch
 
 
 def numpy_dtri_counts(d_src, d_tgt, R, t, K_src, K_tgt, gamma=0.03, min_depth=1e-3):
-    """Inlier and valid counts of one pair, a plain per-pixel loop over CONVENTIONS.md's rules."""
+    """Inlier and valid counts of one pair, a plain per-pixel loop over docs/conventions.md's rules."""
     H, W = d_src.shape
     inl = val = 0
     for i in range(H):

@@ -1,7 +1,7 @@
 """Counterfactual action sequences (paper appendix, "Counterfactual Actions").
 
 All functions take absolute actions ``(..., T-1, 6)`` (``(x, y, z, roll, pitch, yaw)`` of frames
-1..T-1 w.r.t. frame 0, CONVENTIONS.md) and return the same shape.
+1..T-1 w.r.t. frame 0, docs/conventions.md) and return the same shape.
 """
 
 from collections.abc import Callable

@@ -15,7 +15,7 @@ Layout, one folder per sequence::
                     K (3, 3) or (N, 3, 3) in pixels of the stored frames; timestamps (N,) seconds
       depth.npz     optional, key "depth": (N, H, W) float32 z-depth in metres (<= 0 / NaN / inf invalid)
 
-Poses follow CONVENTIONS.md (OpenCV camera axes, ``X_ref = R X_cam + t``). Sequences without depth
+Poses follow docs/conventions.md (OpenCV camera axes, ``X_ref = R X_cam + t``). Sequences without depth
 yield NaN depth maps (invalid everywhere).
 
 ``write_sequence`` checks everything it is given before it writes a byte, and writes the folder

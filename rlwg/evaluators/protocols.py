@@ -3,7 +3,7 @@
 A 3D evaluator reads a video and returns, for every frame, its pose relative to frame 0, a depth
 map and intrinsics; a video evaluator returns sequence-level visual and motion quality in [0, 1].
 Both are frozen: they run in eval mode under ``torch.no_grad`` and batch over rollouts. Shapes and
-conventions are those of ``shared/CONVENTIONS.md`` (OpenCV camera axes, ``X_0 = R_t X_t + t_t``).
+conventions are those of ``docs/conventions.md`` (OpenCV camera axes, ``X_0 = R_t X_t + t_t``).
 """
 
 from __future__ import annotations

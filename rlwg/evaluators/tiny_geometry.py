@@ -5,7 +5,7 @@ token; a transformer alternates attention within each frame and across all frame
 reference embedding, so every pose is read relative to it); the camera tokens regress each frame's
 pose ``T_0t`` (6D rotation + metric translation) and a U-Net decoder over the tokens and the encoder's
 skip features regresses log z-depth at input resolution and a
-validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by CONVENTIONS.md).
+validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by docs/conventions.md).
 At evaluation the regressed geometry is refined without weights (``rlwg.evaluators.refine``): each
 consecutive relative pose by direct photometric alignment with the predicted depth, and each depth map
 rescaled to agree with the previous one; poses relative to frame 0 are chained from the refined

@@ -1,4 +1,4 @@
-"""Pure, batched, differentiable camera geometry in the conventions of CONVENTIONS.md.
+"""Pure, batched, differentiable camera geometry in the conventions of docs/conventions.md.
 
 Ours rather than roma's or kornia's: in ``benchmarks/geometry_libs.py`` (``benchmarks/RESULTS.md``) it is
 as accurate and faster for Euler angles and back-projection, and ties on Umeyama and SE(3) algebra.

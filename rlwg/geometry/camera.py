@@ -1,6 +1,6 @@
 """Pinhole back-projection and projection with OpenCV intrinsics ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
 
-Pixel ``(row i, column j)`` has its centre at ``(u, v) = (j, i)`` (CONVENTIONS.md).
+Pixel ``(row i, column j)`` has its centre at ``(u, v) = (j, i)`` (docs/conventions.md).
 """
 
 import math
@@ -64,7 +64,7 @@ def project(points: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
 def default_intrinsics(H: int, W: int, hfov_deg: float = 70.0) -> torch.Tensor:
     """``(3, 3)`` pinhole intrinsics of an ``H x W`` image with horizontal field of view ``hfov_deg``:
     ``fx = fy = (W / 2) / tan(hfov / 2)``, principal point on the image centre ``((W - 1) / 2, (H - 1) / 2)``
-    (OpenCV pixel centres, CONVENTIONS.md). The synthetic world's camera and the embedded evaluator's."""
+    (OpenCV pixel centres, docs/conventions.md). The synthetic world's camera and the embedded evaluator's."""
     if H <= 0 or W <= 0 or not 0.0 < hfov_deg < 180.0:
         raise ValueError(f"need H, W > 0 and 0 < hfov_deg < 180, got H={H}, W={W}, hfov_deg={hfov_deg}")
     f = (W / 2) / math.tan(math.radians(hfov_deg) / 2)

@@ -1,4 +1,4 @@
-"""Euler angles <-> rotation matrices in the convention of CONVENTIONS.md.
+"""Euler angles <-> rotation matrices in the convention of docs/conventions.md.
 
 ``R = R_y(yaw) @ R_x(pitch) @ R_z(roll)``: yaw about the camera's y axis (down), pitch about x
 (right), roll about z (forward), angles in radians, right-handed, OpenCV camera axes.

@@ -1,6 +1,6 @@
 """Rigid transforms ``(R, t)`` acting as ``X -> R @ X + t``, and 6-DoF actions.
 
-A pose ``T_0t = (R_t, t_t)`` carries camera-t points into camera 0 (CONVENTIONS.md); an action is
+A pose ``T_0t = (R_t, t_t)`` carries camera-t points into camera 0 (docs/conventions.md); an action is
 that pose written as ``(x, y, z, roll, pitch, yaw)``.
 """
 

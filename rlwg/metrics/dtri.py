@@ -12,7 +12,7 @@ from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, check_dtri
 
 
 class DTRI(Metric):
-    """Inlier ratio of depth reprojected between frame pairs (CONVENTIONS.md, DTRI).
+    """Inlier ratio of depth reprojected between frame pairs (docs/conventions.md, DTRI).
 
     ``update(depth_src, depth_tgt, R, t, K_src, K_tgt)`` takes ``N`` pairs: depths ``(N, H, W)``, the
     transform ``X_tgt = R X_src + t`` (``(N, 3, 3)``, ``(N, 3)``) and intrinsics ``(3, 3)`` or ``(N, 3, 3)``.

@@ -63,7 +63,7 @@ def dtri_counts(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.
 
-    See ``rlwg.ops.reference.dtri_counts`` for the definition (CONVENTIONS.md, DTRI). ``cuda_kernel``
+    See ``rlwg.ops.reference.dtri_counts`` for the definition (docs/conventions.md, DTRI). ``cuda_kernel``
     picks the GPU kernel: ``"flat"`` (one pixel per thread), ``"tiled"`` (32 x 32 source tiles, four
     pixels per thread, each tile's target footprint staged in shared memory) or ``"tiled_gather"``
     (the same tiles gathering from global memory); all give the same counts, other devices ignore it.

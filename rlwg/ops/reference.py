@@ -1,7 +1,7 @@
 """Pure-PyTorch versions of the rlwg kernels: the fallback when ``rlwg._C`` is absent and the oracle
 the compiled kernels are tested against.
 
-Each function here follows ``shared/CONVENTIONS.md`` to the letter (pixel centres at integer
+Each function here follows ``docs/conventions.md`` to the letter (pixel centres at integer
 coordinates, nearest sampling at ``floor(u + 0.5)``, the DTRI validity rules) and performs the same
 float operations in the same order as the kernels in ``csrc/``, so the two agree to rounding.
 They materialise per-pixel / per-element intermediates; the compiled kernels do not.
@@ -67,7 +67,7 @@ def dtri_counts(
     min_depth: float = 1e-3,
     sampling: str = "nearest",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Depth temporal reprojection inlier and valid counts per pair (CONVENTIONS.md, DTRI).
+    """Depth temporal reprojection inlier and valid counts per pair (docs/conventions.md, DTRI).
 
     Args:
         depth_src, depth_tgt: ``(N, H, W)`` z-depths; ``<= 0``, NaN or inf mark invalid pixels.
@@ -199,7 +199,7 @@ def logprob_from_sum_sq_diff(s2: torch.Tensor, std: torch.Tensor, numel: int, re
     """``log N(x; mean, std^2)`` summed (or averaged) over ``numel`` elements from ``s2 = sum (x - mean)^2``.
 
     ``log p = -s2 / (2 std^2) - numel * (log std + log(2 pi) / 2)``, the Gaussian policy density of
-    each SDE step (paper sec. 3.3, eqs. 10-12).
+    each SDE step (paper sec. 3.3, eqs. 12-14).
     """
     lp = -s2 / (2.0 * std * std) - numel * (torch.log(std) + _HALF_LOG_2PI)  # (B,)
     return lp / numel if reduction == "mean" else lp

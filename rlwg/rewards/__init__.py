@@ -1,5 +1,5 @@
 """Verifiable rewards (paper 3.2), the reward registry, the metrics read from them and the group advantage
-(eq. 9)."""
+(eq. 10)."""
 
 from rlwg.rewards.advantage import AdvantageStats, group_advantages
 from rlwg.rewards.functional import (

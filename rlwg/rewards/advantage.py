@@ -1,4 +1,4 @@
-"""The multi-objective group-relative advantage of GRPO (paper eq. 9, CONVENTIONS.md "Group advantage").
+"""The multi-objective group-relative advantage of GRPO (paper eq. 10, docs/conventions.md "Group advantage").
 
 Rollouts are laid out contiguously by group: rollouts ``g * G .. g * G + G - 1`` share context ``g``.
 Each reward is z-scored inside its group, the z-scores are summed with weights, and the sum is
@@ -7,11 +7,11 @@ mean or std, so one failed evaluation does not shift the baseline of the rest of
 
 That exclusion makes an unreadable rollout exactly as good as its group's average: nothing pushes the
 policy away from videos the evaluator cannot read, and a policy drifting there looks better on the
-readable rest. ``unreadable_weight > 0`` (off by default, a deliberate departure from CONVENTIONS.md
+readable rest. ``unreadable_weight > 0`` (off by default, a deliberate departure from docs/conventions.md
 for groups that mix readable and unreadable rollouts) adds readability as one more reward term
 ``u = 1[valid]``, z-scored over the whole group with that weight; an invalid rollout's other terms
 score 0 (its group's readable mean) and the combined score is z-scored over the whole group, so
-invalid rollouts get a (negative) advantage too. Groups that are all readable get eq. 9 unchanged,
+invalid rollouts get a (negative) advantage too. Groups that are all readable get eq. 10 unchanged,
 groups that are all unreadable get advantage 0.
 """
 
@@ -33,7 +33,7 @@ class AdvantageStats:
 
     ``reward_mean`` / ``reward_std`` are each reward's mean and population std over the valid rollouts
     of the whole batch; ``group_std`` is each reward's within-group std averaged over groups with at
-    least one valid rollout (the spread eq. 9 actually normalises by). ``zero_std_ratio`` is the
+    least one valid rollout (the spread eq. 10 actually normalises by). ``zero_std_ratio`` is the
     fraction of groups whose combined score has std below ``STD_EPS`` (every advantage of such a group
     is 0, so it teaches nothing), ``reward_zero_std_ratio`` the same per reward, and ``invalid_ratio``
     the fraction of rollouts with a NaN or inf reward.
@@ -142,12 +142,12 @@ def group_advantages(
     weights: Sequence[float] | Mapping[str, float] | None = None,
     unreadable_weight: float = 0.0,
 ) -> tuple[Tensor, AdvantageStats]:
-    """Advantages ``A (N,)`` of ``N = groups * group_size`` rollouts from ``K`` rewards (eq. 9).
+    """Advantages ``A (N,)`` of ``N = groups * group_size`` rollouts from ``K`` rewards (eq. 10).
 
     ``rewards`` is an ``(N, K)`` tensor (names ``r0..r{K-1}`` in the stats) or a dict ``name -> (N,)``;
     every reward must be higher-is-better. ``weights`` (default all 1) is a sequence of ``K`` numbers or
     a dict ``name -> weight`` (missing names weigh 1). Computed in float64, returned in the rewards'
-    floating dtype (float32 for integer rewards). ``unreadable_weight`` (default 0: CONVENTIONS.md's
+    floating dtype (float32 for integer rewards). ``unreadable_weight`` (default 0: docs/conventions.md's
     exclusion) weighs the readability term of the module docstring; with it, invalid rollouts of mixed
     groups get advantages too.
     """
@@ -174,7 +174,7 @@ def group_advantages(
     valid_k = valid.unsqueeze(-1).expand_as(r)  # (groups, G, K)
     mean_k, std_k = _masked_mean_std(r, valid_k, count.unsqueeze(-1))  # (groups, 1, K)
     live_k = std_k >= STD_EPS  # (groups, 1, K)
-    z = torch.where(valid_k & live_k, (r - mean_k) / std_k.clamp_min(STD_EPS), torch.zeros_like(r))  # eq. 9
+    z = torch.where(valid_k & live_k, (r - mean_k) / std_k.clamp_min(STD_EPS), torch.zeros_like(r))  # eq. 10
     s = (z * w).sum(dim=-1)  # (groups, G)
     scored = valid  # (groups, G) the rollouts that get an advantage
     if unreadable_weight > 0:
@@ -185,7 +185,7 @@ def group_advantages(
         scored = torch.ones_like(valid)
     mean_s, std_s = _masked_mean_std(s, scored, scored.sum(dim=1, keepdim=True))  # (groups, 1)
     live_s = std_s >= STD_EPS  # (groups, 1)
-    adv = torch.where(scored & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 9
+    adv = torch.where(scored & live_s, (s - mean_s) / std_s.clamp_min(STD_EPS), torch.zeros_like(s))  # eq. 10
 
     stats = _batch_stats(r, valid, std_k.squeeze(1), live_s.squeeze(1), names, out_dtype)
     return adv.reshape(N).to(out_dtype), stats

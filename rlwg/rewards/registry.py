@@ -257,7 +257,7 @@ class VideoQualityReward:
 
 
 class RewardSet:
-    """An ordered selection of uniquely named rewards with their eq. 9 weights.
+    """An ordered selection of uniquely named rewards with their eq. 10 weights.
 
     Calling it scores ``N`` rollouts with every reward and returns ``{name: (N,)}`` oriented so higher
     is better (a reward with ``higher_is_better = False`` is negated), ready for ``group_advantages``.

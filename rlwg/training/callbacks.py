@@ -397,7 +397,7 @@ class RolloutStrip(Callback):
     Left: each rollout's frames side by side (one row per rollout, labelled with its rewards, their
     sum R and its advantage A). Right: the commanded camera path and the 3D evaluator's reading of
     each rollout, seen from above (x right, z forward, metres). The caption says how A comes from the
-    rewards (eq. 9: each reward z-scored in the group, the weighted sum z-scored again), which is why
+    rewards (eq. 10: each reward z-scored in the group, the weighted sum z-scored again), which is why
     the order of A can differ from the order of R. Logged to TensorBoard when a TensorBoardLogger is
     configured, and written as ``rollouts/iter_<iteration>.png`` under the trainer's log dir.
     """
@@ -458,7 +458,7 @@ def rollout_figure(last: dict, max_frames: int = 7):
         labels.append(f"{terms}\nR={float(summed[g]):.3f}  A={float(last['advantages'][g]):+.2f}")
     ax_img.set_yticks([(g + 0.5) * video.shape[3] for g in range(G)], labels, fontsize=7)
     ax_img.set_title(
-        "A (eq. 9): each reward z-scored over the group's readable rollouts, the weighted sum of the "
+        "A (eq. 10): each reward z-scored over the group's readable rollouts, the weighted sum of the "
         "z-scores z-scored again;\nR is the plain sum of the rewards, so A ranks by relative standing "
         "in each reward, not by R (NaN: unreadable)",
         fontsize=7,

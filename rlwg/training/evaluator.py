@@ -67,7 +67,7 @@ class Augment:
 
 def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) -> tuple[Tensor, ...]:
     """Horizontally flip the clips where ``flip (B,)``: the reflected world seen along ``R -> S R S``,
-    ``t -> S t`` with ``S = diag(-1, 1, 1)`` (CONVENTIONS.md, exact when ``cx = (W - 1) / 2``)."""
+    ``t -> S t`` with ``S = diag(-1, 1, 1)`` (docs/conventions.md, exact when ``cx = (W - 1) / 2``)."""
     S = torch.tensor([-1.0, 1.0, 1.0], device=R.device, dtype=R.dtype)
     f5, f4 = flip.view(-1, 1, 1, 1, 1), flip.view(-1, 1, 1, 1)
     frames = torch.where(f5, frames.flip(-1), frames)  # (B, T, 3, H, W)

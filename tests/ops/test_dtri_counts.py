@@ -11,7 +11,7 @@ from rlwg.ops import reference
 
 
 def oracle(ds, dt, R, t, Ks, Kt, gamma=0.03, min_depth=1e-3, sampling="nearest"):
-    """Naive float64 NumPy loop over pixels, written from CONVENTIONS.md (DTRI), in matrix form."""
+    """Naive float64 NumPy loop over pixels, written from docs/conventions.md (DTRI), in matrix form."""
     ds, dt = ds.double().numpy(), dt.double().numpy()
     R, t, Ks, Kt = R.double().numpy(), t.double().numpy(), Ks.double().numpy(), Kt.double().numpy()
     N, H, W = ds.shape

@@ -10,7 +10,7 @@ from rlwg.rewards import group_advantages
 
 
 def numpy_advantages(r: np.ndarray, G: int, w: np.ndarray) -> np.ndarray:
-    """Eq. 9 as CONVENTIONS.md states it, one group and one reward at a time, float64."""
+    """Eq. 10 as docs/conventions.md states it, one group and one reward at a time, float64."""
     N, K = r.shape
     out = np.zeros(N)
     for g in range(N // G):

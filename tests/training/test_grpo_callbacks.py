@@ -137,7 +137,7 @@ def test_rollout_strip_writes_figures(tmp_path, toy_flow):
     last = dict(module.last_rollout, evaluated_t=torch.zeros(2, 2, 3))
     fig = rollout_figure(last)
     assert len(fig.axes) == 2
-    assert "eq. 9" in fig.axes[0].get_title()
+    assert "eq. 10" in fig.axes[0].get_title()
     labels = [t.get_text() for t in fig.axes[0].get_yticklabels()]
     assert all(name in labels[0] for name in last["rewards"]) and "A=" in labels[0]
 

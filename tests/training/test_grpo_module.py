@@ -153,7 +153,7 @@ def test_toy_task_reaches_the_preferred_mode(toy_flow):
 
 
 def test_unreadable_weight_teaches_the_policy_to_stay_readable(toy_flow):
-    # CONVENTIONS.md's exclusion (weight 0): unreadable rollouts get no advantage, the readable ones
+    # docs/conventions.md's exclusion (weight 0): unreadable rollouts get no advantage, the readable ones
     # all score the same, so there is no gradient at all and the policy does not move
     excluded = _module(copy.deepcopy(toy_flow), rewards=["toy_light_readable"])
     before = _light_fraction(excluded)
@@ -187,7 +187,7 @@ def test_first_update_has_ratio_one_and_zero_kl(toy_flow):
 
 
 def _reference_gradient(model, traj, advantages, steps, *, clip_range, beta, ref_model, kl_form="transition"):
-    """Eq. 10 + beta KL over every trained step in one float64 graph, the Gaussian written out by hand.
+    """Eq. 11 + beta KL over every trained step in one float64 graph, the Gaussian written out by hand.
 
     ``kl_form="flow_grpo"``: the KL divides by ``2 sigma_t^2`` with ``sigma_t = eta sqrt(t / (1 - t))``
     (``1 - t_next`` at ``t = 1``), as Flow-GRPO's ``kl_loss``, instead of the transition's ``2 s^2``."""

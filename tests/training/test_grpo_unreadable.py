@@ -1,6 +1,6 @@
 """Readability as a reward term of the group advantage (``group_advantages(..., unreadable_weight=w)``).
 
-With ``w = 0`` the advantage is CONVENTIONS.md's eq. 9 with invalid rollouts excluded; with ``w > 0``
+With ``w = 0`` the advantage is docs/conventions.md's eq. 10 with invalid rollouts excluded; with ``w > 0``
 an unreadable rollout of a mixed group gets a negative advantage. The reference below is written from
 the rule in ``rlwg.rewards.advantage``'s docstring, one group at a time in numpy float64.
 """
@@ -58,7 +58,7 @@ def test_zero_weight_is_conventions_eq9_and_pure_groups_are_unchanged():
     zero, _ = group_advantages(r, 4, unreadable_weight=0.0)
     torch.testing.assert_close(zero, plain)
     on, stats = group_advantages(r, 4, unreadable_weight=1.0)
-    torch.testing.assert_close(on[8:], plain[8:])  # an all-readable group: eq. 9 exactly
+    torch.testing.assert_close(on[8:], plain[8:])  # an all-readable group: eq. 10 exactly
     assert torch.equal(on[4:8], torch.zeros(4))  # an all-unreadable group teaches nothing
     assert on[1] < 0 and on[1] == on[:4].min()  # the unreadable rollout is the group's worst
     assert on[:4].sum().abs() < 1e-6 and plain[1] == 0

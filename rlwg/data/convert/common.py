@@ -1,4 +1,4 @@
-"""What every converter shares: a recording's camera poses in CONVENTIONS.md's frame, frame-rate
+"""What every converter shares: a recording's camera poses in docs/conventions.md's frame, frame-rate
 subsampling, non-overlapping windows, train / eval splits, resizing with the intrinsics that go with
 it, and the resumable writer of sequence folders with their manifest.
 
@@ -137,7 +137,7 @@ def compose_rigid(R: np.ndarray, t: np.ndarray, T: np.ndarray) -> tuple[np.ndarr
 
 
 def relative_to_first(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses relative to the first: ``T_0k = T_w0^-1 T_wk`` (CONVENTIONS.md), float64."""
+    """Poses relative to the first: ``T_0k = T_w0^-1 T_wk`` (docs/conventions.md), float64."""
     R0T = R[0].T
     return R0T @ R, (t - t[0]) @ R0T.T
 

@@ -4,7 +4,7 @@ Every pixel of every frame is one ray ``o + s d`` with ``d = R K^-1 (u, v, 1)``;
 z in the camera frame, the ray parameter ``s`` of the first hit *is* the z-depth. Each primitive kind
 (boxes, cylinders, spheres) is intersected with every ray at once as a ``(T, HW, P_kind)`` tensor, no
 loops over pixels or primitives, so the same code runs on CPU or CUDA. Sky pixels get depth ``inf``
-(invalid, CONVENTIONS.md).
+(invalid, docs/conventions.md).
 """
 
 import math

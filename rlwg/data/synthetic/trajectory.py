@@ -2,7 +2,7 @@
 
 A trajectory is integrated as a unicycle on the ground (heading ``yaw``, positive = turning right,
 towards +x) with periodic body motion on top, and is returned as poses relative to frame 0
-(CONVENTIONS.md) and the ``T - 1`` absolute actions of frames ``1..T-1``.
+(docs/conventions.md) and the ``T - 1`` absolute actions of frames ``1..T-1``.
 """
 
 import math

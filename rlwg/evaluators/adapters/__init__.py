@@ -1,7 +1,7 @@
 """Adapters that put the paper's real evaluators behind rlwg's protocols (optional dependencies).
 
 Each adapter imports its package lazily, loads weights from a local path given in the config (no
-downloads), and converts the model's own output conventions into CONVENTIONS.md. The conversions
+downloads), and converts the model's own output conventions into docs/conventions.md. The conversions
 are pure functions (``*_to_estimate``, ``videoalign_to_scores``) tested on synthetic poses written
 in each model's documented convention.
 """

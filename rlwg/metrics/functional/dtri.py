@@ -1,4 +1,4 @@
-"""Depth temporal reprojection inliers (DTRI, paper 3.2 (3), CONVENTIONS.md): the one home of its scores.
+"""Depth temporal reprojection inliers (DTRI, paper 3.2 (3), docs/conventions.md): the one home of its scores.
 
 ``dtri`` scores ``N`` frame pairs, ``dtri_pair_ratios`` the consecutive pairs of each video and
 ``sequence_dtri`` their mean per video (``r_dtr``, which the DTRI reward is). A ratio over no valid

@@ -4,7 +4,7 @@ Per clip: the geodesic rotation error of the last frame (degrees), the last fram
 as a fraction of the path length (sum of the true per-frame displacements), the depth AbsRel over
 pixels where both depths are valid (mean ``|D_e - D| / D``) with the coverage (fraction of truly valid
 pixels the evaluator also calls valid), and DTRI of the evaluator's own depths and
-poses over all consecutive pairs (CONVENTIONS.md, gamma 0.03): the inlier fraction its geometry
+poses over all consecutive pairs (docs/conventions.md, gamma 0.03): the inlier fraction its geometry
 predicts for itself, which is only high when its depths and poses agree with each other.
 """
 
