@@ -1,12 +1,10 @@
-# GRPO with the Cosmos-Predict2 world model at diffusers' tiny test size (CPU smoke run, issue 10):
+# GRPO with the Cosmos-Predict2 world model at diffusers' tiny test size (a CPU smoke run):
 #   python -m rlwg.fit --config configs/cosmos_tiny.yaml
 # SFT of the same model and data: add --model=rlwg.training.SFTModule (world_model / autoencoder carry over).
 # The paper's model: world_model.init_args {path: /path/to/diffusers-folder} (or preset:
 # cosmos_predict2_2b for random weights), autoencoder.init_args {path: same folder}, 480 x 640 data.
-# The measured fast GRPO update on one H100 (benchmarks/grpo_step.py --setting mb2:ck0:compile, 2B at
-# 480 x 640: 52 % MFU against 33 % for eager all-checkpointed, 59 GB peak in the benchmark's bf16 setup):
-# micro-batch 2 rollouts per backward, no activation checkpointing, compiled blocks. Uncomment the
-# lines marked "fast" below. Partial checkpointing instead (less memory): gradient_checkpointing: true
+# The fast GRPO update (benchmarks/grpo_step.py measures it): micro-batch 2 rollouts per backward, no
+# activation checkpointing, compiled blocks. Uncomment the lines marked "fast" below. Partial checkpointing instead (less memory): gradient_checkpointing: true
 # with checkpoint_blocks: K (the first K blocks); leave GRPOModule's activation_checkpointing off then.
 # torch.compile takes tens of seconds per new input shape (rollout G, micro-batch, validation group).
 seed_everything: 0

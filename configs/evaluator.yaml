@@ -1,30 +1,21 @@
-# TinyGeometryNet, the embedded 3D evaluator (issue 7), trained on the synthetic world's exact depth
-# and poses:
+# TinyGeometryNet, the embedded 3D evaluator, trained on the synthetic world's exact depth and poses.
+# A GPU job (bf16, clips rendered on the GPU beside the CPU render workers, a replay buffer); it also
+# runs on the CPU at small settings (fewer render workers and threads, a smaller batch, a shorter max_time):
 #   python -m rlwg.fit --config configs/evaluator.yaml
 # writes runs/evaluator/weights/tiny_geometry.safetensors + .json (export_dir follows
 # --trainer.default_root_dir; --model.init_args.export_dir DIR puts them elsewhere). A run never writes
 # into the package: shipping new weights is a deliberate step, copying the two files over
 # rlwg/weights/tiny_geometry.* of a clone (after `python -m rlwg.evaluator_report` on them) and committing.
-# The shipped weights (session 4) are this config run for 7 min 15 s with the LR cosine over 425 s, on
-# one NVIDIA H200 beside an SFT run: benchmarks/gpu/evaluator_job.sh, started by
-#   VARIANTS=B EVALUATOR=1 SFT_TIME=00:00:05:45 RENDER_S=75 bash benchmarks/gpu/train_defaults.sh
-# i.e. this file with --trainer.max_time 00:00:07:15 --model.init_args.schedule_seconds 425
-# (1122 steps, 125664 clip-samples, 19413 fresh clips: 2244 loader + 17169 GPU-rendered).
-# Fresh clips per step: 2 from the 6 CPU render workers (indices [0, 500000) of each regime's train
-# split) plus up to 16 rendered on the GPU by 2 background threads (indices [500000, 1000000), their
-# scenes built by 2 forked processes); the rest of the 112-clip batch comes from a 24000-clip GPU
-# replay buffer. Validation is off: the acceptance figures come from `python -m rlwg.evaluator_report`
-# on the exported weights (benchmarks/results/evaluator_session4_report.{json,md}).
-# See benchmarks/results/evaluators.md for the figures of each run.
-# Continuing from exported weights instead of training from scratch (a GPU call is at most 10
-# minutes, so training accumulates across calls): --model.init_args.init_weights tiny_geometry (the
-# shipped weights) or PATH/NAME.safetensors of an earlier export; `net` stays unset (the export's
-# architecture is taken). When continuing, a lower peak lr and a short warm-up are usually right:
-# --model.init_args.lr 5e-4 --model.init_args.warmup_steps 50 (the cosine over schedule_seconds runs
-# again from the top; the optimizer state starts afresh). The export's json then records
+# Each step's batch of 112 clips: fresh clips from the CPU render workers (indices [0, 500000) of each
+# regime's train split), up to 16 rendered on the GPU by background threads (indices [500000, 1000000)),
+# the rest from the replay buffer. Validation is off: `python -m rlwg.evaluator_report` scores the export.
+# Continuing from exported weights instead of training from scratch: --model.init_args.init_weights
+# tiny_geometry (the shipped weights) or PATH/NAME.safetensors of an earlier export; `net` stays unset
+# (the export's architecture is taken). When continuing, a lower peak lr and a short warm-up are usually
+# right: --model.init_args.lr 5e-4 --model.init_args.warmup_steps 50 (the cosine over schedule_seconds
+# runs again from the top; the optimizer state starts afresh). The export's json then records
 # `init_weights` (source, path, sha256, the totals it started from) and `cumulative` (trained_steps,
-# train_seconds, clips_seen, runs over the chain). benchmarks/gpu/evaluator_job.sh: EV_INIT, EV_LR,
-# EV_WARMUP.
+# train_seconds, clips_seen, runs over the chain).
 seed_everything: 0
 trainer:
   accelerator: auto

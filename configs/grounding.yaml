@@ -1,12 +1,12 @@
 # The grounding experiment on one GPU: GRPO from the shipped SFT world model with one of the paper's
 # Table 1 reward sets (and a null control with random advantages), the same budget for each, the policy
-# exported at the end for `python -m rlwg.evaluate`. benchmarks/gpu/grounding.sh runs every run of the
-# experiment side by side in slots of GPU time and benchmarks/gpu/LEDGER.md says where each stands:
+# exported at the end for `python -m rlwg.evaluate` (benchmarks/gpu/grounding.sh runs every run of the
+# experiment side by side in slots of GPU time):
 #   python -m rlwg.fit --config configs/grounding.yaml --model.init_args.rewards "[trans, rot]" \
 #     --model.init_args.export_path runs/grounding/tr --trainer.logger.init_args.name tr
-# A run continues from its fp16 export with the KL still to the SFT model and the seeds and data order
+# A run continues from its export with the KL still to the SFT model and the seeds and data order
 # of the uninterrupted run (GRPOModule reference_model / start_iteration; AdamW's moments restart):
-#   --model.init_args.world_model .grounding/tr0_fp16.safetensors \
+#   --model.init_args.world_model runs/grounding/tr.safetensors \
 #     --model.init_args.reference_model sft_default --model.init_args.start_iteration 40 --trainer.max_steps 40
 # Size: 16 contexts x G 8 = 128 rollouts per iteration and 80 iterations (10240 rollouts per run, the
 # number the measured per-rollout signal needs: docs/results.md, "The power of the experiment"); 10 SDE

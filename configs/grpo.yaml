@@ -1,23 +1,21 @@
 # GRPO post-training (GrndCtrl) on the embedded default, the README's main command:
 #   python -m rlwg.fit --config configs/grpo.yaml
 # The shipped SFT world model (ActionDiT_CPU, pixel space), the shipped TinyGeometryNet, the
-# weight-free video proxy, rewards T + R + DTRI + V; sized for 2 CPU cores (at most 10 minutes).
+# weight-free video proxy, rewards T + R + DTRI + V; sized for 2 CPU cores.
 # It ends by printing T, R, V, DTRI of SFT, this run (and a shipped grpo_default) on held-out `seen` and `counterfactual`
 # sequences, and where the checkpoints and logs (CSV, TensorBoard) went.
 # Defaults live in rlwg.training.grpo.GRPOModule (paper: AdamW 1e-4 / 0.1 / (0.9, 0.99) / 1e-8,
 # constant LR, first 60 % of the steps trained); this file only says what differs on the CPU.
-# It is a smoke run of the whole pipeline, not a demonstration of learning: at 16 rollouts per iteration
-# the policy gradient has no consistent direction (an update with random advantages moves the summed
-# reward and held-out T as much), so its before/after figures are noise; a measurable gain needs several
-# hundred rollouts per update (benchmarks/results/grpo.md, "Session 5").
+# It is a smoke run of the whole pipeline, not a demonstration of learning: 16 rollouts per iteration
+# give the policy gradient no consistent direction, so its before/after figures are noise; a
+# measurable gain needs several hundred rollouts per update (configs/grounding.yaml).
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  # 20 iterations of all 4 training contexts (16 rollouts each), 22-26 s apiece on 2 idle cores (9 min
-  # wall for the whole run from a fresh clone); max_time is only a guard: a run it cuts short loses the
-  # paired last iterations (noise_period below)
+  # 20 iterations of all 4 training contexts (16 rollouts each); max_time is only a guard: a run it
+  # cuts short loses the paired last iterations (noise_period below)
   max_steps: 20
   max_time: "00:00:12:00"
   log_every_n_steps: 1
@@ -52,8 +50,8 @@ trainer:
         enable_version_counter: false
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:
-        # an SFT model's rollouts may fail the evaluator's check already (the first shipped one: about
-        # a quarter to a half); the limit is on the 5-iteration mean
+        # an SFT model's rollouts may fail the evaluator's check already; the limit is on the
+        # 5-iteration mean
         max_invalid_ratio: 0.95
         patience: 3
         save_every_n: 10
@@ -85,8 +83,7 @@ model:
     update:
       # the 3 noisiest of the 10 steps (the paper trains 60 %; 30 % halves the update's cost here)
       timestep_fraction: 0.3
-      # below the paper's 1e-4: at 5e-5 (16 rollouts per iteration) most held-out rollouts were
-      # unreadable after 6 iterations; at 1e-5 twelve iterations changed little (benchmarks/results/grpo.md)
+      # below the paper's 1e-4, for 16 rollouts per iteration (benchmarks/results/grpo.md says why)
       lr: 2.5e-5
     val_group_size: 2
 data:

@@ -1,5 +1,5 @@
 # GRPO post-training (GrndCtrl) on real navigation data: configs/grpo.yaml with the synthetic world
-# replaced by sequence folders from `python -m rlwg.convert` (README, "Your own data"):
+# replaced by sequence folders from `python -m rlwg.convert` (docs/guide.md, "Your own data"):
 #   python -m rlwg.fit --config configs/grpo_sequences.yaml --data.init_args.root data/coda \
 #       --model.init_args.world_model runs/sft_sequences/export.safetensors
 # The before -> after table scores held-out windows (split "eval") as seen and their mirrored actions
@@ -10,9 +10,8 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  # 20 iterations of all 4 training contexts (16 rollouts each), 22-26 s apiece on 2 idle cores (9 min
-  # wall for the whole run from a fresh clone); max_time is only a guard: a run it cuts short loses the
-  # paired last iterations (noise_period below)
+  # 20 iterations of all 4 training contexts (16 rollouts each); max_time is only a guard: a run it
+  # cuts short loses the paired last iterations (noise_period below)
   max_steps: 20
   max_time: "00:00:12:00"
   log_every_n_steps: 1
@@ -41,8 +40,8 @@ trainer:
         save_last: true
     - class_path: rlwg.training.callbacks.CollapseGuard
       init_args:
-        # an SFT model's rollouts may fail the evaluator's check already (the first shipped one: about
-        # a quarter to a half); the limit is on the 5-iteration mean
+        # an SFT model's rollouts may fail the evaluator's check already; the limit is on the
+        # 5-iteration mean
         max_invalid_ratio: 0.95
         patience: 3
         save_every_n: 10
@@ -77,8 +76,7 @@ model:
     update:
       # the 3 noisiest of the 10 steps (the paper trains 60 %; 30 % halves the update's cost here)
       timestep_fraction: 0.3
-      # below the paper's 1e-4: at 5e-5 (16 rollouts per iteration) most held-out rollouts were
-      # unreadable after 6 iterations; at 1e-5 twelve iterations changed little (benchmarks/results/grpo.md)
+      # below the paper's 1e-4, for 16 rollouts per iteration (benchmarks/results/grpo.md says why)
       lr: 2.5e-5
     val_group_size: 2
 data:

@@ -3,8 +3,8 @@
 # 1e-4 / 0.1 / (0.9, 0.99) / 1e-8, constant LR, EDM loss scale 10, sigma_data 1); this file only
 # says what the run needs.
 #   python -m rlwg.fit --config configs/sft.yaml
-# GPU (benchmarks/gpu/train_defaults.sh, which made the shipped rlwg/weights/sft_default from this file;
-# benchmarks/results/sft.md has the exact command):
+# On a GPU (the shipped rlwg/weights/sft_default were trained from this file; benchmarks/results/sft.md
+# has the exact command):
 #   --trainer.accelerator gpu --trainer.precision bf16-mixed --data.init_args.batch_size 128 --data.init_args.preload true ...
 seed_everything: 0
 trainer:

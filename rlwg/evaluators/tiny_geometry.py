@@ -301,8 +301,8 @@ def load_pretrained(
     for path in (weights, meta):
         if not path.is_file():
             raise FileNotFoundError(
-                f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
-                "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
+                f"{path} is missing: reinstall rlwg, or train it with `python -m rlwg.fit --config "
+                "evaluator` (the shipped configs/evaluator.yaml) and pass the export's folder as directory"
             )
     net = _load_net(weights, meta, _read_export_json(meta)["config"])
     return net.eval().requires_grad_(False).to(device)

@@ -354,7 +354,7 @@ class BeforeAfterTable(Callback):
         except FileNotFoundError:
             _print(
                 f"[rlwg] no shipped GPU-trained policy {self.shipped!r} in this version of rlwg: the table "
-                "has SFT and this run only (benchmarks/gpu/LEDGER.md says where the GPU runs stand)"
+                "has SFT and this run only (a GPU run of the shipped config `grounding` trains one)"
             )
             return None
 
