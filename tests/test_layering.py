@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import functools
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -286,3 +287,27 @@ def test_checker_refuses_a_name_without_a_floor(fake_package):
     src = _write(fake_package, "data/mod.py", "from rlwg.newstage import thing\n")
     with pytest.raises(AssertionError, match=r"rlwg/data/mod.py:1: rlwg.newstage has no floor"):
         upward(imports_of(src, set(), fake_package))
+
+
+def architecture_floors(text: str) -> dict[str, int]:
+    """The floors table of docs/ARCHITECTURE.md's "Floors and programs": ``{name: floor}``, ``""`` for
+    the row's "`rlwg` itself"."""
+    section = text.split("## Floors and programs", 1)[1].split("\n## ", 1)[0]
+    floors: dict[str, int] = {}
+    for line in section.splitlines():
+        row = re.fullmatch(r"\| (\d+) \| (.*) \|", line.strip())
+        if row:
+            cell = row.group(2).replace("`rlwg` itself", "``")
+            for name in re.findall(r"`([^`]*)`", cell):
+                floors[name] = int(row.group(1))
+    return floors
+
+
+def test_architecture_document_has_the_floors_of_this_table():
+    documented = architecture_floors(
+        (PACKAGE.parent / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8")
+    )
+    assert documented, "docs/ARCHITECTURE.md has no floors table under 'Floors and programs'"
+    names = sorted(set(documented) | set(FLOORS))
+    wrong = {n: (documented.get(n), FLOORS.get(n)) for n in names if documented.get(n) != FLOORS.get(n)}
+    assert not wrong, f"docs/ARCHITECTURE.md's floor of each name differs from FLOORS' (doc, test): {wrong}"
