@@ -1,0 +1,49 @@
+"""The synthetic world is a fixed function of its seed: scenes and their renders keep their exact bits.
+
+The checksums were recorded from the renderer before the scene families' materials became a table; a
+change that moves one random draw, one material value or one pixel fails here. Intended changes to the
+world record new checksums (and say so in the commit: every cached clip and shipped weight was made
+from the old world).
+"""
+
+import hashlib
+
+import pytest
+import torch
+
+from rlwg.data.synthetic import FAMILIES, Scene, render
+from rlwg.geometry import actions_to_poses, default_intrinsics
+
+# sha256 over each family's scenes (seeds 0..2: every tensor field, then the scalars) and their renders
+CHECKSUMS = {
+    "campus": "015cdc069cb573a85a8d3a3ec52f734088e673b819318aa4c3ab4a6917f94766",
+    "park": "3057a789d910ffaa2be856a3ee8443cb3c13b2ae0b4651af04863285d4f5b777",
+    "industrial": "6ae5a316c28ba1c982dc1ac728e15d332c7aa2a79e04ec919f37b47cdab43465",
+    "old_town": "3ea44b62bbaacc40943809716606be3f036a49ceb81230400ab1455ad4de3041",
+}
+H, W = 24, 32
+
+
+def family_digest(family: str) -> str:
+    digest = hashlib.sha256()
+    actions = torch.tensor(
+        [[0.0, 0.0, 0.5, 0.0, 0.0, 0.05], [0.1, 0.0, 1.0, 0.0, 0.02, 0.1], [0.2, -0.05, 1.5, 0.03, 0.0, 0.2]]
+    )  # (3, 6) a gentle left-forward path
+    R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (4, 3, 3), (4, 3)
+    K = default_intrinsics(H, W)  # (3, 3)
+    for seed in range(3):
+        scene = Scene.sample(seed, family)
+        for name, value in sorted(vars(scene).items()):
+            if torch.is_tensor(value):
+                digest.update(name.encode() + value.contiguous().numpy().tobytes())
+            else:
+                digest.update(f"{name}={value!r}".encode())
+        for world in (scene, scene.reflected()):
+            rgb, depth = render(world, R, t, K, H, W)  # (4, 3, H, W), (4, H, W)
+            digest.update(rgb.numpy().tobytes() + depth.numpy().tobytes())
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_scene_family_is_bit_identical_to_its_recorded_checksum(family):
+    assert family_digest(family) == CHECKSUMS[family]
