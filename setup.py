@@ -60,7 +60,10 @@ def _cmdclass():
 setup(
     packages=[*find_packages(include=["rlwg*"]), "rlwg.configs"],
     package_dir={"rlwg.configs": "configs"},
-    package_data={"rlwg": ["weights/*.safetensors", "weights/*.json"], "rlwg.configs": ["*.yaml"]},
+    package_data={
+        "rlwg": ["weights/*.safetensors", "weights/*.json", "data/synthetic/families.json"],
+        "rlwg.configs": ["*.yaml"],
+    },
     ext_modules=_extensions(),
     cmdclass=_cmdclass(),
 )

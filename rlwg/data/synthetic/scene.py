@@ -9,8 +9,10 @@ yaw, and ``mirror = -1`` tells the textures to read their texels at the mirrored
 reflected scene is the exact mirror image (geometry, textures and light).
 """
 
+import json
 import math
 from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -99,7 +101,7 @@ class Scene:
             raise ValueError(f"camera_height must be > 0.05 m above the ground, got {camera_height}")
         rng = np.random.default_rng([seed, FAMILIES.index(family)])
         builder = _Builder(rng, camera_height)
-        _FAMILY_BUILDERS[family](builder)
+        _build_family(builder, family)
         return builder.finish(family, seed, keep_clear, clearance)
 
 
@@ -227,168 +229,80 @@ def _disc_near(center, radius, pts: np.ndarray, clearance: float) -> bool:
 
 # ---------------------------------------------------------------------------------------------
 # Families. Seen: campus, park (training). Unseen: industrial, old_town (held out: other layouts,
-# palettes and textures).
+# palettes and textures). Each family's sky and materials are data (families.json); its layout, the
+# part that places primitives, is a function below.
 # ---------------------------------------------------------------------------------------------
 
+_FAMILY_DATA = json.loads((Path(__file__).with_name("families.json")).read_text(encoding="utf-8"))
 
-def _clear_sky(b: _Builder, horizon=(0.78, 0.86, 0.95), zenith=(0.32, 0.52, 0.86)):
+
+def _sky(b: _Builder, sky: dict) -> None:
+    """The family's light and sky, the zenith and horizon colours jittered per scene."""
     b.env.update(
-        zenith=b.jitter(zenith, 0.05),
-        horizon=b.jitter(horizon, 0.03),
-        sun=(1.0, 0.96, 0.88),
-        ambient=(0.42, 0.46, 0.55),
-        sun_elevation=float(b.rng.uniform(0.5, 1.1)),
-        clouds=float(b.rng.uniform(0.1, 0.6)),
-        fog=0.012,
+        zenith=b.jitter(sky["zenith"], sky["zenith_jitter"]),
+        horizon=b.jitter(sky["horizon"], sky["horizon_jitter"]),
+        sun=tuple(sky["sun"]),
+        ambient=tuple(sky["ambient"]),
+        sun_elevation=float(b.rng.uniform(*sky["sun_elevation"])),
+        clouds=float(b.rng.uniform(*sky["clouds"])),
+        fog=sky["fog"],
     )
 
 
-def _campus(b: _Builder):
-    _clear_sky(b)
-    brick = b.add_material(
-        b.jitter((0.55, 0.25, 0.18)),
-        b.jitter((0.70, 0.38, 0.26)),
-        (0.80, 0.78, 0.72),
-        "bricks",
-        cell=(0.5, 0.2),
-        line=0.08,
-        freq=3.0,
-        jitter=0.7,
-    )
-    facade_red = b.add_material(
-        b.jitter((0.62, 0.34, 0.26)),
-        b.jitter((0.72, 0.45, 0.34)),
-        (0.25, 0.35, 0.5),
-        "windows",
-        cell=(1.8, 1.6),
-        freq=1.5,
-        jitter=0.2,
-    )
-    facade_stone = b.add_material(
-        b.jitter((0.78, 0.75, 0.68)),
-        b.jitter((0.66, 0.63, 0.58)),
-        (0.2, 0.28, 0.38),
-        "windows",
-        cell=(2.2, 2.0),
-        freq=1.2,
-        jitter=0.2,
-    )
-    paving = b.add_material(
-        b.jitter((0.68, 0.64, 0.58)),
-        b.jitter((0.40, 0.39, 0.38)),
-        (0.30, 0.30, 0.30),
-        "tiles",
-        cell=(0.6, 0.6),
-        line=0.05,
-        freq=1.0,
-        jitter=0.6,
-    )
-    bark = b.add_material(
-        (0.30, 0.20, 0.12), (0.42, 0.30, 0.18), (0, 0, 0), "stripes", cell=(0.08, 1.0), freq=6.0
-    )
-    leaves = b.add_material(
-        b.jitter((0.20, 0.42, 0.15)), b.jitter((0.38, 0.58, 0.22)), (0, 0, 0), "blotches", freq=3.0, grain=0.3
-    )
-    planter = b.add_material((0.55, 0.55, 0.52), (0.45, 0.45, 0.44), (0, 0, 0), "noise", freq=4.0, grain=0.25)
-    b.env["ground_mat"] = paving
-    b.street((3.5, 7.0), (-6.0, 40.0), [facade_red, facade_stone, brick])
-    b.box(float(b.rng.uniform(-4, 4)), float(b.rng.uniform(28, 40)), 14.0, 6.0, 10.0, facade_stone)
-    b.scatter(5, (1.2, 3.5), (2.0, 25.0), lambda x, z: b.tree(x, z, bark, leaves))
+def _materials(b: _Builder, rows: list[dict]) -> dict[str, int | list[int]]:
+    """Add the family's materials in table order: ``{name: index}``, ``{group: [indices]}`` for groups.
+
+    A row's base and accent colours are jittered per scene unless it is ``fixed``; ``accent_scale``
+    derives the accent from the base (``min(1, scale * base)``)."""
+    found: dict[str, int | list[int]] = {}
+    for row in rows:
+        base = row["base"]
+        accent = row["accent"] if "accent" in row else tuple(min(1.0, row["accent_scale"] * c) for c in base)
+        if not row.get("fixed", False):
+            base, accent = b.jitter(base), b.jitter(accent)
+        options = {k: row[k] for k in ("cell", "line", "freq", "jitter", "grain") if k in row}
+        index = b.add_material(base, accent, row["line_colour"], row["pattern"], **options)
+        if "group" in row:
+            found.setdefault(row["group"], []).append(index)
+        else:
+            found[row["name"]] = index
+    return found
+
+
+def _campus(b: _Builder, m: dict) -> None:
+    b.street((3.5, 7.0), (-6.0, 40.0), [m["facade_red"], m["facade_stone"], m["brick"]])
+    b.box(float(b.rng.uniform(-4, 4)), float(b.rng.uniform(28, 40)), 14.0, 6.0, 10.0, m["facade_stone"])
+    b.scatter(5, (1.2, 3.5), (2.0, 25.0), lambda x, z: b.tree(x, z, m["bark"], m["leaves"]))
     b.scatter(
         4,
         (0.8, 3.5),
         (1.5, 22.0),
-        lambda x, z: b.box(x, z, *b.rng.uniform((0.6, 0.6, 0.4), (2.5, 1.5, 1.1)), brick),
+        lambda x, z: b.box(x, z, *b.rng.uniform((0.6, 0.6, 0.4), (2.5, 1.5, 1.1)), m["brick"]),
     )
-    b.scatter(2, (0.5, 3.0), (3.0, 20.0), lambda x, z: b.box(x, z, 1.0, 1.0, 0.6, planter))
+    b.scatter(2, (0.5, 3.0), (3.0, 20.0), lambda x, z: b.box(x, z, 1.0, 1.0, 0.6, m["planter"]))
 
 
-def _park(b: _Builder):
-    _clear_sky(b, horizon=(0.80, 0.88, 0.96), zenith=(0.28, 0.50, 0.90))
-    grass = b.add_material(
-        b.jitter((0.26, 0.45, 0.16)),
-        b.jitter((0.40, 0.55, 0.20)),
-        (0.5, 0.45, 0.3),
-        "blotches",
-        freq=0.8,
-        grain=0.35,
-    )
-    hedge = b.add_material(
-        b.jitter((0.14, 0.32, 0.12)),
-        b.jitter((0.22, 0.44, 0.16)),
-        (0, 0, 0),
-        "blotches",
-        freq=4.0,
-        grain=0.35,
-    )
-    bark = b.add_material(
-        (0.32, 0.22, 0.13), (0.45, 0.33, 0.20), (0, 0, 0), "stripes", cell=(0.07, 1.0), freq=6.0
-    )
-    leaves = b.add_material(
-        b.jitter((0.18, 0.40, 0.12)), b.jitter((0.42, 0.60, 0.20)), (0, 0, 0), "blotches", freq=2.5, grain=0.3
-    )
-    bench = b.add_material(
-        (0.50, 0.32, 0.18), (0.36, 0.22, 0.12), (0, 0, 0), "stripes", cell=(0.15, 1.0), freq=5.0
-    )
-    lamp = b.add_material((0.15, 0.16, 0.18), (0.25, 0.26, 0.28), (0, 0, 0), "noise", freq=8.0)
-    wall = b.add_material(
-        b.jitter((0.60, 0.30, 0.20)),
-        b.jitter((0.72, 0.42, 0.28)),
-        (0.78, 0.76, 0.70),
-        "bricks",
-        cell=(0.5, 0.2),
-        line=0.08,
-        freq=3.0,
-        jitter=0.7,
-    )
-    b.env["ground_mat"] = grass
+def _park(b: _Builder, m: dict) -> None:
     b.scatter(
-        10, (1.0, 9.0), (0.0, 30.0), lambda x, z: b.tree(x, z, bark, leaves, float(b.rng.uniform(0.8, 1.4)))
+        10,
+        (1.0, 9.0),
+        (0.0, 30.0),
+        lambda x, z: b.tree(x, z, m["bark"], m["leaves"], float(b.rng.uniform(0.8, 1.4))),
     )
     b.scatter(
         4,
         (1.5, 6.0),
         (1.0, 20.0),
-        lambda x, z: b.box(x, z, *b.rng.uniform((1.0, 0.6, 0.6), (4.0, 1.2, 1.4)), hedge),
+        lambda x, z: b.box(x, z, *b.rng.uniform((1.0, 0.6, 0.6), (4.0, 1.2, 1.4)), m["hedge"]),
     )
-    b.scatter(3, (1.0, 4.0), (1.5, 15.0), lambda x, z: b.box(x, z, 1.6, 0.5, 0.45, bench))
-    b.scatter(4, (1.0, 5.0), (1.0, 25.0), lambda x, z: b.pole(x, z, 0.07, 3.5, lamp))
-    b.box(float(b.rng.uniform(-6, 6)), float(b.rng.uniform(25, 35)), 30.0, 1.0, 3.0, wall)
+    b.scatter(3, (1.0, 4.0), (1.5, 15.0), lambda x, z: b.box(x, z, 1.6, 0.5, 0.45, m["bench"]))
+    b.scatter(4, (1.0, 5.0), (1.0, 25.0), lambda x, z: b.pole(x, z, 0.07, 3.5, m["lamp"]))
+    b.box(float(b.rng.uniform(-6, 6)), float(b.rng.uniform(25, 35)), 30.0, 1.0, 3.0, m["wall"])
 
 
-def _industrial(b: _Builder):
-    b.env.update(
-        zenith=b.jitter((0.62, 0.64, 0.66), 0.04),
-        horizon=b.jitter((0.78, 0.78, 0.78), 0.03),
-        sun=(0.7, 0.7, 0.7),
-        ambient=(0.55, 0.55, 0.57),
-        sun_elevation=float(b.rng.uniform(0.9, 1.3)),
-        clouds=float(b.rng.uniform(0.7, 1.0)),
-        fog=0.025,
-    )
-    asphalt = b.add_material(
-        b.jitter((0.17, 0.17, 0.18)), b.jitter((0.36, 0.35, 0.33)), (0, 0, 0), "noise", freq=2.5, grain=0.4
-    )
-    container = [
-        b.add_material(
-            b.jitter(c), b.jitter(tuple(0.75 * x for x in c)), (0, 0, 0), "stripes", cell=(0.3, 1.0), freq=2.0
-        )
-        for c in ((0.70, 0.18, 0.12), (0.15, 0.32, 0.62), (0.85, 0.50, 0.10), (0.20, 0.50, 0.35))
-    ]
-    metal = b.add_material(
-        b.jitter((0.55, 0.58, 0.60)),
-        b.jitter((0.42, 0.45, 0.48)),
-        (0, 0, 0),
-        "stripes",
-        cell=(0.2, 1.0),
-        freq=1.0,
-    )
-    concrete = b.add_material(
-        b.jitter((0.62, 0.61, 0.58)), b.jitter((0.50, 0.50, 0.48)), (0, 0, 0), "noise", freq=3.0, grain=0.35
-    )
-    b.env["ground_mat"] = asphalt
+def _industrial(b: _Builder, m: dict) -> None:
     # warehouses far to both sides, rows of containers, and pillars of an overhead structure
-    b.street((6.0, 10.0), (-5.0, 45.0), [metal], gap=0.15)
+    b.street((6.0, 10.0), (-5.0, 45.0), [m["metal"]], gap=0.15)
     for _ in range(6):
         side = 1 if b.rng.uniform() < 0.5 else -1
         x, z, stacked = (
@@ -397,76 +311,35 @@ def _industrial(b: _Builder):
             b.rng.uniform() < 0.4,
         )
         for level in range(2 if stacked else 1):
-            b.box(x, z, 2.4, 6.0, 2.6, int(b.rng.choice(container)), lift=2.6 * level)
+            b.box(x, z, 2.4, 6.0, 2.6, int(b.rng.choice(m["container"])), lift=2.6 * level)
     for z in np.arange(float(b.rng.uniform(2.0, 5.0)), 32.0, float(b.rng.uniform(5.0, 8.0))):
         for side in (-1, 1):
-            b.pole(
-                side * float(b.rng.uniform(1.6, 2.6)),
-                float(z),
-                float(b.rng.uniform(0.25, 0.45)),
-                6.0,
-                concrete,
-            )
+            x = side * float(b.rng.uniform(1.6, 2.6))
+            b.pole(x, float(z), float(b.rng.uniform(0.25, 0.45)), 6.0, m["concrete"])
 
 
-def _old_town(b: _Builder):
-    b.env.update(
-        zenith=b.jitter((0.35, 0.42, 0.70), 0.05),
-        horizon=b.jitter((0.98, 0.72, 0.48), 0.04),
-        sun=(1.0, 0.78, 0.55),
-        ambient=(0.45, 0.38, 0.40),
-        sun_elevation=float(b.rng.uniform(0.15, 0.4)),
-        clouds=float(b.rng.uniform(0.0, 0.4)),
-        fog=0.018,
-    )
-    plaster = [
-        b.add_material(
-            b.jitter(c),
-            b.jitter(tuple(min(1.0, 1.1 * x) for x in c)),
-            (0.35, 0.22, 0.15),
-            "windows",
-            cell=(1.4, 2.4),
-            freq=2.0,
-            jitter=0.3,
-        )
-        for c in ((0.85, 0.66, 0.40), (0.80, 0.48, 0.32), (0.90, 0.84, 0.70), (0.62, 0.70, 0.55))
-    ]
-    terracotta = b.add_material(
-        b.jitter((0.70, 0.38, 0.24)),
-        b.jitter((0.58, 0.30, 0.20)),
-        (0.85, 0.80, 0.70),
-        "tiles",
-        cell=(0.35, 0.35),
-        line=0.1,
-        freq=2.0,
-        jitter=0.8,
-    )
-    stone = b.add_material(
-        b.jitter((0.74, 0.68, 0.56)),
-        b.jitter((0.60, 0.55, 0.45)),
-        (0.40, 0.36, 0.30),
-        "bricks",
-        cell=(0.9, 0.45),
-        line=0.06,
-        freq=2.0,
-        jitter=0.8,
-    )
-    palm = b.add_material(
-        (0.50, 0.40, 0.28), (0.38, 0.30, 0.20), (0, 0, 0), "stripes", cell=(0.25, 1.0), freq=3.0
-    )
-    bush = b.add_material(
-        b.jitter((0.35, 0.45, 0.18)), b.jitter((0.50, 0.55, 0.22)), (0, 0, 0), "blotches", freq=3.5, grain=0.3
-    )
-    b.env["ground_mat"] = terracotta
+def _old_town(b: _Builder, m: dict) -> None:
     # a narrow street that opens on a plaza with a fountain-like block, palms and stone walls
-    b.street((2.5, 4.5), (-4.0, 14.0), plaster, gap=0.1)
-    b.street((9.0, 13.0), (14.0, 40.0), plaster, gap=0.2)
-    b.box(float(b.rng.uniform(-2, 2)), float(b.rng.uniform(20, 26)), 3.0, 3.0, 1.2, stone)
-    b.scatter(4, (4.0, 8.0), (15.0, 30.0), lambda x, z: b.pole(x, z, 0.18, 5.0, palm))
-    b.scatter(4, (1.2, 2.2), (1.0, 12.0), lambda x, z: b.sphs.append(((x, b.h - 0.35, z), 0.45, bush)))
+    b.street((2.5, 4.5), (-4.0, 14.0), m["plaster"], gap=0.1)
+    b.street((9.0, 13.0), (14.0, 40.0), m["plaster"], gap=0.2)
+    b.box(float(b.rng.uniform(-2, 2)), float(b.rng.uniform(20, 26)), 3.0, 3.0, 1.2, m["stone"])
+    b.scatter(4, (4.0, 8.0), (15.0, 30.0), lambda x, z: b.pole(x, z, 0.18, 5.0, m["palm"]))
+    b.scatter(4, (1.2, 2.2), (1.0, 12.0), lambda x, z: b.sphs.append(((x, b.h - 0.35, z), 0.45, m["bush"])))
     b.scatter(
-        3, (1.0, 2.0), (2.0, 14.0), lambda x, z: b.box(x, z, 0.5, 0.5, float(b.rng.uniform(0.5, 1.0)), stone)
+        3,
+        (1.0, 2.0),
+        (2.0, 14.0),
+        lambda x, z: b.box(x, z, 0.5, 0.5, float(b.rng.uniform(0.5, 1.0)), m["stone"]),
     )
 
 
-_FAMILY_BUILDERS = {"campus": _campus, "park": _park, "industrial": _industrial, "old_town": _old_town}
+_LAYOUTS = {"campus": _campus, "park": _park, "industrial": _industrial, "old_town": _old_town}
+
+
+def _build_family(b: _Builder, family: str) -> None:
+    """Sky, then materials, then layout: the order the family's random draws are taken in."""
+    data = _FAMILY_DATA[family]
+    _sky(b, data["sky"])
+    materials = _materials(b, data["materials"])
+    b.env["ground_mat"] = materials[data["ground"]]
+    _LAYOUTS[family](b, materials)
