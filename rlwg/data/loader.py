@@ -18,7 +18,7 @@ from collections.abc import Iterator, Sized
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-__all__ = ["ResumableDataLoader", "SeededEpochSampler", "plain_loader", "train_loader"]
+__all__ = ["DataModuleLoaders", "ResumableDataLoader", "SeededEpochSampler", "plain_loader", "train_loader"]
 
 
 class SeededEpochSampler(Sampler[int]):
@@ -119,3 +119,28 @@ def train_loader(dataset, *, batch_size: int, seed: int, num_workers: int, train
         num_workers=num_workers,
         persistent_workers=num_workers > 0,
     )
+
+
+class DataModuleLoaders:
+    """The loaders of a data module with ``batch_size``, ``num_workers`` and ``shuffle_seed`` attributes,
+    mixed into a ``LightningDataModule`` (whose ``trainer``, once attached, says how many processes run)."""
+
+    batch_size: int
+    num_workers: int
+    shuffle_seed: int
+
+    def resumable_train_loader(self, dataset: Dataset) -> DataLoader:
+        """:func:`train_loader` with this module's options."""
+        return train_loader(
+            dataset,
+            batch_size=self.batch_size,
+            seed=self.shuffle_seed,
+            num_workers=self.num_workers,
+            trainer=getattr(self, "trainer", None),
+        )
+
+    def loader(self, dataset: Dataset, shuffle: bool = False) -> DataLoader:
+        """:func:`plain_loader` with this module's options."""
+        return plain_loader(
+            dataset, batch_size=self.batch_size, num_workers=self.num_workers, shuffle=shuffle
+        )

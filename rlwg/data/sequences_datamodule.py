@@ -24,14 +24,14 @@ import lightning as L
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from rlwg.data.counterfactual import counterfactual_transform
-from rlwg.data.loader import plain_loader, train_loader
+from rlwg.data.loader import DataModuleLoaders
 from rlwg.data.regime_source import REGIMES, RegimeSource
 from rlwg.data.sequences import SequenceFolderDataset
 
 _FOLDER_SPLIT = {"train": "train", "val": "eval", "eval": "eval"}
 
 
-class SequenceDataModule(L.LightningDataModule):
+class SequenceDataModule(DataModuleLoaders, L.LightningDataModule):
     """Train / val loaders over ``root``'s sequence folders, ``dataset(regime, split)`` for held-out tables.
 
     ``height`` / ``width`` resize on load (K follows); ``num_train`` / ``num_eval`` cap the windows
@@ -94,21 +94,11 @@ class SequenceDataModule(L.LightningDataModule):
             return RegimeSource("unseen", self._folders(self.unseen_root, split, "unseen"))
         raise ValueError(f"unknown regime {regime!r}; choose from {REGIMES}")
 
-    def _loader(self, dataset: Dataset) -> DataLoader:
-        return plain_loader(dataset, batch_size=self.batch_size, num_workers=self.num_workers)
-
     def train_dataloader(self) -> DataLoader:
-        dataset = self._folders(self.root, "train", "seen")
-        return train_loader(
-            dataset,
-            batch_size=self.batch_size,
-            seed=self.shuffle_seed,
-            num_workers=self.num_workers,
-            trainer=getattr(self, "trainer", None),
-        )
+        return self.resumable_train_loader(self._folders(self.root, "train", "seen"))
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset("seen", "val"))
+        return self.loader(self.dataset("seen", "val"))
 
     def test_dataloader(self) -> list[DataLoader]:
-        return [self._loader(self.dataset(name, "eval")) for name in self.eval_regimes]
+        return [self.loader(self.dataset(name, "eval")) for name in self.eval_regimes]

@@ -9,7 +9,7 @@ import lightning as L
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from rlwg.data.loader import plain_loader, train_loader
+from rlwg.data.loader import DataModuleLoaders
 from rlwg.data.regime_source import REGIMES as EVAL_REGIMES  # the evaluation regimes, one tuple
 from rlwg.data.synthetic.options import RenderOptions
 from rlwg.data.synthetic.regimes import REGIMES, SEED_BLOCK, SPLITS, get_regime, sample_sequence
@@ -119,7 +119,7 @@ class PreloadedSequences(Dataset):
         return out
 
 
-class SyntheticDataModule(L.LightningDataModule):
+class SyntheticDataModule(DataModuleLoaders, L.LightningDataModule):
     """Train / val loaders of ``regime`` and test loaders of every evaluation regime.
 
     ``height``, ``width``, ``num_frames``, ``fps``, ``hfov_deg``, ``ssaa``: the fields of the
@@ -177,28 +177,15 @@ class SyntheticDataModule(L.LightningDataModule):
     def dataset(self, regime: str, split: str) -> SyntheticSequenceDataset:
         return SyntheticSequenceDataset(regime, split, self.num[split], **self.options)
 
-    def _loader(self, dataset: Dataset, shuffle: bool) -> DataLoader:
-        return plain_loader(
-            dataset, batch_size=self.batch_size, num_workers=self.num_workers, shuffle=shuffle
-        )
-
     def train_dataloader(self) -> DataLoader:
         dataset = self.dataset(self.regime, "train")
-        if self.preload:
-            dataset = PreloadedSequences(dataset)
-        return train_loader(
-            dataset,
-            batch_size=self.batch_size,
-            seed=self.shuffle_seed,
-            num_workers=self.num_workers,
-            trainer=getattr(self, "trainer", None),
-        )
+        return self.resumable_train_loader(PreloadedSequences(dataset) if self.preload else dataset)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.regime, "val"), shuffle=False)
+        return self.loader(self.dataset(self.regime, "val"), shuffle=False)
 
     def test_dataloader(self) -> list[DataLoader]:
-        return [self._loader(self.dataset(name, "eval"), shuffle=False) for name in self.eval_regimes]
+        return [self.loader(self.dataset(name, "eval"), shuffle=False) for name in self.eval_regimes]
 
 
 class EvaluatorDataModule(SyntheticDataModule):
@@ -214,7 +201,7 @@ class EvaluatorDataModule(SyntheticDataModule):
 
     def train_dataloader(self) -> DataLoader:
         data = ConcatDataset([self.dataset(r, "train") for r in self.regimes])
-        return self._loader(data, shuffle=True)
+        return self.loader(data, shuffle=True)
 
     def val_dataloader(self) -> list[DataLoader]:
-        return [self._loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]
+        return [self.loader(self.dataset(r, "val"), shuffle=False) for r in self.regimes]
