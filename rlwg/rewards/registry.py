@@ -3,7 +3,9 @@
 A reward is any object with a ``name``, ``higher_is_better`` and ``__call__(rollout, context,
 evaluation) -> (N,)`` (the :class:`Reward` protocol). The built-in four are registered as ``trans``,
 ``rot``, ``dtri`` and ``video``; a user adds one with :func:`register_reward` without editing the
-library, and a config picks rewards and weights through :func:`build_rewards`::
+library (a reward read from the 3D evaluator subclasses :class:`GeometryReward` and writes only its
+formula, ``score(geometry, context) -> (N,)``), and a config picks rewards and weights through
+:func:`build_rewards`::
 
     rewards = build_rewards(["trans", "rot", {"name": "dtri", "weight": 0.5, "gamma": 0.0103}])
     scores = rewards(trajectory, batch, Evaluation(geometry_estimate, video_scores))  # name -> (N,)
@@ -145,102 +147,102 @@ def commanded_poses(context: Mapping[str, Any], n: int, like: Tensor) -> tuple[T
     )
 
 
-def _check_frames(est: Tensor, cmd: Tensor, who: str) -> None:
-    if est.shape[1] != cmd.shape[1]:
+class BuiltinReward:
+    """What the built-in rewards share: a ``__repr__`` of the options they were built with (each option
+    is an attribute of the same name) and ``higher_is_better``."""
+
+    name: str
+    higher_is_better = True
+
+    def __repr__(self) -> str:
+        options = ", ".join(f"{key}={value!r}" for key, value in vars(self).items())
+        return f"{type(self).__name__}({options})"
+
+
+class GeometryReward(BuiltinReward):
+    """A reward read from the 3D evaluator's :class:`GeometryEstimate`: :meth:`score` is the formula,
+    and a rollout the evaluator could not read (``geometry.valid`` False) scores NaN."""
+
+    def score(self, geometry: GeometryEstimate, context: Mapping[str, Any]) -> Tensor:
+        raise NotImplementedError
+
+    def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
+        geometry = _geometry(evaluation, self.name)
+        r = self.score(geometry, context)  # (N,)
+        return torch.where(geometry.valid.to(r.device), r, torch.full_like(r, float("nan")))  # (N,)
+
+
+def evaluated_and_commanded(
+    geometry: GeometryEstimate, context: Mapping[str, Any], who: str
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The evaluated and commanded poses of frames 1..T-1: ``R_est, t_est, R_cmd, t_cmd``, ``(N, T-1, 3, 3)``
+    and ``(N, T-1, 3)``; a clear error when the evaluator read another number of frames."""
+    R_est, t_est = geometry.R[:, 1:], geometry.t[:, 1:]  # (N, T-1, 3, 3), (N, T-1, 3)
+    R_cmd, t_cmd = commanded_poses(context, t_est.shape[0], t_est)  # (N, T-1, 3, 3), (N, T-1, 3)
+    if t_est.shape[1] != t_cmd.shape[1]:
         raise ValueError(
-            f"the {who!r} reward compares {est.shape[1]} evaluated frames with {cmd.shape[1]} commanded; "
+            f"the {who!r} reward compares {t_est.shape[1]} evaluated frames with {t_cmd.shape[1]} commanded; "
             "the evaluator must read all T frames (context frame included) and the context carry T-1 actions"
         )
-
-
-def _mark_invalid(r: Tensor, geometry: GeometryEstimate) -> Tensor:
-    return torch.where(geometry.valid.to(r.device), r, torch.full_like(r, float("nan")))  # (N,)
+    return R_est, t_est, R_cmd, t_cmd
 
 
 @register_reward("trans")
-class TranslationReward:
-    """``r_trans`` of the evaluated frames 1..T-1 against the command (paper 3.2 (1)).
+class TranslationReward(GeometryReward):
+    """``r_trans`` of the evaluated frames 1..T-1 against the command (paper 3.2 (1), eqs. 1-2).
 
     ``scale`` picks the alignment of the evaluator's translations: ``"evaluator"`` (default, the paper's
     choice: multiply by the estimate's ``metric_scale``, 1 when it is ``None``), ``"lstsq"`` or ``"none"``.
     """
 
     name = "trans"
-    higher_is_better = True
 
     def __init__(self, scale: str = "evaluator") -> None:
         check_scale_mode(scale, "TranslationReward")
         self.scale = scale
 
-    def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
-        geometry = _geometry(evaluation, self.name)
-        t_est = geometry.t[:, 1:]  # (N, T-1, 3)
-        _, t_cmd = commanded_poses(context, t_est.shape[0], t_est)  # (N, T-1, 3)
-        _check_frames(t_est, t_cmd, self.name)
-        r = translation_reward(t_est, t_cmd, scale=self.scale, est_scale=geometry.metric_scale)  # (N,)
-        return _mark_invalid(r, geometry)
-
-    def __repr__(self) -> str:
-        return f"TranslationReward(scale={self.scale!r})"
+    def score(self, geometry: GeometryEstimate, context: Mapping[str, Any]) -> Tensor:
+        _, t_est, _, t_cmd = evaluated_and_commanded(geometry, context, self.name)
+        return translation_reward(t_est, t_cmd, scale=self.scale, est_scale=geometry.metric_scale)  # (N,)
 
 
 @register_reward("rot")
-class RotationReward:
-    """``r_rot`` of the evaluated frames 1..T-1 against the command (paper 3.2 (2))."""
+class RotationReward(GeometryReward):
+    """``r_rot`` of the evaluated frames 1..T-1 against the command (paper 3.2 (2), eqs. 3-4)."""
 
     name = "rot"
-    higher_is_better = True
 
-    def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
-        geometry = _geometry(evaluation, self.name)
-        R_est = geometry.R[:, 1:]  # (N, T-1, 3, 3)
-        R_cmd, _ = commanded_poses(context, R_est.shape[0], R_est)  # (N, T-1, 3, 3)
-        _check_frames(R_est, R_cmd, self.name)
-        return _mark_invalid(rotation_reward(R_est, R_cmd), geometry)
-
-    def __repr__(self) -> str:
-        return "RotationReward()"
+    def score(self, geometry: GeometryEstimate, context: Mapping[str, Any]) -> Tensor:
+        R_est, _, R_cmd, _ = evaluated_and_commanded(geometry, context, self.name)
+        return rotation_reward(R_est, R_cmd)  # (N,)
 
 
 @register_reward("dtri")
-class DTRIReward:
-    """``r_dtr``: mean depth temporal reprojection inlier ratio over consecutive pairs (paper 3.2 (3)).
+class DTRIReward(GeometryReward):
+    """``r_dtr``: mean depth temporal reprojection inlier ratio over consecutive pairs (paper 3.2 (3),
+    eqs. 5-7).
 
     Uses the evaluator's own depths, intrinsics and poses; pair ``(t, t+1)`` is carried by
     ``T_{t+1}^-1 T_t`` and the pairs include the context frame's ``(0, 1)``.
     """
 
     name = "dtri"
-    higher_is_better = True
 
     def __init__(self, gamma: float = 0.03, min_depth: float = 1e-3, sampling: str = "nearest") -> None:
         check_dtri_options(gamma, min_depth, sampling, "DTRIReward")
         self.gamma, self.min_depth, self.sampling = gamma, min_depth, sampling
 
-    def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
-        geometry = _geometry(evaluation, self.name)
+    def score(self, geometry: GeometryEstimate, context: Mapping[str, Any]) -> Tensor:
         R_rel, t_rel = consecutive_relative_poses(geometry.R, geometry.t)  # (N, T-1, 3, 3), (N, T-1, 3)
-        r = dtri_reward(
-            geometry.depth,
-            R_rel,
-            t_rel,
-            geometry.K,
-            gamma=self.gamma,
-            min_depth=self.min_depth,
-            sampling=self.sampling,
-        )  # (N,)
-        return _mark_invalid(r, geometry)
-
-    def __repr__(self) -> str:
-        return f"DTRIReward(gamma={self.gamma}, min_depth={self.min_depth}, sampling={self.sampling!r})"
+        options = dict(gamma=self.gamma, min_depth=self.min_depth, sampling=self.sampling)
+        return dtri_reward(geometry.depth, R_rel, t_rel, geometry.K, **options)  # (N,)
 
 
 @register_reward("video")
-class VideoQualityReward:
-    """``r_v = alpha s_vis + beta s_mot`` from the video evaluator (paper 3.2 (4))."""
+class VideoQualityReward(BuiltinReward):
+    """``r_v = alpha s_vis + beta s_mot`` from the video evaluator (paper 3.2 (4), eq. 9)."""
 
     name = "video"
-    higher_is_better = True
 
     def __init__(self, alpha: float = 0.5, beta: float = 0.5) -> None:
         check_quality_weights(alpha, beta, "VideoQualityReward")
@@ -251,9 +253,6 @@ class VideoQualityReward:
         if scores is None:
             raise ValueError("the 'video' reward needs evaluation.video (VideoScores from a video evaluator)")
         return video_quality_reward(scores.s_vis, scores.s_mot, self.alpha, self.beta)
-
-    def __repr__(self) -> str:
-        return f"VideoQualityReward(alpha={self.alpha}, beta={self.beta})"
 
 
 class RewardSet:

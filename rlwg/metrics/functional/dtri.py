@@ -150,19 +150,10 @@ def dtri_pair_ratios(
     return dtri_ratio(inliers, valid).to(dtype).reshape(B, P)  # (B, P)  DTRI_t
 
 
-def sequence_dtri(
-    depth: Tensor,
-    R_rel: Tensor,
-    t_rel: Tensor,
-    K: Tensor,
-    *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
-) -> Tensor:
+def sequence_dtri(depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, **options) -> Tensor:
     """``r_dtr = mean_t DTRI_t`` over the consecutive pairs of ``depth (B, T, H, W)`` -> ``(B,)``.
 
-    Arguments as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no valid pixel.
+    Arguments and keyword ``options`` (``gamma``, ``min_depth``, ``sampling``) as :func:`dtri_pair_ratios`;
+    NaN for a sequence with a pair of no valid pixel.
     """
-    ratios = dtri_pair_ratios(depth, R_rel, t_rel, K, gamma=gamma, min_depth=min_depth, sampling=sampling)
-    return ratios.mean(dim=1)  # (B,)  r_dtr
+    return dtri_pair_ratios(depth, R_rel, t_rel, K, **options).mean(dim=1)  # (B,)  r_dtr
