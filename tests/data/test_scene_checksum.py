@@ -1,7 +1,8 @@
-"""The synthetic world is a fixed function of its seed: scenes and their renders keep their exact bits.
+"""The synthetic world is a fixed function of its seed: scenes, renders and trajectories keep their bits.
 
-The checksums were recorded from the renderer before the scene families' materials became a table; a
-change that moves one random draw, one material value or one pixel fails here. Intended changes to the
+The scene checksums were recorded from the renderer before the scene families' materials became a
+table, the trajectory ones before the motion styles did; a change that moves one random draw, one
+material value or one pixel fails here. Intended changes to the
 world record new checksums (and say so in the commit: every cached clip and shipped weight was made
 from the old world).
 """
@@ -11,7 +12,8 @@ import hashlib
 import pytest
 import torch
 
-from rlwg.data.synthetic import FAMILIES, Scene, render
+from rlwg.data.synthetic import FAMILIES, MOTION_STYLES, Scene, render
+from rlwg.data.synthetic.trajectory import sample_trajectory
 from rlwg.geometry import actions_to_poses, default_intrinsics
 
 # sha256 over each family's scenes (seeds 0..2: every tensor field, then the scalars) and their renders
@@ -20,6 +22,11 @@ CHECKSUMS = {
     "park": "3057a789d910ffaa2be856a3ee8443cb3c13b2ae0b4651af04863285d4f5b777",
     "industrial": "6ae5a316c28ba1c982dc1ac728e15d332c7aa2a79e04ec919f37b47cdab43465",
     "old_town": "3ea44b62bbaacc40943809716606be3f036a49ceb81230400ab1455ad4de3041",
+}
+# sha256 over each motion style's trajectories (seeds 0..3, 13 frames at 5 fps)
+TRAJECTORY_CHECKSUMS = {
+    "robot": "c0b9f275a2197bffe0a0b427d662f714ddcc69a2674c6512951f9b257b9404ee",
+    "walk": "d5bbcd3b84573eb158fb2ae113e9df0ee8a514d8a61dfe92806c9a63cd48cb6d",
 }
 H, W = 24, 32
 
@@ -47,3 +54,19 @@ def family_digest(family: str) -> str:
 @pytest.mark.parametrize("family", FAMILIES)
 def test_scene_family_is_bit_identical_to_its_recorded_checksum(family):
     assert family_digest(family) == CHECKSUMS[family]
+
+
+def trajectory_digest(style: str) -> str:
+    digest = hashlib.sha256()
+    for seed in range(4):
+        trajectory = sample_trajectory(MOTION_STYLES[style], seed, 13, 5.0)
+        for name, value in sorted(vars(trajectory).items()):
+            data = value.contiguous().numpy().tobytes() if torch.is_tensor(value) else repr(value).encode()
+            digest.update(name.encode() + data)
+    return digest.hexdigest()
+
+
+@pytest.mark.parametrize("style", sorted(TRAJECTORY_CHECKSUMS))
+def test_motion_style_is_bit_identical_to_its_recorded_checksum(style):
+    assert sorted(MOTION_STYLES) == sorted(TRAJECTORY_CHECKSUMS)
+    assert trajectory_digest(style) == TRAJECTORY_CHECKSUMS[style]
