@@ -61,7 +61,7 @@ setup(
     packages=[*find_packages(include=["rlwg*"]), "rlwg.configs"],
     package_dir={"rlwg.configs": "configs"},
     package_data={
-        "rlwg": ["weights/*.safetensors", "weights/*.json", "data/synthetic/families.json"],
+        "rlwg": ["weights/*.safetensors", "weights/*.json", "data/synthetic/world.json"],
         "rlwg.configs": ["*.yaml"],
     },
     ext_modules=_extensions(),

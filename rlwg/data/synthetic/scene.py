@@ -9,16 +9,15 @@ yaw, and ``mirror = -1`` tells the textures to read their texels at the mirrored
 reflected scene is the exact mirror image (geometry, textures and light).
 """
 
-import json
 import math
 from dataclasses import dataclass, fields, replace
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from rlwg.data.synthetic.textures import NUM_FIELDS, material
+from rlwg.data.synthetic.world_data import WORLD
 
 SEEN_FAMILIES = ("campus", "park")
 UNSEEN_FAMILIES = ("industrial", "old_town")
@@ -229,11 +228,11 @@ def _disc_near(center, radius, pts: np.ndarray, clearance: float) -> bool:
 
 # ---------------------------------------------------------------------------------------------
 # Families. Seen: campus, park (training). Unseen: industrial, old_town (held out: other layouts,
-# palettes and textures). Each family's sky and materials are data (families.json); its layout, the
+# palettes and textures). Each family's sky and materials are data (world.json); its layout, the
 # part that places primitives, is a function below.
 # ---------------------------------------------------------------------------------------------
 
-_FAMILY_DATA = json.loads((Path(__file__).with_name("families.json")).read_text(encoding="utf-8"))
+_FAMILY_DATA = WORLD["scene_families"]
 
 
 def _sky(b: _Builder, sky: dict) -> None:

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 
 from rlwg.data.synthetic.options import RenderOptions
+from rlwg.data.synthetic.world_data import WORLD
 from rlwg.geometry import actions_to_poses
 
 
@@ -34,37 +35,20 @@ class MotionStyle:
     pitch: tuple[float, float]  # pitch nod amplitude, rad
 
 
-# A wheeled robot with a low camera, mostly gentle left turns: the training (seen) action distribution.
-ROBOT = MotionStyle(
-    name="robot",
-    speed=(0.8, 1.4),
-    speed_change=0.15,
-    turn_rate=(0.05, 0.35),
-    p_left=0.85,
-    weave=(0.0, 0.06),
-    weave_freq=(0.1, 0.3),
-    camera_height=(0.5, 0.9),
-    bob=(0.002, 0.008),
-    step_freq=(2.3, 3.3),
-    roll=(0.002, 0.008),
-    pitch=(0.002, 0.008),
-)
-# A pedestrian with a head-height camera, stronger bob and sway, S-curves biased to the right (unseen).
-WALK = MotionStyle(
-    name="walk",
-    speed=(1.0, 1.6),
-    speed_change=0.25,
-    turn_rate=(0.0, 0.3),
-    p_left=0.2,
-    weave=(0.25, 0.5),
-    weave_freq=(0.25, 0.45),
-    camera_height=(1.45, 1.75),
-    bob=(0.02, 0.04),
-    step_freq=(1.6, 2.0),
-    roll=(0.01, 0.025),
-    pitch=(0.008, 0.02),
-)
-MOTION_STYLES = {"robot": ROBOT, "walk": WALK}
+def _motion_styles() -> dict[str, MotionStyle]:
+    """The motion styles of world.json (each with a ``description``), ranges as tuples."""
+    return {
+        name: MotionStyle(
+            name=name,
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if k != "description"},
+        )
+        for name, fields in WORLD["motion_styles"].items()
+    }
+
+
+MOTION_STYLES = _motion_styles()
+ROBOT = MOTION_STYLES["robot"]  # a wheeled robot with a low camera: the seen action distribution
+WALK = MOTION_STYLES["walk"]  # a pedestrian with a head-height camera (unseen)
 
 
 @dataclass(frozen=True)
