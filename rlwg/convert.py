@@ -17,23 +17,29 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 
 from rlwg.data.convert.common import ConversionError, Options, convert_recording
 
 
 def _common(p: argparse.ArgumentParser) -> None:
+    """The flags of :class:`Options`, one per field (``dest`` the field's name), with its defaults."""
+    o = Options()
     p.add_argument("--out", type=Path, required=True, help="folder of sequence folders (created)")
-    p.add_argument("--fps", type=float, default=None, help="target frame rate (default: the source's)")
-    p.add_argument("--size", type=int, nargs=2, default=(64, 64), metavar=("H", "W"),
+    p.add_argument("--fps", type=float, default=o.fps, help="target frame rate (default: the source's)")
+    p.add_argument("--size", type=int, nargs=2, default=o.size, metavar=("H", "W"),
                    help="output resolution: scaled to cover, centre-cropped, K updated")  # fmt: skip
-    p.add_argument("--num-frames", type=int, default=13, help="frames per window")
-    p.add_argument("--max-sequences", type=int, default=None, help="cap on training windows (seeded draw)")
-    p.add_argument("--max-eval-sequences", type=int, default=200, help="cap on evaluation windows")
-    p.add_argument("--eval-fraction", type=float, default=0.1,
+    p.add_argument("--num-frames", type=int, default=o.num_frames, help="frames per window")
+    p.add_argument("--max-sequences", type=int, default=o.max_sequences,
+                   help="cap on training windows (seeded draw)")  # fmt: skip
+    p.add_argument("--max-eval-sequences", type=int, default=o.max_eval_sequences,
+                   help="cap on evaluation windows")  # fmt: skip
+    p.add_argument("--eval-fraction", type=float, default=o.eval_fraction,
                    help="the last fraction of the recording (in time) that is the eval split")  # fmt: skip
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frames", choices=("png", "npz", "mp4"), default="png", help="frame storage")
+    p.add_argument("--seed", type=int, default=o.seed)
+    p.add_argument("--frames", dest="frames_format", choices=("png", "npz", "mp4"), default=o.frames_format,
+                   help="frame storage")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -73,16 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> Path:
     args = build_parser().parse_args(argv)
     try:
-        options = Options(
-            fps=args.fps,
-            size=tuple(args.size),
-            num_frames=args.num_frames,
-            max_sequences=args.max_sequences,
-            max_eval_sequences=args.max_eval_sequences,
-            eval_fraction=args.eval_fraction,
-            seed=args.seed,
-            frames_format=args.frames,
-        )
+        options = Options(**{f.name: getattr(args, f.name) for f in fields(Options)})
         if args.source == "coda":
             from rlwg.data.convert import coda
 

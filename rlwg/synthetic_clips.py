@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from rlwg.data.synthetic.options import RenderOptions  # noqa: E402
 from rlwg.data.synthetic.regimes import REGIMES, SPLITS, build_sequence, sample_sequence, scene_seed  # noqa: E402
 from rlwg.data.synthetic.scene import Scene  # noqa: E402
 
@@ -67,11 +68,12 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="clip.gif", help="a .gif (animation + PNGs) or a .png (strips + plot)")
     p.add_argument("--num", type=int, default=3, help="how many sequences")
     p.add_argument("--start", type=int, default=0, help="index of the first sequence")
-    p.add_argument("--height", type=int, default=64)
-    p.add_argument("--width", type=int, default=64)
-    p.add_argument("--num-frames", type=int, default=13)
-    p.add_argument("--fps", type=float, default=4.0)
-    p.add_argument("--ssaa", type=int, default=1)
+    d = RenderOptions()
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--num-frames", type=int, default=d.num_frames)
+    p.add_argument("--fps", type=float, default=d.fps)
+    p.add_argument("--ssaa", type=int, default=d.ssaa)
     p.add_argument("--scale", type=int, default=3, help="nearest-neighbour upscaling of the pictures")
     args = p.parse_args(argv)
     out = Path(args.out)
@@ -79,18 +81,14 @@ def main(argv=None) -> None:
         p.error(f"--out must end in .gif or .png, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
 
-    samples = [
-        sample_sequence(
-            args.regime,
-            args.split,
-            i,
-            height=args.height,
-            width=args.width,
-            num_frames=args.num_frames,
-            fps=args.fps,
-            ssaa=args.ssaa,
+    try:
+        options = RenderOptions(
+            height=args.height, width=args.width, num_frames=args.num_frames, fps=args.fps, ssaa=args.ssaa
         )
-        for i in range(args.start, args.start + args.num)
+    except ValueError as err:
+        p.error(str(err))
+    samples = [
+        sample_sequence(args.regime, args.split, i, options) for i in range(args.start, args.start + args.num)
     ]
     up = lambda img: img.repeat(args.scale, axis=-3).repeat(args.scale, axis=-2)
     rgb = [up(frames_to_uint8(s["frames"])) for s in samples]  # (T, H', W', 3) each
@@ -114,9 +112,7 @@ def main(argv=None) -> None:
 
     fig, axes = plt.subplots(1, args.num, figsize=(3.2 * args.num, 3.4), squeeze=False)
     for ax, sample in zip(axes[0], samples):
-        scene = build_sequence(
-            args.regime, args.split, sample["index"], num_frames=args.num_frames, fps=args.fps
-        ).scene
+        scene = build_sequence(args.regime, args.split, sample["index"], options).scene
         plot_topdown(ax, scene, sample)
     fig.tight_layout()
     top_path = out.with_name(out.stem + "_topdown.png")

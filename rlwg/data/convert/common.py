@@ -75,6 +75,7 @@ class Options:
     frames_format: str = "png"
 
     def __post_init__(self):
+        object.__setattr__(self, "size", tuple(self.size))  # a command line gives a list
         if self.fps is not None and not self.fps > 0:
             raise ValueError(f"--fps must be positive, got {self.fps}")
         if len(self.size) != 2 or min(self.size) < 1:
