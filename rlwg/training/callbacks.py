@@ -194,14 +194,10 @@ class CollapseGuard(Callback):
                 "CollapseGuard needs window, baseline_iterations, patience >= 1 and save_every_n >= 0, "
                 f"got {window}, {baseline_iterations}, {patience}, {save_every_n}"
             )
-        self.max_invalid_ratio = max_invalid_ratio
-        self.max_video_drop = max_video_drop
-        self.max_kl = max_kl
-        self.window = window
-        self.baseline_iterations = baseline_iterations
-        self.patience = patience
-        self.stop = stop
-        self.save_every_n = save_every_n
+        # the limits (None: off), how they are read over the iterations, and what a crossing does
+        self.max_invalid_ratio, self.max_video_drop, self.max_kl = max_invalid_ratio, max_video_drop, max_kl
+        self.window, self.baseline_iterations, self.patience = window, baseline_iterations, patience
+        self.stop, self.save_every_n = stop, save_every_n
         self._history: dict[str, list[float]] = {"invalid_ratio": [], "kl_ref": [], "reward/video/mean": []}
         self._strikes = 0
         self.tripped: str | None = None
