@@ -72,38 +72,32 @@ __all__ = [
 ]
 
 # Transformer configs (diffusers names). The 2B one is diffusers' conversion of
-# Cosmos-Predict2-2B-Video2World; the tiny one is diffusers' own Video2World pipeline test size.
+# Cosmos-Predict2-2B-Video2World; the tiny one is diffusers' own Video2World pipeline test size, which
+# differs from it in size, rope scale and position embedding only.
+_COSMOS_2B = dict(
+    in_channels=16 + 1,
+    out_channels=16,
+    num_attention_heads=16,
+    attention_head_dim=128,
+    num_layers=28,
+    mlp_ratio=4.0,
+    text_embed_dim=1024,
+    adaln_lora_dim=256,
+    max_size=(128, 240, 240),
+    patch_size=(1, 2, 2),
+    rope_scale=(1.0, 3.0, 3.0),
+    concat_padding_mask=True,
+    extra_pos_embed_type=None,
+)
 COSMOS_PRESETS: dict[str, dict] = {
-    "cosmos_predict2_2b": dict(
-        in_channels=16 + 1,
-        out_channels=16,
-        num_attention_heads=16,
-        attention_head_dim=128,
-        num_layers=28,
-        mlp_ratio=4.0,
-        text_embed_dim=1024,
-        adaln_lora_dim=256,
-        max_size=(128, 240, 240),
-        patch_size=(1, 2, 2),
-        rope_scale=(1.0, 3.0, 3.0),
-        concat_padding_mask=True,
-        extra_pos_embed_type=None,
-    ),
-    "cosmos_tiny": dict(
-        in_channels=16 + 1,
-        out_channels=16,
-        num_attention_heads=2,
-        attention_head_dim=16,
-        num_layers=2,
-        mlp_ratio=2.0,
-        text_embed_dim=32,
-        adaln_lora_dim=4,
-        max_size=(4, 32, 32),
-        patch_size=(1, 2, 2),
-        rope_scale=(2.0, 1.0, 1.0),
-        concat_padding_mask=True,
-        extra_pos_embed_type="learnable",
-    ),
+    "cosmos_predict2_2b": _COSMOS_2B,
+    "cosmos_tiny": {
+        **_COSMOS_2B,
+        # the blocks' size, then the embeddings' sizes and positions
+        **{"num_attention_heads": 2, "attention_head_dim": 16, "num_layers": 2, "mlp_ratio": 2.0},
+        **{"text_embed_dim": 32, "adaln_lora_dim": 4, "max_size": (4, 32, 32), "rope_scale": (2.0, 1.0, 1.0)},
+        "extra_pos_embed_type": "learnable",
+    },
 }
 
 # AutoencoderKLWan configs: the Wan2.1 VAE (diffusers' defaults, with the checkpoint's latent
