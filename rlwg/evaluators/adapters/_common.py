@@ -1,4 +1,4 @@
-"""Shared plumbing of the adapters: lazy imports, local-file checks, pose re-referencing."""
+"""Shared plumbing of the adapters: lazy imports, local-file checks, pose re-referencing, the wrapped net."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from rlwg.evaluators.protocols import check_video
 
 
 def require(module: str, package: str, hint: str, path: str | None = None):
@@ -57,3 +59,21 @@ def resize_video(video: Tensor, size: tuple[int, int]) -> Tensor:
 def no_grad_eval(model) -> None:
     if isinstance(model, torch.nn.Module):
         model.eval().requires_grad_(False)
+
+
+class ModelAdapter:
+    """What the 3D evaluator adapters share: the wrapped network ``model`` moves with :meth:`to`, and
+    :meth:`frames` checks a video and resizes it to the network's input ``resolution``."""
+
+    def __init__(self, model, resolution: tuple[int, int]) -> None:
+        no_grad_eval(model)
+        self.model, self.resolution = model, tuple(resolution)
+
+    def to(self, device):
+        self.model.to(device)
+        return self
+
+    def frames(self, video: Tensor) -> Tensor:
+        """``video (B, T, 3, H, W)`` in [0, 1], checked, resized to ``(B, T, 3, *resolution)``."""
+        check_video(video, type(self).__name__)
+        return resize_video(video, self.resolution)

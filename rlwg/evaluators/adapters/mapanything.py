@@ -15,13 +15,12 @@ import torch
 from torch import Tensor
 
 from rlwg.evaluators.adapters._common import (
-    no_grad_eval,
+    ModelAdapter,
     relative_to_first,
     require,
     require_file,
-    resize_video,
 )
-from rlwg.evaluators.protocols import GeometryEstimate, check_video
+from rlwg.evaluators.protocols import GeometryEstimate
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -48,7 +47,7 @@ def mapanything_to_estimate(predictions: list[dict], min_valid_fraction: float =
     return GeometryEstimate(R=R, t=t, depth=depth, K=K, metric_scale=None, valid=finite)
 
 
-class MapAnythingEvaluator:
+class MapAnythingEvaluator(ModelAdapter):
     """``MapAnything`` from a local checkpoint folder (``from_pretrained(path)``), or a given ``model``.
 
     ``resolution`` is the ``(H, W)`` the frames are resized to (multiples of its patch size 14);
@@ -73,18 +72,12 @@ class MapAnythingEvaluator:
                 "pip install git+https://github.com/facebookresearch/map-anything",
             )
             model = models.MapAnything.from_pretrained(checkpoint)
-        no_grad_eval(model)
-        self.model, self.resolution, self.use_amp = model, tuple(resolution), use_amp
-        self.min_valid_fraction = min_valid_fraction
-
-    def to(self, device) -> MapAnythingEvaluator:
-        self.model.to(device)
-        return self
+        super().__init__(model, resolution)
+        self.use_amp, self.min_valid_fraction = use_amp, min_valid_fraction
 
     @torch.no_grad()
     def __call__(self, video: Tensor) -> GeometryEstimate:
-        check_video(video, "MapAnythingEvaluator")
-        x = resize_video(video, self.resolution)  # (B, T, 3, h, w)
+        x = self.frames(video)  # (B, T, 3, h, w)
         mean = x.new_tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1)
         std = x.new_tensor(IMAGENET_STD).view(1, 1, 3, 1, 1)
         x = (x - mean) / std  # (B, T, 3, h, w) DINOv2 normalisation

@@ -16,13 +16,12 @@ import torch
 from torch import Tensor
 
 from rlwg.evaluators.adapters._common import (
-    no_grad_eval,
+    ModelAdapter,
     relative_to_first,
     require,
     require_file,
-    resize_video,
 )
-from rlwg.evaluators.protocols import GeometryEstimate, check_video
+from rlwg.evaluators.protocols import GeometryEstimate
 
 _HINT = "pip install git+https://github.com/facebookresearch/vggt"
 
@@ -50,7 +49,7 @@ def vggt_to_estimate(
     return GeometryEstimate(R=R, t=t, depth=depth, K=intrinsics.float(), metric_scale=None, valid=valid)
 
 
-class VGGTEvaluator:
+class VGGTEvaluator(ModelAdapter):
     """VGGT from a local weight file (a ``state_dict`` saved with ``torch.save``), or a given ``model``."""
 
     def __init__(
@@ -71,18 +70,12 @@ class VGGTEvaluator:
             pose_encoding_to_extri_intri = require(
                 "vggt.utils.pose_enc", "vggt", _HINT
             ).pose_encoding_to_extri_intri
-        no_grad_eval(model)
-        self.model, self.resolution, self.min_confidence = model, tuple(resolution), min_confidence
-        self.decode = pose_encoding_to_extri_intri
-
-    def to(self, device) -> VGGTEvaluator:
-        self.model.to(device)
-        return self
+        super().__init__(model, resolution)
+        self.min_confidence, self.decode = min_confidence, pose_encoding_to_extri_intri
 
     @torch.no_grad()
     def __call__(self, video: Tensor) -> GeometryEstimate:
-        check_video(video, "VGGTEvaluator")
-        x = resize_video(video, self.resolution)  # (B, S, 3, h, w)
+        x = self.frames(video)  # (B, S, 3, h, w)
         out = self.model(x)
         extrinsics, intrinsics = self.decode(out["pose_enc"], x.shape[-2:])  # (B, S, 3, 4), (B, S, 3, 3)
         return vggt_to_estimate(
