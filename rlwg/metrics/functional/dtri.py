@@ -15,6 +15,9 @@ from rlwg.metrics.functional._checks import check_float
 from rlwg.ops import dtri_counts
 from rlwg.ops.reference import SAMPLING_MODES
 
+# The DTRI options and their defaults (gamma: MapAnything's 1.03 depth-ratio threshold; docs/conventions.md)
+DTRI_DEFAULTS = {"gamma": 0.03, "min_depth": 1e-3, "sampling": "nearest"}
+
 
 def check_dtri_options(gamma: float, min_depth: float, sampling: str, who: str) -> None:
     """Raise a ValueError naming ``who`` unless ``gamma > 0``, ``min_depth >= 0`` and ``sampling`` is known.
@@ -83,9 +86,9 @@ def dtri(
     K_src: Tensor,
     K_tgt: Tensor,
     *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
+    gamma: float = DTRI_DEFAULTS["gamma"],
+    min_depth: float = DTRI_DEFAULTS["min_depth"],
+    sampling: str = DTRI_DEFAULTS["sampling"],
     per_pair: bool = False,
 ) -> Tensor:
     """DTRI of ``N`` pairs: depths ``(N, H, W)``, ``R (N, 3, 3)``, ``t (N, 3)``, intrinsics ``(3, 3)``
@@ -101,22 +104,17 @@ def dtri(
     return _dtri_compute(inliers, valid)
 
 
-def dtri_pair_ratios(
-    depth: Tensor,
-    R_rel: Tensor,
-    t_rel: Tensor,
-    K: Tensor,
-    *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
-) -> Tensor:
+def dtri_pair_ratios(depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, **options) -> Tensor:
     """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid.
 
     ``depth (B, T, H, W)`` z-depth; ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)`` carry camera-t points
     into camera t+1 (``X_{t+1} = R_rel X_t + t_rel``); ``K`` is ``(B, T, 3, 3)`` per frame or ``(B, 3, 3)``
-    / ``(3, 3)`` shared by all frames.
+    / ``(3, 3)`` shared by all frames. ``options``: keywords of :data:`DTRI_DEFAULTS` (``gamma``,
+    ``min_depth``, ``sampling``), each defaulting to its value there.
     """
+    unknown = sorted(set(options) - set(DTRI_DEFAULTS))
+    if unknown:
+        raise ValueError(f"dtri_pair_ratios takes the options {sorted(DTRI_DEFAULTS)}, got {unknown}")
     check_float(depth, "depth", "(B, T, H, W)")
     if depth.ndim != 4 or depth.shape[1] < 2:
         raise ValueError(f"depth must have shape (B, T, H, W) with T >= 2, got {tuple(depth.shape)}")
@@ -142,10 +140,8 @@ def dtri_pair_ratios(
         t_rel.to(dtype).reshape(B * P, 3),
         K[:, :-1].to(dtype).reshape(B * P, 3, 3),
         K[:, 1:].to(dtype).reshape(B * P, 3, 3),
-        gamma,
-        min_depth,
-        sampling,
-        "dtri_pair_ratios",
+        **{**DTRI_DEFAULTS, **options},
+        who="dtri_pair_ratios",
     )  # (B*P,), (B*P,)
     return dtri_ratio(inliers, valid).to(dtype).reshape(B, P)  # (B, P)  DTRI_t
 
@@ -153,7 +149,7 @@ def dtri_pair_ratios(
 def sequence_dtri(depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, **options) -> Tensor:
     """``r_dtr = mean_t DTRI_t`` over the consecutive pairs of ``depth (B, T, H, W)`` -> ``(B,)``.
 
-    Arguments and keyword ``options`` (``gamma``, ``min_depth``, ``sampling``) as :func:`dtri_pair_ratios`;
-    NaN for a sequence with a pair of no valid pixel.
+    Arguments and keyword ``options`` as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no
+    valid pixel.
     """
     return dtri_pair_ratios(depth, R_rel, t_rel, K, **options).mean(dim=1)  # (B,)  r_dtr
