@@ -49,9 +49,8 @@ class DTRI(Metric):
         self, depth_src: Tensor, depth_tgt: Tensor, R: Tensor, t: Tensor, K_src: Tensor, K_tgt: Tensor
     ) -> None:
         check_device(self, depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
-        inliers, valid = _dtri_update(
-            depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling, "DTRI"
-        )  # (N,), (N,)
+        options = dict(gamma=self.gamma, min_depth=self.min_depth, sampling=self.sampling, who="DTRI")
+        inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, **options)  # (N,), (N,)
         if self.per_pair:
             self.ratios.append(dtri_ratio(inliers, valid))
         else:

@@ -49,18 +49,11 @@ def _pair_intrinsics(K: Tensor, n: int, name: str) -> Tensor:
 
 
 def _dtri_update(
-    depth_src: Tensor,
-    depth_tgt: Tensor,
-    R: Tensor,
-    t: Tensor,
-    K_src: Tensor,
-    K_tgt: Tensor,
-    gamma: float,
-    min_depth: float,
-    sampling: str,
-    who: str = "dtri",
+    *pairs: Tensor, gamma: float, min_depth: float, sampling: str, who: str = "dtri"
 ) -> tuple[Tensor, Tensor]:
-    """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``."""
+    """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``;
+    ``pairs`` are :func:`dtri`'s six tensors ``depth_src, depth_tgt, R, t, K_src, K_tgt`` in that order."""
+    depth_src, depth_tgt, R, t, K_src, K_tgt = pairs
     if not isinstance(depth_src, Tensor) or depth_src.ndim != 3:
         got = tuple(depth_src.shape) if isinstance(depth_src, Tensor) else type(depth_src).__name__
         raise ValueError(f"depth_src must be a (N, H, W) tensor of z-depths, got {got}")
@@ -98,7 +91,8 @@ def dtri(
     averages the per-pair ratios, as the paper's ``r_dtr = mean_t DTRI_t`` does. Returns a 0-dim float32,
     NaN where there is no evidence (no valid pixel at all; with ``per_pair``, in some pair).
     """
-    inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
+    options = dict(gamma=gamma, min_depth=min_depth, sampling=sampling)
+    inliers, valid = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, **options)  # (N,), (N,)
     if per_pair:
         return dtri_ratio(inliers, valid).mean().float()
     return _dtri_compute(inliers, valid)
