@@ -9,6 +9,7 @@ from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
 from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, check_dtri_options, dtri_ratio
+from rlwg.ops.reference import DTRI_DEFAULTS
 
 
 class DTRI(Metric):
@@ -30,9 +31,9 @@ class DTRI(Metric):
 
     def __init__(
         self,
-        gamma: float = 0.03,
-        min_depth: float = 1e-3,
-        sampling: str = "nearest",
+        gamma: float = DTRI_DEFAULTS["gamma"],
+        min_depth: float = DTRI_DEFAULTS["min_depth"],
+        sampling: str = DTRI_DEFAULTS["sampling"],
         per_pair: bool = False,
         **kwargs,
     ) -> None:

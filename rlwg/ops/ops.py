@@ -56,9 +56,9 @@ def dtri_counts(
     K_src: torch.Tensor,
     K_tgt: torch.Tensor,
     *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
+    gamma: float = reference.DTRI_DEFAULTS["gamma"],
+    min_depth: float = reference.DTRI_DEFAULTS["min_depth"],
+    sampling: str = reference.DTRI_DEFAULTS["sampling"],
     cuda_kernel: str = "flat",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.

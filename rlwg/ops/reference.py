@@ -12,6 +12,9 @@ import math
 import torch
 
 SAMPLING_MODES = ("nearest", "bilinear")
+# DTRI's options and their defaults, for the op, the metrics and the reward (gamma: MapAnything's 1.03
+# depth-ratio threshold, docs/conventions.md)
+DTRI_DEFAULTS = {"gamma": 0.03, "min_depth": 1e-3, "sampling": "nearest"}
 REDUCTIONS = ("mean", "sum")
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -63,9 +66,9 @@ def dtri_counts(
     K_src: torch.Tensor,
     K_tgt: torch.Tensor,
     *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
+    gamma: float = DTRI_DEFAULTS["gamma"],
+    min_depth: float = DTRI_DEFAULTS["min_depth"],
+    sampling: str = DTRI_DEFAULTS["sampling"],
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Depth temporal reprojection inlier and valid counts per pair (docs/conventions.md, DTRI).
 

@@ -28,7 +28,7 @@ from torch import Tensor
 
 from rlwg.evaluators.protocols import GeometryEstimate, VideoScores
 from rlwg.geometry import actions_to_poses, consecutive_relative_poses
-from rlwg.metrics.functional.dtri import check_dtri_options
+from rlwg.metrics.functional.dtri import DTRI_DEFAULTS, check_dtri_options
 from rlwg.metrics.functional.pose import check_scale_mode
 from rlwg.metrics.functional.video import check_quality_weights
 from rlwg.rewards.functional import (
@@ -228,7 +228,12 @@ class DTRIReward(GeometryReward):
 
     name = "dtri"
 
-    def __init__(self, gamma: float = 0.03, min_depth: float = 1e-3, sampling: str = "nearest") -> None:
+    def __init__(
+        self,
+        gamma: float = DTRI_DEFAULTS["gamma"],
+        min_depth: float = DTRI_DEFAULTS["min_depth"],
+        sampling: str = DTRI_DEFAULTS["sampling"],
+    ) -> None:
         check_dtri_options(gamma, min_depth, sampling, "DTRIReward")
         self.gamma, self.min_depth, self.sampling = gamma, min_depth, sampling
 

@@ -13,10 +13,7 @@ from torch import Tensor
 
 from rlwg.metrics.functional._checks import check_float
 from rlwg.ops import dtri_counts
-from rlwg.ops.reference import SAMPLING_MODES
-
-# The DTRI options and their defaults (gamma: MapAnything's 1.03 depth-ratio threshold; docs/conventions.md)
-DTRI_DEFAULTS = {"gamma": 0.03, "min_depth": 1e-3, "sampling": "nearest"}
+from rlwg.ops.reference import DTRI_DEFAULTS, SAMPLING_MODES
 
 
 def check_dtri_options(gamma: float, min_depth: float, sampling: str, who: str) -> None:

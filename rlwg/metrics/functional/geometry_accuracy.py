@@ -21,9 +21,10 @@ from rlwg.evaluators.protocols import GeometryEstimate
 from rlwg.geometry import consecutive_relative_poses
 from rlwg.metrics.functional.dtri import sequence_dtri
 from rlwg.ops import so3_geodesic
+from rlwg.ops.reference import DTRI_DEFAULTS
 
 
-def self_dtri(est: GeometryEstimate, gamma: float = 0.03) -> Tensor:
+def self_dtri(est: GeometryEstimate, gamma: float = DTRI_DEFAULTS["gamma"]) -> Tensor:
     """DTRI (the DTRI reward) of the estimate's own depths, poses and K: ``(B,)``, NaN where a pair has no
     valid pixel (no evidence)."""
     R_rel, t_rel = consecutive_relative_poses(est.R.float(), est.t.float())  # (B, T-1, 3, 3), (B, T-1, 3)
@@ -31,7 +32,7 @@ def self_dtri(est: GeometryEstimate, gamma: float = 0.03) -> Tensor:
 
 
 def geometry_errors(
-    est: GeometryEstimate, batch: Mapping[str, Tensor], gamma: float = 0.03
+    est: GeometryEstimate, batch: Mapping[str, Tensor], gamma: float = DTRI_DEFAULTS["gamma"]
 ) -> dict[str, Tensor]:
     """Per-clip errors ``(B,)`` of ``est`` against a sequence batch (keys ``R``, ``t``, ``depth``)."""
     R, t, depth = (batch[k].to(est.R.device, torch.float32) for k in ("R", "t", "depth"))
