@@ -70,3 +70,17 @@ def trajectory_digest(style: str) -> str:
 def test_motion_style_is_bit_identical_to_its_recorded_checksum(style):
     assert sorted(MOTION_STYLES) == sorted(TRAJECTORY_CHECKSUMS)
     assert trajectory_digest(style) == TRAJECTORY_CHECKSUMS[style]
+
+
+def test_world_data_has_every_family_and_style_and_nothing_else():
+    from rlwg.data.synthetic.scene import _LAYOUTS
+    from rlwg.data.synthetic.world_data import WORLD
+
+    assert sorted(WORLD["scene_families"]) == sorted(FAMILIES) == sorted(_LAYOUTS)
+    assert sorted(WORLD["motion_styles"]) == sorted(MOTION_STYLES)
+    for family, data in WORLD["scene_families"].items():
+        names = [m.get("name") for m in data["materials"] if "name" in m]
+        assert data["ground"] in names, (
+            f"{family}: the ground material {data['ground']!r} is not in its table"
+        )
+        assert len(names) == len(set(names)), f"{family}: material names repeat: {names}"
