@@ -5,7 +5,7 @@ token; a transformer alternates attention within each frame and across all frame
 reference embedding, so every pose is read relative to it); the camera tokens regress each frame's
 pose ``T_0t`` (6D rotation + metric translation) and a U-Net decoder over the tokens and the encoder's
 skip features regresses log z-depth at input resolution and a
-validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by CONVENTIONS.md).
+validity logit per pixel (sky and other pixels without depth get ``inf``, invalid by docs/conventions.md).
 At evaluation the regressed geometry is refined without weights (``rlwg.evaluators.refine``): each
 consecutive relative pose by direct photometric alignment with the predicted depth, and each depth map
 rescaled to agree with the previous one; poses relative to frame 0 are chained from the refined
@@ -301,8 +301,8 @@ def load_pretrained(
     for path in (weights, meta):
         if not path.is_file():
             raise FileNotFoundError(
-                f"{path} is missing: reinstall rlwg, or train it with the command in docs / "
-                "benchmarks/results/evaluators.md (python -m rlwg.fit --config configs/evaluator.yaml)"
+                f"{path} is missing: reinstall rlwg, or train it with `python -m rlwg.fit --config "
+                "evaluator` (the shipped configs/evaluator.yaml) and pass the export's folder as directory"
             )
     net = _load_net(weights, meta, _read_export_json(meta)["config"])
     return net.eval().requires_grad_(False).to(device)

@@ -9,10 +9,11 @@ from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
 from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, check_dtri_options, dtri_ratio
+from rlwg.ops.reference import DTRI_DEFAULTS
 
 
 class DTRI(Metric):
-    """Inlier ratio of depth reprojected between frame pairs (CONVENTIONS.md, DTRI).
+    """Inlier ratio of depth reprojected between frame pairs (docs/conventions.md, DTRI).
 
     ``update(depth_src, depth_tgt, R, t, K_src, K_tgt)`` takes ``N`` pairs: depths ``(N, H, W)``, the
     transform ``X_tgt = R X_src + t`` (``(N, 3, 3)``, ``(N, 3)``) and intrinsics ``(3, 3)`` or ``(N, 3, 3)``.
@@ -31,9 +32,9 @@ class DTRI(Metric):
 
     def __init__(
         self,
-        gamma: float = 0.03,
-        min_depth: float = 1e-3,
-        sampling: str = "nearest",
+        gamma: float = DTRI_DEFAULTS["gamma"],
+        min_depth: float = DTRI_DEFAULTS["min_depth"],
+        sampling: str = DTRI_DEFAULTS["sampling"],
         per_pair: bool = False,
         **kwargs,
     ) -> None:
@@ -50,9 +51,8 @@ class DTRI(Metric):
         self, depth_src: Tensor, depth_tgt: Tensor, R: Tensor, t: Tensor, K_src: Tensor, K_tgt: Tensor
     ) -> None:
         check_device(self, depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
-        inliers, valid, _ = _dtri_update(
-            depth_src, depth_tgt, R, t, K_src, K_tgt, self.gamma, self.min_depth, self.sampling, "DTRI"
-        )  # (N,), (N,)
+        options = dict(gamma=self.gamma, min_depth=self.min_depth, sampling=self.sampling, who="DTRI")
+        inliers, valid, _ = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, **options)  # (N,), (N,)
         if self.per_pair:
             self.ratios.append(dtri_ratio(inliers, valid))
         else:

@@ -194,14 +194,10 @@ class CollapseGuard(Callback):
                 "CollapseGuard needs window, baseline_iterations, patience >= 1 and save_every_n >= 0, "
                 f"got {window}, {baseline_iterations}, {patience}, {save_every_n}"
             )
-        self.max_invalid_ratio = max_invalid_ratio
-        self.max_video_drop = max_video_drop
-        self.max_kl = max_kl
-        self.window = window
-        self.baseline_iterations = baseline_iterations
-        self.patience = patience
-        self.stop = stop
-        self.save_every_n = save_every_n
+        # the limits (None: off), how they are read over the iterations, and what a crossing does
+        self.max_invalid_ratio, self.max_video_drop, self.max_kl = max_invalid_ratio, max_video_drop, max_kl
+        self.window, self.baseline_iterations, self.patience = window, baseline_iterations, patience
+        self.stop, self.save_every_n = stop, save_every_n
         self._history: dict[str, list[float]] = {"invalid_ratio": [], "kl_ref": [], "reward/video/mean": []}
         self._strikes = 0
         self.tripped: str | None = None
@@ -354,7 +350,7 @@ class BeforeAfterTable(Callback):
         except FileNotFoundError:
             _print(
                 f"[rlwg] no shipped GPU-trained policy {self.shipped!r} in this version of rlwg: the table "
-                "has SFT and this run only (benchmarks/gpu/LEDGER.md says where the GPU runs stand)"
+                "has SFT and this run only (a GPU run of the shipped config `grounding` trains one)"
             )
             return None
 
@@ -397,7 +393,7 @@ class RolloutStrip(Callback):
     Left: each rollout's frames side by side (one row per rollout, labelled with its rewards, their
     sum R and its advantage A). Right: the commanded camera path and the 3D evaluator's reading of
     each rollout, seen from above (x right, z forward, metres). The caption says how A comes from the
-    rewards (eq. 9: each reward z-scored in the group, the weighted sum z-scored again), which is why
+    rewards (eq. 10: each reward z-scored in the group, the weighted sum z-scored again), which is why
     the order of A can differ from the order of R. Logged to TensorBoard when a TensorBoardLogger is
     configured, and written as ``rollouts/iter_<iteration>.png`` under the trainer's log dir.
     """
@@ -458,7 +454,7 @@ def rollout_figure(last: dict, max_frames: int = 7):
         labels.append(f"{terms}\nR={float(summed[g]):.3f}  A={float(last['advantages'][g]):+.2f}")
     ax_img.set_yticks([(g + 0.5) * video.shape[3] for g in range(G)], labels, fontsize=7)
     ax_img.set_title(
-        "A (eq. 9): each reward z-scored over the group's readable rollouts, the weighted sum of the "
+        "A (eq. 10): each reward z-scored over the group's readable rollouts, the weighted sum of the "
         "z-scores z-scored again;\nR is the plain sum of the rewards, so A ranks by relative standing "
         "in each reward, not by R (NaN: unreadable)",
         fontsize=7,

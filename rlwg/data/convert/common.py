@@ -1,4 +1,4 @@
-"""What every converter shares: a recording's camera poses in CONVENTIONS.md's frame, frame-rate
+"""What every converter shares: a recording's camera poses in docs/conventions.md's frame, frame-rate
 subsampling, non-overlapping windows, train / eval splits, resizing with the intrinsics that go with
 it, and the resumable writer of sequence folders with their manifest.
 
@@ -94,6 +94,7 @@ class Options:
     frames_format: str = "png"
 
     def __post_init__(self):
+        object.__setattr__(self, "size", tuple(self.size))  # a command line gives a list
         if self.fps is not None and not (np.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"--fps must be a finite number > 0, got {self.fps}")
         if len(self.size) != 2 or min(self.size) < 1:
@@ -156,7 +157,7 @@ def compose_rigid(R: np.ndarray, t: np.ndarray, T: np.ndarray) -> tuple[np.ndarr
 
 
 def relative_to_first(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses relative to the first: ``T_0k = T_w0^-1 T_wk`` (CONVENTIONS.md), float64."""
+    """Poses relative to the first: ``T_0k = T_w0^-1 T_wk`` (docs/conventions.md), float64."""
     R0T = R[0].T
     return R0T @ R, (t - t[0]) @ R0T.T
 

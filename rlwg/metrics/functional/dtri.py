@@ -1,4 +1,4 @@
-"""Depth temporal reprojection inliers (DTRI, paper 3.2 (3), CONVENTIONS.md): the one home of its scores.
+"""Depth temporal reprojection inliers (DTRI, paper 3.2 (3), docs/conventions.md): the one home of its scores.
 
 ``dtri`` scores ``N`` frame pairs, ``dtri_pair_ratios`` the consecutive pairs of each video and
 ``sequence_dtri`` their mean per video (``r_dtr``, which the DTRI reward is). A ratio over no valid
@@ -18,7 +18,7 @@ from torch import Tensor
 
 from rlwg.metrics.functional._checks import check_float
 from rlwg.ops import dtri_counts
-from rlwg.ops.reference import SAMPLING_MODES
+from rlwg.ops.reference import DTRI_DEFAULTS, SAMPLING_MODES
 
 
 def check_dtri_options(gamma: float, min_depth: float, sampling: str, who: str) -> None:
@@ -60,21 +60,13 @@ def _usable_pairs(R: Tensor, t: Tensor, K_src: Tensor, K_tgt: Tensor) -> dict[st
 
 
 def _dtri_update(
-    depth_src: Tensor,
-    depth_tgt: Tensor,
-    R: Tensor,
-    t: Tensor,
-    K_src: Tensor,
-    K_tgt: Tensor,
-    gamma: float,
-    min_depth: float,
-    sampling: str,
-    who: str = "dtri",
-    strict: bool = True,
+    *pairs: Tensor, gamma: float, min_depth: float, sampling: str, who: str = "dtri", strict: bool = True
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Inlier and valid pixel counts ``(N,)`` int64 of ``N`` pairs carried by ``X_tgt = R X_src + t``, and
-    ``usable (N,)``: the pair's pose and intrinsics describe a camera. ``strict`` raises, naming ``who``
+    ``usable (N,)``: the pair's pose and intrinsics describe a camera. ``pairs`` are :func:`dtri`'s six
+    tensors ``depth_src, depth_tgt, R, t, K_src, K_tgt`` in that order. ``strict`` raises, naming ``who``
     and the first such pair, unless every pair is usable."""
+    depth_src, depth_tgt, R, t, K_src, K_tgt = pairs
     if not isinstance(depth_src, Tensor) or depth_src.ndim != 3:
         got = tuple(depth_src.shape) if isinstance(depth_src, Tensor) else type(depth_src).__name__
         raise ValueError(f"depth_src must be a (N, H, W) tensor of z-depths, got {got}")
@@ -111,9 +103,9 @@ def dtri(
     K_src: Tensor,
     K_tgt: Tensor,
     *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
+    gamma: float = DTRI_DEFAULTS["gamma"],
+    min_depth: float = DTRI_DEFAULTS["min_depth"],
+    sampling: str = DTRI_DEFAULTS["sampling"],
     per_pair: bool = False,
 ) -> Tensor:
     """DTRI of ``N`` pairs: depths ``(N, H, W)``, ``R (N, 3, 3)``, ``t (N, 3)``, intrinsics ``(3, 3)``
@@ -123,29 +115,25 @@ def dtri(
     averages the per-pair ratios, as the paper's ``r_dtr = mean_t DTRI_t`` does. Returns a 0-dim float32,
     NaN where there is no evidence (no valid pixel at all; with ``per_pair``, in some pair).
     """
-    inliers, valid, _ = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling)
+    options = dict(gamma=gamma, min_depth=min_depth, sampling=sampling)
+    inliers, valid, _ = _dtri_update(depth_src, depth_tgt, R, t, K_src, K_tgt, **options)  # (N,), (N,)
     if per_pair:
         return dtri_ratio(inliers, valid).mean().float()
     return _dtri_compute(inliers, valid)
 
 
-def dtri_pair_ratios(
-    depth: Tensor,
-    R_rel: Tensor,
-    t_rel: Tensor,
-    K: Tensor,
-    *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
-) -> Tensor:
+def dtri_pair_ratios(depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, **options) -> Tensor:
     """``DTRI_t = inliers / valid`` of each consecutive pair ``(t, t+1)``: ``(B, T-1)``, NaN if none is valid
     or the pair's pose or intrinsics describe no camera (NaN, inf, a focal length <= 0).
 
     ``depth (B, T, H, W)`` z-depth; ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)`` carry camera-t points
     into camera t+1 (``X_{t+1} = R_rel X_t + t_rel``); ``K`` is ``(B, T, 3, 3)`` per frame or ``(B, 3, 3)``
-    / ``(3, 3)`` shared by all frames.
+    / ``(3, 3)`` shared by all frames. ``options``: keywords of :data:`DTRI_DEFAULTS` (``gamma``,
+    ``min_depth``, ``sampling``), each defaulting to its value there.
     """
+    unknown = sorted(set(options) - set(DTRI_DEFAULTS))
+    if unknown:
+        raise ValueError(f"dtri_pair_ratios takes the options {sorted(DTRI_DEFAULTS)}, got {unknown}")
     check_float(depth, "depth", "(B, T, H, W)")
     if depth.ndim != 4 or depth.shape[1] < 2:
         raise ValueError(f"depth must have shape (B, T, H, W) with T >= 2, got {tuple(depth.shape)}")
@@ -171,29 +159,18 @@ def dtri_pair_ratios(
         t_rel.to(dtype).reshape(B * P, 3),
         K[:, :-1].to(dtype).reshape(B * P, 3, 3),
         K[:, 1:].to(dtype).reshape(B * P, 3, 3),
-        gamma,
-        min_depth,
-        sampling,
-        "dtri_pair_ratios",
+        **{**DTRI_DEFAULTS, **options},
+        who="dtri_pair_ratios",
         strict=False,
     )  # (B*P,), (B*P,), (B*P,)
     ratio = torch.where(usable, dtri_ratio(inliers, valid), float("nan"))  # (B*P,)
     return ratio.to(dtype).reshape(B, P)  # (B, P)  DTRI_t
 
 
-def sequence_dtri(
-    depth: Tensor,
-    R_rel: Tensor,
-    t_rel: Tensor,
-    K: Tensor,
-    *,
-    gamma: float = 0.03,
-    min_depth: float = 1e-3,
-    sampling: str = "nearest",
-) -> Tensor:
+def sequence_dtri(depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, **options) -> Tensor:
     """``r_dtr = mean_t DTRI_t`` over the consecutive pairs of ``depth (B, T, H, W)`` -> ``(B,)``.
 
-    Arguments as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no valid pixel.
+    Arguments and keyword ``options`` as :func:`dtri_pair_ratios`; NaN for a sequence with a pair of no
+    valid pixel.
     """
-    ratios = dtri_pair_ratios(depth, R_rel, t_rel, K, gamma=gamma, min_depth=min_depth, sampling=sampling)
-    return ratios.mean(dim=1)  # (B,)  r_dtr
+    return dtri_pair_ratios(depth, R_rel, t_rel, K, **options).mean(dim=1)  # (B,)  r_dtr
