@@ -279,12 +279,13 @@ def _read_export_json(meta_path: Path) -> dict:
     return meta
 
 
-def _load_net(weights: Path, meta_path: Path, config: dict) -> TinyGeometryNet:
-    """The fp32 net of ``config`` (the json's) with the export's weights."""
+def _load_net(weights: Path, meta_path: Path, config: dict, sha256: str | None = None) -> TinyGeometryNet:
+    """The fp32 net of ``config`` (the json's) with the export's weights, refused when ``sha256`` (the
+    json's ``weights_sha256``) is not the weights file's."""
     from rlwg.files import load_safetensors
 
     net = TinyGeometryNet(**config)
-    state = {k: v.float() for k, v in load_safetensors(weights).items()}
+    state = {k: v.float() for k, v in load_safetensors(weights, sha256=sha256, recorded_in=meta_path).items()}
     try:
         net.load_state_dict(state)
     except RuntimeError as err:
@@ -304,22 +305,25 @@ def load_pretrained(
                 f"{path} is missing: reinstall rlwg, or train it with `python -m rlwg.fit --config "
                 "evaluator` (the shipped configs/evaluator.yaml) and pass the export's folder as directory"
             )
-    net = _load_net(weights, meta, _read_export_json(meta)["config"])
+    record = _read_export_json(meta)
+    net = _load_net(weights, meta, record["config"], record.get("weights_sha256"))
     return net.eval().requires_grad_(False).to(device)
 
 
 def save_pretrained(net: TinyGeometryNet, name: str, directory: Path, extra: dict | None = None) -> Path:
-    """Write ``{name}.safetensors`` (fp16, to stay well under 10 MB) and ``{name}.json`` (config + extra)."""
+    """Write ``{name}.safetensors`` (fp16, to stay well under 10 MB) and ``{name}.json`` (config + extra +
+    the weights' ``weights_sha256``, checked by every load)."""
     from safetensors.torch import save_file
 
-    from rlwg.files import atomic_file, atomic_write_text
+    from rlwg.files import atomic_file, atomic_write_text, sha256_file
 
     directory = Path(directory)
     state = {k: v.detach().to("cpu", torch.float16).contiguous() for k, v in net.state_dict().items()}
-    text = json.dumps({"config": asdict(net.config), **(extra or {})}, indent=2)
     with atomic_file(directory / f"{name}.safetensors") as tmp:  # the weights first, then their json
         save_file(state, str(tmp))
-    atomic_write_text(directory / f"{name}.json", text)
+        digest = sha256_file(tmp)
+    record = {"config": asdict(net.config), **(extra or {}), "weights_sha256": digest}
+    atomic_write_text(directory / f"{name}.json", json.dumps(record, indent=2))
     return directory / f"{name}.safetensors"
 
 
@@ -377,7 +381,7 @@ def load_init_weights(init_weights: str | Path, net: dict | None = None) -> tupl
                 + ", ".join(f"{k} (net {a!r}, export {b!r})" for k, (a, b) in diff.items())
                 + ": leave `net` unset to take the export's architecture"
             )
-    model = _load_net(weights, meta_path, meta["config"])
+    model = _load_net(weights, meta_path, meta["config"], meta.get("weights_sha256"))
     cumulative = meta.get("cumulative") or {}
     previous = {k: cumulative.get(k, meta.get(k, 0)) for k in TOTAL_KEYS}
     previous["runs"] = cumulative.get("runs", 1 if "trained_steps" in meta else 0)

@@ -266,3 +266,21 @@ def test_complex_rewards_are_refused_by_the_group_advantage(as_dict):
     name = "reward 'trans'" if as_dict else "rewards"
     with pytest.raises(ValueError, match=f"{name} must hold real numbers, got dtype torch.complex64"):
         group_advantages(rewards, group_size=2)
+
+
+def test_evaluator_weights_with_flipped_bytes_are_refused(tmp_path):
+    from rlwg.evaluators.tiny_geometry import TinyGeometryNet
+    from rlwg.evaluators.tiny_geometry import load_pretrained as load_evaluator
+    from rlwg.evaluators.tiny_geometry import save_pretrained as save_evaluator
+
+    torch.manual_seed(0)
+    weights = save_evaluator(TinyGeometryNet(dim=32, depth=1, heads=2, widths=(8, 8, 16)), "ev", tmp_path)
+    assert len(json.loads((tmp_path / "ev.json").read_text())["weights_sha256"]) == 64
+    load_evaluator("ev", directory=tmp_path)
+    data = bytearray(weights.read_bytes())
+    for k in range(len(data) - 192, len(data)):
+        data[k] ^= 0x5A
+    weights.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"ev.safetensors is damaged or was replaced: .* in .*ev.json"):
+        load_evaluator("ev", directory=tmp_path)
+    assert load_evaluator("tiny_geometry") is not None  # the shipped evaluator passes its own check
