@@ -28,6 +28,7 @@ FLOORS: dict[str, int] = {
     "files": 1,
     "text_tables": 1,
     "seeds": 1,
+    "usage": 1,
     "data": 2,
     "models": 2,
     "diffusion": 2,

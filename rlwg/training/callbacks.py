@@ -12,9 +12,11 @@ prints T, R, V and DTRI side by side, then where the checkpoints and logs went.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -32,10 +34,38 @@ __all__ = [
     "RolloutStrip",
     "describe_outputs",
     "format_table",
+    "quiet_lightning",
     "rollout_figure",
 ]
 
 GRPO_LINE_METRICS = {"reward": "reward/sum/mean", "KL": "kl_ref", "unreadable": "invalid_ratio"}
+
+
+# Lightning's notices that tell a user of rlwg nothing: advertising, a deprecation inside Lightning itself,
+# and the frozen evaluators, reference and EMA copies that are in eval mode on purpose.
+LIGHTNING_NOISE_WARNINGS = (r".*isinstance\(treespec, LeafSpec\)", r"Found \d+ module\(s\) in eval mode")
+# (the seed is the config's seed_everything; the device lines list hardware rlwg does not use, and
+# Lightning warns on its own when a GPU is there and not used)
+LIGHTNING_NOISE_LOGS = ("💡 Tip:", "Seed set to", "GPU available:", "TPU available:", "HPU available:")
+
+
+class _DropNotices(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.getMessage()).startswith(LIGHTNING_NOISE_LOGS)
+
+
+def quiet_lightning() -> None:
+    """Filter :data:`LIGHTNING_NOISE_WARNINGS` and :data:`LIGHTNING_NOISE_LOGS` from this process's output."""
+    for pattern in LIGHTNING_NOISE_WARNINGS:
+        warnings.filterwarnings("ignore", message=pattern)
+    for name in (
+        "lightning.pytorch.utilities.rank_zero",
+        "lightning.fabric.utilities.rank_zero",
+        "lightning.fabric.utilities.seed",
+    ):
+        log = logging.getLogger(name)
+        if not any(isinstance(f, _DropNotices) for f in log.filters):
+            log.addFilter(_DropNotices())
 
 
 def describe_outputs(trainer: Trainer) -> list[str]:
