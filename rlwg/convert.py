@@ -20,6 +20,46 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rlwg.data.convert.common import ConversionError, Options, convert_recording
+from rlwg.files import read_json
+from rlwg.models.pretrained import WEIGHTS_DIR
+from rlwg.usage import ArgumentParser, UsageError, run_program
+
+
+def frame_multiple() -> int:
+    """What the sides of a frame must be a multiple of for the shipped world model (``sft_default``): its
+    patch size times its autoencoder's spatial compression."""
+    kwargs = read_json(WEIGHTS_DIR / "sft_default.json")["model_kwargs"]
+    return int(kwargs["patch_size"]) * int(kwargs.get("spatial_compression", 1))
+
+
+def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The options every converter shares, refused by name before any file is read."""
+
+    def refuse(message: str) -> None:
+        raise UsageError(f"{message} (`{parser.prog} {args.source} --help` lists the arguments)")
+
+    height, width = args.size
+    multiple = frame_multiple()
+    if height < 1 or width < 1 or height % multiple or width % multiple:
+        refuse(
+            f"argument --size: {height} {width} cannot be read by the world model, which cuts frames into "
+            f"{multiple} x {multiple} patches: H and W must be positive multiples of {multiple} (the "
+            "shipped models read --size 64 64)"
+        )
+    if args.fps is not None and not args.fps > 0:
+        refuse(f"argument --fps: must be > 0, got {args.fps}")
+    if args.num_frames < 2:
+        refuse(
+            f"argument --num-frames: must be >= 2 (a context frame and one to predict), got {args.num_frames}"
+        )
+    for flag, value in (
+        ("--max-sequences", args.max_sequences),
+        ("--max-eval-sequences", args.max_eval_sequences),
+    ):
+        if value is not None and value < 0:
+            refuse(f"argument {flag}: must be >= 0, got {value}")
+    if not 0 <= args.eval_fraction < 1:
+        refuse(f"argument --eval-fraction: must lie in [0, 1), got {args.eval_fraction}")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -38,7 +78,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m rlwg.convert", description=__doc__.splitlines()[0])
+    p = ArgumentParser(prog="python -m rlwg.convert", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="source", required=True)
     coda = sub.add_parser("coda", help="UT Campus Object Dataset: one sequence of a CODa download")
     coda.add_argument(
@@ -71,7 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_arguments(parser, args)
     try:
         options = Options(
             fps=args.fps,
@@ -116,10 +158,10 @@ def main(argv: Sequence[str] | None = None) -> Path:
             rec, args.out, options, progress=not args.no_progress, log=lambda m: print(m, file=sys.stderr)
         )
     except (ConversionError, ValueError) as err:
-        raise SystemExit(f"rlwg.convert {args.source}: {err}") from err
+        raise UsageError(f"{args.source}: {err}") from err
     print(f"[rlwg.convert] manifest: {manifest}", file=sys.stderr)
     return manifest
 
 
 if __name__ == "__main__":
-    main()
+    run_program(main, "rlwg.convert")

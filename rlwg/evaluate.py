@@ -11,6 +11,10 @@ pseudo-checkpoints ``copy-x0`` (repeat x_0) and ``oracle`` (the true render; its
 evaluator's own error). Results go to ``OUT/results.jsonl``, one record per (checkpoint, regime,
 sequence, rollout); ``--resume`` continues an interrupted run (adding checkpoints, regimes or sequences
 is allowed; changing what the records mean is refused), and the outcome is the same as one uninterrupted run.
+
+A mistake (a bad number, a missing or empty folder, a checkpoint it cannot read, a frame size the model
+cannot cut into patches) is one line naming the argument, with exit status 2, found before anything is
+written; a run refused later, before its first record, removes the ``--out`` it created.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import importlib
 import json
 import platform
 import shlex
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -36,6 +41,7 @@ from rlwg.evaluation.runner import RunSettings, run_evaluation
 from rlwg.evaluation.store import ResultStore
 from rlwg.files import atomic_write_text
 from rlwg.rewards.scores import default_rewards
+from rlwg.usage import ArgumentParser, UsageError, count, positive, run_program
 
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
@@ -58,7 +64,7 @@ def _name_spec(text: str) -> tuple[str, str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="python -m rlwg.evaluate",
         description=__doc__.splitlines()[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -83,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--size",
         nargs=2,
-        type=int,
+        type=count(1),
         default=[64, 64],
         metavar=("H", "W"),
         help="frame size the world model and evaluator read (the shipped ones: 64 64); a --data folder "
@@ -91,13 +97,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--regimes", nargs="+", choices=REGIMES, default=list(REGIMES))
     p.add_argument("--counterfactual", choices=COUNTERFACTUAL_NAMES, default="mirror")
-    p.add_argument("--num-sequences", type=int, default=200, help="sequences per regime (the paper: 200)")
-    p.add_argument("--rollouts", type=int, default=4, help="K stochastic rollouts per sequence")
+    p.add_argument(
+        "--num-sequences", type=count(1), default=200, help="sequences per regime (the paper: 200)"
+    )
+    p.add_argument("--rollouts", type=count(1), default=4, help="K stochastic rollouts per sequence")
     p.add_argument("--eta", type=float, default=1.0, help="sampler stochasticity (0 = ODE)")
-    p.add_argument("--steps", type=int, default=35, help="sampler steps (the paper: 35)")
-    p.add_argument("--shift", type=float, default=3.0, help="timestep shift of the sampler's schedule")
+    p.add_argument("--steps", type=count(1), default=35, help="sampler steps (the paper: 35)")
+    p.add_argument("--shift", type=positive, default=3.0, help="timestep shift of the sampler's schedule")
     p.add_argument("--cfg-scale", type=float, default=0.0, help="classifier-free guidance over the actions")
-    p.add_argument("--batch-size", type=int, default=4, help="sequences scored per evaluator call")
+    p.add_argument("--batch-size", type=count(1), default=4, help="sequences scored per evaluator call")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -107,9 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
         "(built without arguments) for an adapter",
     )
     p.add_argument(
-        "--dtri-gamma", type=float, default=0.03, help="DTRI inlier threshold (the paper prints 0.0103)"
+        "--dtri-gamma", type=positive, default=0.03, help="DTRI inlier threshold (the paper prints 0.0103)"
     )
-    p.add_argument("--num-exhibits", type=int, default=4, help="sequences per regime drawn in the figures")
+    p.add_argument(
+        "--num-exhibits", type=count(0), default=4, help="sequences per regime drawn in the figures"
+    )
     p.add_argument(
         "--train-logs", nargs="*", type=_name_spec, default=[], metavar="NAME=metrics.csv",
         help="Lightning CSVLogger logs for the reward curves",
@@ -133,23 +143,23 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
     if not run_file.exists():
         results = args.out / "results.jsonl"
         if results.exists() and results.stat().st_size > 0:
-            raise SystemExit(
+            raise UsageError(
                 f"{results} exists but {run_file} does not, so nothing says which settings produced its "
                 "records and resuming could mix two runs: use another --out (or delete results.jsonl)"
             )
         return now
     if not args.resume:
-        raise SystemExit(
+        raise UsageError(
             f"{args.out} already holds a run ({run_file}): pass --resume to continue, or another --out"
         )
     try:
         before = json.loads(run_file.read_text())
     except json.JSONDecodeError as err:
-        raise SystemExit(f"{run_file} is not valid JSON ({err}): use another --out") from None
+        raise UsageError(f"{run_file} is not valid JSON ({err}): use another --out") from None
     diff = [k for k in FROZEN_SETTINGS if before.get(k, SETTING_DEFAULTS.get(k)) != now[k]]
     clash = [n for n, s in now["checkpoints"].items() if before["checkpoints"].get(n, s) != s]
     if diff or clash:
-        raise SystemExit(
+        raise UsageError(
             "--resume with settings that change the stored results: "
             f"{diff + [f'checkpoint {c}' for c in clash]} "
             f"(stored: {[before.get(k) for k in diff]}); use the same values or another --out"
@@ -196,11 +206,87 @@ def resize_notes(sources, size: tuple[int, int]) -> list[str]:
     return notes
 
 
+def _lora_checkpoint(spec: str) -> bool:
+    """Whether ``spec`` is a Lightning checkpoint of a LoRA run (its weights hold unmerged adapters)."""
+    if not spec.endswith(".ckpt") or not Path(spec).is_file():
+        return False
+    from rlwg.files import load_torch
+
+    ckpt = load_torch(spec, map_location="cpu", mmap=True, weights_only=False)
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    return isinstance(state, dict) and any(".lora_A." in key for key in state)
+
+
+def _load_methods(args: argparse.Namespace) -> list:
+    """The methods of ``--checkpoints``; a spec that cannot be read is a :class:`UsageError` naming it."""
+    methods = []
+    for name, spec in args.checkpoints:
+        where = f"--checkpoints {name}={spec}"
+        if _lora_checkpoint(spec):
+            export = str(Path(spec).with_suffix("")) + "_merged"
+            raise UsageError(
+                f"{where} is a checkpoint of a LoRA run, whose adapters are not merged: export it first, "
+                f'python -c "from rlwg.training.grpo import GRPOModule; '
+                f"GRPOModule.load_from_checkpoint('{spec}').export('{export}')\", and pass "
+                f"{name}={export}.safetensors (fit's --model.init_args.export_path writes one at the end)"
+            )
+        try:
+            method = build_method(
+                name, spec, num_steps=args.steps, eta=args.eta, shift=args.shift,
+                cfg_scale=args.cfg_scale, device=args.device,
+            )  # fmt: skip
+        except FileNotFoundError as err:
+            raise UsageError(
+                f"{where}: {err}; a checkpoint is a shipped name (sft_default), an exported .safetensors, "
+                "a run's .ckpt, copy-x0 or oracle"
+            ) from err
+        except (ValueError, OSError, KeyError) as err:
+            raise UsageError(f"{where}: {err}") from err
+        model = getattr(method, "model", None)
+        patch = getattr(model, "patch_size", None)
+        if isinstance(patch, int):
+            multiple = patch * int(getattr(model, "spatial_compression", 1))
+            if args.size[0] % multiple or args.size[1] % multiple:
+                raise UsageError(
+                    f"--size {args.size[0]} {args.size[1]}: {name} cuts frames into {multiple} x {multiple} "
+                    f"patches, so H and W must be multiples of {multiple} (the shipped models: --size 64 64; "
+                    "a --data folder of another size is resized to --size)"
+                )
+        methods.append(method)
+    return methods
+
+
+def _sampling_line(args: argparse.Namespace, sources) -> str:
+    """What was sampled: the sequences each regime really had, and the cap where a regime had fewer."""
+    counts = {s.regime: min(args.num_sequences, len(s)) for s in sources}
+    if len(set(counts.values())) == 1:
+        sequences = f"{next(iter(counts.values()))} sequences"
+    else:
+        sequences = "sequences " + ", ".join(f"{r} {n}" for r, n in counts.items())
+    short = [r for r, n in counts.items() if n < args.num_sequences]
+    capped = (
+        f" (asked {args.num_sequences} per regime; {', '.join(short)} had fewer, so capped at what "
+        f"the data holds)"
+        if short
+        else ""
+    )
+    return (
+        f"{sequences} x {args.rollouts} rollouts{capped}, {args.steps} steps, eta {args.eta}, "
+        f"shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> Path:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     names = [n for n, _ in args.checkpoints]
     if len(set(names)) != len(names):
-        raise SystemExit(f"checkpoint names must be unique, got {names}")
+        parser.error(f"argument --checkpoints: names must be unique, got {names}")
+    if args.eta < 0:
+        parser.error(f"argument --eta: must be >= 0 (0: the deterministic ODE), got {args.eta}")
+    height, width = args.size
+    if height < 8 or width < 8:
+        parser.error(f"argument --size: frames must be at least 8 x 8 pixels, got {height} {width}")
     settings = RunSettings(args.num_sequences, args.rollouts, args.batch_size, args.seed, args.num_exhibits)
     run_file = args.out / "run.json"
     run_record = _check_resume(args, run_file)
@@ -208,18 +294,20 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
     from rlwg.evaluators.proxy_video import ProxyVideoQuality
 
-    height, width = args.size
-    if height < 8 or width < 8:
-        raise SystemExit(f"--size {height} {width}: frames must be at least 8 x 8 pixels")
-    sources = build_sources(
-        args.data,
-        args.regimes,
-        args.counterfactual,
-        num_sequences=args.num_sequences,
-        split=args.split,
-        unseen_data=args.unseen_data,
-        options={"height": height, "width": width},
-    )
+    try:
+        sources = build_sources(
+            args.data,
+            args.regimes,
+            args.counterfactual,
+            num_sequences=args.num_sequences,
+            split=args.split,
+            unseen_data=args.unseen_data,
+            options={"height": height, "width": width},
+        )
+    except (ValueError, OSError) as err:
+        flag = "--unseen-data" if args.unseen_data and str(args.unseen_data) in str(err) else "--data"
+        hint = " (--split picks train, val or eval)" if "split" in str(err) else ""
+        raise UsageError(f"{flag}: {err}{hint}") from err
     # a trajectory without metric scale (a video's SLAM poses) is compared after least-squares alignment
     scale_free = any(getattr(s.base, "metric_scale", True) is False for s in sources)
     reward_options = {"dtri": {"gamma": args.dtri_gamma}} | (
@@ -227,42 +315,41 @@ def main(argv: Sequence[str] | None = None) -> Path:
     )
     for note in resize_notes(sources, (height, width)):
         print(f"[rlwg.evaluate] {note}", file=sys.stderr)
-    methods = [
-        build_method(
-            n,
-            s,
-            num_steps=args.steps,
-            eta=args.eta,
-            shift=args.shift,
-            cfg_scale=args.cfg_scale,
-            device=args.device,
-        )
-        for n, s in args.checkpoints
-    ]
-    geometry_evaluator = _geometry_evaluator(args.evaluator, args.device)
+    methods = _load_methods(args)
+    try:
+        geometry_evaluator = _geometry_evaluator(args.evaluator, args.device)
+    except (ValueError, OSError, ImportError, AttributeError) as err:
+        raise UsageError(f"--evaluator {args.evaluator}: {err}") from err
     stamp = fingerprint(geometry_evaluator)
     if run_record.setdefault("evaluator_fingerprint", stamp) != stamp:
-        raise SystemExit(
+        raise UsageError(
             f"the 3D evaluator's code or weights changed since {args.out} was started "
             f"({run_record['evaluator_fingerprint']} -> {stamp}): its records would mix two evaluators; "
             "use another --out"
         )
     # written once everything loaded, so a typo in a checkpoint path leaves no run behind
+    fresh_out = not args.out.exists()
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_file, json.dumps(run_record, indent=2, sort_keys=True) + "\n")
     store = ResultStore(args.out / "results.jsonl")
-    generated = run_evaluation(
-        methods,
-        sources,
-        store,
-        settings,
-        geometry_evaluator,
-        ProxyVideoQuality(),
-        default_rewards(reward_options),
-        exhibits_dir=args.out / "exhibits",
-        progress=not args.no_progress,
-        log=lambda msg: print(msg, file=sys.stderr),
-    )
+    try:
+        generated = run_evaluation(
+            methods,
+            sources,
+            store,
+            settings,
+            geometry_evaluator,
+            ProxyVideoQuality(),
+            default_rewards(reward_options),
+            exhibits_dir=args.out / "exhibits",
+            progress=not args.no_progress,
+            log=lambda msg: print(msg, file=sys.stderr),
+        )
+    except (ValueError, OSError) as err:
+        if not fresh_out or store.records():
+            raise  # a fault of a run that has results: they stay for --resume
+        shutil.rmtree(args.out, ignore_errors=True)
+        raise UsageError(f"{err} (nothing was written)") from err
     wall = time.perf_counter() - started
     records = select(store.records(), names, args.regimes, args.num_sequences)
     header = {
@@ -276,8 +363,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         )
         + f", {height} x {width} frames, regimes {', '.join(args.regimes)}, "
         f"counterfactual = {args.counterfactual}",
-        "sampling": f"{args.num_sequences} sequences x {args.rollouts} rollouts, {args.steps} steps, "
-        f"eta {args.eta}, shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}",
+        "sampling": _sampling_line(args, sources),
         "evaluators": f"3D: {args.evaluator}, video: ProxyVideoQuality, DTRI gamma {args.dtri_gamma}"
         + ("; T after least-squares scale alignment (the data has no metric scale)" if scale_free else ""),
         "this call": f"{generated} rollouts generated in {wall:.1f} s on {args.device} "
@@ -295,17 +381,21 @@ def main(argv: Sequence[str] | None = None) -> Path:
         draw_figures=not args.no_figures,
         data=args.data,
     )
-    from rlwg.evaluation.tables import summarize, table1_rows
+    from rlwg.evaluation.tables import TABLE1_METRICS, dash_notes, summarize, table1_rows
     from rlwg.text_tables import print_table
 
-    header_row, rows = table1_rows(summarize(records), names, args.regimes)
+    summary = summarize(records)
+    header_row, rows = table1_rows(summary, names, args.regimes)
     if rows:
         print_table(
             header_row, rows, title="Table 1: mean over sequences and rollouts (T, R lower; V, DTRI higher)"
         )
+        notes = dash_notes(summary, TABLE1_METRICS, names, args.regimes).strip()
+        if notes:
+            print(notes)
     print(f"[rlwg.evaluate] {len(records)} records, report at {report}", file=sys.stderr)
     return report
 
 
 if __name__ == "__main__":
-    main()
+    run_program(main, "rlwg.evaluate")

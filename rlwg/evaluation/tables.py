@@ -232,6 +232,41 @@ def _unavailable_note(summary: dict, methods: Sequence[str] | None, regimes: Seq
     )
 
 
+def dash_notes(
+    summary: dict,
+    metrics: Sequence[MetricSpec],
+    methods: Sequence[str] | None = None,
+    regimes: Sequence[str] | None = None,
+    *,
+    within: bool = False,
+) -> str:
+    """Why a cell of the table built from ``summary`` shows "–", one sentence per reason ("" when none)."""
+    methods, regimes = _order(summary, methods, regimes)
+    names = {m.name for m in metrics}
+    absent, empty, single = [], [], False
+    for method in methods:
+        for regime in regimes:
+            stats = {m: summary.get((method, regime, m)) for m in names}
+            if all(stat is None for stat in stats.values()):
+                absent.append(f"{method} / {regime}")
+            elif any(stat is not None and stat.n == 0 for stat in stats.values()):
+                empty.append(f"{method} / {regime}")
+            single |= within and any(
+                stat is not None and stat.n and stat.std_within is None for stat in stats.values()
+            )
+    notes = []
+    if absent:
+        notes.append(
+            f"{', '.join(absent)} has no records: the method needs the true render of the command, which "
+            "this regime does not have (real data under counterfactual actions)"
+        )
+    if empty:
+        notes.append(f"{', '.join(empty)} has no readable rollout to compute it from")
+    if single:
+        notes.append("σ_rollouts needs at least 2 rollouts per sequence (--rollouts 2 or more)")
+    return "".join(("\n" if i == 0 else "") + f"– where {note}.\n" for i, note in enumerate(notes))
+
+
 def write_tables(
     records: Iterable[dict[str, Any]],
     out_dir: str | Path,
@@ -257,6 +292,8 @@ def write_tables(
             md += _unreadable_note(summary, methods, regimes)
         if name == "table_gt":
             md += _unavailable_note(summary, methods, regimes)
+        if name != "table_gt":  # its own note says which regimes have no ground truth
+            md += dash_notes(summary, kw["metrics"], methods, regimes, within=kw.get("within", False))
         (out_dir / f"{name}.md").write_text(md, encoding="utf-8")
         with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
             csv.writer(f).writerows(csv_rows)

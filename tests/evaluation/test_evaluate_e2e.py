@@ -167,7 +167,7 @@ def test_seed_decides_the_rollouts(cli, full_run, tiny_model, tmp_path):
 
 
 def test_bad_arguments_fail_early_and_leave_no_run(cli, tmp_path):
-    with pytest.raises(FileNotFoundError, match="no pretrained world model"):
+    with pytest.raises(SystemExit, match="no pretrained world model"):
         cli(tmp_path / "bad", "--checkpoints", f"x={tmp_path / 'missing.safetensors'}")
     assert not (tmp_path / "bad" / "run.json").exists()
     with pytest.raises(SystemExit):
