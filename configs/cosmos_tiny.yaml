@@ -16,9 +16,13 @@ trainer:
   max_steps: 2
   logger: false
   enable_checkpointing: false
-  enable_progress_bar: false
   enable_model_summary: false
   limit_val_batches: 0
+  # with no logger the resolved config.yaml goes here (not into the working directory)
+  default_root_dir: runs/cosmos_tiny
+  callbacks:
+    # a line per iteration: the reward, the KL and each phase's seconds
+    - class_path: rlwg.training.callbacks.IterationProgressBar
 model:
   class_path: rlwg.training.grpo.GRPOModule
   init_args:

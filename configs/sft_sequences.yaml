@@ -14,6 +14,30 @@ trainer:
   limit_val_batches: 4
   log_every_n_steps: 25
   default_root_dir: runs/sft_sequences
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: ${trainer.default_root_dir}
+        name: csv
+    - class_path: lightning.pytorch.loggers.TensorBoardLogger
+      init_args:
+        save_dir: ${trainer.default_root_dir}
+        name: tensorboard
+  callbacks:
+    # one bar over max_steps (not "Epoch 4/-2"), a line with the loss every 100 steps, the output paths
+    # at start and end
+    - class_path: rlwg.training.callbacks.IterationProgressBar
+      init_args:
+        every_n: 100
+        line_metrics: {loss: train/loss, lr: train/lr, "val PSNR gain (dB)": val/psnr_gain}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: ${trainer.default_root_dir}/checkpoints
+        filename: "sft-{step}"
+        monitor: val/psnr_gain
+        mode: max
+        save_last: true
+        enable_version_counter: false
 model:
   class_path: rlwg.training.SFTModule
   init_args:

@@ -16,6 +16,7 @@ import logging
 import math
 import os
 import sys
+import time
 import warnings
 from collections.abc import Sequence
 
@@ -94,11 +95,12 @@ class IterationProgressBar(TQDMProgressBar):
     Lightning's bar restarts every epoch and counts batches, which reads ``Epoch 3/-2`` for a run
     bounded by ``max_steps`` whose epoch is one batch. This bar counts ``trainer.global_step`` against
     ``max_steps`` (no total when only ``max_time`` bounds the run) with the module's progress-bar
-    metrics beside it, and every ``every_n`` steps writes a line with ``line_metrics`` (label ->
-    logged key; default GRPO's reward, KL and unreadable share) and the phase times the module logs
-    as ``sec/<phase>``. It prints where the run writes at the start and, unless a
-    :class:`BeforeAfterTable` does it, at the end. When stdout is not a terminal (a log file, a pipe)
-    the bars are off and only the lines are printed, each on a line of its own.
+    metrics beside it, and every ``every_n`` steps (and at least every ``every_s`` seconds, so slow steps
+    still show progress) writes a line with ``line_metrics`` (label -> logged key; default GRPO's reward,
+    KL and unreadable share) and the phase times the module logs as ``sec/<phase>``. It prints where
+    the run writes at the start and, unless a :class:`BeforeAfterTable` does it, at the end. When stdout
+    is not a terminal (a log file, a pipe) the bars are off and only the lines are printed, each on a
+    line of its own.
     """
 
     def __init__(
@@ -107,13 +109,18 @@ class IterationProgressBar(TQDMProgressBar):
         line_metrics: dict[str, str] | None = None,
         refresh_rate: int = 1,
         leave: bool = True,
+        every_s: float | None = 60.0,
     ) -> None:
         if every_n < 0:
             raise ValueError(f"every_n must be >= 0 (0: no lines), got {every_n}")
+        if every_s is not None and not every_s > 0:
+            raise ValueError(f"every_s must be > 0 or None (lines by step count only), got {every_s}")
         super().__init__(refresh_rate=refresh_rate, leave=False)
         self.every_n = every_n
+        self.every_s = every_s
         self.line_metrics = dict(GRPO_LINE_METRICS if line_metrics is None else line_metrics)
         self._keep = leave
+        self._last_line = time.monotonic()
 
     @property
     def is_disabled(self) -> bool:
@@ -128,10 +135,12 @@ class IterationProgressBar(TQDMProgressBar):
         return trainer.max_steps if trainer.max_steps and trainer.max_steps > 0 else None
 
     def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        bound = f"{trainer.max_steps} iterations" if self._total(trainer) else "until max_time"
+        bound = f"for {trainer.max_steps} iterations" if self._total(trainer) else "until max_time"
         self.print_line(
-            f"[rlwg] training {type(pl_module).__name__} for {bound}, from iteration {trainer.global_step}"
+            f"[rlwg] training {type(pl_module).__name__} {bound}, from iteration {trainer.global_step} "
+            "(the first waits for the data loader's first batch)"
         )
+        self._last_line = time.monotonic()
         for line in describe_outputs(trainer):
             self.print_line(f"[rlwg] {line}")
         self.train_progress_bar = self.init_train_tqdm()
@@ -155,8 +164,10 @@ class IterationProgressBar(TQDMProgressBar):
         if bar is not None and not bar.disable:
             bar.n = step
             bar.set_postfix(self.get_metrics(trainer, pl_module), refresh=True)
-        if self.every_n and step % self.every_n == 0:
+        due = self.every_s is not None and time.monotonic() - self._last_line >= self.every_s
+        if (self.every_n and step % self.every_n == 0) or due:
             self.print_line(self.iteration_line(trainer))
+            self._last_line = time.monotonic()
 
     def iteration_line(self, trainer: Trainer) -> str:
         """``iteration k/N: reward ..., KL ... | sample 1.2 s, evaluate ...`` from the logged metrics."""
@@ -323,9 +334,12 @@ def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
                 scale = 100.0 if key == "DTRI" else 1.0
                 se = m.get(f"{key}_se", float("nan"))
                 band = f" ± {se * scale:.4f}" if se == se else ""
-                cells.append(f"{m[key] * scale:.4f}{band}")
+                cells.append(f"{m[key] * scale:.4f}{band}" if m[key] == m[key] else "–")
             rows.append(cells)
-    return render(["regime", "model", *(label for _, label in COLUMNS)], rows)
+    table = render(["regime", "model", *(label for _, label in COLUMNS)], rows)
+    if any("–" in cell for row in rows for cell in row[2:]):
+        table += "\n– : no rollout of any sequence was readable by the 3D evaluator, so there is no mean"
+    return table
 
 
 class BeforeAfterTable(Callback):
@@ -354,11 +368,21 @@ class BeforeAfterTable(Callback):
         self.shipped_metrics: dict[str, dict[str, float]] = {}
 
     def _measure(self, pl_module: LightningModule, world_model=None) -> dict[str, dict[str, float]]:
-        if world_model is None:
-            return {r: pl_module.heldout_metrics(r, self.num_sequences) for r in self.regimes}
-        return {
-            r: pl_module.heldout_metrics(r, self.num_sequences, world_model=world_model) for r in self.regimes
-        }
+        """Each regime's metrics, a line printed as each one is done (a regime takes tens of seconds on
+        the CPU)."""
+        out = {}
+        for regime in self.regimes:
+            started = time.perf_counter()
+            if world_model is None:
+                m = pl_module.heldout_metrics(regime, self.num_sequences)
+            else:
+                m = pl_module.heldout_metrics(regime, self.num_sequences, world_model=world_model)
+            out[regime] = m
+            _print(
+                f"[rlwg]   {regime}: T {m['T']:.4f} m, R {m['R']:.4f} rad, V {m['V']:.4f}, "
+                f"DTRI {100 * m['DTRI']:.2f} % ({time.perf_counter() - started:.0f} s)"
+            )
+        return out
 
     def _what(self) -> str:
         return f"{self.num_sequences} sequences of {', '.join(self.regimes)}"
@@ -367,11 +391,6 @@ class BeforeAfterTable(Callback):
         if not self.before:
             _print(f"[rlwg] held-out T, R, V, DTRI before training ({self._what()}) ...")
             self.before = self._measure(pl_module)
-            for regime, m in self.before.items():
-                _print(
-                    f"[rlwg]   {regime}: T {m['T']:.4f} m, R {m['R']:.4f} rad, V {m['V']:.4f}, "
-                    f"DTRI {100 * m['DTRI']:.2f} %"
-                )
 
     def _shipped_model(self):
         """The shipped policy, or ``None`` with the reason printed (not shipped in this version)."""

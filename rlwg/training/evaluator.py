@@ -79,6 +79,9 @@ def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) ->
 
 DEPTH_LOSSES = ("l1", "split")
 LR_FLOOR = 0.02  # the cosine ends at this fraction of lr
+# Clips per step on the CPU: a 64 x 64 clip of 13 frames costs about 1.5 s of one core forward and
+# backward, so a GPU batch of 112 would make one step take minutes and max_time could not stop the run.
+CPU_BATCH_TOTAL = 8
 
 
 def _check_options(args: dict) -> None:
@@ -347,6 +350,28 @@ class EvaluatorModule(L.LightningModule):
             {"params": rest, "weight_decay": 0},
         ]
         return self.schedule.configure(torch.optim.AdamW(groups, lr=self.hparams.lr, betas=(0.9, 0.99)), self)
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit" and self.trainer.strategy.root_device.type == "cpu":
+            self._fit_to_cpu()
+
+    def _fit_to_cpu(self) -> None:
+        """On the CPU: no device render threads (the loader's workers render on the same cores) and at
+        most :data:`CPU_BATCH_TOTAL` clips a step; the options are changed where they are recorded, so
+        the export's ``hparams`` say what ran, and a line says so."""
+        h, changes = self.hparams, []
+        if h.render_threads > 0:
+            changes.append(
+                f"render_threads {h.render_threads} -> 0 (the loader's workers render on these cores)"
+            )
+            h.render_threads = 0
+        if h.batch_total > CPU_BATCH_TOTAL:
+            changes.append(
+                f"batch_total {h.batch_total} -> {CPU_BATCH_TOTAL} (about 1.5 s a clip on one core)"
+            )
+            h.batch_total = CPU_BATCH_TOTAL
+        if changes:
+            self.print("[rlwg] EvaluatorModule on the CPU: " + "; ".join(changes))
 
     def on_fit_start(self) -> None:
         # TF32 for the fp32 parts (pose head, pose algebra), except while clips are rendered on this
