@@ -34,6 +34,8 @@ trainer:
         save_dir: ${trainer.default_root_dir}
         name: tensorboard
   callbacks:
+    # one bar over the max_steps iterations with the reward and KL, and a line per iteration's phases
+    - class_path: rlwg.training.callbacks.IterationProgressBar
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: ${trainer.default_root_dir}/checkpoints
