@@ -63,7 +63,9 @@ def test_iteration_bar_writes_a_line_at_least_every_every_s_seconds(monkeypatch,
     monkeypatch.setattr(callbacks.time, "monotonic", lambda: clock[0])
     bar = callbacks.IterationProgressBar(every_n=50, line_metrics={"loss": "train/loss"}, every_s=60)
     trainer = SimpleNamespace(global_step=0, max_steps=-1, callback_metrics={"train/loss": 1.5})
-    bar._train_progress_bar = None
+    from tqdm import tqdm
+
+    bar._train_progress_bar = tqdm(disable=True)  # no terminal: lines only
     lines = []
     for step, now in [(1, 10.0), (2, 59.0), (3, 61.0), (4, 70.0), (50, 80.0)]:
         clock[0], trainer.global_step = now, step

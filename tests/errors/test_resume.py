@@ -143,6 +143,6 @@ def test_the_fit_cli_refuses_a_broken_ckpt_path_before_writing_a_logger_folder(t
         f"--trainer.logger.save_dir={tmp_path / 'runs'}",
         f"--ckpt_path={broken}",
     ]
-    with pytest.raises(ValueError, match=f"{broken} is not a readable torch file"):
-        main(args)
+    with pytest.raises(SystemExit, match=f"--ckpt_path: {broken} is not a readable torch file"):
+        main(args)  # rlwg.usage.UsageError: one line and exit status 2 from the command line
     assert not (tmp_path / "runs").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["broken.ckpt"]
