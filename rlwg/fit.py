@@ -43,7 +43,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 
 from rlwg.training.callbacks import quiet_lightning
 from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
-from rlwg.usage import UsageError, run_program
+from rlwg.usage import UsageError, parse_error, run_program
 
 CONFIG_SUFFIXES = (".yaml", ".yml")
 
@@ -173,18 +173,18 @@ class RLWGArgumentParser(LightningArgumentParser):
     help formatter is a default of the class rather than an argument of one instance. A parse error
     of the command line is a :class:`rlwg.usage.UsageError` of one line (:func:`condense_parser_error`)."""
 
+    typed_argv: list[str] = []  # the command line as typed (before --config names are resolved)
+
     def __init__(self, *args, formatter_class=HelpFormatter, **kwargs):
         import rlwg.models  # noqa: F401  (its classes are the ones the help names)
 
         super().__init__(*args, formatter_class=formatter_class, **kwargs)
 
-    typed_argv: list[str] = []  # the command line as typed (before --config names are resolved)
-
     def error(self, message: str, ex: Exception | None = None):
         if not self.exit_on_error:  # jsonargparse trying one alternative of a union: not the user's error
             return super().error(message, ex)
-        argv = self.typed_argv
-        raise UsageError(condense_parser_error(message, argv, list(self._option_string_actions)))
+        options = list(self._option_string_actions)
+        parse_error(PROG, condense_parser_error(message, self.typed_argv, options))
 
 
 class RLWGCLI(LightningCLI):

@@ -19,11 +19,28 @@ USAGE_EXIT = 2  # argparse's status for a command-line mistake
 
 
 class UsageError(SystemExit):
-    """A mistake in what the user gave a program; ``str(err)`` is the one line that says so."""
+    """A mistake in what the user gave a program; ``str(err)`` is the one line that says so.
 
-    def __init__(self, message: str) -> None:
+    ``printed``: the line is on stderr already (a command-line parse error, printed where it is found as
+    argparse does), and the exit status is 2 wherever the error ends the process.
+    """
+
+    def __init__(self, message: str, *, printed: bool = False) -> None:
         super().__init__(message)
-        self.message = message
+        self.message, self.printed = message, printed
+        if printed:
+            self.code = USAGE_EXIT
+
+
+def program_name(prog: str) -> str:
+    """``"python -m rlwg.convert video"`` -> ``"rlwg.convert"``, the name an answer starts with."""
+    return prog.removeprefix("python -m ").split()[0]
+
+
+def parse_error(prog: str, message: str) -> NoReturn:
+    """A command-line mistake: its line on stderr now, then a printed :class:`UsageError`."""
+    print(f"{program_name(prog)}: {message}", file=sys.stderr, flush=True)
+    raise UsageError(message, printed=True)
 
 
 def run_program(main: Callable[[], Any], prog: str) -> None:
@@ -33,15 +50,16 @@ def run_program(main: Callable[[], Any], prog: str) -> None:
     except UsageError as err:
         if os.environ.get("RLWG_TRACEBACK") == "1":
             raise
-        print(f"{prog}: {err.message}", file=sys.stderr, flush=True)
+        if not err.printed:
+            print(f"{prog}: {err.message}", file=sys.stderr, flush=True)
         raise SystemExit(USAGE_EXIT) from None
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse's parser, its errors a :class:`UsageError` naming the argument (without the usage block)."""
+    """argparse's parser, its errors one line naming the argument (without the usage block)."""
 
     def error(self, message: str) -> NoReturn:
-        raise UsageError(f"{message} (`{self.prog} --help` lists the arguments)")
+        parse_error(self.prog, f"{message} (`{self.prog} --help` lists the arguments)")
 
 
 def count(minimum: int = 1) -> Callable[[str], int]:
