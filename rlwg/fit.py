@@ -342,6 +342,7 @@ def build_cli(args: list[str] | None = None) -> RLWGCLI:
             "python -m rlwg.fit reads configs in jsonargparse's 'omegaconf+' mode (${...} interpolation), "
             "which needs omegaconf: pip install 'omegaconf>=2.3' (or pip install -e '.[dev]')"
         )
+    quiet_lightning()
     RLWGArgumentParser.typed_argv = list(sys.argv[1:] if args is None else args)
     if args is None:  # the command line itself, so that LightningCLI reads it as its own
         sys.argv[1:] = _with_resolved_configs(sys.argv[1:])
@@ -396,7 +397,6 @@ def check_data_folder(datamodule) -> None:
 
 
 def main(args: list[str] | None = None) -> RLWGCLI:
-    quiet_lightning()
     cli = build_cli(args)
     _warn_on_earlier_run(cli)
     ckpt_path = cli.config.get("ckpt_path")
