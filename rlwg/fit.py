@@ -39,7 +39,7 @@ from jsonargparse import DefaultHelpFormatter
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
-from lightning.pytorch.utilities import rank_zero_warn
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from rlwg.training.callbacks import quiet_lightning
 from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
@@ -408,6 +408,8 @@ def main(args: list[str] | None = None) -> RLWGCLI:
     check_data_folder(cli.datamodule)
     trainer = cli.trainer
     new_folders = _new_folders(trainer)
+    # Lightning's setup (data, model on the device, the callbacks' first work) prints nothing for a while
+    rank_zero_info(f"[rlwg] setting up {type(cli.model).__name__} with {type(cli.datamodule).__name__} ...")
     try:
         trainer.fit(cli.model, datamodule=cli.datamodule, ckpt_path=ckpt_path)
     except (ValueError, OSError) as err:

@@ -229,6 +229,9 @@ def test_every_readme_command_passes_in_the_order_written(tmp_path):
 
 
 if __name__ == "__main__":
+    import json
+
     workdir = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("readme_run")
-    results = run_readme(workdir)
+    results = run_readme(workdir, log=lambda line: print(line, flush=True))
+    (workdir / "readme_run.json").write_text(json.dumps(results, indent=1) + "\n")  # each step's output
     sys.exit(1 if any(r["problems"] for r in results) else 0)
