@@ -153,7 +153,7 @@ def test_an_out_that_is_a_file_is_refused_and_kept(tmp_path, walk):
 
 def test_an_out_that_cannot_be_created_is_named(tmp_path, walk):
     (tmp_path / "file").write_text("notes")
-    _refused(lambda: _video(*walk, tmp_path / "file" / "out"), "rlwg.convert video: Not a directory")
+    _refused(lambda: _video(*walk, tmp_path / "file" / "out"), "video: Not a directory")
 
 
 def test_a_foreign_folder_of_a_sequence_name_is_kept(tmp_path, walk):

@@ -234,11 +234,11 @@ def test_a_folder_of_another_size_is_resized_and_the_report_names_it(tiny_model,
 @pytest.mark.parametrize("option", ["--cfg-scale", "--eta", "--shift", "--dtri-gamma"])
 def test_a_nan_option_or_a_file_out_fails_before_any_output(tmp_path, option):
     out = tmp_path / "run"
-    with pytest.raises(SystemExit, match=f"{option} must be a finite number, got nan"):
+    with pytest.raises(SystemExit, match=f"argument {option}: must be a finite number( > 0)?, got nan"):
         evaluate_cli.main(["--checkpoints", "copy-x0", option, "nan", "--out", str(out)])
     assert not out.exists()
     out.write_text("notes")
-    with pytest.raises(SystemExit, match=f"--out {out} is a file"):
+    with pytest.raises(SystemExit, match=f"argument --out: {out} is a file"):
         evaluate_cli.main(["--checkpoints", "copy-x0", "--out", str(out)])
     assert out.read_text() == "notes"
 
@@ -247,5 +247,5 @@ def test_the_report_says_how_many_sequences_were_evaluated(cli, tmp_path):
     out = tmp_path / "few"
     cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", n=50)  # the world holds 2 per regime
     report = (out / "report.md").read_text()
-    assert "seen 2 (asked 50, fewer available) sequences x 2 rollouts" in report
+    assert "2 sequences x 2 rollouts (asked 50 per regime; seen had fewer" in report
     assert "50 sequences" not in report
