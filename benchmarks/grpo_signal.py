@@ -44,13 +44,16 @@ from rlwg.training.grpo_loss import trained_steps
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "grpo.yaml"
 
 
-def build(world_model: str) -> GRPOModule:
+def build(world_model: str, **groups: dict) -> GRPOModule:
     """The module of ``configs/grpo.yaml`` (read from the file, so the probes follow the config), with its
-    AdamW and ``manual_backward`` outside a Trainer; ``world_model`` replaces the config's."""
+    AdamW and ``manual_backward`` outside a Trainer; ``world_model`` replaces the config's, and each of
+    ``groups`` (``sampler={"eta": 0.5}``, ``group_size=8``) updates the config's option group or value."""
     init = dict(yaml.safe_load(CONFIG.read_text())["model"]["init_args"])
     video = init.pop("video_evaluator")
     if video["class_path"] != "rlwg.evaluators.proxy_video.ProxyVideoQuality":
         raise ValueError(f"{CONFIG}: the probes expect ProxyVideoQuality, got {video['class_path']}")
+    for name, value in groups.items():
+        init[name] = {**init.get(name, {}), **value} if isinstance(value, dict) else value
     module = GRPOModule(**{**init, "world_model": world_model}, video_evaluator=ProxyVideoQuality())
     module.opt = module.configure_optimizers()
     return module

@@ -98,6 +98,7 @@ def rollout(
     cfg_scale: float = 0.0,
     same_noise: bool = True,
     seed: int | Sequence[int] | None = None,
+    sde_steps: int | None = None,
 ) -> Trajectory:
     """Sample ``group_size`` rollouts of every context ``(B, 3, H, W)`` under its actions ``(B, T-1, 6)``.
 
@@ -108,6 +109,11 @@ def rollout(
     context (a sequence of ``B`` ints): then the rollouts of context ``b`` draw exactly the noise that
     ``rollout`` of that context alone with ``seed=seed[b]`` draws, so all contexts run as one batch
     (one forward of ``B * group_size`` rollouts per step) with the per-context noise unchanged.
+
+    ``sde_steps``: ``None`` makes every step an SDE step (when ``eta > 0``); ``k`` makes only the first
+    ``k`` steps stochastic and the rest ODE steps (MixGRPO-style: all of a group's spread then comes from
+    the steps that can be trained; the ODE steps have std 0 and log-prob 0). Every step draws its noise
+    either way, so an SDE step's noise does not depend on ``sde_steps``.
     """
     if context_frames.ndim != 4 or context_frames.shape[1] != 3:
         raise ValueError(f"context_frames must be (B, 3, H, W), got {tuple(context_frames.shape)}")
@@ -116,6 +122,10 @@ def rollout(
         raise ValueError(f"actions must be (B, T-1, 6) with B = {B}, got {tuple(actions.shape)}")
     if group_size < 1:
         raise ValueError(f"group_size must be >= 1, got {group_size}")
+    if sde_steps is not None and not (isinstance(sde_steps, int) and 1 <= sde_steps <= num_steps):
+        raise ValueError(
+            f"sde_steps must be None or an int in [1, num_steps = {num_steps}], got {sde_steps!r}"
+        )
     if seed is None:
         seed = int(torch.randint(0, 2**62, ()).item())
     T = actions.shape[1] + 1
@@ -155,6 +165,7 @@ def rollout(
         ).float()  # (N, C, T', h, w)
         if eta > 0:
             noise = torch.stack([torch.randn(latent_shape, generator=g, device=device) for g in step_gens])
+        if eta > 0 and (sde_steps is None or k < sde_steps):
             out = sde_step(
                 v,
                 x,

@@ -1,7 +1,7 @@
 """Verifiable rewards (paper 3.2), the reward registry, the metrics read from them and the group advantage
 (eq. 9)."""
 
-from rlwg.rewards.advantage import AdvantageStats, group_advantages
+from rlwg.rewards.advantage import AdvantageStats, group_advantages, leave_one_out_advantages
 from rlwg.rewards.functional import (
     dtri_pair_ratios,
     dtri_ratio,
@@ -48,6 +48,7 @@ __all__ = [
     "dtri_ratio",
     "dtri_reward",
     "group_advantages",
+    "leave_one_out_advantages",
     "metric_scores",
     "register_reward",
     "rotation_reward",

@@ -189,3 +189,43 @@ def group_advantages(
 
     stats = _batch_stats(r, valid, std_k.squeeze(1), live_s.squeeze(1), names, out_dtype)
     return adv.reshape(N).to(out_dtype), stats
+
+
+def leave_one_out_advantages(
+    rewards: Tensor | Mapping[str, Tensor],
+    group_size: int,
+    weights: Sequence[float] | Mapping[str, float] | None = None,
+) -> Tensor:
+    """Leave-one-out (RLOO) advantages ``A (N,)`` with a batch-level score for unreadable rollouts.
+
+    Each reward is standardised over the readable rollouts of the whole batch (so the rewards add on one
+    scale without a per-group std, which eq. 9 divides by), ``s = sum_k w_k z_k``, and
+    ``A_i = s_i - mean_{j != i} s_j`` over the other rollouts of ``i``'s group. An unreadable rollout (any
+    NaN or inf reward) scores the batch's lowest readable ``s``, so becoming unreadable is never better
+    than the worst readable rollout; in a group with no readable rollout every rollout gets that floor
+    minus the batch's readable mean (negative) instead of eq. 9's 0. Float64 inside, returned in the
+    rewards' floating dtype; all 0 when nothing in the batch is readable.
+    """
+    r, names = _as_matrix(rewards)  # (N, K)
+    if isinstance(group_size, bool) or not isinstance(group_size, int) or group_size < 2:
+        raise ValueError(f"group_size must be an int >= 2 (a leave-one-out baseline), got {group_size!r}")
+    N, K = r.shape
+    if N % group_size != 0:
+        raise ValueError(f"got N = {N} rollouts, which is not a multiple of group_size = {group_size}")
+    out_dtype = r.dtype if r.is_floating_point() else torch.float32
+    w = _as_weights(weights, names).to(r.device)  # (K,)
+    r = r.detach().to(torch.float64)
+    valid = torch.isfinite(r).all(dim=-1)  # (N,)
+    if not valid.any():
+        return torch.zeros(N, dtype=out_dtype, device=r.device)
+    rv = r[valid]  # (N_valid, K)
+    mean, std = rv.mean(dim=0), rv.std(dim=0, correction=0)  # (K,)
+    z = torch.where(std >= STD_EPS, (r - mean) / std.clamp_min(STD_EPS), torch.zeros_like(r))  # (N, K)
+    s = (z * w).sum(dim=-1)  # (N,)
+    s = torch.where(valid, s, s[valid].min())  # (N,) the batch-level floor for unreadable rollouts
+    G = group_size
+    sg = s.reshape(N // G, G)  # (groups, G)
+    adv = sg - (sg.sum(dim=1, keepdim=True) - sg) / (G - 1)  # (groups, G) s_i - mean of the others
+    dead = ~valid.reshape(N // G, G).any(dim=1, keepdim=True)  # (groups, 1) no readable rollout
+    adv = torch.where(dead, s[valid].min() - s[valid].mean(), adv)  # (groups, G)
+    return adv.reshape(N).to(out_dtype)

@@ -347,6 +347,7 @@ class GRPOModule(L.LightningModule):
                     cfg_scale=s.cfg_scale,
                     same_noise=s.same_noise,
                     seed=list(seeds[lo : lo + per_call]),
+                    sde_steps=s.sde_steps,
                 )
                 for lo in range(0, B, per_call)
             ]

@@ -15,7 +15,7 @@ from typing import Any
 
 from rlwg.diffusion import NOISE_FORMS
 from rlwg.training.common import check_choice, check_number
-from rlwg.training.grpo_loss import KL_FORMS
+from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
 
 __all__ = [
     "ADVANTAGE_SOURCES",
@@ -57,6 +57,9 @@ class SamplerOptions:
         batch_size: contexts sampled together in one sampler call (one forward of ``batch_size * G``
             rollouts per step); ``None``: every context of the batch at once. Each context's noise is its
             own, so the rollouts do not depend on it beyond floating-point summation order.
+        sde_steps: ``None``: every step is an SDE step. ``k``: only the first ``k`` steps draw noise, the
+            rest are ODE steps (MixGRPO-style), so the spread within a group comes from the trained steps
+            alone; the trained steps (``update.timestep_selection`` ``"first"``) must lie among them.
     """
 
     num_steps: int = 35
@@ -68,6 +71,7 @@ class SamplerOptions:
     seed: int = 0
     noise_period: int | None = None
     batch_size: int | None = None
+    sde_steps: int | None = None
 
 
 @dataclass(frozen=True)
@@ -205,7 +209,32 @@ def option_problems(
         "update.max_grad_norm": n(u.max_grad_norm, low=0, low_open=True, allow_none=True),
         "update.micro_batch_size": n(u.micro_batch_size, low=1, integer=True, allow_none=True),
     }
+    problems["sampler.sde_steps"] = (
+        _sde_steps_problem(s, u) if problems["sampler.num_steps"] is None else None
+    )
     return problems
+
+
+def _sde_steps_problem(s: SamplerOptions, u: UpdateOptions) -> str | None:
+    """``sampler.sde_steps`` must be a step count whose SDE steps hold every trained step."""
+    bad = check_number(s.sde_steps, low=1, high=s.num_steps, integer=True, allow_none=True)
+    if bad is not None or s.sde_steps is None:
+        return bad
+    if u.timestep_selection != "first":
+        return (
+            f"is {s.sde_steps}, but update.timestep_selection {u.timestep_selection!r} may train ODE steps "
+            "(no density): use timestep_selection 'first' or sde_steps null"
+        )
+    try:
+        trained = num_trained_steps(s.num_steps, u.timestep_fraction)
+    except ValueError:
+        return None  # update.timestep_fraction reports its own problem
+    if trained > s.sde_steps:
+        return (
+            f"is {s.sde_steps}, fewer than the {trained} trained steps (update.timestep_fraction "
+            f"{u.timestep_fraction} of {s.num_steps}): raise sde_steps or lower timestep_fraction"
+        )
+    return None
 
 
 def options_dict(options) -> dict[str, Any]:
