@@ -492,7 +492,7 @@ def cmd_analyse(args) -> None:
     print("|---|---|---|---|---|---|---:|")
     for r in rows:
         ratio = r.get("ratio_to_today")
-        ratio = f"{ratio['estimate']:.2f} [{ratio['lo']:.2f}, {ratio['hi']:.2f}]" if ratio else "-"
+        ratio = f"{ratio['estimate']:.2f} [{ratio['lo']:.2f}, {ratio['hi']:.2f}]" if ratio else "-"  # noqa: E501
         print(
             f"| {r['run']} | {r['lever']} | {r['batches']} x {r['rollouts_per_batch']} | {f(r['pairwise'])} | "
             f"{f(r['split_half'])} | {ratio} | {r['d_eff']:.0f} |"
