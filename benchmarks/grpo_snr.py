@@ -492,9 +492,10 @@ def cmd_analyse(args) -> None:
     print("|---|---|---|---|---|---|---:|")
     for r in rows:
         ratio = r.get("ratio_to_today")
-        ratio = f"{ratio['estimate']:.2f} [{ratio['lo']:.2f}, {ratio['hi']:.2f}]" if ratio else "-"  # noqa: E501
+        ratio = f"{ratio['estimate']:.2f} [{ratio['lo']:.2f}, {ratio['hi']:.2f}]" if ratio else "-"
+        size = f"{r['batches']} x {r['rollouts_per_batch']}"
         print(
-            f"| {r['run']} | {r['lever']} | {r['batches']} x {r['rollouts_per_batch']} | {f(r['pairwise'])} | "
+            f"| {r['run']} | {r['lever']} | {size} | {f(r['pairwise'])} | "
             f"{f(r['split_half'])} | {ratio} | {r['d_eff']:.0f} |"
         )
     print(json.dumps(extra, indent=1))

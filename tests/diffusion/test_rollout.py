@@ -134,3 +134,26 @@ def test_rollout_rejects_bad_inputs(model):
     stochastic = rollout(model, ae, frames, actions, 1, num_steps=2, eta=0.5)
     with pytest.raises(ValueError, match="step indices"):
         recompute_transition(model, stochastic, 2)
+
+
+def test_sde_steps_noise_only_the_first_steps(model):
+    """``sde_steps = 2`` of 4: the first two steps are the full SDE rollout's own (same noise), the last two
+    are ODE Euler steps (std 0, log-prob 0, next state = mean = x + dt v); ``sde_steps = num_steps`` is the
+    plain SDE rollout bit for bit."""
+    frames, actions = _batch()
+    ae = PixelAutoencoder()
+    full = rollout(model, ae, frames, actions, 2, num_steps=4, eta=0.8, seed=5)
+    mixed = rollout(model, ae, frames, actions, 2, num_steps=4, eta=0.8, seed=5, sde_steps=2)
+    assert torch.equal(mixed.states[:3], full.states[:3])
+    assert (mixed.stds[:2] > 0).all() and (mixed.stds[2:] == 0).all() and (mixed.log_probs[2:] == 0).all()
+    for k in (2, 3):
+        v = predict(model, mixed.states[k], float(mixed.timesteps[k]), mixed.context_latent, mixed.actions)
+        dt = float(mixed.timesteps[k + 1] - mixed.timesteps[k])
+        expected = mixed.states[k] + dt * v
+        torch.testing.assert_close(mixed.states[k + 1][:, :, 1:], expected[:, :, 1:])
+        torch.testing.assert_close(mixed.states[k + 1][:, :, :1], mixed.states[k][:, :, :1])
+    assert not torch.allclose(mixed.video, full.video)
+    same = rollout(model, ae, frames, actions, 2, num_steps=4, eta=0.8, seed=5, sde_steps=4)
+    assert torch.equal(same.video, full.video)
+    with pytest.raises(ValueError, match="sde_steps"):
+        rollout(model, ae, frames, actions, 2, num_steps=4, eta=0.8, seed=5, sde_steps=5)

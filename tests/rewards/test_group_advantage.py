@@ -202,3 +202,50 @@ def test_property_affine_invariance_and_unit_groups(data, groups, G, K):
     if n_live:
         torch.testing.assert_close(per_group[live].mean(1), torch.zeros(n_live, dtype=f64), atol=1e-9, rtol=0)
         torch.testing.assert_close(per_group[live].std(1, correction=0), torch.ones(n_live, dtype=f64))
+
+
+def _loo_reference(r, G, w):
+    """Naive float64 loops of leave_one_out_advantages' definition."""
+    N, K = len(r), len(r[0])
+    valid = [all(math.isfinite(x) for x in row) for row in r]
+    cols = [[r[i][k] for i in range(N) if valid[i]] for k in range(K)]
+    mean = [sum(c) / len(c) for c in cols]
+    std = [math.sqrt(sum((x - m) ** 2 for x in c) / len(c)) for c, m in zip(cols, mean)]
+    s = [
+        sum(w[k] * ((r[i][k] - mean[k]) / std[k] if std[k] >= 1e-8 else 0.0) for k in range(K))
+        if valid[i]
+        else None
+        for i in range(N)
+    ]
+    floor = min(x for x in s if x is not None)
+    batch_mean = sum(x for x in s if x is not None) / sum(valid)
+    s = [floor if x is None else x for x in s]
+    out = []
+    for g in range(N // G):
+        idx = range(g * G, (g + 1) * G)
+        if not any(valid[i] for i in idx):
+            out += [floor - batch_mean] * G
+            continue
+        for i in idx:
+            out.append(s[i] - sum(s[j] for j in idx if j != i) / (G - 1))
+    return out
+
+
+def test_leave_one_out_matches_reference_and_punishes_unreadable_groups():
+    from rlwg.rewards import leave_one_out_advantages
+
+    g = torch.Generator().manual_seed(3)
+    r = torch.randn(12, 3, generator=g, dtype=torch.float64)
+    r[1, 0] = float("nan")  # a mixed group
+    r[8:12, 2] = float("inf")  # a group with no readable rollout
+    w = [1.0, 0.5, 2.0]
+    got = leave_one_out_advantages(r, 4, w)
+    torch.testing.assert_close(got, torch.tensor(_loo_reference(r.tolist(), 4, w), dtype=torch.float64))
+    assert (got[8:] < 0).all() and got[1] <= got[[0, 2, 3]].min()
+    readable = torch.randn(8, 2, generator=g, dtype=torch.float64)
+    assert torch.allclose(
+        leave_one_out_advantages(readable, 4).reshape(2, 4).sum(1), torch.zeros(2, dtype=torch.float64)
+    )
+    assert (leave_one_out_advantages(torch.full((4, 1), float("nan")), 2) == 0).all()
+    with pytest.raises(ValueError, match="group_size"):
+        leave_one_out_advantages(readable, 1)

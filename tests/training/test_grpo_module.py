@@ -334,6 +334,12 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
         ({"sampler": {"batch_size": 0}}, "sampler.batch_size"),
         ({"sampler": {"num_step": 10}}, "sampler has no option.*num_step.*num_steps"),
         ({"update": {"micro_batch_size": 0}}, "micro_batch_size"),
+        ({"sampler": {"sde_steps": 0}}, "sampler.sde_steps"),
+        ({"sampler": {"sde_steps": 3}, "update": {"timestep_selection": "random"}}, "may train ODE steps"),
+        (
+            {"sampler": {"num_steps": 10, "sde_steps": 2}, "update": {"timestep_fraction": 0.3}},
+            "fewer than the 3 trained steps",
+        ),
     ],
 )
 def test_bad_options_raise(toy_flow, kwargs, match):
