@@ -253,6 +253,37 @@ def _log_prob_grads(module, traj, rows_steps, params) -> list[list[torch.Tensor]
     return out
 
 
+def _per_batch_record(module, meta, traj, scores, finite_video, steps, params, sketch) -> dict:
+    """The batch's update direction for each advantage lever, sketched (one batched forward per trained
+    step and a backward per lever): no per-rollout gradients, so levers must be named before recording."""
+    from rlwg.diffusion import recompute_transition, transition_log_prob
+
+    scores = {k: v.detach().double().cpu() for k, v in scores.items()}
+    advs = _advantages(meta, {"scores": scores, "finite_video": finite_video.cpu()})
+    N, S = traj.video.shape[0], len(steps)
+    weights = {
+        name: (A * trained).float().to(traj.states.device) / (N * S) for name, (A, trained) in advs.items()
+    }
+    acc = {name: [torch.zeros_like(p) for p in params] for name in advs}
+    rows = torch.arange(N, device=traj.states.device)
+    for k in steps:
+        mean, std = recompute_transition(module.world_model, traj, k, rows)
+        lp = transition_log_prob(traj.states[k + 1], mean, std)  # (N,)
+        lp = torch.where(finite_video.to(lp.device), lp, torch.zeros_like(lp))
+        for j, (name, w) in enumerate(weights.items()):
+            grads = torch.autograd.grad(
+                -(w * lp).sum(), params, retain_graph=j < len(weights) - 1, allow_unused=True
+            )
+            for a, g in zip(acc[name], grads):
+                if g is not None:
+                    a += g
+    return {
+        "scores": scores,
+        "finite_video": finite_video.cpu(),
+        "sketch_batch": {name: sketch(grads) for name, grads in acc.items()},
+    }
+
+
 def cmd_record(args) -> None:
     """Sample batches, score them, and save each rollout's sketched per-step gradient of ``log p``."""
     from grpo_signal import build, contexts
@@ -282,6 +313,7 @@ def cmd_record(args) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {
+        "per_batch": args.per_batch,
         "group_size": G,
         "num_steps": S,
         "trained_steps": steps,
@@ -316,6 +348,12 @@ def cmd_record(args) -> None:
         clip = o.advantage.clip_max or math.inf
         a_today = today.double().clamp(-clip, clip) * trained
         t1 = time.perf_counter()
+        if args.per_batch:
+            record = _per_batch_record(module, meta, traj, scores, finite_video, steps, params, sketch)
+            record["seconds"] = {"sample": t_sample, "total": time.perf_counter() - t0}
+            torch.save(record, path)
+            print(f"batch {b}: {record['seconds']['total']:.1f} s", flush=True)
+            continue
         exact = [torch.zeros_like(p, dtype=torch.float64) for p in params]
         sketches: dict[str, list] = {}
         for i in range(N):
@@ -402,6 +440,11 @@ def batch_vectors(
     """``(K, D)`` float64: each batch's update direction ``-1/(N S) sum_i A_i sum_k s_ik`` (sketched)."""
     out = []
     for rec in batches:
+        if "sketch_batch" in rec:  # recorded per batch (--per-batch): the lever's own sketched direction
+            if steps is not None:
+                raise ValueError("a --per-batch run holds the sum over the trained steps only")
+            out.append(torch.cat([rec["sketch_batch"][advantage][g].double() for g in groups]))
+            continue
         A, trained = _advantages(meta, rec)[advantage]
         A = A * trained  # (N,)
         sk = torch.cat([rec["sketch"][g].double() for g in groups], -1)  # (N, S, D)
@@ -470,15 +513,17 @@ def cmd_analyse(args) -> None:
         run, n = path.name, meta["group_size"] * 4
         gram = lambda X: X @ X.T
         base = gram(batch_vectors(meta, batches, base_name, all_groups))
-        exact = torch.stack([b["exact_today"].double() for b in batches])
-        rows.append(_row("eq9 (today), exact full gradient", run, [gram(exact)], n))
+        per_batch = "sketch_batch" in batches[0]
+        if not per_batch:
+            exact = torch.stack([b["exact_today"].double() for b in batches])
+            rows.append(_row("eq9 (today), exact full gradient", run, [gram(exact)], n))
         for adv in _advantages(meta, batches[0]):
             rows.append(_row(adv, run, [gram(batch_vectors(meta, batches, adv, all_groups))], n, base))
         for lever, groups in PARAMETER_LEVERS.items():
             if lever != "all parameters":
                 g = gram(batch_vectors(meta, batches, base_name, groups))
                 rows.append(_row(f"{base_name}, {lever}", run, [g], n, base))
-        for k in range(len(meta["trained_steps"])):
+        for k in range(0 if per_batch else len(meta["trained_steps"])):
             g = gram(batch_vectors(meta, batches, base_name, all_groups, steps=[k]))
             rows.append(_row(f"{base_name}, step {meta['trained_steps'][k]} alone", run, [g], n))
         sec = [b["seconds"]["total"] for b in batches]
@@ -523,6 +568,11 @@ def main() -> None:
     rec.add_argument("--world-model", default="sft_default")
     rec.add_argument("--threads", type=int, default=1)
     rec.add_argument("--device", default="cpu")
+    rec.add_argument(
+        "--per-batch",
+        action="store_true",
+        help="sketch each advantage lever's batch direction, not each rollout",
+    )
     ana = sub.add_parser("analyse", help="r2 with intervals per lever from recorded runs")
     ana.add_argument("runs", nargs="+", type=Path)
     ana.add_argument("--json", type=Path, default=None)
