@@ -548,6 +548,41 @@ def cmd_analyse(args) -> None:
         args.json.write_text(json.dumps({"rows": rows, "runs": extra}, indent=1))
 
 
+def pool(parts: list[dict]) -> dict[str, float]:
+    """Inverse-variance pooling of estimates ``{"estimate", "se"}`` from independent batch sets of one
+    configuration (a 95 % normal interval)."""
+    w = [1.0 / p["se"] ** 2 for p in parts]
+    est = sum(wi * p["estimate"] for wi, p in zip(w, parts)) / sum(w)
+    se = 1.0 / math.sqrt(sum(w))
+    return {"estimate": est, "se": se, "lo": est - 1.96 * se, "hi": est + 1.96 * se}
+
+
+def _config_key(meta: dict) -> tuple:
+    return (meta["group_size"], meta["sde_steps"], meta["eta"], tuple(meta["trained_steps"]))
+
+
+def cmd_pool(args) -> None:
+    """Pool the pairwise r2 of each (configuration, lever) over ``analyse`` JSON files of independent
+    batches (different ``--start`` ranges; CPU and GPU batches alike)."""
+    groups: dict[tuple, list] = {}
+    for path in args.json_files:
+        data = json.loads(path.read_text())
+        for row in data["rows"]:
+            key = (_config_key(data["runs"][row["run"]]["meta"]), row["lever"])
+            groups.setdefault(key, []).append(row)
+    out = []
+    for (config, lever), rows in groups.items():
+        pooled = pool([r["pairwise"] for r in rows])
+        runs = "+".join(r["run"] for r in rows)
+        size = sum(r["batches"] * r["rollouts_per_batch"] for r in rows)
+        out.append({"config": config, "lever": lever, "runs": runs, "rollouts": size, "pairwise": pooled})
+        print(
+            f"| {runs} | {lever} | {size} | {pooled['estimate']:.2e} [{pooled['lo']:.1e}, {pooled['hi']:.1e}] |"
+        )
+    if args.json is not None:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -577,8 +612,11 @@ def main() -> None:
     ana.add_argument("runs", nargs="+", type=Path)
     ana.add_argument("--json", type=Path, default=None)
     ana.add_argument("--truth", action="store_true", help="also the evaluator's share of the T spread")
+    po = sub.add_parser("pool", help="pool analyse JSONs of independent batches of the same configurations")
+    po.add_argument("json_files", nargs="+", type=Path)
+    po.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
-    {"record": cmd_record, "analyse": cmd_analyse}[args.command](args)
+    {"record": cmd_record, "analyse": cmd_analyse, "pool": cmd_pool}[args.command](args)
 
 
 if __name__ == "__main__":

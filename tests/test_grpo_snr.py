@@ -122,3 +122,13 @@ def test_interval_needs_enough_batches(snr):
         snr.pairwise_parts(torch.ones(1, 1))
     with pytest.raises(ValueError, match="at least 3 batches"):
         snr.pairwise_interval(torch.eye(2), 16)
+
+
+def test_pooling_independent_batch_sets(snr):
+    """Two equally precise estimates pool to their mean with the standard error over sqrt 2; a much less
+    precise one barely moves the pooled estimate."""
+    a, b = {"estimate": 1e-3, "se": 4e-4}, {"estimate": 3e-3, "se": 4e-4}
+    p = snr.pool([a, b])
+    assert p["estimate"] == pytest.approx(2e-3) and p["se"] == pytest.approx(4e-4 / math.sqrt(2))
+    q = snr.pool([a, {"estimate": 1.0, "se": 1.0}])
+    assert q["estimate"] == pytest.approx(1e-3, rel=1e-3)
