@@ -576,9 +576,8 @@ def cmd_pool(args) -> None:
         runs = "+".join(r["run"] for r in rows)
         size = sum(r["batches"] * r["rollouts_per_batch"] for r in rows)
         out.append({"config": config, "lever": lever, "runs": runs, "rollouts": size, "pairwise": pooled})
-        print(
-            f"| {runs} | {lever} | {size} | {pooled['estimate']:.2e} [{pooled['lo']:.1e}, {pooled['hi']:.1e}] |"
-        )
+        ci = f"{pooled['estimate']:.2e} [{pooled['lo']:.1e}, {pooled['hi']:.1e}]"
+        print(f"| {runs} | {lever} | {size} | {ci} |")
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=1))
 
