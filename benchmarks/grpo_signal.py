@@ -6,7 +6,6 @@ trained, lr 2.5e-5, ``unreadable_weight`` 2, the 4 training contexts), driven wi
     python benchmarks/grpo_signal.py sign --sign 1 --iters 4   # GRPO, then a paired evaluation
     python benchmarks/grpo_signal.py sign --sign -1 --iters 4  # the same with negated advantages
     python benchmarks/grpo_signal.py sign --sign 0 --iters 4   # null: random z-scored advantages
-    python benchmarks/grpo_signal.py gradcos --batches 4       # per-step gradient cosine across batches
     python benchmarks/grpo_signal.py window                    # T spread, SDE noise at some steps only
     python benchmarks/grpo_signal.py table-noise               # the held-out table's T over noise streams
     python benchmarks/grpo_signal.py truth                     # the evaluator on the true renders
@@ -15,14 +14,14 @@ trained, lr 2.5e-5, ``unreadable_weight`` 2, the 4 training contexts), driven wi
 ``git show e98c5b6~1:rlwg/weights/sft_default.safetensors > /tmp/s3.safetensors``, its ``.json`` beside
 it). ``sign``'s paired evaluation is the 4 training contexts x 8 rollouts on noise stream 7 (never drawn
 in training) and the held-out counterfactual table (4 sequences x 2 rollouts, stream 3, as
-``BeforeAfterTable``). Each command takes 2-7 minutes on one or two CPU threads (``--threads``).
+``BeforeAfterTable``). The gradient's signal-to-noise across batches (grpo.md 6b's ``gradcos``) is
+``benchmarks/grpo_snr.py``, with intervals. Each command takes 2-7 minutes on one or two CPU threads
+(``--threads``).
 """
 
 from __future__ import annotations
 
 import argparse
-import itertools
-import math
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -32,14 +31,13 @@ import yaml
 from torch.utils.data import default_collate
 
 from rlwg.data.synthetic import SyntheticDataModule
-from rlwg.diffusion import predict, recompute_transition, transition_log_prob
+from rlwg.diffusion import predict
 from rlwg.diffusion.rollout import Trajectory, _generators
 from rlwg.diffusion.schedule import timesteps
 from rlwg.diffusion.sde import ode_step, sde_step
 from rlwg.evaluators.proxy_video import ProxyVideoQuality
 from rlwg.rewards.advantage import group_advantages
 from rlwg.training.grpo import GRPOModule
-from rlwg.training.grpo_loss import trained_steps
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "grpo.yaml"
 
@@ -113,73 +111,6 @@ def cmd_sign(args) -> None:
     ok = torch.isfinite(before) & torch.isfinite(after)
     corr = torch.corrcoef(torch.stack([before[ok], after[ok]]))[0, 1].item()
     print(f"per-rollout paired T, before vs after (same noise): correlation {corr:.3f} over {int(ok.sum())}")
-
-
-def cmd_gradcos(args) -> None:
-    """Cosine between the step-k policy gradients of independent batches (iteration noise 0, 1, ..).
-
-    The gradient of ``-sum_i A_i log p_k,i`` for the full advantage, and for T's or V's own z-score; a
-    consistent direction has a positive mean cosine, a noise-dominated one about 0."""
-    module, train, G = build(args.world_model), contexts(), 4
-    params = module.policy_parameters()
-    grads: dict[tuple[str, int], list[torch.Tensor]] = {}
-    for it in range(args.batches):
-        traj = module.sample(train, G, module.context_seeds(train, 0, it))
-        scores = module.rewards(traj, train, module.evaluate(traj.video))
-        full, _ = group_advantages(scores, G, module.rewards.weights, unreadable_weight=2.0)
-        advs = {"full": full.float(), "T": _zscore(scores["trans"], G), "V": _zscore(scores["video"], G)}
-        for k in range(module.options.sampler.num_steps):
-            acc = {kind: [torch.zeros_like(p) for p in params] for kind in advs}
-            for lo in range(0, traj.video.shape[0], G):
-                rows, ks = torch.arange(lo, lo + G), torch.full((G,), k)
-                mean, std = recompute_transition(module.world_model, traj, ks, rows)
-                lp = transition_log_prob(traj.states[ks + 1, rows], mean, std)  # (G,)
-                for i, (kind, a) in enumerate(advs.items()):
-                    loss = -(a[rows] * lp).sum()
-                    gs = torch.autograd.grad(loss, params, retain_graph=i < len(advs) - 1, allow_unused=True)
-                    for acc_p, g in zip(acc[kind], gs):
-                        if g is not None:  # parameters the conditional forward does not use
-                            acc_p += g
-            for kind in advs:
-                grads.setdefault((kind, k), []).append(torch.cat([g.flatten() for g in acc[kind]]))
-        print(f"batch {it} done", flush=True)
-    cos = torch.nn.functional.cosine_similarity
-    S = module.options.sampler.num_steps
-    for kind in ("full", "T", "V"):
-        row = [
-            sum(cos(a, b, dim=0).item() for a, b in itertools.combinations(grads[(kind, k)], 2))
-            / math.comb(args.batches, 2)
-            for k in range(S)
-        ]
-        print(f"{kind:>4}: mean pairwise cosine, steps 0..{S - 1}: " + " ".join(f"{c:+.3f}" for c in row))
-    mean = lambda kind, k: torch.stack(grads[(kind, k)]).mean(0)
-    print(
-        "cos(V, T) of the batch-mean gradients: "
-        + " ".join(f"{cos(mean('V', k), mean('T', k), dim=0).item():+.2f}" for k in range(S))
-    )
-    print(
-        "gradient norm (full): "
-        + " ".join(f"{torch.stack([g.norm() for g in grads[('full', k)]]).mean():.1e}" for k in range(S))
-    )
-    # split-half: the mean gradient of batches 0..B/2-1 against that of B/2..B-1, each over 16 B / 2
-    # rollouts; with a per-rollout squared signal-to-noise r2, two means of n rollouts have an expected
-    # cosine of about n r2 / (1 + n r2), so this row against the pairwise one says whether r2 is above 0
-    if args.batches >= 4:
-        half = args.batches // 2
-        trained = trained_steps(S, module.options.update.timestep_fraction, 1)[0].tolist()
-        for kind in ("full", "T"):
-
-            def halves(ks, kind=kind):
-                a = sum(torch.stack(grads[(kind, k)][:half]).mean(0) for k in ks)
-                b = sum(torch.stack(grads[(kind, k)][half : 2 * half]).mean(0) for k in ks)
-                return cos(a, b, dim=0).item()
-
-            row = " ".join(f"{halves([k]):+.3f}" for k in range(S))
-            print(
-                f"{kind:>4}: split-half cosine ({half * 16} vs {half * 16} rollouts), "
-                f"steps 0..{S - 1}: {row}; "
-                f"summed over the trained steps {trained}: {halves(trained):+.3f}"
-            )
 
 
 @torch.no_grad()
@@ -276,17 +207,15 @@ def cmd_truth(args) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("command", choices=["sign", "gradcos", "window", "table-noise", "truth"])
+    parser.add_argument("command", choices=["sign", "window", "table-noise", "truth"])
     parser.add_argument("--world-model", default="sft_default")
     parser.add_argument("--sign", type=float, default=1.0, choices=[1.0, -1.0, 0.0])
     parser.add_argument("--iters", type=int, default=4)
-    parser.add_argument("--batches", type=int, default=4)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     {
         "sign": cmd_sign,
-        "gradcos": cmd_gradcos,
         "window": cmd_window,
         "table-noise": cmd_table_noise,
         "truth": cmd_truth,
