@@ -511,3 +511,18 @@ def test_hyperparameters_hold_the_option_groups_as_plain_dicts(toy_flow):
         **{**module.hparams, "world_model": copy.deepcopy(toy_flow), "geometry_evaluator": None}
     )
     assert again.options == module.options  # a checkpoint's dicts build the same options
+
+
+def test_sampler_sde_steps_reaches_the_rollouts(toy_flow):
+    """``sampler.sde_steps`` makes the module's rollouts stochastic at the first k steps only, and the
+    trained steps (the first 60 % of 8 = 5) must lie among them."""
+    module = _module(toy_flow, sampler={"num_steps": 8, "eta": 1.0, "shift": 1.0, "sde_steps": 5})
+    batch = {
+        "frames": torch.full((1, 2, 3, 1, 1), 0.5),
+        "actions": torch.zeros(1, 1, 6),
+        "index": torch.tensor([0]),
+    }
+    traj = module.sample(batch, 4, [7])
+    assert (traj.stds[:5] > 0).all() and (traj.stds[5:] == 0).all()
+    with pytest.raises(ValueError, match="fewer than the 5 trained steps"):
+        _module(toy_flow, sampler={"num_steps": 8, "eta": 1.0, "shift": 1.0, "sde_steps": 4})
