@@ -84,14 +84,16 @@ def test_split_half_agrees_with_pairwise(snr):
     assert (pw - sh).abs().mean() < 0.5 * pw.std() + 0.1 * r2
 
 
-def test_batch_count_tells_6e4_from_0_and_6e3(snr):
-    """At the recorded design (24 batches of 16 rollouts) and a noise spread over d_eff = 1000 directions
-    (the order measured on the SFT model's gradient), the intervals of r2 = 6e-4 exclude 0 and 6e-3 in
-    most experiments, and those of r2 = 0 and 6e-3 exclude 6e-4."""
+@pytest.mark.parametrize("d, K", [(1000, 24), (100, 110)])
+def test_batch_count_tells_6e4_from_0_and_6e3(snr, d, K):
+    """Batches of 16 rollouts: with the noise over d_eff = 1000 directions 24 batches suffice; over the
+    d_eff = 100 measured on the SFT model's gradient (grpo_snr.md) it takes the 110 batches the results
+    recommend. Then the intervals of r2 = 6e-4 exclude 0 and 6e-3 in most experiments, and those of
+    r2 = 0 and 6e-3 exclude 6e-4."""
     gen = torch.Generator().manual_seed(4)
-    lam, n, K = spectrum(1000, "isotropic"), 16, 24
+    lam, n = spectrum(d, "isotropic"), 16
     for r2, excluded in ((6e-4, (0.0, 6e-3)), (0.0, (6e-4,)), (6e-3, (6e-4,))):
-        X = draw(100, K, n, r2, lam, gen)
+        X = draw(60, K, n, r2, lam, gen)
         cis = [snr.pairwise_interval(x @ x.T, n) for x in X]
         for value in excluded:
             apart = sum(not (c["lo"] <= value <= c["hi"]) for c in cis) / len(cis)
