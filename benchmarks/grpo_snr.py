@@ -3,7 +3,7 @@
 What is measured. A batch ``b`` (one iteration: the 4 training contexts of ``configs/grpo.yaml`` x G
 rollouts, fresh noise) gives the update direction ``x_b = -1/(N S) sum_i A_i sum_k grad log p_k,i`` over
 its ``N`` rollouts and the ``S`` trained steps, at the shipped SFT weights (where the ratio is 1, the clip
-and the KL's gradient are 0, so this is exactly the gradient of eq. 10 + beta KL; the gradient-norm clip
+and the KL's gradient are 0, so this is exactly the gradient of eq. 11 + beta KL; the gradient-norm clip
 only rescales it). Batches are independent and identically distributed, with mean ``mu`` (the expected
 update) and covariance ``C``. The per-rollout ``r2`` is the one that makes a batch of ``N`` rollouts have
 signal-to-noise ``N r2``:

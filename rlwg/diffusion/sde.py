@@ -101,7 +101,7 @@ def sde_transition(
     """Mean ``(N, C, T', h, w)`` and std ``(N,)`` of the Euler-Maruyama step of the reverse SDE.
 
     With the rectified-flow score ``grad log p_t(x_t) = -(x_t + (1 - t) v) / t``, the reverse SDE
-    with diffusion ``sigma_t`` (paper eqs. 10-12, eq:vp-reverse in flow form) is
+    with diffusion ``sigma_t`` (paper eqs. 12-14, eq. 13 in flow form) is
     ``dx = [v + sigma_t^2 / (2 t) (x_t + (1 - t) v)] dt + sigma_t dw``; over ``dt = t_next - t < 0``
     its step is Gaussian with
     ``mean = x_t + dt [v + sigma_t^2 / (2 t) (x_t + (1 - t) v)]`` and ``std = sigma_t sqrt(-dt)``.

@@ -207,11 +207,11 @@ def leave_one_out_advantages(
     """Leave-one-out (RLOO) advantages ``A (N,)`` with a batch-level score for unreadable rollouts.
 
     Each reward is standardised over the readable rollouts of the whole batch (so the rewards add on one
-    scale without a per-group std, which eq. 9 divides by), ``s = sum_k w_k z_k``, and
+    scale without a per-group std, which eq. 10 divides by), ``s = sum_k w_k z_k``, and
     ``A_i = s_i - mean_{j != i} s_j`` over the other rollouts of ``i``'s group. An unreadable rollout (any
     NaN or inf reward) scores the batch's lowest readable ``s``, so becoming unreadable is never better
     than the worst readable rollout; in a group with no readable rollout every rollout gets that floor
-    minus the batch's readable mean (negative) instead of eq. 9's 0. Float64 inside, returned in the
+    minus the batch's readable mean (negative) instead of eq. 10's 0. Float64 inside, returned in the
     rewards' floating dtype; all 0 when nothing in the batch is readable.
     """
     r, names = _as_matrix(rewards)  # (N, K)

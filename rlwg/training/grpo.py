@@ -6,10 +6,10 @@ One iteration (``training_step``, manual optimisation):
 2. sample ``G`` rollouts per context with the SDE sampler under ``no_grad``, keeping every state,
    the transition means and stds and the old log-probs (``rlwg.diffusion.rollout``);
 3. decode, run the frozen evaluators, score the configured rewards and form the group advantages
-   of eq. 9, invalid rollouts excluded (``rlwg.rewards``);
+   of eq. 10, invalid rollouts excluded (``rlwg.rewards``);
 4. for each trained step (the first ``timestep_fraction`` of the sampler's steps, or a random subset
    per rollout) recompute the current policy's transition at the stored state, its log-prob of the
-   stored next state, the ratio to the old log-prob, the clipped surrogate of eq. 10 and the KL to
+   stored next state, the ratio to the old log-prob, the clipped surrogate of eq. 11 and the KL to
    the frozen reference policy, and backward once: memory holds one step's graph, gradients add up
    over steps and rollouts; clip the gradient norm and step AdamW.
 
@@ -388,7 +388,7 @@ class GRPOModule(L.LightningModule):
     def _update(
         self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
     ) -> dict[str, float]:
-        """Accumulate the gradient of eq. 10 (+ beta KL) over trained steps and rollouts.
+        """Accumulate the gradient of eq. 11 (+ beta KL) over trained steps and rollouts.
 
         One backward per (trained step, chunk of rollouts): memory holds one step's graph. The
         diagnostics stay on the device until the end (one host sync per update).
@@ -398,7 +398,7 @@ class GRPOModule(L.LightningModule):
         # by default the rollouts of one sampler call per forward: the shapes of the rollout's own
         # forwards, so at the first update the recomputed log-probs equal the stored ones bit for bit
         chunk = u.micro_batch_size or (N if per_call is None else per_call * traj.group_size)
-        scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 10 over every rollout of this rank
+        scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 11 over every rollout of this rank
         keys = (
             "loss",
             "ratio_mean",
@@ -452,7 +452,7 @@ class GRPOModule(L.LightningModule):
         advantage_source: str | None = None,
         backward=None,
     ) -> IterationResult:
-        """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 9), the update.
+        """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 10), the update.
 
         ``iteration`` seeds the rollout noise (through ``sampler.noise_period``), the trained steps and the
         null control's advantages. ``optimizer`` is stepped ``update.inner_epochs`` times (``zero_grad``,
@@ -485,7 +485,7 @@ class GRPOModule(L.LightningModule):
         lap("rewards")
         advantages, stats = group_advantages(
             scores, G, self.rewards.weights, unreadable_weight=a.unreadable_weight
-        )  # (N,), eq. 9
+        )  # (N,), eq. 10
         valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
         trained = valid  # (N,) the rollouts whose steps enter the loss
         if a.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
@@ -573,7 +573,7 @@ class GRPOModule(L.LightningModule):
 
     def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
         """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
-        rollouts (eq. 9 applied to a reward that is pure noise); 0 for the others."""
+        rollouts (eq. 10 applied to a reward that is pure noise); 0 for the others."""
         gen = torch.Generator().manual_seed(
             mix_seed(self.options.sampler.seed, 4, iteration, self.global_rank)
         )

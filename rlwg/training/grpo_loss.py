@@ -1,7 +1,7 @@
-"""The pure math of one GRPO update (paper 3.3, eq. 10; appendix "GRPO Post-Training").
+"""The pure math of one GRPO update (paper 3.3, eq. 11; appendix "GRPO Post-Training").
 
 Per trained diffusion step ``t`` and rollout ``i``: the likelihood ratio ``rho_{t,i}`` of the stored
-next state under the current and the old (rollout-time) policy, the clipped surrogate of eq. 10,
+next state under the current and the old (rollout-time) policy, the clipped surrogate of eq. 11,
 the Gaussian KL of the current transition to the frozen reference one, and the diagnostics that are
 logged (approximate KL, clip fraction). Log-probs are the per-element mean of the Gaussian
 transition density (``rlwg.ops.gaussian_logprob(..., reduction="mean")``); the KL uses the same
@@ -64,7 +64,7 @@ def likelihood_ratio(log_prob: torch.Tensor, old_log_prob: torch.Tensor) -> torc
 def clipped_surrogate(
     ratio: torch.Tensor, advantages: torch.Tensor, *, clip_range: float, adv_clip_max: float | None = None
 ) -> torch.Tensor:
-    """Per-rollout GRPO loss ``-min(rho A, clip(rho, 1 - eps, 1 + eps) A)`` (eq. 10, negated), ``(N,)``.
+    """Per-rollout GRPO loss ``-min(rho A, clip(rho, 1 - eps, 1 + eps) A)`` (eq. 11, negated), ``(N,)``.
 
     ``adv_clip_max`` bounds ``|A|`` first (the normalised advantage can be large in a group whose
     rewards barely differ, appendix "Failure Modes"); ``None`` leaves it unbounded.
@@ -80,7 +80,7 @@ def clipped_surrogate(
         A = A.clamp(-adv_clip_max, adv_clip_max)
     unclipped = ratio * A  # (N,)
     clipped = ratio.clamp(1.0 - clip_range, 1.0 + clip_range) * A  # (N,)
-    return -torch.minimum(unclipped, clipped)  # eq. 10
+    return -torch.minimum(unclipped, clipped)  # eq. 11
 
 
 def gaussian_mean_kl(mean: torch.Tensor, ref_mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -172,7 +172,7 @@ ReferenceMean = Callable[[Trajectory, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class GRPOStepLoss:
-    """The GRPO loss of one trained sampler step ``k`` for rollouts ``rows`` (eq. 10 + beta KL).
+    """The GRPO loss of one trained sampler step ``k`` for rollouts ``rows`` (eq. 11 + beta KL).
 
     ``loss_i = -min(rho_i A_i, clip(rho_i, 1 - epsilon, 1 + epsilon) A_i) + beta KL_i`` with
     ``rho_i = exp(log pi_theta(x_{k+1} | x_k) - log pi_old(x_{k+1} | x_k))`` at the stored states,

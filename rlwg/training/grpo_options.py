@@ -76,16 +76,16 @@ class SamplerOptions:
 
 @dataclass(frozen=True)
 class AdvantageOptions:
-    """How a group's rewards become advantages (eq. 9, ``rlwg.rewards.group_advantages``).
+    """How a group's rewards become advantages (eq. 10, ``rlwg.rewards.group_advantages``).
 
     Args:
-        source: ``"group"`` (GRPO): the group advantages of eq. 9. ``"random"``: the null control of a
+        source: ``"group"`` (GRPO): the group advantages of eq. 10. ``"random"``: the null control of a
             grounding experiment: each group's trained rollouts get z-scored standard normals (seeded by
             ``(seed, iteration, rank)``) instead, so the update has GRPO's size and statistics but no
             information from the rewards (which are still computed and logged). ``"negated"``: minus the
             group advantages (a sign test: the update must then lower the rewards it raises under
             ``"group"``).
-        unreadable_weight: weight of readability as a reward term. 0 (CONVENTIONS.md): invalid rollouts
+        unreadable_weight: weight of readability as a reward term. 0 (docs/conventions.md): invalid rollouts
             get no advantage and no gradient, so nothing pushes the policy away from videos the evaluator
             cannot read; > 0: in a group that mixes readable and unreadable rollouts the unreadable ones
             get a negative advantage and are trained on too.
@@ -99,7 +99,7 @@ class AdvantageOptions:
 
 @dataclass(frozen=True)
 class UpdateOptions:
-    """How the policy is trained on the rollouts (eq. 10 plus the KL, AdamW).
+    """How the policy is trained on the rollouts (eq. 11 plus the KL, AdamW).
 
     Args:
         timestep_fraction: the share of the sampler's steps that is trained, ``round(fraction * num_steps)``
@@ -107,7 +107,7 @@ class UpdateOptions:
         timestep_selection: which steps are trained: the first ones (``"first"``, the paper) or a random
             subset of that size per rollout (``"random"``).
         inner_epochs: optimizer steps per batch of rollouts, all against the stored old log-probs.
-        clip_range: ``epsilon`` of eq. 10. The log-probs are per-element means, so per-step ratios stay
+        clip_range: ``epsilon`` of eq. 11. The log-probs are per-element means, so per-step ratios stay
             within ~1e-3 of 1 and the clip range is small (Flow-GRPO's 1e-4); with one inner epoch the
             ratio is exactly 1 and clipping is inert.
         kl_beta: weight of the KL to the reference policy (0: no reference is kept).

@@ -286,7 +286,7 @@ def test_context_edm_round_trips_through_save_pretrained(tmp_path):
 
 def test_pluecker_rays_hold_every_point_of_the_commanded_ray():
     # Independent of the implementation: a pixel at depth z in camera t lies at X = R_t z K^-1 p + t_t in
-    # camera 0 (CONVENTIONS.md), and every point X of a Pluecker line (d, m) has X x d = m.
+    # camera 0 (docs/conventions.md), and every point X of a Pluecker line (d, m) has X x d = m.
     from rlwg.geometry import actions_to_poses, default_intrinsics
     from rlwg.models.action_dit import pluecker_rays
 
