@@ -2,13 +2,16 @@
 machine adds one, e.g. a capped worker count) that names the option or file, says what is wrong and what
 to do, with exit status 2, no traceback and nothing left behind.
 
-Every command runs as a subprocess (``python -m rlwg.<program> ...``) from an empty working directory,
-so a stray ``lightning_logs/`` or ``config.yaml`` would be seen. Each fails at argument validation,
-before a model is trained or a rollout drawn.
+Every command runs as ``python -m rlwg.<program> ...`` from an empty working directory, so a stray
+``lightning_logs/`` or ``config.yaml`` would be seen: the first case of each program in a fresh interpreter,
+the others forked from one that imported the programs already (``_forked_programs``: the same command,
+its output captured at the file descriptors, without paying the imports again). Each fails at argument
+validation, before a model is trained or a rollout drawn.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import subprocess
 import sys
@@ -16,14 +19,26 @@ from pathlib import Path
 
 import pytest
 import torch
+from _forked_programs import PROGRAMS, ForkedPrograms
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = ROOT / "configs"
 
 
+_SERVER: list[ForkedPrograms] = []
+_FRESH: set[str] = set()
+
+
 def run(cwd: Path, program: str, *args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    """``python -m rlwg.<program> args`` in ``cwd``: a fresh interpreter for a program's first command."""
     env = {k: v for k, v in os.environ.items() if k != "RLWG_TRACEBACK"}
     env.update(PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    if program in _FRESH and program in PROGRAMS:
+        if not _SERVER:
+            _SERVER.append(ForkedPrograms(ROOT))
+            atexit.register(_SERVER[0].close)
+        return _SERVER[0].run(program, list(args), cwd, env)
+    _FRESH.add(program)
     return subprocess.run(
         [sys.executable, "-m", f"rlwg.{program}", *args],
         cwd=cwd,

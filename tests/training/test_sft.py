@@ -191,14 +191,24 @@ def test_counterfactual_start_frames_are_the_seen_ones_checked_by_what_defines_t
         share_start_frames(seen, other)
 
 
-def test_sft_grows_shipped_weights_with_camera_rays_and_refuses_other_kwargs():
-    module = SFTModule(world_model="sft_default", world_model_kwargs={"camera_rays": True}, ema_decay=None)
-    shipped = load_pretrained("sft_default")
+def test_sft_grows_exported_weights_with_camera_rays_and_refuses_other_kwargs(tmp_path):
+    from rlwg.models import save_pretrained
+
+    torch.manual_seed(0)
+    base = ActionDiT(patch_size=8, dim=48, depth=1, heads=2)
+    save_pretrained(base, tmp_path / "base", dtype=torch.float32)
+    module = SFTModule(
+        world_model=str(tmp_path / "base"), world_model_kwargs={"camera_rays": True}, ema_decay=None
+    )
     grown = module.world_model
     assert grown.camera_rays and torch.count_nonzero(grown.ray_embed.weight) == 0
     shared = {k: v for k, v in grown.state_dict().items() if not k.startswith("ray_embed.")}
-    assert all(torch.equal(v, shipped.state_dict()[k]) for k, v in shared.items())
+    assert all(torch.equal(v, base.state_dict()[k]) for k, v in shared.items())
     trained = [p for m in grown.trainable_modules() for p in m.parameters() if p.requires_grad]
     assert any(p is grown.ray_embed.weight for p in trained)
     with pytest.raises(ValueError, match="architecture is fixed except"):
         SFTModule(world_model="sft_default", world_model_kwargs={"dim": 64})
+    # the shipped model already has rays: growing it again is a no-op
+    assert SFTModule(
+        world_model="sft_default", world_model_kwargs={"camera_rays": True}
+    ).world_model.camera_rays
