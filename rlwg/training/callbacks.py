@@ -100,7 +100,8 @@ class IterationProgressBar(TQDMProgressBar):
     KL and unreadable share) and the phase times the module logs as ``sec/<phase>``. It prints where
     the run writes at the start and, unless a :class:`BeforeAfterTable` does it, at the end. When stdout
     is not a terminal (a log file, a pipe) the bars are off and only the lines are printed, each on a
-    line of its own.
+    line of its own. An iteration that follows one of more than ``slow_s`` seconds is announced by a line
+    when it starts, so a long step is never silent.
     """
 
     def __init__(
@@ -110,6 +111,7 @@ class IterationProgressBar(TQDMProgressBar):
         refresh_rate: int = 1,
         leave: bool = True,
         every_s: float | None = 60.0,
+        slow_s: float = 10.0,
     ) -> None:
         if every_n < 0:
             raise ValueError(f"every_n must be >= 0 (0: no lines), got {every_n}")
@@ -121,6 +123,9 @@ class IterationProgressBar(TQDMProgressBar):
         self.line_metrics = dict(GRPO_LINE_METRICS if line_metrics is None else line_metrics)
         self._keep = leave
         self._last_line = time.monotonic()
+        self.slow_s = slow_s
+        self._step_start: float | None = None
+        self._last_step_s = 0.0
 
     @property
     def is_disabled(self) -> bool:
@@ -156,9 +161,21 @@ class IterationProgressBar(TQDMProgressBar):
     def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         pass
 
+    def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch, batch_idx) -> None:
+        if self._last_step_s > self.slow_s:
+            total = self._total(trainer)
+            self.print_line(
+                f"[rlwg] iteration {trainer.global_step + 1}"
+                + (f"/{total}" if total else "")
+                + f" started (the last took {self._last_step_s:.0f} s)"
+            )
+        self._step_start = time.monotonic()
+
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
     ) -> None:
+        if self._step_start is not None:
+            self._last_step_s = time.monotonic() - self._step_start
         step = trainer.global_step
         bar = self.train_progress_bar
         if bar is not None and not bar.disable:
@@ -454,9 +471,21 @@ class RolloutStrip(Callback):
             )
         self.every_n, self.max_frames = every_n, max_frames
 
+    def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch, batch_idx) -> None:
+        if self._last_step_s > self.slow_s:
+            total = self._total(trainer)
+            self.print_line(
+                f"[rlwg] iteration {trainer.global_step + 1}"
+                + (f"/{total}" if total else "")
+                + f" started (the last took {self._last_step_s:.0f} s)"
+            )
+        self._step_start = time.monotonic()
+
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
     ) -> None:
+        if self._step_start is not None:
+            self._last_step_s = time.monotonic() - self._step_start
         step = trainer.global_step
         last = getattr(pl_module, "last_rollout", None)
         final = trainer.max_steps is not None and step == trainer.max_steps
