@@ -471,21 +471,9 @@ class RolloutStrip(Callback):
             )
         self.every_n, self.max_frames = every_n, max_frames
 
-    def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch, batch_idx) -> None:
-        if self._last_step_s > self.slow_s:
-            total = self._total(trainer)
-            self.print_line(
-                f"[rlwg] iteration {trainer.global_step + 1}"
-                + (f"/{total}" if total else "")
-                + f" started (the last took {self._last_step_s:.0f} s)"
-            )
-        self._step_start = time.monotonic()
-
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs, batch, batch_idx
     ) -> None:
-        if self._step_start is not None:
-            self._last_step_s = time.monotonic() - self._step_start
         step = trainer.global_step
         last = getattr(pl_module, "last_rollout", None)
         final = trainer.max_steps is not None and step == trainer.max_steps
