@@ -1,6 +1,6 @@
 """Peak GPU memory of one GRPO update versus the number of trained timesteps (issue 8).
 
-``GRPOModule._update`` backpropagates each trained step as soon as its loss exists, so only one
+``GRPOModule.update_policy`` backpropagates each trained step as soon as its loss exists, so only one
 step's graph is alive and the peak should not grow with the number of trained steps. The naive
 update (the paper's description: keep the graph of every trained step, backpropagate the summed
 loss once) is measured beside it; its peak grows linearly until the card runs out of memory.
@@ -56,7 +56,7 @@ def measure(module, opt, traj, advantages, valid, steps, variant, device, autoca
     try:
         with autocast():
             if variant == "per_step":
-                module._update(traj, advantages, valid, steps)
+                module.update_policy(traj, advantages, valid, steps, backward=torch.Tensor.backward)
             else:
                 naive_update(module, traj, advantages, valid, steps)
     except torch.OutOfMemoryError:
@@ -164,7 +164,6 @@ def main() -> None:
             sampler={"num_steps": args.num_steps},
             update={"timestep_fraction": k / args.num_steps},
         ).to(device)
-        module.manual_backward = lambda loss: loss.backward()
         opt = module.configure_optimizers()
         with autocast():
             traj = module.sample(batch, args.group_size, module.context_seeds(batch, 0, 0))

@@ -28,7 +28,7 @@ encoding and rollout decoding. Measured:
   compiled.
 
 The update here backpropagates every trained step as soon as its loss exists (what
-``GRPOModule._update`` does): the summed loss of eq. 11 is a sum over steps, so the gradient is the
+``GRPOModule.update_policy`` does): the summed loss of eq. 11 is a sum over steps, so the gradient is the
 same as the keep-all-graph version while only one step's graph is alive.
 
 ``--budget-s`` bounds the whole process: phases that would not fit are skipped, and at the budget a

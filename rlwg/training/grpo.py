@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -46,7 +46,7 @@ from rlwg.training.common import (
     raise_bad_options,
     world_model_config,
 )
-from rlwg.training.grpo_loss import GRPOStepLoss, trained_steps
+from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, trained_steps
 from rlwg.training.grpo_options import (
     ADVANTAGE_SOURCES,
     AdvantageOptions,
@@ -385,61 +385,34 @@ class GRPOModule(L.LightningModule):
         with adapters_disabled(self.world_model):
             return recompute_transition(self.world_model, traj, k, rows)[0]
 
-    def _update(
-        self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
+    def update_policy(
+        self,
+        traj: Trajectory,
+        advantages: torch.Tensor,
+        trained: torch.Tensor,
+        steps: torch.Tensor,
+        backward: Callable[[torch.Tensor], None] | None = None,
     ) -> dict[str, float]:
-        """Accumulate the gradient of eq. 11 (+ beta KL) over trained steps and rollouts.
-
-        One backward per (trained step, chunk of rollouts): memory holds one step's graph. The
-        diagnostics stay on the device until the end (one host sync per update).
-        """
+        """Accumulate the gradient of eq. 11 (+ beta KL) of ``trained (N,)`` rollouts over their ``steps
+        (N, S_train)`` (``rlwg.training.grpo_loss.accumulate_update``) and return its diagnostics;
+        ``backward`` (default ``manual_backward``) back-propagates each step's loss, e.g. a plain
+        ``loss.backward()`` for a benchmark driving the module without a Trainer."""
         u, per_call = self.options.update, self.options.sampler.batch_size
-        N, S_train = steps.shape
         # by default the rollouts of one sampler call per forward: the shapes of the rollout's own
         # forwards, so at the first update the recomputed log-probs equal the stored ones bit for bit
-        chunk = u.micro_batch_size or (N if per_call is None else per_call * traj.group_size)
-        scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 11 over every rollout of this rank
-        keys = (
-            "loss",
-            "ratio_mean",
-            "clip_frac",
-            "approx_kl",
-            "kl_ref",
-            "kl/transition",
-            "kl/flow_grpo",
-            "delta_mu",
+        chunk = u.micro_batch_size or (steps.shape[0] if per_call is None else per_call * traj.group_size)
+        return accumulate_update(
+            self.step_loss,
+            self.world_model,
+            traj,
+            advantages,
+            trained,
+            steps,
+            backward=backward or self.manual_backward,
+            chunk=chunk,
+            device=self.device,
+            reference=self.reference_mean if u.kl_beta > 0 else None,
         )
-        sums = {key: torch.zeros((), device=self.device) for key in keys}
-        reference = self.reference_mean if u.kl_beta > 0 else None
-        chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
-        # under FSDP2 the gradients are reduce-scattered once, after the last backward, not after each
-        sync = getattr(self.world_model, "set_requires_gradient_sync", None)
-        for i_chunk, (j, lo) in enumerate(chunks):
-            if sync is not None:
-                sync(i_chunk == len(chunks) - 1)
-            rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
-            k = steps[rows, j]  # (c,)
-            terms = self.step_loss(self.world_model, traj, k, rows, advantages[rows], reference)  # (c,) each
-            mask = valid[rows].to(terms.loss.device)  # (c,)
-            loss = torch.where(mask, terms.loss, torch.zeros_like(terms.loss)).sum() * scale
-            self.manual_backward(loss)
-            with torch.no_grad():
-                w = mask.to(torch.float32)  # (c,)
-                old = traj.log_probs[k.to(traj.log_probs.device), rows.to(traj.log_probs.device)]
-                old = old.to(terms.log_prob.device)  # (c,)
-                sums["loss"] += loss.detach().to(self.device)
-                sums["ratio_mean"] += (terms.ratio * w).sum().to(self.device)
-                outside = ((terms.ratio - 1.0).abs() > u.clip_range).to(torch.float32)  # (c,)
-                sums["clip_frac"] += (outside * w).sum().to(self.device)
-                sums["approx_kl"] += (0.5 * (terms.log_prob - old) ** 2 * w).sum().to(self.device)
-                kl_used = terms.kl_transition if u.kl_form == "transition" else terms.kl_flow_grpo
-                sums["kl_ref"] += (kl_used * w).sum().to(self.device)
-                sums["kl/transition"] += (terms.kl_transition * w).sum().to(self.device)
-                sums["kl/flow_grpo"] += (terms.kl_flow_grpo * w).sum().to(self.device)
-                sums["delta_mu"] += (terms.delta_mu * w).sum().to(self.device)
-        denom = max(1, int(valid.sum()) * S_train)
-        values = torch.stack([sums[key] for key in keys]).tolist()  # the one host sync
-        return {key: v if key == "loss" else v / denom for key, v in zip(keys, values)}
 
     # ------------------------------------------------------------------ one GRPO iteration
 
@@ -458,7 +431,8 @@ class GRPOModule(L.LightningModule):
         null control's advantages. ``optimizer`` is stepped ``update.inner_epochs`` times (``zero_grad``,
         the update, gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
         ``"random"``, or ``"negated"``: minus the group advantages, a sign test of the update);
-        ``backward`` replaces ``manual_backward`` (a benchmark driving the module without a Trainer).
+        ``backward`` replaces ``manual_backward`` in the update (a benchmark driving the module without a
+        Trainer).
         Phase wall times are in the result's ``phases``.
         """
         s, a, u = self.options.sampler, self.options.advantage, self.options.update
@@ -505,18 +479,11 @@ class GRPOModule(L.LightningModule):
 
         # the policy is the deterministic network: rollouts and update both run it in eval mode
         self.world_model.eval()
-        saved_backward = self.manual_backward
-        if backward is not None:
-            self.manual_backward = backward
-        try:
-            for _ in range(u.inner_epochs):
-                optimizer.zero_grad(set_to_none=True)
-                diag = self._update(traj, advantages, trained, steps)
-                grad_norm = self._clip_gradients()
-                optimizer.step()
-        finally:
-            if backward is not None:
-                self.manual_backward = saved_backward
+        for _ in range(u.inner_epochs):
+            optimizer.zero_grad(set_to_none=True)
+            diag = self.update_policy(traj, advantages, trained, steps, backward)
+            grad_norm = self._clip_gradients()
+            optimizer.step()
         lap("update")
         return IterationResult(
             traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, phases

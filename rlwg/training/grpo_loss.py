@@ -41,6 +41,8 @@ __all__ = [
     "KL_FORMS",
     "GRPOStepLoss",
     "StepTerms",
+    "UPDATE_DIAGNOSTICS",
+    "accumulate_update",
     "approx_kl",
     "clip_fraction",
     "clipped_surrogate",
@@ -166,6 +168,9 @@ class StepTerms:
     kl_transition: torch.Tensor  # exact KL of the two transitions, detached (0 without a reference)
     kl_flow_grpo: torch.Tensor  # Flow-GRPO's per-step form, |dt| kl_transition, detached
     delta_mu: torch.Tensor  # mean |mu_theta - mu_ref| over the generated elements, detached
+    kl_ref: torch.Tensor  # the KL of the form trained on (kl_transition or kl_flow_grpo), detached
+    clipped: torch.Tensor  # 1 where |rho - 1| > epsilon (the surrogate's gradient is cut), else 0
+    approx_kl: torch.Tensor  # 0.5 (log pi_theta - log pi_old)^2, the per-rollout term of approx_kl
 
 
 ReferenceMean = Callable[[Trajectory, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -214,7 +219,8 @@ class GRPOStepLoss:
         k, rows = k.to(traj.states.device), rows.to(traj.states.device)
         x_next = traj.states[k + 1, rows].to(device)  # (c, C, T', h, w)
         log_prob = transition_log_prob(x_next, mu, std, num_context_frames=n)  # (c,)
-        rho = likelihood_ratio(log_prob, traj.log_probs[k, rows].to(device))  # (c,)
+        old_log_prob = traj.log_probs[k, rows].to(device)  # (c,)
+        rho = likelihood_ratio(log_prob, old_log_prob)  # (c,)
         loss = clipped_surrogate(rho, A.to(device), clip_range=self.epsilon, adv_clip_max=self.adv_clip_max)
         zeros = torch.zeros_like(loss)  # (c,)
         kl_tr, kl_fg, delta_mu = zeros, zeros, zeros
@@ -230,4 +236,77 @@ class GRPOStepLoss:
                 kl_tr = gaussian_mean_kl(mu[:, :, n:], mu_ref[:, :, n:], std)  # (c,)
                 kl_fg = kl_tr * dt.abs()  # (c,)
                 delta_mu = (mu[:, :, n:] - mu_ref[:, :, n:]).abs().flatten(1).mean(1)  # (c,)
-        return StepTerms(loss, log_prob.detach(), rho.detach(), kl_tr, kl_fg, delta_mu)
+        with torch.no_grad():
+            clipped = ((rho - 1.0).abs() > self.epsilon).to(torch.float32)  # (c,)
+            approx = 0.5 * (log_prob - old_log_prob) ** 2  # (c,)
+        kl_ref = kl_tr if self.kl_form == "transition" else kl_fg
+        return StepTerms(
+            loss, log_prob.detach(), rho.detach(), kl_tr, kl_fg, delta_mu, kl_ref, clipped, approx
+        )
+
+
+UPDATE_DIAGNOSTICS = (
+    "loss",
+    "ratio_mean",
+    "clip_frac",
+    "approx_kl",
+    "kl_ref",
+    "kl/transition",
+    "kl/flow_grpo",
+    "delta_mu",
+)
+
+
+def accumulate_update(
+    step_loss: GRPOStepLoss,
+    policy,
+    traj: Trajectory,
+    advantages: torch.Tensor,
+    trained: torch.Tensor,
+    steps: torch.Tensor,
+    *,
+    backward: Callable[[torch.Tensor], None],
+    chunk: int,
+    device: torch.device,
+    reference: ReferenceMean | None = None,
+) -> dict[str, float]:
+    """Accumulate the gradient of eq. 11 (+ beta KL) over the trained ``steps (N, S_train)`` of the rollouts
+    ``trained (N,)``, ``chunk`` rollouts per forward, and return the update's diagnostics
+    (:data:`UPDATE_DIAGNOSTICS`: the summed loss, and the means over trained rollouts and steps of the
+    ratio, clip fraction, approximate KL, the KL trained on, both KL forms and ``|mu_theta - mu_ref|``).
+
+    ``backward(loss)`` runs once per (trained step, chunk): memory holds one step's graph, gradients add
+    up. The loss is scaled by ``1 / (N S_train)`` (the ``1/G 1/T`` of eq. 11 over every rollout given).
+    A policy with ``set_requires_gradient_sync`` (FSDP2) reduces its gradients after the last backward
+    only. The diagnostics stay on ``device`` until the end (one host sync).
+    """
+    N, S_train = steps.shape
+    scale = 1.0 / (N * S_train)
+    sums = {key: torch.zeros((), device=device) for key in UPDATE_DIAGNOSTICS}
+    chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
+    sync = getattr(policy, "set_requires_gradient_sync", None)
+    for i_chunk, (j, lo) in enumerate(chunks):
+        if sync is not None:
+            sync(i_chunk == len(chunks) - 1)
+        rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
+        k = steps[rows, j]  # (c,)
+        terms = step_loss(policy, traj, k, rows, advantages[rows], reference)  # (c,) each
+        mask = trained[rows].to(terms.loss.device)  # (c,)
+        loss = torch.where(mask, terms.loss, torch.zeros_like(terms.loss)).sum() * scale
+        backward(loss)
+        with torch.no_grad():
+            w = mask.to(torch.float32)  # (c,)
+            sums["loss"] += loss.detach().to(device)
+            for key, value in (
+                ("ratio_mean", terms.ratio),
+                ("clip_frac", terms.clipped),
+                ("approx_kl", terms.approx_kl),
+                ("kl_ref", terms.kl_ref),
+                ("kl/transition", terms.kl_transition),
+                ("kl/flow_grpo", terms.kl_flow_grpo),
+                ("delta_mu", terms.delta_mu),
+            ):
+                sums[key] += (value * w).sum().to(device)
+    denom = max(1, int(trained.sum()) * S_train)
+    values = torch.stack([sums[key] for key in UPDATE_DIAGNOSTICS]).tolist()  # the one host sync
+    return {key: v if key == "loss" else v / denom for key, v in zip(UPDATE_DIAGNOSTICS, values)}

@@ -28,7 +28,7 @@ class _Record(L.Callback):
 
     def __init__(self, module: GRPOModule) -> None:
         self.rows: dict[int, dict] = {}
-        sample, update = module.sample, module._update
+        sample, update = module.sample, module.update_policy
 
         def recording_sample(batch, group_size, seeds):
             traj = sample(batch, group_size, seeds)
@@ -40,11 +40,11 @@ class _Record(L.Callback):
                 }
             return traj
 
-        def recording_update(traj, advantages, valid, steps):
+        def recording_update(traj, advantages, valid, steps, backward=None):
             self.rows[module.global_step]["steps"] = steps.clone()  # (N, S_train)
-            return update(traj, advantages, valid, steps)
+            return update(traj, advantages, valid, steps, backward)
 
-        module.sample, module._update = recording_sample, recording_update
+        module.sample, module.update_policy = recording_sample, recording_update
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         self.rows[trainer.global_step - 1]["kl_ref"] = float(trainer.callback_metrics["kl_ref"])

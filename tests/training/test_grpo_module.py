@@ -265,9 +265,8 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection,
     from rlwg.training.grpo_loss import trained_steps
 
     steps = trained_steps(5, 0.6, N, selection=selection, generator=gen)
-    module.manual_backward = lambda loss: loss.backward()
     module.world_model.zero_grad()
-    diag = module._update(traj_old, advantages, valid, steps)
+    diag = module.update_policy(traj_old, advantages, valid, steps, backward=torch.Tensor.backward)
     got = [p.grad.double() for p in module.world_model.parameters()]
     want = _reference_gradient(
         module.world_model,
@@ -291,7 +290,6 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
     from rlwg.training.grpo_loss import trained_steps
 
     steps = trained_steps(4, 0.6, 4)
-    module.manual_backward = lambda loss: loss.backward()
     adv = torch.tensor([1.0, -1.0, 0.5, -0.5])
     with torch.no_grad():
         for p in module.world_model.parameters():
@@ -299,7 +297,7 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
 
     def grads(valid):
         module.world_model.zero_grad()
-        module._update(traj, adv, valid, steps)
+        module.update_policy(traj, adv, valid, steps, backward=torch.Tensor.backward)
         return torch.cat([p.grad.flatten() for p in module.world_model.parameters()])
 
     all_valid = grads(torch.tensor([True, True, True, True]))

@@ -229,12 +229,13 @@ def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
         assert torch.equal(torch.exp(log_prob - traj.log_probs[k, rows]), torch.ones(4))
         assert torch.equal(mean, ref_mean)
         refs.append((mean, ref_mean))
-    module.manual_backward = lambda loss: loss.backward()
     advantages = torch.tensor([1.0, -1.0, 0.5, -0.5])
     steps = torch.arange(2).expand(4, 2)
     opt = module.configure_optimizers()
     opt.zero_grad()
-    diag = module._update(traj, advantages, torch.ones(4, dtype=torch.bool), steps)
+    diag = module.update_policy(
+        traj, advantages, torch.ones(4, dtype=torch.bool), steps, backward=torch.Tensor.backward
+    )
     assert diag["kl_ref"] == 0.0 and diag["ratio_mean"] == 1.0
     opt.step()
     for k, (mean_before, ref_before) in enumerate(refs):
