@@ -2,10 +2,11 @@
 
 Each keys one family of noise streams, with its own formula:
 
-- :func:`mix_seed` (splitmix64 rounds over any number of integers): ``GRPOModule``'s streams,
-  ``(seed, stream, step, context index)`` for the rollout seeds of a context (stream 0 training,
-  2 validation, 3 the held-out table) and ``(seed, stream, iteration, rank)`` for the draw of the
-  trained steps (stream 1) and the null-control advantages (stream 4).
+- :func:`mix_seed` (splitmix64 rounds over any number of integers): ``GRPOModule``'s streams
+  (:class:`Stream`),
+  ``(seed, stream, step, context index)`` for the rollout seeds of a context (training, validation, the
+  held-out table) and ``(seed, stream, iteration, rank)`` for the draw of the trained steps and the
+  null-control advantages.
 - :func:`rollout_seed` (numpy's ``SeedSequence``): the sampler's per-rollout generators,
   ``(seed, stream, rollout index)`` inside :func:`rlwg.diffusion.rollout`.
 - :func:`sequence_seed` (a linear mix with the regime's CRC32): the run seed of one evaluation
@@ -18,8 +19,21 @@ another (or merging them) changes every sample, rollout and table made with it.
 from __future__ import annotations
 
 import zlib
+from enum import IntEnum
 
 import numpy as np
+
+
+class Stream(IntEnum):
+    """The named noise streams of ``GRPOModule`` (the second integer of :func:`mix_seed`). The values are
+    fixed: renumbering one changes every rollout, trained step or null control drawn from it. Benchmarks
+    draw integers above these (e.g. 7, 10-18) for noise that training never sees."""
+
+    TRAINING = 0  # the rollouts trained on, per (noise iteration, context)
+    TRAINED_STEPS = 1  # the random subset of sampler steps trained, per (iteration, rank)
+    VALIDATION = 2  # the validation loop's rollouts, per context
+    HELDOUT = 3  # the held-out tables' rollouts, per context
+    NULL_ADVANTAGES = 4  # the null control's advantages, per (iteration, rank)
 
 
 def mix_seed(*parts: int) -> int:

@@ -1,7 +1,14 @@
 """Verifiable rewards (paper 3.2), the reward registry, the metrics read from them and the group advantage
 (eq. 10)."""
 
-from rlwg.rewards.advantage import AdvantageStats, group_advantages, leave_one_out_advantages
+from rlwg.rewards.advantage import (
+    ADVANTAGE_SOURCES,
+    AdvantageStats,
+    group_advantages,
+    leave_one_out_advantages,
+    null_control_advantages,
+    source_advantages,
+)
 from rlwg.rewards.functional import (
     dtri_pair_ratios,
     dtri_ratio,
@@ -30,6 +37,7 @@ from rlwg.rewards.registry import (
 from rlwg.rewards.scores import METRIC_REWARDS, default_rewards, metric_scores
 
 __all__ = [
+    "ADVANTAGE_SOURCES",
     "METRIC_REWARDS",
     "REWARDS",
     "AdvantageStats",
@@ -50,6 +58,8 @@ __all__ = [
     "dtri_ratio",
     "dtri_reward",
     "group_advantages",
+    "null_control_advantages",
+    "source_advantages",
     "leave_one_out_advantages",
     "metric_scores",
     "register_reward",

@@ -26,6 +26,9 @@ from torch import Tensor
 
 STD_EPS = 1e-8
 
+# what a GRPO update trains on: the group advantages of eq. 10, a null control, or minus eq. 10
+ADVANTAGE_SOURCES = ("group", "random", "negated")
+
 
 @dataclass(frozen=True)
 class AdvantageStats:
@@ -197,6 +200,30 @@ def group_advantages(
 
     stats = _batch_stats(r, valid, std_k.squeeze(1), live_s.squeeze(1), names, out_dtype)
     return adv.reshape(N).to(out_dtype), stats
+
+
+def null_control_advantages(trained: Tensor, group_size: int, seed: int) -> Tensor:
+    """Null-control advantages ``(N,)``: per group, standard normals (float64, drawn on the CPU from
+    ``seed``) z-scored over its ``trained (N,)`` rollouts, i.e. eq. 10 applied to a reward that is pure
+    noise; 0 for the others. Returned as float32 on ``trained``'s device."""
+    gen = torch.Generator().manual_seed(seed)
+    noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
+    noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
+    advantages, _ = group_advantages({"noise": noise}, group_size)  # (N,)
+    return advantages.to(torch.float32).to(trained.device)
+
+
+def source_advantages(source: str, advantages: Tensor, trained: Tensor, group_size: int, seed: int) -> Tensor:
+    """The advantages ``(N,)`` an update trains on under ``source`` (:data:`ADVANTAGE_SOURCES`): the group
+    ``advantages`` of eq. 10 as they are (``"group"``), :func:`null_control_advantages` of ``trained``
+    from ``seed`` (``"random"``), or minus the group advantages (``"negated"``, a sign test)."""
+    if source == "group":
+        return advantages
+    if source == "random":
+        return null_control_advantages(trained, group_size, seed)
+    if source == "negated":
+        return -advantages
+    raise ValueError(f"advantage source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
 
 
 def leave_one_out_advantages(

@@ -33,10 +33,10 @@ from torch.utils.data import default_collate
 
 from rlwg.diffusion import Trajectory, recompute_transition, rollout
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.advantage import group_advantages
+from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
-from rlwg.seeds import mix_seed
+from rlwg.seeds import Stream, mix_seed
 from rlwg.training.common import (
     build_adamw,
     check_choice,
@@ -48,7 +48,6 @@ from rlwg.training.common import (
 )
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, trained_steps
 from rlwg.training.grpo_options import (
-    ADVANTAGE_SOURCES,
     AdvantageOptions,
     GRPOOptions,
     SamplerOptions,
@@ -451,7 +450,7 @@ class GRPOModule(L.LightningModule):
             phases[name] = now - mark[0]
             mark[0] = now
 
-        traj = self.sample(batch, G, self.context_seeds(batch, 0, noise_iteration))
+        traj = self.sample(batch, G, self.context_seeds(batch, Stream.TRAINING, noise_iteration))
         lap("sample")
         evaluation = self.evaluate(traj.video)
         lap("evaluate")
@@ -464,12 +463,10 @@ class GRPOModule(L.LightningModule):
         trained = valid  # (N,) the rollouts whose steps enter the loss
         if a.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
             trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
-        if source == "random":
-            advantages = self.random_advantages(trained, iteration)  # (N,) the null control
-        elif source == "negated":
-            advantages = -advantages
+        seed = self.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
+        advantages = source_advantages(source, advantages, trained, G, seed)  # (N,)
         N = advantages.shape[0]
-        step_gen = torch.Generator().manual_seed(mix_seed(s.seed, 1, iteration, self.global_rank))
+        step_gen = torch.Generator().manual_seed(self.iteration_seed(Stream.TRAINED_STEPS, iteration))
         steps = trained_steps(
             s.num_steps, u.timestep_fraction, N, selection=u.timestep_selection, generator=step_gen
         )
@@ -538,16 +535,9 @@ class GRPOModule(L.LightningModule):
             else None,
         }
 
-    def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
-        """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
-        rollouts (eq. 10 applied to a reward that is pure noise); 0 for the others."""
-        gen = torch.Generator().manual_seed(
-            mix_seed(self.options.sampler.seed, 4, iteration, self.global_rank)
-        )
-        noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
-        noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
-        advantages, _ = group_advantages({"noise": noise}, self.hparams.group_size)  # (N,)
-        return advantages.to(torch.float32).to(trained.device)
+    def iteration_seed(self, stream: Stream, iteration: int) -> int:
+        """``mix_seed(seed, stream, iteration, rank)``: the seed of ``stream`` at ``iteration`` here."""
+        return mix_seed(self.options.sampler.seed, stream, iteration, self.global_rank)
 
     @property
     def iteration(self) -> int:
@@ -625,7 +615,7 @@ class GRPOModule(L.LightningModule):
         return out
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        out = self.score_contexts(batch, self.hparams.val_group_size, stream=2)
+        out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.VALIDATION)
         n = out["reward"].shape[0]
         for key, value in out.items():
             # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN, which checkpoint
@@ -652,7 +642,7 @@ class GRPOModule(L.LightningModule):
         if world_model is not None:
             self.world_model = world_model.to(self.device).eval()
         try:
-            out = self.score_contexts(batch, self.hparams.val_group_size, stream=3)
+            out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.HELDOUT)
         finally:
             self.world_model = policy
         result = {}

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from rlwg.diffusion import NOISE_FORMS
+from rlwg.rewards.advantage import ADVANTAGE_SOURCES
 from rlwg.training.common import check_choice, check_number
 from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
 
@@ -28,7 +29,6 @@ __all__ = [
     "options_dict",
 ]
 
-ADVANTAGE_SOURCES = ("group", "random", "negated")
 TIMESTEP_SELECTIONS = ("first", "random")
 
 

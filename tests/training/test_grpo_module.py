@@ -16,7 +16,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from rlwg.diffusion import predict, sde_transition
 from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.rewards.advantage import source_advantages
 from rlwg.rewards.registry import register_reward
+from rlwg.seeds import Stream
 from rlwg.training.grpo import GRPOModule
 
 LIGHT, DARK = 0.8, 0.2
@@ -446,9 +448,15 @@ def test_batched_sampling_equals_one_call_per_context(toy_flow):
 def test_null_control_advantages_are_group_zscored_noise(toy_flow):
     module = _module(copy.deepcopy(toy_flow), group_size=4, sampler={"seed": 3})
     trained = torch.tensor([True] * 4 + [True, False, True, True])
-    a = module.random_advantages(trained, iteration=7)
-    assert torch.equal(a, module.random_advantages(trained, iteration=7))  # seeded by (seed, iteration)
-    assert not torch.equal(a, module.random_advantages(trained, iteration=8))
+
+    def random_advantages(iteration):
+        seed = module.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
+        return source_advantages("random", torch.zeros(8), trained, 4, seed)
+
+    a = random_advantages(7)
+    assert torch.equal(a, random_advantages(7))  # seeded by (seed, iteration)
+    assert not torch.equal(a, random_advantages(8))
+    assert module.iteration_seed(Stream.NULL_ADVANTAGES, 7) != module.iteration_seed(Stream.TRAINED_STEPS, 7)
     assert a[5] == 0  # an untrained rollout gets none
     for group in (a[:4], a[[4, 6, 7]]):
         g = group.double()
