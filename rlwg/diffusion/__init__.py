@@ -1,6 +1,6 @@
 """Rectified-flow sampling of the world model with per-step Gaussian log-probs (paper 3.3)."""
 
-from rlwg.diffusion.rollout import Trajectory, predict, recompute_transition, rollout
+from rlwg.diffusion.rollout import Trajectory, concat_trajectories, predict, recompute_transition, rollout
 from rlwg.diffusion.schedule import CPU_NUM_STEPS, PAPER_NUM_STEPS, add_noise, timesteps, velocity_target
 from rlwg.diffusion.sde import (
     NOISE_FORMS,
@@ -19,6 +19,7 @@ __all__ = [
     "StepOutput",
     "Trajectory",
     "add_noise",
+    "concat_trajectories",
     "ode_step",
     "predict",
     "recompute_transition",

@@ -241,3 +241,24 @@ def recompute_transition(
         noise_form=trajectory.noise_form,
         num_context_frames=NUM_CONTEXT_FRAMES,
     )  # (n, C, T', h, w), (n,)
+
+
+def concat_trajectories(parts: Sequence[Trajectory]) -> Trajectory:
+    """One Trajectory of the rollouts of several, in order (rollout dim 1 of the per-step tensors)."""
+    first = parts[0]
+    if len(parts) == 1:
+        return first
+    return Trajectory(
+        states=torch.cat([p.states for p in parts], dim=1),  # (S+1, N, C, T', h, w)
+        means=torch.cat([p.means for p in parts], dim=1),  # (S, N, C, T', h, w)
+        stds=torch.cat([p.stds for p in parts], dim=1),  # (S, N)
+        timesteps=first.timesteps,  # (S+1,)
+        log_probs=torch.cat([p.log_probs for p in parts], dim=1),  # (S, N)
+        video=torch.cat([p.video for p in parts]),  # (N, T, 3, H, W)
+        context_latent=torch.cat([p.context_latent for p in parts]),  # (N, C, 1, h, w)
+        actions=torch.cat([p.actions for p in parts]),  # (N, T-1, 6)
+        group_size=first.group_size,
+        eta=first.eta,
+        noise_form=first.noise_form,
+        cfg_scale=first.cfg_scale,
+    )

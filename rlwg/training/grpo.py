@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torch.utils.data import default_collate
 
-from rlwg.diffusion import Trajectory, recompute_transition, rollout
+from rlwg.diffusion import Trajectory, concat_trajectories, recompute_transition, rollout
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
@@ -39,11 +39,8 @@ from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
 from rlwg.training.common import (
     build_adamw,
-    check_choice,
-    check_number,
     freeze,
     frozen_copy,
-    raise_bad_options,
     world_model_config,
 )
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, trained_steps
@@ -53,10 +50,11 @@ from rlwg.training.grpo_options import (
     SamplerOptions,
     UpdateOptions,
     as_options,
-    option_problems,
+    check_module_options,
     options_dict,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
+from rlwg.training.policy import check_reference, load_policy, prepare_blocks
 
 __all__ = ["GRPOModule"]
 
@@ -155,7 +153,7 @@ class GRPOModule(L.LightningModule):
             advantage=as_options(AdvantageOptions, advantage, "advantage"),
             update=as_options(UpdateOptions, update, "update"),
         )
-        _check_options(self.options, locals())
+        check_module_options(self.options, locals())
         # the groups as plain dicts in the checkpoint and the loggers' hparams (a dict is accepted back);
         # save_hyperparameters reads these locals
         o = self.options
@@ -166,13 +164,13 @@ class GRPOModule(L.LightningModule):
         self.automatic_optimization = False
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
-            world_model = _load_world_model(world_model)
+            world_model = load_policy(world_model)
         # a module given as the reference is not a hyperparameter; its weights are in the state dict
         self.hparams["reference_model"] = reference_model if isinstance(reference_model, str) else None
         if isinstance(reference_model, str):
-            reference_model = _load_world_model(reference_model)
+            reference_model = load_policy(reference_model)
         if reference_model is not None:
-            _check_reference(world_model, reference_model)
+            check_reference(world_model, reference_model)
         if isinstance(geometry_evaluator, str):
             from rlwg.evaluators.tiny_geometry import load_pretrained
 
@@ -217,35 +215,8 @@ class GRPOModule(L.LightningModule):
         reduction on the GPU (Table 5: bfloat16).
         """
         nets = [net for net in (self.world_model, self.reference) if net is not None]
-        if self.hparams.compile_blocks:
-            for net in nets:
-                for block in _blocks(net):
-                    if getattr(block, "_compiled_call_impl", None) is None:
-                        block.compile()
-        if self.hparams.activation_checkpointing:
-            from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
-
-            for net in nets:
-                blocks = _blocks(net)
-                for i, block in enumerate(blocks):
-                    if not type(block).__name__.startswith("CheckpointWrapper"):
-                        blocks[i] = checkpoint_wrapper(block)
-        mesh = self.device_mesh
-        if mesh is None:
-            return
-        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
-
-        dp_mesh = (
-            mesh["data_parallel"] if mesh.mesh_dim_names and "data_parallel" in mesh.mesh_dim_names else mesh
-        )
-        mp = None
-        if dp_mesh.device_type == "cuda":
-            mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
-        kwargs = {"mesh": dp_mesh} if mp is None else {"mesh": dp_mesh, "mp_policy": mp}
-        for net in nets:
-            for block in _blocks(net):
-                fully_shard(block, **kwargs)
-            fully_shard(net, **kwargs)
+        h = self.hparams
+        prepare_blocks(nets, h.compile_blocks, h.activation_checkpointing, self.device_mesh)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         u = self.options.update
@@ -352,7 +323,7 @@ class GRPOModule(L.LightningModule):
             ]
         finally:
             self.world_model.train(was_training)
-        return _concat(parts)
+        return concat_trajectories(parts)
 
     @torch.no_grad()
     def evaluate(self, video: torch.Tensor) -> Evaluation:
@@ -674,103 +645,3 @@ class GRPOModule(L.LightningModule):
         return {
             k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
         }
-
-
-def _load_world_model(name: str) -> nn.Module:
-    """A preset name builds fresh weights; anything else goes through ``rlwg.models.load_world_model``
-    (shipped names, exported ``.safetensors``, ``.ckpt``), which returns it frozen, so it is thawed here."""
-    from rlwg.models import ACTIONDIT_PRESETS, build_world_model, load_world_model
-
-    if name in ACTIONDIT_PRESETS:
-        return build_world_model(name)
-    return load_world_model(name).requires_grad_(True)
-
-
-def _check_reference(policy: nn.Module, reference: nn.Module) -> None:
-    """A clear error unless ``reference`` has the architecture of ``policy``: the same class, the same
-    ``config`` (latent channels, patch size, compressions, parametrisation, ...) when both keep one,
-    and the same parameter and buffer names and shapes (so the same latent shape)."""
-    if not isinstance(reference, nn.Module):
-        raise TypeError(f"reference_model must be a world model (nn.Module) or a name, got {type(reference)}")
-    if type(policy) is not type(reference):
-        raise ValueError(
-            f"reference_model is a {type(reference).__name__}, the policy a {type(policy).__name__}: "
-            "the KL anchor must have the policy's architecture"
-        )
-    a, b = getattr(policy, "config", None), getattr(reference, "config", None)
-    if isinstance(a, dict) and isinstance(b, dict) and a != b:
-        diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
-        raise ValueError(f"reference_model's config differs from the policy's (policy, reference): {diff}")
-    shapes_p = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
-    shapes_r = {k: tuple(v.shape) for k, v in reference.state_dict().items()}
-    if shapes_p != shapes_r:
-        diff = [
-            f"{k}: {shapes_p.get(k)} vs {shapes_r.get(k)}"
-            for k in sorted(set(shapes_p) | set(shapes_r))
-            if shapes_p.get(k) != shapes_r.get(k)
-        ]
-        raise ValueError(
-            f"reference_model's parameters differ from the policy's ({len(diff)} tensors, policy vs "
-            f"reference): {'; '.join(diff[:5])}"
-        )
-
-
-def _blocks(net: nn.Module) -> nn.ModuleList:
-    blocks = getattr(net, "blocks", None)
-    if not isinstance(blocks, nn.ModuleList):
-        raise ValueError(
-            f"{type(net).__name__} has no `blocks` ModuleList to shard or checkpoint; "
-            "FSDP2 and activation checkpointing wrap the transformer blocks"
-        )
-    return blocks
-
-
-def _check_options(options: GRPOOptions, args: dict[str, Any]) -> None:
-    """Every option checked at construction, before any model, logger or loader is built: one
-    ``ValueError`` listing each bad option on its own line."""
-    n = check_number
-    problems = {
-        "group_size": n(args["group_size"], low=2, integer=True),
-        "val_group_size": n(args["val_group_size"], low=1, integer=True),
-        "start_iteration": n(args["start_iteration"], low=0, integer=True),
-        "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
-        **option_problems(options.sampler, options.advantage, options.update),
-    }
-    raise_bad_options("GRPOModule", problems)
-    if args["lora"] is not None and args["reference_device"] != "same":
-        raise ValueError(
-            "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
-            "with its adapters off (no copy), so leave reference_device at 'same'"
-        )
-    if args["reference_model"] is not None:
-        if options.update.kl_beta == 0:
-            raise ValueError(
-                "reference_model is only the KL anchor, and update.kl_beta=0 keeps no reference: "
-                "drop reference_model or set update.kl_beta > 0"
-            )
-        if args["lora"] is not None:
-            raise ValueError(
-                "reference_model with lora is not supported: with LoRA the reference is the policy with "
-                "its adapters off; continue a LoRA run from its Lightning checkpoint, or train fully"
-            )
-
-
-def _concat(parts: Sequence[Trajectory]) -> Trajectory:
-    """One Trajectory of the rollouts of several, in order (rollout dim 1 of the per-step tensors)."""
-    first = parts[0]
-    if len(parts) == 1:
-        return first
-    return Trajectory(
-        states=torch.cat([p.states for p in parts], dim=1),  # (S+1, N, C, T', h, w)
-        means=torch.cat([p.means for p in parts], dim=1),  # (S, N, C, T', h, w)
-        stds=torch.cat([p.stds for p in parts], dim=1),  # (S, N)
-        timesteps=first.timesteps,  # (S+1,)
-        log_probs=torch.cat([p.log_probs for p in parts], dim=1),  # (S, N)
-        video=torch.cat([p.video for p in parts]),  # (N, T, 3, H, W)
-        context_latent=torch.cat([p.context_latent for p in parts]),  # (N, C, 1, h, w)
-        actions=torch.cat([p.actions for p in parts]),  # (N, T-1, 6)
-        group_size=first.group_size,
-        eta=first.eta,
-        noise_form=first.noise_form,
-        cfg_scale=first.cfg_scale,
-    )

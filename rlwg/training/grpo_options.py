@@ -15,7 +15,7 @@ from typing import Any
 
 from rlwg.diffusion import NOISE_FORMS
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES
-from rlwg.training.common import check_choice, check_number
+from rlwg.training.common import check_choice, check_number, raise_bad_options
 from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "SamplerOptions",
     "UpdateOptions",
     "as_options",
+    "check_module_options",
     "option_problems",
     "options_dict",
 ]
@@ -243,3 +244,33 @@ def options_dict(options) -> dict[str, Any]:
     if "betas" in out:
         out["betas"] = list(out["betas"])
     return out
+
+
+def check_module_options(options: GRPOOptions, args: dict[str, Any]) -> None:
+    """Every option of ``GRPOModule`` (``args``: its arguments) checked at construction, before any model,
+    logger or loader is built: one ``ValueError`` listing each bad option on its own line."""
+    n = check_number
+    problems = {
+        "group_size": n(args["group_size"], low=2, integer=True),
+        "val_group_size": n(args["val_group_size"], low=1, integer=True),
+        "start_iteration": n(args["start_iteration"], low=0, integer=True),
+        "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
+        **option_problems(options.sampler, options.advantage, options.update),
+    }
+    raise_bad_options("GRPOModule", problems)
+    if args["lora"] is not None and args["reference_device"] != "same":
+        raise ValueError(
+            "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
+            "with its adapters off (no copy), so leave reference_device at 'same'"
+        )
+    if args["reference_model"] is not None:
+        if options.update.kl_beta == 0:
+            raise ValueError(
+                "reference_model is only the KL anchor, and update.kl_beta=0 keeps no reference: "
+                "drop reference_model or set update.kl_beta > 0"
+            )
+        if args["lora"] is not None:
+            raise ValueError(
+                "reference_model with lora is not supported: with LoRA the reference is the policy with "
+                "its adapters off; continue a LoRA run from its Lightning checkpoint, or train fully"
+            )

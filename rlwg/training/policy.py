@@ -1,0 +1,97 @@
+"""The policy network's plumbing for GRPO: loading it by name, checking that a reference has its
+architecture, and compiling, checkpointing and sharding its transformer blocks."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+__all__ = ["check_reference", "load_policy", "prepare_blocks", "transformer_blocks"]
+
+
+def load_policy(name: str) -> nn.Module:
+    """A preset name builds fresh weights; anything else goes through ``rlwg.models.load_world_model``
+    (shipped names, exported ``.safetensors``, ``.ckpt``), which returns it frozen, so it is thawed here."""
+    from rlwg.models import ACTIONDIT_PRESETS, build_world_model, load_world_model
+
+    if name in ACTIONDIT_PRESETS:
+        return build_world_model(name)
+    return load_world_model(name).requires_grad_(True)
+
+
+def check_reference(policy: nn.Module, reference: nn.Module) -> None:
+    """A clear error unless ``reference`` has the architecture of ``policy``: the same class, the same
+    ``config`` (latent channels, patch size, compressions, parametrisation, ...) when both keep one,
+    and the same parameter and buffer names and shapes (so the same latent shape)."""
+    if not isinstance(reference, nn.Module):
+        raise TypeError(f"reference_model must be a world model (nn.Module) or a name, got {type(reference)}")
+    if type(policy) is not type(reference):
+        raise ValueError(
+            f"reference_model is a {type(reference).__name__}, the policy a {type(policy).__name__}: "
+            "the KL anchor must have the policy's architecture"
+        )
+    a, b = getattr(policy, "config", None), getattr(reference, "config", None)
+    if isinstance(a, dict) and isinstance(b, dict) and a != b:
+        diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+        raise ValueError(f"reference_model's config differs from the policy's (policy, reference): {diff}")
+    shapes_p = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    shapes_r = {k: tuple(v.shape) for k, v in reference.state_dict().items()}
+    if shapes_p != shapes_r:
+        diff = [
+            f"{k}: {shapes_p.get(k)} vs {shapes_r.get(k)}"
+            for k in sorted(set(shapes_p) | set(shapes_r))
+            if shapes_p.get(k) != shapes_r.get(k)
+        ]
+        raise ValueError(
+            f"reference_model's parameters differ from the policy's ({len(diff)} tensors, policy vs "
+            f"reference): {'; '.join(diff[:5])}"
+        )
+
+
+def transformer_blocks(net: nn.Module) -> nn.ModuleList:
+    blocks = getattr(net, "blocks", None)
+    if not isinstance(blocks, nn.ModuleList):
+        raise ValueError(
+            f"{type(net).__name__} has no `blocks` ModuleList to shard or checkpoint; "
+            "FSDP2 and activation checkpointing wrap the transformer blocks"
+        )
+    return blocks
+
+
+def prepare_blocks(
+    nets: Sequence[nn.Module], compile_blocks: bool, activation_checkpointing: bool, mesh=None
+) -> None:
+    """In place, on each of ``nets``: ``torch.compile`` each transformer block (``nn.Module.compile``, no
+    module replaced), wrap each in activation checkpointing, and, given a device ``mesh`` (Lightning's
+    ``ModelParallelStrategy``), FSDP2 over the blocks and the root with bf16 parameters and fp32
+    gradient reduction on the GPU (Table 5: bfloat16). Calling it again changes nothing."""
+    if compile_blocks:
+        for net in nets:
+            for block in transformer_blocks(net):
+                if getattr(block, "_compiled_call_impl", None) is None:
+                    block.compile()
+    if activation_checkpointing:
+        from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
+
+        for net in nets:
+            blocks = transformer_blocks(net)
+            for i, block in enumerate(blocks):
+                if not type(block).__name__.startswith("CheckpointWrapper"):
+                    blocks[i] = checkpoint_wrapper(block)
+    if mesh is None:
+        return
+    from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
+
+    dp_mesh = (
+        mesh["data_parallel"] if mesh.mesh_dim_names and "data_parallel" in mesh.mesh_dim_names else mesh
+    )
+    mp = None
+    if dp_mesh.device_type == "cuda":
+        mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
+    kwargs = {"mesh": dp_mesh} if mp is None else {"mesh": dp_mesh, "mp_policy": mp}
+    for net in nets:
+        for block in transformer_blocks(net):
+            fully_shard(block, **kwargs)
+        fully_shard(net, **kwargs)
