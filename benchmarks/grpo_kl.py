@@ -96,7 +96,7 @@ def run(config: str, kl_form: str, beta: float, iters: int, lr: float | None) ->
             **{k: out.diag[k] for k in ("kl/transition", "kl/flow_grpo", "delta_mu", "clip_frac")},
         }
         row["grad_norm"] = float(out.grad_norm)
-        row["reward"] = module._summed(out.scores)[out.valid].mean().item()
+        row["reward"] = module.rewards.weighted_sum(out.scores)[out.valid].mean().item()
         row.update(term_gradients(module, out))
         rows.append(row)
         print(

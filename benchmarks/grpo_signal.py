@@ -79,7 +79,7 @@ def iterate(module: GRPOModule, batch: dict, iteration: int, sign: float) -> dic
     out = module.grpo_iteration(
         batch, iteration, module.opt, advantage_source=source, backward=lambda loss: loss.backward()
     )
-    return {"sum": module._summed(out.scores)[out.valid].mean().item(), "kl": out.diag["kl_ref"]}
+    return {"sum": module.rewards.weighted_sum(out.scores)[out.valid].mean().item(), "kl": out.diag["kl_ref"]}
 
 
 def _means(out: dict[str, torch.Tensor]) -> dict[str, float]:

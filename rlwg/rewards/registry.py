@@ -315,6 +315,10 @@ class RewardSet:
             out[reward.name] = r if reward.higher_is_better else -r
         return out
 
+    def weighted_sum(self, scores: Mapping[str, Tensor]) -> Tensor:
+        """``sum_k w_k r_k`` per rollout, ``(N,)``, of the oriented ``scores`` this set returned."""
+        return torch.stack([scores[name] * self.weights[name] for name in scores], dim=-1).sum(-1)
+
     def __repr__(self) -> str:
         inner = ", ".join(f"{r!r} x {self.weights[r.name]:g}" for r in self.rewards)
         return f"RewardSet({inner})"

@@ -31,6 +31,7 @@ from rlwg.text_tables import render
 __all__ = [
     "BeforeAfterTable",
     "CollapseGuard",
+    "heldout_summary",
     "IterationProgressBar",
     "RolloutStrip",
     "describe_outputs",
@@ -336,6 +337,25 @@ def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
     if any("–" in cell for row in rows for cell in row[2:]):
         table += "\n– : no rollout of any sequence was readable by the 3D evaluator, so there is no mean"
     return table
+
+
+def heldout_summary(scores: dict[str, torch.Tensor], group_size: int) -> dict[str, float]:
+    """The held-out table's cells from per-rollout ``scores`` (``"T", "R", "V", "DTRI" -> (B * G,)``,
+    ``group_size`` rollouts per sequence, NaN where unreadable): each metric's mean over the sequences of
+    their rollouts' means, and its standard error ``"<metric>_se"`` (the std of the per-sequence means over
+    ``sqrt(n)``); NaN where no sequence has a readable rollout (the standard error: fewer than two)."""
+    result = {}
+    for key, _ in COLUMNS:
+        value = scores.get(key)
+        if value is None:
+            result[key], result[f"{key}_se"] = float("nan"), float("nan")
+            continue
+        per_seq = value.float().view(-1, group_size).nanmean(dim=1)  # (B,) each sequence's mean
+        per_seq = per_seq[torch.isfinite(per_seq)]
+        result[key] = per_seq.mean().item() if per_seq.numel() else float("nan")
+        n = per_seq.numel()
+        result[f"{key}_se"] = (per_seq.std(correction=1) / math.sqrt(n)).item() if n > 1 else float("nan")
+    return result
 
 
 class BeforeAfterTable(Callback):

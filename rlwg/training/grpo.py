@@ -37,6 +37,7 @@ from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_a
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
+from rlwg.training.callbacks import heldout_summary
 from rlwg.training.common import (
     build_adamw,
     freeze,
@@ -472,7 +473,7 @@ class GRPOModule(L.LightningModule):
             out.phases,
         )
 
-        summed = self._summed(scores)[valid]  # (N_valid,)
+        summed = self.rewards.weighted_sum(scores)[valid]  # (N_valid,)
         logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
         logs.update({k: torch.tensor(v, dtype=torch.float32) for k, v in diag.items()})
         logs["reward/sum/mean"] = summed.float().mean() if summed.numel() else torch.tensor(float("nan"))
@@ -560,10 +561,6 @@ class GRPOModule(L.LightningModule):
         }
         return export_merged(self.world_model, path, metadata=metadata)
 
-    def _summed(self, scores: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``sum_k w_k r_k`` per rollout, ``(N,)``."""
-        return torch.stack([scores[name] * self.rewards.weights[name] for name in scores], dim=-1).sum(-1)
-
     def _clip_gradients(self) -> torch.Tensor:
         params = [p for p in self.policy_parameters() if p.grad is not None]
         max_norm = self.options.update.max_grad_norm
@@ -582,7 +579,7 @@ class GRPOModule(L.LightningModule):
         traj = self.sample(batch, group_size, self.context_seeds(batch, stream, 0))
         evaluation = self.evaluate(traj.video)
         out = metric_scores(traj, batch, evaluation, self.metric_rewards)
-        out["reward"] = self._summed(self.rewards(traj, batch, evaluation))
+        out["reward"] = self.rewards.weighted_sum(self.rewards(traj, batch, evaluation))
         return out
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
@@ -616,19 +613,7 @@ class GRPOModule(L.LightningModule):
             out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.HELDOUT)
         finally:
             self.world_model = policy
-        result = {}
-        G = self.hparams.val_group_size
-        for key in ("T", "R", "V", "DTRI"):
-            value = out.get(key)
-            if value is None:
-                result[key], result[f"{key}_se"] = float("nan"), float("nan")
-                continue
-            per_seq = value.float().view(-1, G).nanmean(dim=1)  # (B,) each sequence's mean over its rollouts
-            per_seq = per_seq[torch.isfinite(per_seq)]
-            result[key] = per_seq.mean().item() if per_seq.numel() else float("nan")
-            n = per_seq.numel()
-            result[f"{key}_se"] = (per_seq.std(correction=1) / math.sqrt(n)).item() if n > 1 else float("nan")
-        return result
+        return heldout_summary(out, self.hparams.val_group_size)
 
     def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, Any]:
         key = f"{regime}:{num_sequences}"
