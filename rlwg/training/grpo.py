@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from rlwg.training.common import (
     frozen_copy,
     world_model_config,
 )
+from rlwg.training.grpo_iteration import IterationResult
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, trained_steps
 from rlwg.training.grpo_options import (
     AdvantageOptions,
@@ -60,22 +61,6 @@ from rlwg.training.policy import check_reference, load_policy, prepare_blocks
 __all__ = ["GRPOModule"]
 
 RewardSpec = str | dict[str, Any]
-
-
-@dataclass
-class IterationResult:
-    """What one GRPO iteration produced (``GRPOModule.grpo_iteration``)."""
-
-    traj: Trajectory  # the rollouts, N = B * G
-    evaluation: Evaluation  # the frozen evaluators' reading
-    scores: dict[str, torch.Tensor]  # reward name -> (N,)
-    advantages: torch.Tensor  # (N,) the advantages trained on
-    valid: torch.Tensor  # (N,) every reward finite
-    trained: torch.Tensor  # (N,) the rollouts whose steps entered the loss
-    stats: Any  # the group-advantage statistics (rlwg.rewards.advantage)
-    diag: dict[str, float]  # the update's diagnostics (loss, ratio, clip fraction, KL forms, delta_mu)
-    grad_norm: torch.Tensor  # the gradient norm before clipping
-    phases: dict[str, float]  # wall seconds of sample, evaluate, rewards, update
 
 
 class GRPOModule(L.LightningModule):
@@ -463,49 +448,17 @@ class GRPOModule(L.LightningModule):
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         out = self.grpo_iteration(batch, self.iteration, self.optimizers())
-        traj, evaluation, scores, advantages = out.traj, out.evaluation, out.scores, out.advantages
-        valid, trained, stats, diag, grad_norm, phases = (
-            out.valid,
-            out.trained,
-            out.stats,
-            out.diag,
-            out.grad_norm,
-            out.phases,
-        )
-
-        summed = self.rewards.weighted_sum(scores)[valid]  # (N_valid,)
-        logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
-        logs.update({k: torch.tensor(v, dtype=torch.float32) for k, v in diag.items()})
-        logs["reward/sum/mean"] = summed.float().mean() if summed.numel() else torch.tensor(float("nan"))
-        adv_valid = advantages[trained].float()
-        logs["adv/mean"] = adv_valid.mean() if adv_valid.numel() else torch.tensor(0.0)
-        logs["adv/std"] = adv_valid.std(correction=0) if adv_valid.numel() else torch.tensor(0.0)
-        logs["adv/abs_max"] = advantages.abs().max().float()
-        logs["grad_norm"] = grad_norm.cpu()
+        logs = out.metrics(self.rewards)
         logs["sec_per_iter"] = torch.tensor(time.perf_counter() - start)
-        logs.update({f"sec/{name}": torch.tensor(sec) for name, sec in phases.items()})
         if self.device.type == "cuda":
             logs["peak_mem_gb"] = torch.tensor(torch.cuda.max_memory_allocated(self.device) / 2**30)
         logs = {k: v.detach().to(self.device) for k, v in logs.items()}
-        self.log_dict(logs, on_step=True, batch_size=batch["frames"].shape[0])
-        self.log_dict(
-            {"reward": logs["reward/sum/mean"], "kl": logs["kl_ref"]},
-            on_step=True,
-            prog_bar=True,
-            logger=False,
-            batch_size=batch["frames"].shape[0],
-        )
-        self.last_scores = {name: r.detach().cpu() for name, r in scores.items()}
-        G = self.hparams.group_size
-        self.last_rollout = {
-            "video": traj.video[:G].detach().cpu(),
-            "actions": traj.actions[:G].detach().cpu(),
-            "rewards": {name: r[:G].detach().cpu() for name, r in scores.items()},
-            "advantages": advantages[:G].detach().cpu(),
-            "evaluated_t": evaluation.geometry.t[:G].detach().cpu()
-            if evaluation.geometry is not None
-            else None,
-        }
+        B = batch["frames"].shape[0]
+        self.log_dict(logs, on_step=True, batch_size=B)
+        progress = {"reward": logs["reward/sum/mean"], "kl": logs["kl_ref"]}
+        self.log_dict(progress, on_step=True, prog_bar=True, logger=False, batch_size=B)
+        self.last_scores = {name: r.detach().cpu() for name, r in out.scores.items()}
+        self.last_rollout = out.first_group(self.hparams.group_size)
 
     def iteration_seed(self, stream: Stream, iteration: int) -> int:
         """``mix_seed(seed, stream, iteration, rank)``: the seed of ``stream`` at ``iteration`` here."""
