@@ -31,7 +31,7 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torch.utils.data import default_collate
 
-from rlwg.diffusion import Trajectory, concat_trajectories, recompute_transition, rollout
+from rlwg.diffusion import Trajectory, recompute_transition
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
@@ -56,7 +56,7 @@ from rlwg.training.grpo_options import (
     options_dict,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
-from rlwg.training.policy import check_reference, load_policy, prepare_blocks
+from rlwg.training.policy import check_reference, load_policy, prepare_blocks, sample_groups
 
 __all__ = ["GRPOModule"]
 
@@ -275,41 +275,10 @@ class GRPOModule(L.LightningModule):
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
         """``group_size`` SDE rollouts per context of ``batch``; rollout ``i`` is of context ``i // G``."""
-        s = self.options.sampler
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
-        if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
-            raise ValueError(
-                "a GRPO batch needs frames (B, T, 3, H, W) and actions (B, T-1, 6), got "
-                f"{tuple(frames.shape)} and {tuple(actions.shape)}"
-            )
-        B = frames.shape[0]
-        if len(seeds) != B:
-            raise ValueError(f"sample needs one seed per context ({B}), got {len(seeds)}")
-        per_call = s.batch_size or B
-        was_training = self.world_model.training
-        self.world_model.eval()
-        try:
-            parts = [
-                rollout(
-                    self.world_model,
-                    self.autoencoder,
-                    frames[lo : lo + per_call, 0],
-                    actions[lo : lo + per_call],
-                    group_size,
-                    num_steps=s.num_steps,
-                    shift=s.shift,
-                    eta=s.eta,
-                    noise_form=s.noise_form,
-                    cfg_scale=s.cfg_scale,
-                    same_noise=s.same_noise,
-                    seed=list(seeds[lo : lo + per_call]),
-                    sde_steps=s.sde_steps,
-                )
-                for lo in range(0, B, per_call)
-            ]
-        finally:
-            self.world_model.train(was_training)
-        return concat_trajectories(parts)
+        return sample_groups(
+            self.world_model, self.autoencoder, frames, actions, group_size, self.options.sampler, seeds
+        )
 
     @torch.no_grad()
     def evaluate(self, video: torch.Tensor) -> Evaluation:

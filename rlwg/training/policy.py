@@ -1,5 +1,6 @@
 """The policy network's plumbing for GRPO: loading it by name, checking that a reference has its
-architecture, and compiling, checkpointing and sharding its transformer blocks."""
+architecture, compiling, checkpointing and sharding its transformer blocks, and drawing its rollouts
+as the sampler options say."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["check_reference", "load_policy", "prepare_blocks", "transformer_blocks"]
+from rlwg.diffusion import Trajectory, concat_trajectories, rollout
+from rlwg.training.grpo_options import SamplerOptions
+
+__all__ = ["check_reference", "load_policy", "prepare_blocks", "sample_groups", "transformer_blocks"]
 
 
 def load_policy(name: str) -> nn.Module:
@@ -95,3 +99,53 @@ def prepare_blocks(
         for block in transformer_blocks(net):
             fully_shard(block, **kwargs)
         fully_shard(net, **kwargs)
+
+
+@torch.no_grad()
+def sample_groups(
+    world_model: nn.Module,
+    autoencoder: nn.Module,
+    frames: torch.Tensor,
+    actions: torch.Tensor,
+    group_size: int,
+    sampler: SamplerOptions,
+    seeds: Sequence[int],
+) -> Trajectory:
+    """``group_size`` SDE rollouts (``rlwg.diffusion.rollout`` as ``sampler`` says) per context of
+    ``frames (B, T, 3, H, W)`` (its frame 0) and ``actions (B, T-1, 6)``, context ``b`` from ``seeds[b]``,
+    ``sampler.batch_size`` contexts per sampler call; rollout ``i`` is of context ``i // group_size``.
+    The policy runs in eval mode and is left in the mode it was in."""
+    s = sampler
+    if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
+        raise ValueError(
+            "a GRPO batch needs frames (B, T, 3, H, W) and actions (B, T-1, 6), got "
+            f"{tuple(frames.shape)} and {tuple(actions.shape)}"
+        )
+    B = frames.shape[0]
+    if len(seeds) != B:
+        raise ValueError(f"sample needs one seed per context ({B}), got {len(seeds)}")
+    per_call = s.batch_size or B
+    was_training = world_model.training
+    world_model.eval()
+    try:
+        parts = [
+            rollout(
+                world_model,
+                autoencoder,
+                frames[lo : lo + per_call, 0],
+                actions[lo : lo + per_call],
+                group_size,
+                num_steps=s.num_steps,
+                shift=s.shift,
+                eta=s.eta,
+                noise_form=s.noise_form,
+                cfg_scale=s.cfg_scale,
+                same_noise=s.same_noise,
+                seed=list(seeds[lo : lo + per_call]),
+                sde_steps=s.sde_steps,
+            )
+            for lo in range(0, B, per_call)
+        ]
+    finally:
+        world_model.train(was_training)
+    return concat_trajectories(parts)
