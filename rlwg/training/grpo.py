@@ -18,7 +18,6 @@ The math is in :mod:`rlwg.training.grpo_loss`; this module only holds state and 
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
@@ -45,7 +44,7 @@ from rlwg.training.common import (
     world_model_config,
 )
 from rlwg.training.grpo_iteration import IterationResult
-from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, trained_steps
+from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, clip_gradients, trained_steps
 from rlwg.training.grpo_options import (
     AdvantageOptions,
     GRPOOptions,
@@ -56,7 +55,15 @@ from rlwg.training.grpo_options import (
     options_dict,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
-from rlwg.training.policy import check_reference, load_policy, prepare_blocks, sample_groups
+from rlwg.training.policy import (
+    check_reference,
+    export_metadata,
+    load_policy,
+    policy_modules,
+    prepare_blocks,
+    sample_groups,
+    trainable_parameters,
+)
 
 __all__ = ["GRPOModule"]
 
@@ -207,25 +214,16 @@ class GRPOModule(L.LightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer:
         u = self.options.update
         return build_adamw(
-            self._policy_modules(), lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps
+            policy_modules(self.world_model),
+            lr=u.lr,
+            weight_decay=u.weight_decay,
+            betas=tuple(u.betas),
+            eps=u.eps,
         )
-
-    def _policy_modules(self) -> list[nn.Module]:
-        if hasattr(self.world_model, "trainable_modules"):
-            return list(self.world_model.trainable_modules())
-        return [self.world_model]
 
     def policy_parameters(self) -> list[nn.Parameter]:
         """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""
-        seen, params = set(), []
-        for module in self._policy_modules():
-            for p in module.parameters():
-                if p.requires_grad and id(p) not in seen:
-                    seen.add(id(p))
-                    params.append(p)
-        if not params:
-            raise ValueError("the world model has no trainable parameters: check trainable_modules()")
-        return params
+        return trainable_parameters(policy_modules(self.world_model))
 
     def on_train_start(self) -> None:
         """A continued run (``start_iteration > 0``, not resumed from a checkpoint) skips the batches the
@@ -405,7 +403,7 @@ class GRPOModule(L.LightningModule):
         for _ in range(u.inner_epochs):
             optimizer.zero_grad(set_to_none=True)
             diag = self.update_policy(traj, advantages, trained, steps, backward)
-            grad_norm = self._clip_gradients()
+            grad_norm = clip_gradients(self.policy_parameters(), u.max_grad_norm)
             optimizer.step()
         lap("update")
         return IterationResult(
@@ -454,42 +452,11 @@ class GRPOModule(L.LightningModule):
     def export(self, path: str | Path) -> Path:
         """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
         and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
-        h, o = self.hparams, self.options
-        source = h.get("world_model", type(self.world_model).__name__)
-        metadata = {
-            "stage": "grpo",
-            "global_step": int(self.global_step),
-            # GRPO iterations since the SFT model, those of the runs this one continues included
-            "iterations": int(self.iteration),
-            "start_iteration": int(h.start_iteration),
-            "source": source,
-            # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
-            "reference": h.get("reference_model") or (source if o.update.kl_beta > 0 else None),
-            "lora": h.lora,
-            "training": {
-                "rewards": [r if isinstance(r, str) else dict(r) for r in h.rewards],
-                "advantage_source": o.advantage.source,
-                "kl_form": o.update.kl_form,
-                "kl_beta": o.update.kl_beta,
-                "lr": o.update.lr,
-                "group_size": h.group_size,
-                "seed": o.sampler.seed,
-            },
-            "sampling": {
-                "num_steps": o.sampler.num_steps,
-                "shift": o.sampler.shift,
-                "cfg_scale": o.sampler.cfg_scale,
-            },
-        }
+        source = self.hparams.get("world_model", type(self.world_model).__name__)
+        metadata = export_metadata(
+            self.hparams, self.options, source, int(self.global_step), int(self.iteration)
+        )
         return export_merged(self.world_model, path, metadata=metadata)
-
-    def _clip_gradients(self) -> torch.Tensor:
-        params = [p for p in self.policy_parameters() if p.grad is not None]
-        max_norm = self.options.update.max_grad_norm
-        norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm is not None else math.inf)
-        if hasattr(norm, "full_tensor"):  # a DTensor under FSDP2: the norm over every shard
-            norm = norm.full_tensor()
-        return norm.detach().float()
 
     # ------------------------------------------------------------------ validation and held-out tables
 

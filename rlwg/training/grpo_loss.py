@@ -44,6 +44,7 @@ __all__ = [
     "UPDATE_DIAGNOSTICS",
     "accumulate_update",
     "approx_kl",
+    "clip_gradients",
     "clip_fraction",
     "clipped_surrogate",
     "gaussian_mean_kl",
@@ -310,3 +311,13 @@ def accumulate_update(
     denom = max(1, int(trained.sum()) * S_train)
     values = torch.stack([sums[key] for key in UPDATE_DIAGNOSTICS]).tolist()  # the one host sync
     return {key: v if key == "loss" else v / denom for key, v in zip(UPDATE_DIAGNOSTICS, values)}
+
+
+def clip_gradients(params, max_norm: float | None) -> torch.Tensor:
+    """Clip the gradient norm of ``params`` (those with a gradient) to ``max_norm`` (``None``: no clip) and
+    return the norm before clipping, a float32 scalar (under FSDP2 the norm over every shard)."""
+    params = [p for p in params if p.grad is not None]
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm is not None else math.inf)
+    if hasattr(norm, "full_tensor"):  # a DTensor under FSDP2
+        norm = norm.full_tensor()
+    return norm.detach().float()

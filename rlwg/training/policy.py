@@ -12,7 +12,16 @@ from torch import nn
 from rlwg.diffusion import Trajectory, concat_trajectories, rollout
 from rlwg.training.grpo_options import SamplerOptions
 
-__all__ = ["check_reference", "load_policy", "prepare_blocks", "sample_groups", "transformer_blocks"]
+__all__ = [
+    "check_reference",
+    "export_metadata",
+    "load_policy",
+    "policy_modules",
+    "prepare_blocks",
+    "sample_groups",
+    "trainable_parameters",
+    "transformer_blocks",
+]
 
 
 def load_policy(name: str) -> nn.Module:
@@ -149,3 +158,54 @@ def sample_groups(
     finally:
         world_model.train(was_training)
     return concat_trajectories(parts)
+
+
+def policy_modules(world_model: nn.Module) -> list[nn.Module]:
+    """The modules trained: ``world_model.trainable_modules()`` where it defines it, else the whole model."""
+    if hasattr(world_model, "trainable_modules"):
+        return list(world_model.trainable_modules())
+    return [world_model]
+
+
+def trainable_parameters(modules: Sequence[nn.Module]) -> list[nn.Parameter]:
+    """The parameters of ``modules`` that require grad, each once; a clear error if there are none."""
+    seen, params = set(), []
+    for module in modules:
+        for p in module.parameters():
+            if p.requires_grad and id(p) not in seen:
+                seen.add(id(p))
+                params.append(p)
+    if not params:
+        raise ValueError("the world model has no trainable parameters: check trainable_modules()")
+    return params
+
+
+def export_metadata(h, o, source: str, global_step: int, iterations: int) -> dict:
+    """The metadata an exported GRPO policy carries: the run's stage, steps and iterations, the model it
+    started from and its KL anchor, LoRA, the training options and the sampling it was trained with
+    (``h``: the module's hparams, ``o``: its ``GRPOOptions``)."""
+    return {
+        "stage": "grpo",
+        "global_step": global_step,
+        # GRPO iterations since the SFT model, those of the runs this one continues included
+        "iterations": iterations,
+        "start_iteration": int(h.start_iteration),
+        "source": source,
+        # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
+        "reference": h.get("reference_model") or (source if o.update.kl_beta > 0 else None),
+        "lora": h.lora,
+        "training": {
+            "rewards": [r if isinstance(r, str) else dict(r) for r in h.rewards],
+            "advantage_source": o.advantage.source,
+            "kl_form": o.update.kl_form,
+            "kl_beta": o.update.kl_beta,
+            "lr": o.update.lr,
+            "group_size": h.group_size,
+            "seed": o.sampler.seed,
+        },
+        "sampling": {
+            "num_steps": o.sampler.num_steps,
+            "shift": o.sampler.shift,
+            "cfg_scale": o.sampler.cfg_scale,
+        },
+    }
