@@ -18,7 +18,14 @@ from collections.abc import Iterator, Sized
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-__all__ = ["DataModuleLoaders", "ResumableDataLoader", "SeededEpochSampler", "plain_loader", "train_loader"]
+__all__ = [
+    "DataModuleLoaders",
+    "ResumableDataLoader",
+    "SeededEpochSampler",
+    "advance_fresh_loader",
+    "plain_loader",
+    "train_loader",
+]
 
 
 class SeededEpochSampler(Sampler[int]):
@@ -144,3 +151,13 @@ class DataModuleLoaders:
         return plain_loader(
             dataset, batch_size=self.batch_size, num_workers=self.num_workers, shuffle=shuffle
         )
+
+
+def advance_fresh_loader(loader, batches: int) -> bool:
+    """Skip the first ``batches`` batches (over epochs) of a ``ResumableDataLoader`` that has handed out
+    none yet, as if they had been drawn; ``False`` (nothing done) for any other loader."""
+    if not isinstance(loader, ResumableDataLoader) or loader.state_dict() != {"epoch": 0, "batches": 0}:
+        return False
+    per_epoch = len(loader)
+    loader.load_state_dict({"epoch": batches // per_epoch, "batches": batches % per_epoch})
+    return True

@@ -8,6 +8,7 @@ from rlwg.rewards.advantage import (
     leave_one_out_advantages,
     null_control_advantages,
     source_advantages,
+    trained_rollouts,
 )
 from rlwg.rewards.functional import (
     dtri_pair_ratios,
@@ -60,6 +61,7 @@ __all__ = [
     "group_advantages",
     "null_control_advantages",
     "source_advantages",
+    "trained_rollouts",
     "leave_one_out_advantages",
     "metric_scores",
     "register_reward",

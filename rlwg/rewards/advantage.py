@@ -202,6 +202,19 @@ def group_advantages(
     return adv.reshape(N).to(out_dtype), stats
 
 
+def trained_rollouts(
+    scores: Mapping[str, Tensor], video: Tensor, unreadable_weight: float = 0.0
+) -> tuple[Tensor, Tensor]:
+    """``valid (N,)``: every reward of the rollout finite; ``trained (N,)``: the rollouts whose steps enter
+    the update, the valid ones, and with ``unreadable_weight > 0`` (they carry an advantage too) also the
+    unreadable ones whose ``video (N, T, 3, H, W)`` is finite."""
+    valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
+    trained = valid
+    if unreadable_weight > 0:
+        trained = valid | torch.isfinite(video).flatten(1).all(dim=1).to(valid.device)
+    return valid, trained
+
+
 def null_control_advantages(trained: Tensor, group_size: int, seed: int) -> Tensor:
     """Null-control advantages ``(N,)``: per group, standard normals (float64, drawn on the CPU from
     ``seed``) z-scored over its ``trained (N,)`` rollouts, i.e. eq. 10 applied to a reward that is pure

@@ -31,6 +31,7 @@ from rlwg.text_tables import render
 __all__ = [
     "BeforeAfterTable",
     "CollapseGuard",
+    "heldout_batch",
     "heldout_summary",
     "IterationProgressBar",
     "RolloutStrip",
@@ -337,6 +338,22 @@ def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
     if any("–" in cell for row in rows for cell in row[2:]):
         table += "\n– : no rollout of any sequence was readable by the 3D evaluator, so there is no mean"
     return table
+
+
+def heldout_batch(trainer: Trainer | None, regime: str, num_sequences: int) -> dict:
+    """The first ``num_sequences`` held-out sequences of ``regime`` (its ``"eval"`` split) as one batch, from
+    the fit's datamodule (``trainer.datamodule.dataset(regime, split)``, as
+    ``rlwg.data.synthetic.SyntheticDataModule`` provides)."""
+    from torch.utils.data import default_collate
+
+    datamodule = trainer.datamodule if trainer is not None else None
+    if datamodule is None or not hasattr(datamodule, "dataset"):
+        raise ValueError(
+            "heldout_metrics needs the fit's datamodule to provide dataset(regime, split) "
+            "(as rlwg.data.synthetic.SyntheticDataModule does)"
+        )
+    dataset = datamodule.dataset(regime, "eval")
+    return default_collate([dataset[i] for i in range(min(num_sequences, len(dataset)))])
 
 
 def heldout_summary(scores: dict[str, torch.Tensor], group_size: int) -> dict[str, float]:

@@ -28,22 +28,22 @@ import lightning as L
 import torch
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
-from torch.utils.data import default_collate
 
+from rlwg.data.loader import advance_fresh_loader
 from rlwg.diffusion import Trajectory, recompute_transition
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages
+from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages, trained_rollouts
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
-from rlwg.training.callbacks import heldout_summary
+from rlwg.training.callbacks import heldout_batch, heldout_summary
 from rlwg.training.common import (
     build_adamw,
     freeze,
     frozen_copy,
     world_model_config,
 )
-from rlwg.training.grpo_iteration import IterationResult
+from rlwg.training.grpo_iteration import IterationResult, PhaseTimer
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, clip_gradients, trained_steps
 from rlwg.training.grpo_options import (
     AdvantageOptions,
@@ -201,12 +201,8 @@ class GRPOModule(L.LightningModule):
     # ------------------------------------------------------------------ setup
 
     def configure_model(self) -> None:
-        """FSDP2 over the transformer blocks and the root when the strategy provides a device mesh.
-
-        Under ``ModelParallelStrategy`` Lightning sets ``device_mesh``; single-device and CPU runs
-        leave it ``None`` and use the module as it is. Parameters are bf16 with fp32 gradient
-        reduction on the GPU (Table 5: bfloat16).
-        """
+        """Compile, checkpoint and (``ModelParallelStrategy`` sets ``device_mesh``) FSDP2-shard the blocks of
+        the policy and the reference (``rlwg.training.policy.prepare_blocks``)."""
         nets = [net for net in (self.world_model, self.reference) if net is not None]
         h = self.hparams
         prepare_blocks(nets, h.compile_blocks, h.activation_checkpointing, self.device_mesh)
@@ -232,13 +228,9 @@ class GRPOModule(L.LightningModule):
         start = self.hparams.start_iteration
         if start == 0 or self.global_step > 0:
             return  # fresh, or resumed from a checkpoint whose loader state already holds the offset
-        from rlwg.data.loader import ResumableDataLoader
-
-        loader = self.trainer.train_dataloader
-        if isinstance(loader, ResumableDataLoader) and loader.state_dict() == {"epoch": 0, "batches": 0}:
-            per_epoch = len(loader)
-            loader.load_state_dict({"epoch": start // per_epoch, "batches": start % per_epoch})
+        if advance_fresh_loader(self.trainer.train_dataloader, start):
             return
+        loader = self.trainer.train_dataloader
         rank_zero_warn(
             f"start_iteration={start}: the train loader ({type(loader).__name__}) cannot be advanced, so "
             "the contexts restart at the first batch (the rollout noise and trained steps still follow "
@@ -364,16 +356,7 @@ class GRPOModule(L.LightningModule):
         if source not in ADVANTAGE_SOURCES:
             raise ValueError(f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
         noise_iteration = iteration if s.noise_period is None else iteration % s.noise_period
-        phases: dict[str, float] = {}
-        mark = [time.perf_counter()]
-
-        def lap(name: str) -> None:  # wall seconds of a phase (the device drained, so it is that phase's)
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-            now = time.perf_counter()
-            phases[name] = now - mark[0]
-            mark[0] = now
-
+        lap = PhaseTimer(self.device)
         traj = self.sample(batch, G, self.context_seeds(batch, Stream.TRAINING, noise_iteration))
         lap("sample")
         evaluation = self.evaluate(traj.video)
@@ -383,10 +366,7 @@ class GRPOModule(L.LightningModule):
         advantages, stats = group_advantages(
             scores, G, self.rewards.weights, unreadable_weight=a.unreadable_weight
         )  # (N,), eq. 10
-        valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
-        trained = valid  # (N,) the rollouts whose steps enter the loss
-        if a.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
-            trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
+        valid, trained = trained_rollouts(scores, traj.video, a.unreadable_weight)  # (N,), (N,)
         seed = self.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
         advantages = source_advantages(source, advantages, trained, G, seed)  # (N,)
         N = advantages.shape[0]
@@ -407,7 +387,7 @@ class GRPOModule(L.LightningModule):
             optimizer.step()
         lap("update")
         return IterationResult(
-            traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, phases
+            traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, lap.phases
         )
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
@@ -494,7 +474,10 @@ class GRPOModule(L.LightningModule):
         ``world_model`` (default: the policy) scores another model, e.g. a shipped GRPO policy, on the
         same contexts and rollout noise.
         """
-        batch = self._heldout_batch(regime, num_sequences)
+        key = f"{regime}:{num_sequences}"
+        if key not in self._heldout:
+            self._heldout[key] = heldout_batch(self._trainer, regime, num_sequences)
+        batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in self._heldout[key].items()}
         policy = self.world_model
         if world_model is not None:
             self.world_model = world_model.to(self.device).eval()
@@ -503,19 +486,3 @@ class GRPOModule(L.LightningModule):
         finally:
             self.world_model = policy
         return heldout_summary(out, self.hparams.val_group_size)
-
-    def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, Any]:
-        key = f"{regime}:{num_sequences}"
-        if key not in self._heldout:
-            datamodule = self.trainer.datamodule if self._trainer is not None else None
-            if datamodule is None or not hasattr(datamodule, "dataset"):
-                raise ValueError(
-                    "heldout_metrics needs the fit's datamodule to provide dataset(regime, split) "
-                    "(as rlwg.data.synthetic.SyntheticDataModule does)"
-                )
-            dataset = datamodule.dataset(regime, "eval")
-            n = min(num_sequences, len(dataset))
-            self._heldout[key] = default_collate([dataset[i] for i in range(n)])
-        return {
-            k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
-        }

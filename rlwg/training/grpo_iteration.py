@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +12,7 @@ from rlwg.diffusion import Trajectory
 from rlwg.rewards.advantage import AdvantageStats
 from rlwg.rewards.registry import Evaluation, RewardSet
 
-__all__ = ["IterationResult"]
+__all__ = ["IterationResult", "PhaseTimer"]
 
 
 @dataclass
@@ -56,3 +57,18 @@ class IterationResult:
             "advantages": self.advantages[:G].detach().cpu(),
             "evaluated_t": geometry.t[:G].detach().cpu() if geometry is not None else None,
         }
+
+
+class PhaseTimer:
+    """``timer(name)`` records the wall seconds since the previous call (or construction) as phase ``name``
+    in ``phases``, after draining a CUDA ``device``, so the time is that phase's."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device, self.phases, self._mark = device, {}, time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.phases[name] = now - self._mark
+        self._mark = now

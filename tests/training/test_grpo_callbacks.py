@@ -16,6 +16,7 @@ from rlwg.training.callbacks import (
     CollapseGuard,
     RolloutStrip,
     format_table,
+    heldout_summary,
     rollout_figure,
 )
 
@@ -107,13 +108,10 @@ def test_format_table_and_before_after_output(capsys):
     assert "no shipped GPU-trained policy 'no_such_policy'" in capsys.readouterr().out
 
 
-def test_heldout_standard_error_is_over_sequences(toy_flow):
+def test_heldout_standard_error_is_over_sequences():
     """T_se is the std of the per-sequence means over sqrt(n), checked against a hand computation."""
-    module = _module(copy.deepcopy(toy_flow), group_size=2, val_group_size=2)
     values = torch.tensor([1.0, 3.0, 2.0, 2.0, 10.0, 12.0])  # 3 sequences x 2 rollouts
-    module._heldout_batch = lambda regime, n: {}
-    module.score_contexts = lambda batch, G, stream: {"T": values, "R": values, "DTRI": values, "V": values}
-    m = module.heldout_metrics("seen", 3)
+    m = heldout_summary({"T": values, "R": values, "DTRI": values, "V": values}, group_size=2)
     per_seq = [2.0, 2.0, 11.0]
     mean = sum(per_seq) / 3
     sd = (sum((x - mean) ** 2 for x in per_seq) / 2) ** 0.5
