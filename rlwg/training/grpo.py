@@ -40,7 +40,6 @@ from rlwg.training.callbacks import heldout_batch, heldout_summary
 from rlwg.training.common import (
     build_adamw,
     freeze,
-    frozen_copy,
     world_model_config,
 )
 from rlwg.training.grpo_iteration import IterationResult, PhaseTimer
@@ -54,11 +53,10 @@ from rlwg.training.grpo_options import (
     check_module_options,
     options_dict,
 )
-from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
+from rlwg.training.lora import LoRAConfig, adapters_disabled, as_lora_config, export_merged
 from rlwg.training.policy import (
-    check_reference,
+    build_networks,
     export_metadata,
-    load_policy,
     policy_modules,
     prepare_blocks,
     sample_groups,
@@ -155,39 +153,18 @@ class GRPOModule(L.LightningModule):
             ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
         )
         self.automatic_optimization = False
+        u = self.options.update
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
-            world_model = load_policy(world_model)
         # a module given as the reference is not a hyperparameter; its weights are in the state dict
         self.hparams["reference_model"] = reference_model if isinstance(reference_model, str) else None
-        if isinstance(reference_model, str):
-            reference_model = load_policy(reference_model)
-        if reference_model is not None:
-            check_reference(world_model, reference_model)
-        if isinstance(geometry_evaluator, str):
-            from rlwg.evaluators.tiny_geometry import load_pretrained
-
-            geometry_evaluator = load_pretrained(geometry_evaluator)
-        if autoencoder is None:
-            from rlwg.models import PixelAutoencoder
-
-            autoencoder = PixelAutoencoder()
-        self.world_model = world_model.train()
-        self.autoencoder = freeze(autoencoder)
-        self.geometry_evaluator = freeze(geometry_evaluator)
-        self.video_evaluator = freeze(video_evaluator)
         if lora is not None:
             lora = as_lora_config(lora)
             self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
-            add_lora(self.world_model, lora)
-        # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
-        # LoRA it is the policy with its adapters off (reference_mean)
-        u = self.options.update
-        self.reference = None
-        if reference_model is not None:
-            self.reference = freeze(reference_model)
-        elif u.kl_beta > 0 and lora is None:
-            self.reference = frozen_copy(world_model)
+        nets = build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, u.kl_beta)
+        self.world_model, self.autoencoder, self.geometry_evaluator, reference = nets
+        self.video_evaluator = freeze(video_evaluator)
+        self.reference = reference  # pi_ref, the KL anchor (paper I3); None: none kept (LoRA, or no KL)
         self.step_loss = GRPOStepLoss(
             epsilon=u.clip_range,
             beta=u.kl_beta,
@@ -442,10 +419,16 @@ class GRPOModule(L.LightningModule):
 
     @torch.no_grad()
     def score_contexts(
-        self, batch: Mapping[str, Any], group_size: int, stream: int
+        self, batch: Mapping[str, Any], group_size: int, stream: int, world_model: nn.Module | None = None
     ) -> dict[str, torch.Tensor]:
-        """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each."""
-        traj = self.sample(batch, group_size, self.context_seeds(batch, stream, 0))
+        """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each, of
+        ``world_model`` (default: the policy)."""
+        seeds = self.context_seeds(batch, stream, 0)
+        if world_model is None:
+            traj = self.sample(batch, group_size, seeds)
+        else:
+            frames, actions, s = batch["frames"], batch["actions"], self.options.sampler
+            traj = sample_groups(world_model, self.autoencoder, frames, actions, group_size, s, seeds)
         evaluation = self.evaluate(traj.video)
         out = metric_scores(traj, batch, evaluation, self.metric_rewards)
         out["reward"] = self.rewards.weighted_sum(self.rewards(traj, batch, evaluation))
@@ -478,11 +461,7 @@ class GRPOModule(L.LightningModule):
         if key not in self._heldout:
             self._heldout[key] = heldout_batch(self._trainer, regime, num_sequences)
         batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in self._heldout[key].items()}
-        policy = self.world_model
         if world_model is not None:
-            self.world_model = world_model.to(self.device).eval()
-        try:
-            out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.HELDOUT)
-        finally:
-            self.world_model = policy
+            world_model = world_model.to(self.device).eval()
+        out = self.score_contexts(batch, self.hparams.val_group_size, Stream.HELDOUT, world_model)
         return heldout_summary(out, self.hparams.val_group_size)

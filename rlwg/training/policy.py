@@ -13,6 +13,7 @@ from rlwg.diffusion import Trajectory, concat_trajectories, rollout
 from rlwg.training.grpo_options import SamplerOptions
 
 __all__ = [
+    "build_networks",
     "check_reference",
     "export_metadata",
     "load_policy",
@@ -61,6 +62,44 @@ def check_reference(policy: nn.Module, reference: nn.Module) -> None:
             f"reference_model's parameters differ from the policy's ({len(diff)} tensors, policy vs "
             f"reference): {'; '.join(diff[:5])}"
         )
+
+
+def build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, kl_beta: float):
+    """``GRPOModule``'s networks from its arguments, in this order (a preset's fresh weights and LoRA's
+    initialisation draw from the global generator): the policy (a name loaded by :func:`load_policy`), the
+    reference (likewise, checked by :func:`check_reference`), the geometry evaluator (a name of shipped
+    ``TinyGeometryNet`` weights), the autoencoder (default ``PixelAutoencoder``), LoRA adapters on the
+    policy (``lora``, a ``LoRAConfig`` or ``None``). Returns the policy in train mode, the frozen
+    autoencoder and evaluator, and the frozen reference policy: the given reference, else (``kl_beta > 0``,
+    no LoRA) a frozen copy of the policy as given, else ``None`` (with LoRA the reference is the policy
+    with its adapters off)."""
+    from rlwg.training.common import freeze, frozen_copy
+    from rlwg.training.lora import add_lora
+
+    if isinstance(world_model, str):
+        world_model = load_policy(world_model)
+    if isinstance(reference_model, str):
+        reference_model = load_policy(reference_model)
+    if reference_model is not None:
+        check_reference(world_model, reference_model)
+    if isinstance(geometry_evaluator, str):
+        from rlwg.evaluators.tiny_geometry import load_pretrained
+
+        geometry_evaluator = load_pretrained(geometry_evaluator)
+    if autoencoder is None:
+        from rlwg.models import PixelAutoencoder
+
+        autoencoder = PixelAutoencoder()
+    world_model = world_model.train()
+    autoencoder, geometry_evaluator = freeze(autoencoder), freeze(geometry_evaluator)
+    if lora is not None:
+        add_lora(world_model, lora)
+    reference = None
+    if reference_model is not None:
+        reference = freeze(reference_model)
+    elif kl_beta > 0 and lora is None:
+        reference = frozen_copy(world_model)
+    return world_model, autoencoder, geometry_evaluator, reference
 
 
 def transformer_blocks(net: nn.Module) -> nn.ModuleList:
