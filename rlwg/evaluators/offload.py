@@ -40,3 +40,17 @@ class Offloadable:
         finally:
             if self.offload:
                 self.evaluator.to(self.offload_device)
+
+
+def call_evaluator(evaluator, video: Tensor, offload: bool):
+    """``evaluator(video)``; ``None`` for no evaluator. With ``offload`` the evaluator is moved to
+    ``video``'s device for the call and back to the CPU after it."""
+    if evaluator is None:
+        return None
+    if not offload:
+        return evaluator(video)
+    evaluator.to(video.device)
+    try:
+        return evaluator(video)
+    finally:
+        evaluator.to("cpu")

@@ -1,19 +1,12 @@
 """GRPO post-training of an action-conditioned video world model (GrndCtrl, paper 3.3, appendix).
 
-One iteration (``training_step``, manual optimisation):
-
-1. take ``B`` contexts ``c = (x_0, a_{0:T-1})`` from the datamodule;
-2. sample ``G`` rollouts per context with the SDE sampler under ``no_grad``, keeping every state,
-   the transition means and stds and the old log-probs (``rlwg.diffusion.rollout``);
-3. decode, run the frozen evaluators, score the configured rewards and form the group advantages
-   of eq. 10, invalid rollouts excluded (``rlwg.rewards``);
-4. for each trained step (the first ``timestep_fraction`` of the sampler's steps, or a random subset
-   per rollout) recompute the current policy's transition at the stored state, its log-prob of the
-   stored next state, the ratio to the old log-prob, the clipped surrogate of eq. 11 and the KL to
-   the frozen reference policy, and backward once: memory holds one step's graph, gradients add up
-   over steps and rollouts; clip the gradient norm and step AdamW.
-
-The math is in :mod:`rlwg.training.grpo_loss`; this module only holds state and wires it.
+``GRPOModule`` is the Lightning shell of one iteration (``training_step``, manual optimisation): take ``B``
+contexts, sample ``G`` SDE rollouts of each (``rlwg.training.policy.sample_groups``), read them with the
+frozen evaluators and score the rewards (``rlwg.rewards``), form the group advantages of eq. 10
+(``group_advantages``; the null control and the sign test: ``source_advantages``), and accumulate the
+clipped surrogate of eq. 11 plus the KL to the reference over the trained steps, one backward per step
+(``rlwg.training.grpo_loss.accumulate_update``), then clip and step AdamW. The seed streams are
+``rlwg.seeds.Stream``; the logged metrics are ``rlwg.training.grpo_iteration.IterationResult.metrics``.
 """
 
 from __future__ import annotations
@@ -31,17 +24,14 @@ from torch import nn
 
 from rlwg.data.loader import advance_fresh_loader
 from rlwg.diffusion import Trajectory, recompute_transition
+from rlwg.evaluators.offload import call_evaluator
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages, trained_rollouts
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
 from rlwg.training.callbacks import heldout_batch, heldout_summary
-from rlwg.training.common import (
-    build_adamw,
-    freeze,
-    world_model_config,
-)
+from rlwg.training.common import build_adamw, freeze, world_model_config
 from rlwg.training.grpo_iteration import IterationResult, PhaseTimer
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, clip_gradients, trained_steps
 from rlwg.training.grpo_options import (
@@ -81,13 +71,9 @@ class GRPOModule(L.LightningModule):
             weights (``"tiny_geometry"``).
         rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
         group_size: ``G`` rollouts per context.
-        sampler: how the rollouts are drawn: ``SamplerOptions`` (steps, eta, shift, noise form, guidance,
-            the noise seed and period, contexts per sampler call) or a dict of its fields.
-        advantage: how a group's rewards become advantages: ``AdvantageOptions`` (group, random null
-            control or negated; the weight of readability; the bound on ``|A|``) or a dict of its fields.
-        update: how the policy is trained on the rollouts: ``UpdateOptions`` (the trained steps, inner
-            epochs, the clip range, the KL's weight and form, AdamW, the gradient clip, rollouts per
-            update forward) or a dict of its fields. ``rlwg.training.grpo_options`` documents each field.
+        sampler, advantage, update: how the rollouts are drawn (``SamplerOptions``), how a group's rewards
+            become advantages (``AdvantageOptions``), how the policy is trained on them (``UpdateOptions``),
+            each or a dict of its fields; ``rlwg.training.grpo_options`` documents each field.
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
         lora: ``None`` (the paper): full fine-tuning against a frozen copy of the model. A
@@ -110,8 +96,7 @@ class GRPOModule(L.LightningModule):
             fp16 rounding of an export are not carried over; a Lightning checkpoint (``ckpt_path``)
             resumes everything exactly instead.
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
-            place (``nn.Module.compile``: no module is replaced, so state dicts, exports and FSDP2
-            are unchanged); fuses the blocks' elementwise work on the GPU.
+            place (no module replaced: state dicts, exports and FSDP2 are unchanged).
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
         val_group_size: rollouts per context in validation and the held-out tables.
@@ -233,11 +218,11 @@ class GRPOModule(L.LightningModule):
         uninterrupted one without saving generator states.
         """
         B = batch["frames"].shape[0]
-        if "index" in batch:
-            index = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1).tolist()]
-        else:
-            index = [self.global_rank * B + b for b in range(B)]
-        return [mix_seed(self.options.sampler.seed, stream, step, i) for i in index]
+        index = batch["index"] if "index" in batch else [self.global_rank * B + b for b in range(B)]
+        return [
+            mix_seed(self.options.sampler.seed, stream, step, int(i))
+            for i in torch.as_tensor(index).reshape(-1)
+        ]
 
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
@@ -249,22 +234,13 @@ class GRPOModule(L.LightningModule):
 
     @torch.no_grad()
     def evaluate(self, video: torch.Tensor) -> Evaluation:
-        """The frozen evaluators' reading of ``video (N, T, 3, H, W)``."""
+        """The frozen evaluators' reading of ``video (N, T, 3, H, W)`` (on the CPU between calls with
+        ``offload_evaluators``)."""
+        offload = self.hparams.offload_evaluators
         return Evaluation(
-            geometry=self._run_evaluator(self.geometry_evaluator, video),
-            video=self._run_evaluator(self.video_evaluator, video),
+            geometry=call_evaluator(self.geometry_evaluator, video, offload),
+            video=call_evaluator(self.video_evaluator, video, offload),
         )
-
-    def _run_evaluator(self, evaluator, video: torch.Tensor):
-        if evaluator is None:
-            return None
-        if not self.hparams.offload_evaluators:
-            return evaluator(video)
-        evaluator.to(video.device)
-        try:
-            return evaluator(video)
-        finally:
-            evaluator.to("cpu")
 
     # ------------------------------------------------------------------ the update
 
@@ -320,12 +296,8 @@ class GRPOModule(L.LightningModule):
         """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 10), the update.
 
         ``iteration`` seeds the rollout noise (through ``sampler.noise_period``), the trained steps and the
-        null control's advantages. ``optimizer`` is stepped ``update.inner_epochs`` times (``zero_grad``,
-        the update, gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
-        ``"random"``, or ``"negated"``: minus the group advantages, a sign test of the update);
-        ``backward`` replaces ``manual_backward`` in the update (a benchmark driving the module without a
-        Trainer).
-        Phase wall times are in the result's ``phases``.
+        null control. ``optimizer`` is stepped ``update.inner_epochs`` times. ``advantage_source``
+        overrides ``advantage.source``; ``backward`` replaces ``manual_backward`` (``update_policy``).
         """
         s, a, u = self.options.sampler, self.options.advantage, self.options.update
         G = self.hparams.group_size
