@@ -26,7 +26,7 @@ from rlwg.data.loader import advance_fresh_loader
 from rlwg.diffusion import Trajectory, recompute_transition
 from rlwg.evaluators.offload import call_evaluator
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.advantage import ADVANTAGE_SOURCES, group_advantages, source_advantages, trained_rollouts
+from rlwg.rewards.advantage import group_advantages, source_advantages, trained_rollouts
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
@@ -82,19 +82,14 @@ class GRPOModule(L.LightningModule):
             adapters off, so no second copy is held.
         export_path: at the end of ``fit``, write the policy as a plain world model there (adapters
             merged), as ``export`` does.
-        reference_model: ``None`` (default): the reference policy (the KL anchor) is a frozen copy of
-            ``world_model`` as given. Otherwise the reference is loaded separately, by the same loader
-            as ``world_model`` (a shipped name such as ``"sft_default"``, an exported ``.safetensors``,
-            an SFT ``.ckpt``, or a module): to continue a run from an exported policy, pass that policy
-            as ``world_model`` and the model before post-training as ``reference_model``, so the KL
-            keeps pointing at it (paper I3). It must have the policy's architecture (class, ``config``,
-            parameter names and shapes, hence latent shape); it needs ``update.kl_beta > 0`` and no ``lora``.
-        start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued from
-            an exported policy after ``k`` iterations passes ``k``: it then draws the rollout noise, trained
-            steps, ``sampler.noise_period`` pairing and (one process, ``ResumableDataLoader``) contexts of
-            the uninterrupted run's iterations ``k, k+1, ..``. AdamW's moments, callbacks' state and the
-            fp16 rounding of an export are not carried over; a Lightning checkpoint (``ckpt_path``)
-            resumes everything exactly instead.
+        reference_model: ``None``: the reference policy (the KL anchor) is a frozen copy of ``world_model``
+            as given. Else it is loaded as ``world_model`` is (a name, ``.safetensors``, SFT ``.ckpt`` or a
+            module) and must have the policy's architecture; it needs ``update.kl_beta > 0`` and no ``lora``.
+        start_iteration: the first iteration's number (0: a fresh run); ``k`` continues an exported policy
+            (``reference_model`` the model before post-training, paper I3) with the rollout noise, trained
+            steps, ``noise_period`` pairing and (one process) contexts of the uninterrupted run's
+            iterations ``k, k+1, ..``; AdamW's moments and callbacks' state restart (a Lightning
+            checkpoint resumes everything exactly).
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
             place (no module replaced: state dicts, exports and FSDP2 are unchanged).
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
@@ -150,17 +145,13 @@ class GRPOModule(L.LightningModule):
         self.world_model, self.autoencoder, self.geometry_evaluator, reference = nets
         self.video_evaluator = freeze(video_evaluator)
         self.reference = reference  # pi_ref, the KL anchor (paper I3); None: none kept (LoRA, or no KL)
+        clip_max = self.options.advantage.clip_max
         self.step_loss = GRPOStepLoss(
-            epsilon=u.clip_range,
-            beta=u.kl_beta,
-            kl_form=u.kl_form,
-            adv_clip_max=self.options.advantage.clip_max,
+            epsilon=u.clip_range, beta=u.kl_beta, kl_form=u.kl_form, adv_clip_max=clip_max
         )
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
-
-    # ------------------------------------------------------------------ setup
 
     def configure_model(self) -> None:
         """Compile, checkpoint and (``ModelParallelStrategy`` sets ``device_mesh``) FSDP2-shard the blocks of
@@ -170,14 +161,8 @@ class GRPOModule(L.LightningModule):
         prepare_blocks(nets, h.compile_blocks, h.activation_checkpointing, self.device_mesh)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        u = self.options.update
-        return build_adamw(
-            policy_modules(self.world_model),
-            lr=u.lr,
-            weight_decay=u.weight_decay,
-            betas=tuple(u.betas),
-            eps=u.eps,
-        )
+        u, modules = self.options.update, policy_modules(self.world_model)
+        return build_adamw(modules, lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps)
 
     def policy_parameters(self) -> list[nn.Parameter]:
         """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""
@@ -202,12 +187,9 @@ class GRPOModule(L.LightningModule):
     def on_fit_start(self) -> None:
         if self.reference is not None and self.hparams.reference_device == "cpu":
             self.reference.to("cpu")
-        if self.hparams.offload_evaluators:
-            for ev in (self.geometry_evaluator, self.video_evaluator):
-                if ev is not None:
-                    ev.to("cpu")
-
-    # ------------------------------------------------------------------ rollouts and rewards
+        for ev in (self.geometry_evaluator, self.video_evaluator):
+            if ev is not None and self.hparams.offload_evaluators:
+                ev.to("cpu")
 
     def context_seeds(self, batch: Mapping[str, Any], stream: int, step: int) -> list[int]:
         """One rollout seed per context from ``(seed, stream, step, context index)``.
@@ -224,7 +206,6 @@ class GRPOModule(L.LightningModule):
             for i in torch.as_tensor(index).reshape(-1)
         ]
 
-    @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
         """``group_size`` SDE rollouts per context of ``batch``; rollout ``i`` is of context ``i // G``."""
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
@@ -241,8 +222,6 @@ class GRPOModule(L.LightningModule):
             geometry=call_evaluator(self.geometry_evaluator, video, offload),
             video=call_evaluator(self.video_evaluator, video, offload),
         )
-
-    # ------------------------------------------------------------------ the update
 
     @torch.no_grad()
     def reference_mean(self, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -282,8 +261,6 @@ class GRPOModule(L.LightningModule):
             reference=self.reference_mean if u.kl_beta > 0 else None,
         )
 
-    # ------------------------------------------------------------------ one GRPO iteration
-
     def grpo_iteration(
         self,
         batch: Mapping[str, Any],
@@ -302,8 +279,6 @@ class GRPOModule(L.LightningModule):
         s, a, u = self.options.sampler, self.options.advantage, self.options.update
         G = self.hparams.group_size
         source = advantage_source or a.source
-        if source not in ADVANTAGE_SOURCES:
-            raise ValueError(f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
         noise_iteration = iteration if s.noise_period is None else iteration % s.noise_period
         lap = PhaseTimer(self.device)
         traj = self.sample(batch, G, self.context_seeds(batch, Stream.TRAINING, noise_iteration))
@@ -318,10 +293,9 @@ class GRPOModule(L.LightningModule):
         valid, trained = trained_rollouts(scores, traj.video, a.unreadable_weight)  # (N,), (N,)
         seed = self.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
         advantages = source_advantages(source, advantages, trained, G, seed)  # (N,)
-        N = advantages.shape[0]
-        step_gen = torch.Generator().manual_seed(self.iteration_seed(Stream.TRAINED_STEPS, iteration))
+        gen = torch.Generator().manual_seed(self.iteration_seed(Stream.TRAINED_STEPS, iteration))
         steps = trained_steps(
-            s.num_steps, u.timestep_fraction, N, selection=u.timestep_selection, generator=step_gen
+            s.num_steps, u.timestep_fraction, len(advantages), selection=u.timestep_selection, generator=gen
         )
         steps = steps.to(self.device)  # (N, S_train)
         advantages, trained = advantages.to(self.device), trained.to(self.device)
@@ -382,12 +356,8 @@ class GRPOModule(L.LightningModule):
         """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
         and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
         source = self.hparams.get("world_model", type(self.world_model).__name__)
-        metadata = export_metadata(
-            self.hparams, self.options, source, int(self.global_step), int(self.iteration)
-        )
-        return export_merged(self.world_model, path, metadata=metadata)
-
-    # ------------------------------------------------------------------ validation and held-out tables
+        meta = export_metadata(self.hparams, self.options, source, int(self.global_step), int(self.iteration))
+        return export_merged(self.world_model, path, metadata=meta)
 
     @torch.no_grad()
     def score_contexts(
@@ -395,12 +365,9 @@ class GRPOModule(L.LightningModule):
     ) -> dict[str, torch.Tensor]:
         """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each, of
         ``world_model`` (default: the policy)."""
-        seeds = self.context_seeds(batch, stream, 0)
-        if world_model is None:
-            traj = self.sample(batch, group_size, seeds)
-        else:
-            frames, actions, s = batch["frames"], batch["actions"], self.options.sampler
-            traj = sample_groups(world_model, self.autoencoder, frames, actions, group_size, s, seeds)
+        model = self.world_model if world_model is None else world_model
+        seeds, s = self.context_seeds(batch, stream, 0), self.options.sampler
+        traj = sample_groups(model, self.autoencoder, batch["frames"], batch["actions"], group_size, s, seeds)
         evaluation = self.evaluate(traj.video)
         out = metric_scores(traj, batch, evaluation, self.metric_rewards)
         out["reward"] = self.rewards.weighted_sum(self.rewards(traj, batch, evaluation))
@@ -410,25 +377,17 @@ class GRPOModule(L.LightningModule):
         out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.VALIDATION)
         n = out["reward"].shape[0]
         for key, value in out.items():
-            # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN, which checkpoint
-            # selection ranks last
-            value = (
-                value.float().nanmean()
-                if torch.isfinite(value).any()
-                else value.float().new_tensor(torch.nan)
-            )
+            # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN (checkpointing ranks it last)
+            finite = torch.isfinite(value).any()
+            value = value.float().nanmean() if finite else value.float().new_tensor(torch.nan)
             self.log(f"val/{key}", value, batch_size=n, sync_dist=True, prog_bar=key == "reward")
 
     def heldout_metrics(
         self, regime: str, num_sequences: int, world_model: nn.Module | None = None
     ) -> dict[str, float]:
-        """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``, and each
-        one's standard error over the sequences (``"T_se"``, ...: the std of the per-sequence means over
-        ``sqrt(n)``, the band a newcomer should read a difference against).
-
-        ``world_model`` (default: the policy) scores another model, e.g. a shipped GRPO policy, on the
-        same contexts and rollout noise.
-        """
+        """Mean T, R, V, DTRI over ``num_sequences`` held-out sequences of ``regime`` and their standard
+        errors (``callbacks.heldout_summary``), of ``world_model`` (default: the policy; e.g. a shipped GRPO
+        policy) on the same contexts and rollout noise."""
         key = f"{regime}:{num_sequences}"
         if key not in self._heldout:
             self._heldout[key] = heldout_batch(self._trainer, regime, num_sequences)
