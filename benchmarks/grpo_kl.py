@@ -64,7 +64,7 @@ def term_gradients(module: GRPOModule, out) -> dict[str, float]:
     loss_fn = module.step_loss
     terms = loss_fn(module.world_model, traj, k, rows, out.advantages, module.reference_mean)
     beta = loss_fn.beta
-    kl = terms.kl_transition if loss_fn.kl_form == "transition" else terms.kl_flow_grpo
+    kl = terms.kl_ref
     # the KL part is recomputed with its graph: terms.kl_* are detached diagnostics
     full = terms.loss.sum()
     g_full = torch.autograd.grad(full, params, retain_graph=True, allow_unused=True)

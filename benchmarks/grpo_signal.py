@@ -44,8 +44,9 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "grpo.yaml"
 
 def build(world_model: str, **groups: dict) -> GRPOModule:
     """The module of ``configs/grpo.yaml`` (read from the file, so the probes follow the config), with its
-    AdamW and ``manual_backward`` outside a Trainer; ``world_model`` replaces the config's, and each of
-    ``groups`` (``sampler={"eta": 0.5}``, ``group_size=8``) updates the config's option group or value."""
+    AdamW (``module.opt``) for use outside a Trainer (the iterations pass ``backward``); ``world_model``
+    replaces the config's, and each of ``groups`` (``sampler={"eta": 0.5}``, ``group_size=8``) updates the
+    config's option group or value."""
     init = dict(yaml.safe_load(CONFIG.read_text())["model"]["init_args"])
     video = init.pop("video_evaluator")
     if video["class_path"] != "rlwg.evaluators.proxy_video.ProxyVideoQuality":
