@@ -31,6 +31,8 @@ from rlwg.text_tables import render
 __all__ = [
     "BeforeAfterTable",
     "CollapseGuard",
+    "heldout_batch",
+    "heldout_summary",
     "IterationProgressBar",
     "RolloutStrip",
     "describe_outputs",
@@ -353,6 +355,41 @@ def format_table(results: dict[str, dict[str, dict[str, float]]]) -> str:
     if any("–" in cell for row in rows for cell in row[2:]):
         table += "\n– : no rollout of any sequence was readable by the 3D evaluator, so there is no mean"
     return table
+
+
+def heldout_batch(trainer: Trainer | None, regime: str, num_sequences: int) -> dict:
+    """The first ``num_sequences`` held-out sequences of ``regime`` (its ``"eval"`` split) as one batch, from
+    the fit's datamodule (``trainer.datamodule.dataset(regime, split)``, as
+    ``rlwg.data.synthetic.SyntheticDataModule`` provides)."""
+    from torch.utils.data import default_collate
+
+    datamodule = trainer.datamodule if trainer is not None else None
+    if datamodule is None or not hasattr(datamodule, "dataset"):
+        raise ValueError(
+            "heldout_metrics needs the fit's datamodule to provide dataset(regime, split) "
+            "(as rlwg.data.synthetic.SyntheticDataModule does)"
+        )
+    dataset = datamodule.dataset(regime, "eval")
+    return default_collate([dataset[i] for i in range(min(num_sequences, len(dataset)))])
+
+
+def heldout_summary(scores: dict[str, torch.Tensor], group_size: int) -> dict[str, float]:
+    """The held-out table's cells from per-rollout ``scores`` (``"T", "R", "V", "DTRI" -> (B * G,)``,
+    ``group_size`` rollouts per sequence, NaN where unreadable): each metric's mean over the sequences of
+    their rollouts' means, and its standard error ``"<metric>_se"`` (the std of the per-sequence means over
+    ``sqrt(n)``); NaN where no sequence has a readable rollout (the standard error: fewer than two)."""
+    result = {}
+    for key, _ in COLUMNS:
+        value = scores.get(key)
+        if value is None:
+            result[key], result[f"{key}_se"] = float("nan"), float("nan")
+            continue
+        per_seq = value.float().view(-1, group_size).nanmean(dim=1)  # (B,) each sequence's mean
+        per_seq = per_seq[torch.isfinite(per_seq)]
+        result[key] = per_seq.mean().item() if per_seq.numel() else float("nan")
+        n = per_seq.numel()
+        result[f"{key}_se"] = (per_seq.std(correction=1) / math.sqrt(n)).item() if n > 1 else float("nan")
+    return result
 
 
 class BeforeAfterTable(Callback):

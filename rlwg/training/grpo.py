@@ -1,27 +1,19 @@
 """GRPO post-training of an action-conditioned video world model (GrndCtrl, paper 3.3, appendix).
 
-One iteration (``training_step``, manual optimisation):
-
-1. take ``B`` contexts ``c = (x_0, a_{0:T-1})`` from the datamodule;
-2. sample ``G`` rollouts per context with the SDE sampler under ``no_grad``, keeping every state,
-   the transition means and stds and the old log-probs (``rlwg.diffusion.rollout``);
-3. decode, run the frozen evaluators, score the configured rewards and form the group advantages
-   of eq. 10, invalid rollouts excluded (``rlwg.rewards``);
-4. for each trained step (the first ``timestep_fraction`` of the sampler's steps, or a random subset
-   per rollout) recompute the current policy's transition at the stored state, its log-prob of the
-   stored next state, the ratio to the old log-prob, the clipped surrogate of eq. 11 and the KL to
-   the frozen reference policy, and backward once: memory holds one step's graph, gradients add up
-   over steps and rollouts; clip the gradient norm and step AdamW.
-
-The math is in :mod:`rlwg.training.grpo_loss`; this module only holds state and wires it.
+``GRPOModule`` is the Lightning shell of one iteration (``training_step``, manual optimisation): take ``B``
+contexts, sample ``G`` SDE rollouts of each (``rlwg.training.policy.sample_groups``), read them with the
+frozen evaluators and score the rewards (``rlwg.rewards``), form the group advantages of eq. 10
+(``group_advantages``; the null control and the sign test: ``source_advantages``), and accumulate the
+clipped surrogate of eq. 11 plus the KL to the reference over the trained steps, one backward per step
+(``rlwg.training.grpo_loss.accumulate_update``), then clip and step AdamW. The seed streams are
+``rlwg.seeds.Stream``; the logged metrics are ``rlwg.training.grpo_iteration.IterationResult.metrics``.
 """
 
 from __future__ import annotations
 
-import math
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -29,55 +21,41 @@ import lightning as L
 import torch
 from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
-from torch.utils.data import default_collate
 
-from rlwg.diffusion import Trajectory, recompute_transition, rollout
+from rlwg.data.loader import advance_fresh_loader
+from rlwg.diffusion import Trajectory, recompute_transition
+from rlwg.evaluators.offload import call_evaluator
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.advantage import group_advantages
+from rlwg.rewards.advantage import group_advantages, source_advantages, trained_rollouts
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
-from rlwg.seeds import mix_seed
-from rlwg.training.common import (
-    build_adamw,
-    check_choice,
-    check_number,
-    freeze,
-    frozen_copy,
-    raise_bad_options,
-    world_model_config,
-)
-from rlwg.training.grpo_loss import GRPOStepLoss, trained_steps
+from rlwg.seeds import Stream, mix_seed
+from rlwg.training.callbacks import heldout_batch, heldout_summary
+from rlwg.training.common import build_adamw, freeze, world_model_config
+from rlwg.training.grpo_iteration import IterationResult, PhaseTimer
+from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, clip_gradients, trained_steps
 from rlwg.training.grpo_options import (
-    ADVANTAGE_SOURCES,
     AdvantageOptions,
     GRPOOptions,
     SamplerOptions,
     UpdateOptions,
     as_options,
-    option_problems,
+    check_module_options,
     options_dict,
 )
-from rlwg.training.lora import LoRAConfig, adapters_disabled, add_lora, as_lora_config, export_merged
+from rlwg.training.lora import LoRAConfig, adapters_disabled, as_lora_config, export_merged
+from rlwg.training.policy import (
+    build_networks,
+    export_metadata,
+    policy_modules,
+    prepare_blocks,
+    sample_groups,
+    trainable_parameters,
+)
 
 __all__ = ["GRPOModule"]
 
 RewardSpec = str | dict[str, Any]
-
-
-@dataclass
-class IterationResult:
-    """What one GRPO iteration produced (``GRPOModule.grpo_iteration``)."""
-
-    traj: Trajectory  # the rollouts, N = B * G
-    evaluation: Evaluation  # the frozen evaluators' reading
-    scores: dict[str, torch.Tensor]  # reward name -> (N,)
-    advantages: torch.Tensor  # (N,) the advantages trained on
-    valid: torch.Tensor  # (N,) every reward finite
-    trained: torch.Tensor  # (N,) the rollouts whose steps entered the loss
-    stats: Any  # the group-advantage statistics (rlwg.rewards.advantage)
-    diag: dict[str, float]  # the update's diagnostics (loss, ratio, clip fraction, KL forms, delta_mu)
-    grad_norm: torch.Tensor  # the gradient norm before clipping
-    phases: dict[str, float]  # wall seconds of sample, evaluate, rewards, update
 
 
 class GRPOModule(L.LightningModule):
@@ -93,13 +71,9 @@ class GRPOModule(L.LightningModule):
             weights (``"tiny_geometry"``).
         rewards: reward specs for ``rlwg.rewards.build_rewards`` (names, or dicts with ``weight``).
         group_size: ``G`` rollouts per context.
-        sampler: how the rollouts are drawn: ``SamplerOptions`` (steps, eta, shift, noise form, guidance,
-            the noise seed and period, contexts per sampler call) or a dict of its fields.
-        advantage: how a group's rewards become advantages: ``AdvantageOptions`` (group, random null
-            control or negated; the weight of readability; the bound on ``|A|``) or a dict of its fields.
-        update: how the policy is trained on the rollouts: ``UpdateOptions`` (the trained steps, inner
-            epochs, the clip range, the KL's weight and form, AdamW, the gradient clip, rollouts per
-            update forward) or a dict of its fields. ``rlwg.training.grpo_options`` documents each field.
+        sampler, advantage, update: how the rollouts are drawn (``SamplerOptions``), how a group's rewards
+            become advantages (``AdvantageOptions``), how the policy is trained on them (``UpdateOptions``),
+            each or a dict of its fields; ``rlwg.training.grpo_options`` documents each field.
         reference_device: ``"same"`` keeps the frozen reference copy beside the policy, ``"cpu"``
             holds it (and runs it) on the CPU.
         lora: ``None`` (the paper): full fine-tuning against a frozen copy of the model. A
@@ -108,22 +82,16 @@ class GRPOModule(L.LightningModule):
             adapters off, so no second copy is held.
         export_path: at the end of ``fit``, write the policy as a plain world model there (adapters
             merged), as ``export`` does.
-        reference_model: ``None`` (default): the reference policy (the KL anchor) is a frozen copy of
-            ``world_model`` as given. Otherwise the reference is loaded separately, by the same loader
-            as ``world_model`` (a shipped name such as ``"sft_default"``, an exported ``.safetensors``,
-            an SFT ``.ckpt``, or a module): to continue a run from an exported policy, pass that policy
-            as ``world_model`` and the model before post-training as ``reference_model``, so the KL
-            keeps pointing at it (paper I3). It must have the policy's architecture (class, ``config``,
-            parameter names and shapes, hence latent shape); it needs ``update.kl_beta > 0`` and no ``lora``.
-        start_iteration: iteration counter of the first iteration (0: a fresh run). A run continued from
-            an exported policy after ``k`` iterations passes ``k``: it then draws the rollout noise, trained
-            steps, ``sampler.noise_period`` pairing and (one process, ``ResumableDataLoader``) contexts of
-            the uninterrupted run's iterations ``k, k+1, ..``. AdamW's moments, callbacks' state and the
-            fp16 rounding of an export are not carried over; a Lightning checkpoint (``ckpt_path``)
-            resumes everything exactly instead.
+        reference_model: ``None``: the reference policy (the KL anchor) is a frozen copy of ``world_model``
+            as given. Else it is loaded as ``world_model`` is (a name, ``.safetensors``, SFT ``.ckpt`` or a
+            module) and must have the policy's architecture; it needs ``update.kl_beta > 0`` and no ``lora``.
+        start_iteration: the first iteration's number (0: a fresh run); ``k`` continues an exported policy
+            (``reference_model`` the model before post-training, paper I3) with the rollout noise, trained
+            steps, ``noise_period`` pairing and (one process) contexts of the uninterrupted run's
+            iterations ``k, k+1, ..``; AdamW's moments and callbacks' state restart (a Lightning
+            checkpoint resumes everything exactly).
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
-            place (``nn.Module.compile``: no module is replaced, so state dicts, exports and FSDP2
-            are unchanged); fuses the blocks' elementwise work on the GPU.
+            place (no module replaced: state dicts, exports and FSDP2 are unchanged).
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
         val_group_size: rollouts per context in validation and the held-out tables.
@@ -156,7 +124,7 @@ class GRPOModule(L.LightningModule):
             advantage=as_options(AdvantageOptions, advantage, "advantage"),
             update=as_options(UpdateOptions, update, "update"),
         )
-        _check_options(self.options, locals())
+        check_module_options(self.options, locals())
         # the groups as plain dicts in the checkpoint and the loggers' hparams (a dict is accepted back);
         # save_hyperparameters reads these locals
         o = self.options
@@ -165,111 +133,40 @@ class GRPOModule(L.LightningModule):
             ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
         )
         self.automatic_optimization = False
+        u = self.options.update
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
-            world_model = _load_world_model(world_model)
         # a module given as the reference is not a hyperparameter; its weights are in the state dict
         self.hparams["reference_model"] = reference_model if isinstance(reference_model, str) else None
-        if isinstance(reference_model, str):
-            reference_model = _load_world_model(reference_model)
-        if reference_model is not None:
-            _check_reference(world_model, reference_model)
-        if isinstance(geometry_evaluator, str):
-            from rlwg.evaluators.tiny_geometry import load_pretrained
-
-            geometry_evaluator = load_pretrained(geometry_evaluator)
-        if autoencoder is None:
-            from rlwg.models import PixelAutoencoder
-
-            autoencoder = PixelAutoencoder()
-        self.world_model = world_model.train()
-        self.autoencoder = freeze(autoencoder)
-        self.geometry_evaluator = freeze(geometry_evaluator)
-        self.video_evaluator = freeze(video_evaluator)
         if lora is not None:
             lora = as_lora_config(lora)
             self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
-            add_lora(self.world_model, lora)
-        # the reference policy pi_ref is the model before post-training (the KL anchor of paper I3); with
-        # LoRA it is the policy with its adapters off (reference_mean)
-        u = self.options.update
-        self.reference = None
-        if reference_model is not None:
-            self.reference = freeze(reference_model)
-        elif u.kl_beta > 0 and lora is None:
-            self.reference = frozen_copy(world_model)
+        nets = build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, u.kl_beta)
+        self.world_model, self.autoencoder, self.geometry_evaluator, reference = nets
+        self.video_evaluator = freeze(video_evaluator)
+        self.reference = reference  # pi_ref, the KL anchor (paper I3); None: none kept (LoRA, or no KL)
+        clip_max = self.options.advantage.clip_max
         self.step_loss = GRPOStepLoss(
-            epsilon=u.clip_range,
-            beta=u.kl_beta,
-            kl_form=u.kl_form,
-            adv_clip_max=self.options.advantage.clip_max,
+            epsilon=u.clip_range, beta=u.kl_beta, kl_form=u.kl_form, adv_clip_max=clip_max
         )
         self.rewards = build_rewards(list(rewards))
         self.metric_rewards = build_rewards(["trans", "rot", "dtri", "video"])
         self._heldout: dict[str, dict[str, torch.Tensor]] = {}
 
-    # ------------------------------------------------------------------ setup
-
     def configure_model(self) -> None:
-        """FSDP2 over the transformer blocks and the root when the strategy provides a device mesh.
-
-        Under ``ModelParallelStrategy`` Lightning sets ``device_mesh``; single-device and CPU runs
-        leave it ``None`` and use the module as it is. Parameters are bf16 with fp32 gradient
-        reduction on the GPU (Table 5: bfloat16).
-        """
+        """Compile, checkpoint and (``ModelParallelStrategy`` sets ``device_mesh``) FSDP2-shard the blocks of
+        the policy and the reference (``rlwg.training.policy.prepare_blocks``)."""
         nets = [net for net in (self.world_model, self.reference) if net is not None]
-        if self.hparams.compile_blocks:
-            for net in nets:
-                for block in _blocks(net):
-                    if getattr(block, "_compiled_call_impl", None) is None:
-                        block.compile()
-        if self.hparams.activation_checkpointing:
-            from torch.distributed.algorithms._checkpoint.checkpoint_wrapper import checkpoint_wrapper
-
-            for net in nets:
-                blocks = _blocks(net)
-                for i, block in enumerate(blocks):
-                    if not type(block).__name__.startswith("CheckpointWrapper"):
-                        blocks[i] = checkpoint_wrapper(block)
-        mesh = self.device_mesh
-        if mesh is None:
-            return
-        from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
-
-        dp_mesh = (
-            mesh["data_parallel"] if mesh.mesh_dim_names and "data_parallel" in mesh.mesh_dim_names else mesh
-        )
-        mp = None
-        if dp_mesh.device_type == "cuda":
-            mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32)
-        kwargs = {"mesh": dp_mesh} if mp is None else {"mesh": dp_mesh, "mp_policy": mp}
-        for net in nets:
-            for block in _blocks(net):
-                fully_shard(block, **kwargs)
-            fully_shard(net, **kwargs)
+        h = self.hparams
+        prepare_blocks(nets, h.compile_blocks, h.activation_checkpointing, self.device_mesh)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        u = self.options.update
-        return build_adamw(
-            self._policy_modules(), lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps
-        )
-
-    def _policy_modules(self) -> list[nn.Module]:
-        if hasattr(self.world_model, "trainable_modules"):
-            return list(self.world_model.trainable_modules())
-        return [self.world_model]
+        u, modules = self.options.update, policy_modules(self.world_model)
+        return build_adamw(modules, lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps)
 
     def policy_parameters(self) -> list[nn.Parameter]:
         """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""
-        seen, params = set(), []
-        for module in self._policy_modules():
-            for p in module.parameters():
-                if p.requires_grad and id(p) not in seen:
-                    seen.add(id(p))
-                    params.append(p)
-        if not params:
-            raise ValueError("the world model has no trainable parameters: check trainable_modules()")
-        return params
+        return trainable_parameters(policy_modules(self.world_model))
 
     def on_train_start(self) -> None:
         """A continued run (``start_iteration > 0``, not resumed from a checkpoint) skips the batches the
@@ -278,13 +175,9 @@ class GRPOModule(L.LightningModule):
         start = self.hparams.start_iteration
         if start == 0 or self.global_step > 0:
             return  # fresh, or resumed from a checkpoint whose loader state already holds the offset
-        from rlwg.data.loader import ResumableDataLoader
-
-        loader = self.trainer.train_dataloader
-        if isinstance(loader, ResumableDataLoader) and loader.state_dict() == {"epoch": 0, "batches": 0}:
-            per_epoch = len(loader)
-            loader.load_state_dict({"epoch": start // per_epoch, "batches": start % per_epoch})
+        if advance_fresh_loader(self.trainer.train_dataloader, start):
             return
+        loader = self.trainer.train_dataloader
         rank_zero_warn(
             f"start_iteration={start}: the train loader ({type(loader).__name__}) cannot be advanced, so "
             "the contexts restart at the first batch (the rollout noise and trained steps still follow "
@@ -294,12 +187,9 @@ class GRPOModule(L.LightningModule):
     def on_fit_start(self) -> None:
         if self.reference is not None and self.hparams.reference_device == "cpu":
             self.reference.to("cpu")
-        if self.hparams.offload_evaluators:
-            for ev in (self.geometry_evaluator, self.video_evaluator):
-                if ev is not None:
-                    ev.to("cpu")
-
-    # ------------------------------------------------------------------ rollouts and rewards
+        for ev in (self.geometry_evaluator, self.video_evaluator):
+            if ev is not None and self.hparams.offload_evaluators:
+                ev.to("cpu")
 
     def context_seeds(self, batch: Mapping[str, Any], stream: int, step: int) -> list[int]:
         """One rollout seed per context from ``(seed, stream, step, context index)``.
@@ -310,71 +200,28 @@ class GRPOModule(L.LightningModule):
         uninterrupted one without saving generator states.
         """
         B = batch["frames"].shape[0]
-        if "index" in batch:
-            index = [int(i) for i in torch.as_tensor(batch["index"]).reshape(-1).tolist()]
-        else:
-            index = [self.global_rank * B + b for b in range(B)]
-        return [mix_seed(self.options.sampler.seed, stream, step, i) for i in index]
+        index = batch["index"] if "index" in batch else [self.global_rank * B + b for b in range(B)]
+        return [
+            mix_seed(self.options.sampler.seed, stream, step, int(i))
+            for i in torch.as_tensor(index).reshape(-1)
+        ]
 
-    @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], group_size: int, seeds: Sequence[int]) -> Trajectory:
         """``group_size`` SDE rollouts per context of ``batch``; rollout ``i`` is of context ``i // G``."""
-        s = self.options.sampler
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
-        if frames.ndim != 5 or actions.ndim != 3 or frames.shape[0] != actions.shape[0]:
-            raise ValueError(
-                "a GRPO batch needs frames (B, T, 3, H, W) and actions (B, T-1, 6), got "
-                f"{tuple(frames.shape)} and {tuple(actions.shape)}"
-            )
-        B = frames.shape[0]
-        if len(seeds) != B:
-            raise ValueError(f"sample needs one seed per context ({B}), got {len(seeds)}")
-        per_call = s.batch_size or B
-        was_training = self.world_model.training
-        self.world_model.eval()
-        try:
-            parts = [
-                rollout(
-                    self.world_model,
-                    self.autoencoder,
-                    frames[lo : lo + per_call, 0],
-                    actions[lo : lo + per_call],
-                    group_size,
-                    num_steps=s.num_steps,
-                    shift=s.shift,
-                    eta=s.eta,
-                    noise_form=s.noise_form,
-                    cfg_scale=s.cfg_scale,
-                    same_noise=s.same_noise,
-                    seed=list(seeds[lo : lo + per_call]),
-                    sde_steps=s.sde_steps,
-                )
-                for lo in range(0, B, per_call)
-            ]
-        finally:
-            self.world_model.train(was_training)
-        return _concat(parts)
+        return sample_groups(
+            self.world_model, self.autoencoder, frames, actions, group_size, self.options.sampler, seeds
+        )
 
     @torch.no_grad()
     def evaluate(self, video: torch.Tensor) -> Evaluation:
-        """The frozen evaluators' reading of ``video (N, T, 3, H, W)``."""
+        """The frozen evaluators' reading of ``video (N, T, 3, H, W)`` (on the CPU between calls with
+        ``offload_evaluators``)."""
+        offload = self.hparams.offload_evaluators
         return Evaluation(
-            geometry=self._run_evaluator(self.geometry_evaluator, video),
-            video=self._run_evaluator(self.video_evaluator, video),
+            geometry=call_evaluator(self.geometry_evaluator, video, offload),
+            video=call_evaluator(self.video_evaluator, video, offload),
         )
-
-    def _run_evaluator(self, evaluator, video: torch.Tensor):
-        if evaluator is None:
-            return None
-        if not self.hparams.offload_evaluators:
-            return evaluator(video)
-        evaluator.to(video.device)
-        try:
-            return evaluator(video)
-        finally:
-            evaluator.to("cpu")
-
-    # ------------------------------------------------------------------ the update
 
     @torch.no_grad()
     def reference_mean(self, traj: Trajectory, k: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
@@ -385,63 +232,34 @@ class GRPOModule(L.LightningModule):
         with adapters_disabled(self.world_model):
             return recompute_transition(self.world_model, traj, k, rows)[0]
 
-    def _update(
-        self, traj: Trajectory, advantages: torch.Tensor, valid: torch.Tensor, steps: torch.Tensor
+    def update_policy(
+        self,
+        traj: Trajectory,
+        advantages: torch.Tensor,
+        trained: torch.Tensor,
+        steps: torch.Tensor,
+        backward: Callable[[torch.Tensor], None] | None = None,
     ) -> dict[str, float]:
-        """Accumulate the gradient of eq. 11 (+ beta KL) over trained steps and rollouts.
-
-        One backward per (trained step, chunk of rollouts): memory holds one step's graph. The
-        diagnostics stay on the device until the end (one host sync per update).
-        """
+        """Accumulate the gradient of eq. 11 (+ beta KL) of ``trained (N,)`` rollouts over their ``steps
+        (N, S_train)`` (``rlwg.training.grpo_loss.accumulate_update``) and return its diagnostics;
+        ``backward`` (default ``manual_backward``) back-propagates each step's loss, e.g. a plain
+        ``loss.backward()`` for a benchmark driving the module without a Trainer."""
         u, per_call = self.options.update, self.options.sampler.batch_size
-        N, S_train = steps.shape
         # by default the rollouts of one sampler call per forward: the shapes of the rollout's own
         # forwards, so at the first update the recomputed log-probs equal the stored ones bit for bit
-        chunk = u.micro_batch_size or (N if per_call is None else per_call * traj.group_size)
-        scale = 1.0 / (N * S_train)  # the 1/G 1/T of eq. 11 over every rollout of this rank
-        keys = (
-            "loss",
-            "ratio_mean",
-            "clip_frac",
-            "approx_kl",
-            "kl_ref",
-            "kl/transition",
-            "kl/flow_grpo",
-            "delta_mu",
+        chunk = u.micro_batch_size or (steps.shape[0] if per_call is None else per_call * traj.group_size)
+        return accumulate_update(
+            self.step_loss,
+            self.world_model,
+            traj,
+            advantages,
+            trained,
+            steps,
+            backward=backward or self.manual_backward,
+            chunk=chunk,
+            device=self.device,
+            reference=self.reference_mean if u.kl_beta > 0 else None,
         )
-        sums = {key: torch.zeros((), device=self.device) for key in keys}
-        reference = self.reference_mean if u.kl_beta > 0 else None
-        chunks = [(j, lo) for j in range(S_train) for lo in range(0, N, chunk)]
-        # under FSDP2 the gradients are reduce-scattered once, after the last backward, not after each
-        sync = getattr(self.world_model, "set_requires_gradient_sync", None)
-        for i_chunk, (j, lo) in enumerate(chunks):
-            if sync is not None:
-                sync(i_chunk == len(chunks) - 1)
-            rows = torch.arange(lo, min(N, lo + chunk), device=steps.device)  # (c,)
-            k = steps[rows, j]  # (c,)
-            terms = self.step_loss(self.world_model, traj, k, rows, advantages[rows], reference)  # (c,) each
-            mask = valid[rows].to(terms.loss.device)  # (c,)
-            loss = torch.where(mask, terms.loss, torch.zeros_like(terms.loss)).sum() * scale
-            self.manual_backward(loss)
-            with torch.no_grad():
-                w = mask.to(torch.float32)  # (c,)
-                old = traj.log_probs[k.to(traj.log_probs.device), rows.to(traj.log_probs.device)]
-                old = old.to(terms.log_prob.device)  # (c,)
-                sums["loss"] += loss.detach().to(self.device)
-                sums["ratio_mean"] += (terms.ratio * w).sum().to(self.device)
-                outside = ((terms.ratio - 1.0).abs() > u.clip_range).to(torch.float32)  # (c,)
-                sums["clip_frac"] += (outside * w).sum().to(self.device)
-                sums["approx_kl"] += (0.5 * (terms.log_prob - old) ** 2 * w).sum().to(self.device)
-                kl_used = terms.kl_transition if u.kl_form == "transition" else terms.kl_flow_grpo
-                sums["kl_ref"] += (kl_used * w).sum().to(self.device)
-                sums["kl/transition"] += (terms.kl_transition * w).sum().to(self.device)
-                sums["kl/flow_grpo"] += (terms.kl_flow_grpo * w).sum().to(self.device)
-                sums["delta_mu"] += (terms.delta_mu * w).sum().to(self.device)
-        denom = max(1, int(valid.sum()) * S_train)
-        values = torch.stack([sums[key] for key in keys]).tolist()  # the one host sync
-        return {key: v if key == "loss" else v / denom for key, v in zip(keys, values)}
-
-    # ------------------------------------------------------------------ one GRPO iteration
 
     def grpo_iteration(
         self,
@@ -455,29 +273,15 @@ class GRPOModule(L.LightningModule):
         """One GRPO iteration on ``batch``: sample, evaluate, rewards, advantages (eq. 10), the update.
 
         ``iteration`` seeds the rollout noise (through ``sampler.noise_period``), the trained steps and the
-        null control's advantages. ``optimizer`` is stepped ``update.inner_epochs`` times (``zero_grad``,
-        the update, gradient clipping, ``step``). ``advantage_source`` overrides the module's (``"group"``,
-        ``"random"``, or ``"negated"``: minus the group advantages, a sign test of the update);
-        ``backward`` replaces ``manual_backward`` (a benchmark driving the module without a Trainer).
-        Phase wall times are in the result's ``phases``.
+        null control. ``optimizer`` is stepped ``update.inner_epochs`` times. ``advantage_source``
+        overrides ``advantage.source``; ``backward`` replaces ``manual_backward`` (``update_policy``).
         """
         s, a, u = self.options.sampler, self.options.advantage, self.options.update
         G = self.hparams.group_size
         source = advantage_source or a.source
-        if source not in ADVANTAGE_SOURCES:
-            raise ValueError(f"advantage_source must be one of {ADVANTAGE_SOURCES}, got {source!r}")
         noise_iteration = iteration if s.noise_period is None else iteration % s.noise_period
-        phases: dict[str, float] = {}
-        mark = [time.perf_counter()]
-
-        def lap(name: str) -> None:  # wall seconds of a phase (the device drained, so it is that phase's)
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-            now = time.perf_counter()
-            phases[name] = now - mark[0]
-            mark[0] = now
-
-        traj = self.sample(batch, G, self.context_seeds(batch, 0, noise_iteration))
+        lap = PhaseTimer(self.device)
+        traj = self.sample(batch, G, self.context_seeds(batch, Stream.TRAINING, noise_iteration))
         lap("sample")
         evaluation = self.evaluate(traj.video)
         lap("evaluate")
@@ -486,18 +290,12 @@ class GRPOModule(L.LightningModule):
         advantages, stats = group_advantages(
             scores, G, self.rewards.weights, unreadable_weight=a.unreadable_weight
         )  # (N,), eq. 10
-        valid = torch.stack([torch.isfinite(r) for r in scores.values()], dim=-1).all(dim=-1)  # (N,)
-        trained = valid  # (N,) the rollouts whose steps enter the loss
-        if a.unreadable_weight > 0:  # unreadable rollouts carry an advantage too (given a finite video)
-            trained = valid | torch.isfinite(traj.video).flatten(1).all(dim=1).to(valid.device)
-        if source == "random":
-            advantages = self.random_advantages(trained, iteration)  # (N,) the null control
-        elif source == "negated":
-            advantages = -advantages
-        N = advantages.shape[0]
-        step_gen = torch.Generator().manual_seed(mix_seed(s.seed, 1, iteration, self.global_rank))
+        valid, trained = trained_rollouts(scores, traj.video, a.unreadable_weight)  # (N,), (N,)
+        seed = self.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
+        advantages = source_advantages(source, advantages, trained, G, seed)  # (N,)
+        gen = torch.Generator().manual_seed(self.iteration_seed(Stream.TRAINED_STEPS, iteration))
         steps = trained_steps(
-            s.num_steps, u.timestep_fraction, N, selection=u.timestep_selection, generator=step_gen
+            s.num_steps, u.timestep_fraction, len(advantages), selection=u.timestep_selection, generator=gen
         )
         steps = steps.to(self.device)  # (N, S_train)
         advantages, trained = advantages.to(self.device), trained.to(self.device)
@@ -505,21 +303,14 @@ class GRPOModule(L.LightningModule):
 
         # the policy is the deterministic network: rollouts and update both run it in eval mode
         self.world_model.eval()
-        saved_backward = self.manual_backward
-        if backward is not None:
-            self.manual_backward = backward
-        try:
-            for _ in range(u.inner_epochs):
-                optimizer.zero_grad(set_to_none=True)
-                diag = self._update(traj, advantages, trained, steps)
-                grad_norm = self._clip_gradients()
-                optimizer.step()
-        finally:
-            if backward is not None:
-                self.manual_backward = saved_backward
+        for _ in range(u.inner_epochs):
+            optimizer.zero_grad(set_to_none=True)
+            diag = self.update_policy(traj, advantages, trained, steps, backward)
+            grad_norm = clip_gradients(self.policy_parameters(), u.max_grad_norm)
+            optimizer.step()
         lap("update")
         return IterationResult(
-            traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, phases
+            traj, evaluation, scores, advantages, valid, trained, stats, diag, grad_norm, lap.phases
         )
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
@@ -527,60 +318,21 @@ class GRPOModule(L.LightningModule):
         if self.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.device)
         out = self.grpo_iteration(batch, self.iteration, self.optimizers())
-        traj, evaluation, scores, advantages = out.traj, out.evaluation, out.scores, out.advantages
-        valid, trained, stats, diag, grad_norm, phases = (
-            out.valid,
-            out.trained,
-            out.stats,
-            out.diag,
-            out.grad_norm,
-            out.phases,
-        )
-
-        summed = self._summed(scores)[valid]  # (N_valid,)
-        logs = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in stats.as_dict().items()}
-        logs.update({k: torch.tensor(v, dtype=torch.float32) for k, v in diag.items()})
-        logs["reward/sum/mean"] = summed.float().mean() if summed.numel() else torch.tensor(float("nan"))
-        adv_valid = advantages[trained].float()
-        logs["adv/mean"] = adv_valid.mean() if adv_valid.numel() else torch.tensor(0.0)
-        logs["adv/std"] = adv_valid.std(correction=0) if adv_valid.numel() else torch.tensor(0.0)
-        logs["adv/abs_max"] = advantages.abs().max().float()
-        logs["grad_norm"] = grad_norm.cpu()
+        logs = out.metrics(self.rewards)
         logs["sec_per_iter"] = torch.tensor(time.perf_counter() - start)
-        logs.update({f"sec/{name}": torch.tensor(sec) for name, sec in phases.items()})
         if self.device.type == "cuda":
             logs["peak_mem_gb"] = torch.tensor(torch.cuda.max_memory_allocated(self.device) / 2**30)
         logs = {k: v.detach().to(self.device) for k, v in logs.items()}
-        self.log_dict(logs, on_step=True, batch_size=batch["frames"].shape[0])
-        self.log_dict(
-            {"reward": logs["reward/sum/mean"], "kl": logs["kl_ref"]},
-            on_step=True,
-            prog_bar=True,
-            logger=False,
-            batch_size=batch["frames"].shape[0],
-        )
-        self.last_scores = {name: r.detach().cpu() for name, r in scores.items()}
-        G = self.hparams.group_size
-        self.last_rollout = {
-            "video": traj.video[:G].detach().cpu(),
-            "actions": traj.actions[:G].detach().cpu(),
-            "rewards": {name: r[:G].detach().cpu() for name, r in scores.items()},
-            "advantages": advantages[:G].detach().cpu(),
-            "evaluated_t": evaluation.geometry.t[:G].detach().cpu()
-            if evaluation.geometry is not None
-            else None,
-        }
+        B = batch["frames"].shape[0]
+        self.log_dict(logs, on_step=True, batch_size=B)
+        progress = {"reward": logs["reward/sum/mean"], "kl": logs["kl_ref"]}
+        self.log_dict(progress, on_step=True, prog_bar=True, logger=False, batch_size=B)
+        self.last_scores = {name: r.detach().cpu() for name, r in out.scores.items()}
+        self.last_rollout = out.first_group(self.hparams.group_size)
 
-    def random_advantages(self, trained: torch.Tensor, iteration: int) -> torch.Tensor:
-        """Null-control advantages ``(N,)``: per group, standard normals z-scored over its trained
-        rollouts (eq. 10 applied to a reward that is pure noise); 0 for the others."""
-        gen = torch.Generator().manual_seed(
-            mix_seed(self.options.sampler.seed, 4, iteration, self.global_rank)
-        )
-        noise = torch.randn(trained.shape[0], generator=gen, dtype=torch.float64)  # (N,)
-        noise = torch.where(trained.cpu(), noise, torch.full_like(noise, float("nan")))  # (N,)
-        advantages, _ = group_advantages({"noise": noise}, self.hparams.group_size)  # (N,)
-        return advantages.to(torch.float32).to(trained.device)
+    def iteration_seed(self, stream: Stream, iteration: int) -> int:
+        """``mix_seed(seed, stream, iteration, rank)``: the seed of ``stream`` at ``iteration`` here."""
+        return mix_seed(self.options.sampler.seed, stream, iteration, self.global_rank)
 
     @property
     def iteration(self) -> int:
@@ -603,217 +355,44 @@ class GRPOModule(L.LightningModule):
     def export(self, path: str | Path) -> Path:
         """Write the policy as a plain world model (LoRA merged, float32) for ``rlwg.models.load_pretrained``
         and ``python -m rlwg.evaluate``; returns the weights' path. The module keeps training unchanged."""
-        h, o = self.hparams, self.options
-        source = h.get("world_model", type(self.world_model).__name__)
-        metadata = {
-            "stage": "grpo",
-            "global_step": int(self.global_step),
-            # GRPO iterations since the SFT model, those of the runs this one continues included
-            "iterations": int(self.iteration),
-            "start_iteration": int(h.start_iteration),
-            "source": source,
-            # the KL anchor: the separately loaded model, else the policy as given (None: no KL term)
-            "reference": h.get("reference_model") or (source if o.update.kl_beta > 0 else None),
-            "lora": h.lora,
-            "training": {
-                "rewards": [r if isinstance(r, str) else dict(r) for r in h.rewards],
-                "advantage_source": o.advantage.source,
-                "kl_form": o.update.kl_form,
-                "kl_beta": o.update.kl_beta,
-                "lr": o.update.lr,
-                "group_size": h.group_size,
-                "seed": o.sampler.seed,
-            },
-            "sampling": {
-                "num_steps": o.sampler.num_steps,
-                "shift": o.sampler.shift,
-                "cfg_scale": o.sampler.cfg_scale,
-            },
-        }
-        return export_merged(self.world_model, path, metadata=metadata)
-
-    def _summed(self, scores: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """``sum_k w_k r_k`` per rollout, ``(N,)``."""
-        return torch.stack([scores[name] * self.rewards.weights[name] for name in scores], dim=-1).sum(-1)
-
-    def _clip_gradients(self) -> torch.Tensor:
-        params = [p for p in self.policy_parameters() if p.grad is not None]
-        max_norm = self.options.update.max_grad_norm
-        norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm is not None else math.inf)
-        if hasattr(norm, "full_tensor"):  # a DTensor under FSDP2: the norm over every shard
-            norm = norm.full_tensor()
-        return norm.detach().float()
-
-    # ------------------------------------------------------------------ validation and held-out tables
+        source = self.hparams.get("world_model", type(self.world_model).__name__)
+        meta = export_metadata(self.hparams, self.options, source, int(self.global_step), int(self.iteration))
+        return export_merged(self.world_model, path, metadata=meta)
 
     @torch.no_grad()
     def score_contexts(
-        self, batch: Mapping[str, Any], group_size: int, stream: int
+        self, batch: Mapping[str, Any], group_size: int, stream: int, world_model: nn.Module | None = None
     ) -> dict[str, torch.Tensor]:
-        """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each."""
-        traj = self.sample(batch, group_size, self.context_seeds(batch, stream, 0))
+        """T, R, V, DTRI and the summed reward of ``group_size`` rollouts per context, ``(N,)`` each, of
+        ``world_model`` (default: the policy)."""
+        model = self.world_model if world_model is None else world_model
+        seeds, s = self.context_seeds(batch, stream, 0), self.options.sampler
+        traj = sample_groups(model, self.autoencoder, batch["frames"], batch["actions"], group_size, s, seeds)
         evaluation = self.evaluate(traj.video)
         out = metric_scores(traj, batch, evaluation, self.metric_rewards)
-        out["reward"] = self._summed(self.rewards(traj, batch, evaluation))
+        out["reward"] = self.rewards.weighted_sum(self.rewards(traj, batch, evaluation))
         return out
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:
-        out = self.score_contexts(batch, self.hparams.val_group_size, stream=2)
+        out = self.score_contexts(batch, self.hparams.val_group_size, stream=Stream.VALIDATION)
         n = out["reward"].shape[0]
         for key, value in out.items():
-            # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN, which checkpoint
-            # selection ranks last
-            value = (
-                value.float().nanmean()
-                if torch.isfinite(value).any()
-                else value.float().new_tensor(torch.nan)
-            )
+            # invalid rollouts (NaN) are left out; an all-invalid batch logs NaN (checkpointing ranks it last)
+            finite = torch.isfinite(value).any()
+            value = value.float().nanmean() if finite else value.float().new_tensor(torch.nan)
             self.log(f"val/{key}", value, batch_size=n, sync_dist=True, prog_bar=key == "reward")
 
     def heldout_metrics(
         self, regime: str, num_sequences: int, world_model: nn.Module | None = None
     ) -> dict[str, float]:
-        """Mean T, R, V, DTRI over ``num_sequences`` held-out synthetic sequences of ``regime``, and each
-        one's standard error over the sequences (``"T_se"``, ...: the std of the per-sequence means over
-        ``sqrt(n)``, the band a newcomer should read a difference against).
-
-        ``world_model`` (default: the policy) scores another model, e.g. a shipped GRPO policy, on the
-        same contexts and rollout noise.
-        """
-        batch = self._heldout_batch(regime, num_sequences)
-        policy = self.world_model
-        if world_model is not None:
-            self.world_model = world_model.to(self.device).eval()
-        try:
-            out = self.score_contexts(batch, self.hparams.val_group_size, stream=3)
-        finally:
-            self.world_model = policy
-        result = {}
-        G = self.hparams.val_group_size
-        for key in ("T", "R", "V", "DTRI"):
-            value = out.get(key)
-            if value is None:
-                result[key], result[f"{key}_se"] = float("nan"), float("nan")
-                continue
-            per_seq = value.float().view(-1, G).nanmean(dim=1)  # (B,) each sequence's mean over its rollouts
-            per_seq = per_seq[torch.isfinite(per_seq)]
-            result[key] = per_seq.mean().item() if per_seq.numel() else float("nan")
-            n = per_seq.numel()
-            result[f"{key}_se"] = (per_seq.std(correction=1) / math.sqrt(n)).item() if n > 1 else float("nan")
-        return result
-
-    def _heldout_batch(self, regime: str, num_sequences: int) -> dict[str, Any]:
+        """Mean T, R, V, DTRI over ``num_sequences`` held-out sequences of ``regime`` and their standard
+        errors (``callbacks.heldout_summary``), of ``world_model`` (default: the policy; e.g. a shipped GRPO
+        policy) on the same contexts and rollout noise."""
         key = f"{regime}:{num_sequences}"
         if key not in self._heldout:
-            datamodule = self.trainer.datamodule if self._trainer is not None else None
-            if datamodule is None or not hasattr(datamodule, "dataset"):
-                raise ValueError(
-                    "heldout_metrics needs the fit's datamodule to provide dataset(regime, split) "
-                    "(as rlwg.data.synthetic.SyntheticDataModule does)"
-                )
-            dataset = datamodule.dataset(regime, "eval")
-            n = min(num_sequences, len(dataset))
-            self._heldout[key] = default_collate([dataset[i] for i in range(n)])
-        return {
-            k: v.to(self.device) if isinstance(v, torch.Tensor) else v for k, v in self._heldout[key].items()
-        }
-
-
-def _load_world_model(name: str) -> nn.Module:
-    """A preset name builds fresh weights; anything else goes through ``rlwg.models.load_world_model``
-    (shipped names, exported ``.safetensors``, ``.ckpt``), which returns it frozen, so it is thawed here."""
-    from rlwg.models import ACTIONDIT_PRESETS, build_world_model, load_world_model
-
-    if name in ACTIONDIT_PRESETS:
-        return build_world_model(name)
-    return load_world_model(name).requires_grad_(True)
-
-
-def _check_reference(policy: nn.Module, reference: nn.Module) -> None:
-    """A clear error unless ``reference`` has the architecture of ``policy``: the same class, the same
-    ``config`` (latent channels, patch size, compressions, parametrisation, ...) when both keep one,
-    and the same parameter and buffer names and shapes (so the same latent shape)."""
-    if not isinstance(reference, nn.Module):
-        raise TypeError(f"reference_model must be a world model (nn.Module) or a name, got {type(reference)}")
-    if type(policy) is not type(reference):
-        raise ValueError(
-            f"reference_model is a {type(reference).__name__}, the policy a {type(policy).__name__}: "
-            "the KL anchor must have the policy's architecture"
-        )
-    a, b = getattr(policy, "config", None), getattr(reference, "config", None)
-    if isinstance(a, dict) and isinstance(b, dict) and a != b:
-        diff = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
-        raise ValueError(f"reference_model's config differs from the policy's (policy, reference): {diff}")
-    shapes_p = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
-    shapes_r = {k: tuple(v.shape) for k, v in reference.state_dict().items()}
-    if shapes_p != shapes_r:
-        diff = [
-            f"{k}: {shapes_p.get(k)} vs {shapes_r.get(k)}"
-            for k in sorted(set(shapes_p) | set(shapes_r))
-            if shapes_p.get(k) != shapes_r.get(k)
-        ]
-        raise ValueError(
-            f"reference_model's parameters differ from the policy's ({len(diff)} tensors, policy vs "
-            f"reference): {'; '.join(diff[:5])}"
-        )
-
-
-def _blocks(net: nn.Module) -> nn.ModuleList:
-    blocks = getattr(net, "blocks", None)
-    if not isinstance(blocks, nn.ModuleList):
-        raise ValueError(
-            f"{type(net).__name__} has no `blocks` ModuleList to shard or checkpoint; "
-            "FSDP2 and activation checkpointing wrap the transformer blocks"
-        )
-    return blocks
-
-
-def _check_options(options: GRPOOptions, args: dict[str, Any]) -> None:
-    """Every option checked at construction, before any model, logger or loader is built: one
-    ``ValueError`` listing each bad option on its own line."""
-    n = check_number
-    problems = {
-        "group_size": n(args["group_size"], low=2, integer=True),
-        "val_group_size": n(args["val_group_size"], low=1, integer=True),
-        "start_iteration": n(args["start_iteration"], low=0, integer=True),
-        "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
-        **option_problems(options.sampler, options.advantage, options.update),
-    }
-    raise_bad_options("GRPOModule", problems)
-    if args["lora"] is not None and args["reference_device"] != "same":
-        raise ValueError(
-            "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
-            "with its adapters off (no copy), so leave reference_device at 'same'"
-        )
-    if args["reference_model"] is not None:
-        if options.update.kl_beta == 0:
-            raise ValueError(
-                "reference_model is only the KL anchor, and update.kl_beta=0 keeps no reference: "
-                "drop reference_model or set update.kl_beta > 0"
-            )
-        if args["lora"] is not None:
-            raise ValueError(
-                "reference_model with lora is not supported: with LoRA the reference is the policy with "
-                "its adapters off; continue a LoRA run from its Lightning checkpoint, or train fully"
-            )
-
-
-def _concat(parts: Sequence[Trajectory]) -> Trajectory:
-    """One Trajectory of the rollouts of several, in order (rollout dim 1 of the per-step tensors)."""
-    first = parts[0]
-    if len(parts) == 1:
-        return first
-    return Trajectory(
-        states=torch.cat([p.states for p in parts], dim=1),  # (S+1, N, C, T', h, w)
-        means=torch.cat([p.means for p in parts], dim=1),  # (S, N, C, T', h, w)
-        stds=torch.cat([p.stds for p in parts], dim=1),  # (S, N)
-        timesteps=first.timesteps,  # (S+1,)
-        log_probs=torch.cat([p.log_probs for p in parts], dim=1),  # (S, N)
-        video=torch.cat([p.video for p in parts]),  # (N, T, 3, H, W)
-        context_latent=torch.cat([p.context_latent for p in parts]),  # (N, C, 1, h, w)
-        actions=torch.cat([p.actions for p in parts]),  # (N, T-1, 6)
-        group_size=first.group_size,
-        eta=first.eta,
-        noise_form=first.noise_form,
-        cfg_scale=first.cfg_scale,
-    )
+            self._heldout[key] = heldout_batch(self._trainer, regime, num_sequences)
+        batch = {k: v.to(self.device) if torch.is_tensor(v) else v for k, v in self._heldout[key].items()}
+        if world_model is not None:
+            world_model = world_model.to(self.device).eval()
+        out = self.score_contexts(batch, self.hparams.val_group_size, Stream.HELDOUT, world_model)
+        return heldout_summary(out, self.hparams.val_group_size)

@@ -16,7 +16,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from rlwg.diffusion import predict, sde_transition
 from rlwg.models.autoencoder import PixelAutoencoder
+from rlwg.rewards.advantage import source_advantages
 from rlwg.rewards.registry import register_reward
+from rlwg.seeds import Stream
 from rlwg.training.grpo import GRPOModule
 
 LIGHT, DARK = 0.8, 0.2
@@ -265,9 +267,8 @@ def test_accumulated_gradient_matches_whole_graph_reference(toy_flow, selection,
     from rlwg.training.grpo_loss import trained_steps
 
     steps = trained_steps(5, 0.6, N, selection=selection, generator=gen)
-    module.manual_backward = lambda loss: loss.backward()
     module.world_model.zero_grad()
-    diag = module._update(traj_old, advantages, valid, steps)
+    diag = module.update_policy(traj_old, advantages, valid, steps, backward=torch.Tensor.backward)
     got = [p.grad.double() for p in module.world_model.parameters()]
     want = _reference_gradient(
         module.world_model,
@@ -291,7 +292,6 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
     from rlwg.training.grpo_loss import trained_steps
 
     steps = trained_steps(4, 0.6, 4)
-    module.manual_backward = lambda loss: loss.backward()
     adv = torch.tensor([1.0, -1.0, 0.5, -0.5])
     with torch.no_grad():
         for p in module.world_model.parameters():
@@ -299,7 +299,7 @@ def test_invalid_rollouts_contribute_no_gradient(toy_flow):
 
     def grads(valid):
         module.world_model.zero_grad()
-        module._update(traj, adv, valid, steps)
+        module.update_policy(traj, adv, valid, steps, backward=torch.Tensor.backward)
         return torch.cat([p.grad.flatten() for p in module.world_model.parameters()])
 
     all_valid = grads(torch.tensor([True, True, True, True]))
@@ -448,9 +448,15 @@ def test_batched_sampling_equals_one_call_per_context(toy_flow):
 def test_null_control_advantages_are_group_zscored_noise(toy_flow):
     module = _module(copy.deepcopy(toy_flow), group_size=4, sampler={"seed": 3})
     trained = torch.tensor([True] * 4 + [True, False, True, True])
-    a = module.random_advantages(trained, iteration=7)
-    assert torch.equal(a, module.random_advantages(trained, iteration=7))  # seeded by (seed, iteration)
-    assert not torch.equal(a, module.random_advantages(trained, iteration=8))
+
+    def random_advantages(iteration):
+        seed = module.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
+        return source_advantages("random", torch.zeros(8), trained, 4, seed)
+
+    a = random_advantages(7)
+    assert torch.equal(a, random_advantages(7))  # seeded by (seed, iteration)
+    assert not torch.equal(a, random_advantages(8))
+    assert module.iteration_seed(Stream.NULL_ADVANTAGES, 7) != module.iteration_seed(Stream.TRAINED_STEPS, 7)
     assert a[5] == 0  # an untrained rollout gets none
     for group in (a[:4], a[[4, 6, 7]]):
         g = group.double()
