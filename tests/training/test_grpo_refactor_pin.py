@@ -3,8 +3,10 @@ parameter after the updates, recorded on the code as it stood before ``GRPOModul
 pieces. A restructuring of the module must leave these numbers unchanged; a change that is meant to move
 them (a new seed stream, another order of the sums) must say so and record new digests.
 
-The digests belong to one platform and torch build (CPU kernels, float32 rounding); on another they may
-differ without any change to rlwg, so regenerate them there with ``RLWG_PIN_PRINT=1`` before relying on them.
+The digests belong to one platform and torch build (CPU kernels, float32 rounding, thread count); on
+another they may differ without any change to rlwg, so the test runs only where torch's version, its CPU
+kernel capability and its thread count are the ones recorded (``PLATFORM``), and is skipped elsewhere with
+the difference named. To pin another platform, regenerate the digests there with ``RLWG_PIN_PRINT=1``.
 """
 
 from __future__ import annotations
@@ -84,6 +86,9 @@ CASES = {
     "lora": dict(lora={"rank": 4, "alpha": 8.0}),
 }
 
+# where the digests were recorded: torch build, CPU kernel capability, intra-op threads
+PLATFORM = {"torch": "2.13.0+cpu", "cpu_capability": "AVX2", "threads": 2}
+
 DIGESTS = {
     "group_transition": (
         "428f6fc32f6b940d6c89ec1fc5e055187f1b546437faf794c5d720f705f296df",
@@ -142,8 +147,19 @@ def _run(case: str) -> tuple[str, str]:
     return _digest(metrics), _digest(params)
 
 
+def _platform() -> dict:
+    return {
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": torch.get_num_threads(),
+    }
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_fixed_run_is_bit_identical(case):
+    here = _platform()
+    if here != PLATFORM and not os.environ.get("RLWG_PIN_PRINT"):
+        pytest.skip(f"digests recorded on {PLATFORM}, this is {here}")
     got = _run(case)
     if os.environ.get("RLWG_PIN_PRINT"):
         print(f'\n    "{case}": {got},')
