@@ -110,6 +110,7 @@ class ForkedPrograms:
     def close(self) -> None:
         self.process.stdin.close()
         self.process.wait(timeout=30)
+        self.process.stdout.close()
 
 
 if __name__ == "__main__":
