@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -159,12 +160,13 @@ class BuiltinReward:
         return f"{type(self).__name__}({options})"
 
 
-class GeometryReward(BuiltinReward):
+class GeometryReward(BuiltinReward, ABC):
     """A reward read from the 3D evaluator's :class:`GeometryEstimate`: :meth:`score` is the formula,
     and a rollout the evaluator could not read (``geometry.valid`` False) scores NaN."""
 
+    @abstractmethod
     def score(self, geometry: GeometryEstimate, context: Mapping[str, Any]) -> Tensor:
-        raise NotImplementedError
+        """The reward of every rollout, ``(N,)``, from the evaluator's reading and the context."""
 
     def __call__(self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation) -> Tensor:
         geometry = _geometry(evaluation, self.name)

@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 import lightning as L
 import torch
+from torch.utils.data import Dataset
 
 from rlwg.training.grpo import GRPOModule
 
@@ -56,3 +57,32 @@ def assert_fsdp2_matches_single_device(fit: Callable[[object], GRPOModule], monk
     for a, b in zip(plain.world_model.parameters(), sharded.world_model.parameters()):
         b = b.full_tensor() if hasattr(b, "full_tensor") else b
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-7)
+
+
+class Brightness:
+    """A test reward: higher for brighter generated frames, ``(N,)``; register a subclass with its name."""
+
+    name = "brightness"
+    higher_is_better = True
+
+    def __call__(self, rollout, context, evaluation):
+        return rollout.video[:, 1:].mean(dim=(1, 2, 3, 4))
+
+
+class RandomContexts(Dataset):
+    """Four contexts of ``T`` random ``H x W`` frames and small random actions; item ``i`` is drawn from seed
+    ``seed + i``."""
+
+    def __init__(self, T: int, H: int, W: int, seed: int = 0):
+        self.T, self.H, self.W, self.seed = T, H, W, seed
+
+    def __len__(self):
+        return 4
+
+    def __getitem__(self, i):
+        g = torch.Generator().manual_seed(self.seed + i)
+        return {
+            "frames": torch.rand(self.T, 3, self.H, self.W, generator=g),
+            "actions": 0.1 * torch.randn(self.T - 1, 6, generator=g),
+            "index": i,
+        }

@@ -17,8 +17,9 @@ import os
 import lightning as L
 import pytest
 import torch
-from grpo_testing import cpu_trainer, grpo_module
-from torch.utils.data import DataLoader, Dataset
+from grpo_testing import Brightness as BrightnessBase
+from grpo_testing import RandomContexts, cpu_trainer, grpo_module
+from torch.utils.data import DataLoader
 
 from rlwg.models import ActionDiT, PixelAutoencoder
 from rlwg.rewards.registry import register_reward
@@ -28,27 +29,8 @@ TIMING = ("sec_per_iter", "sec/", "peak_mem_gb")
 
 
 @register_reward("pin_brightness", overwrite=True)
-class Brightness:
-    """Higher for brighter generated frames, ``(N,)``."""
-
+class Brightness(BrightnessBase):
     name = "pin_brightness"
-    higher_is_better = True
-
-    def __call__(self, rollout, context, evaluation):
-        return rollout.video[:, 1:].mean(dim=(1, 2, 3, 4))
-
-
-class Contexts(Dataset):
-    def __len__(self):
-        return 4
-
-    def __getitem__(self, i):
-        g = torch.Generator().manual_seed(100 + i)
-        return {
-            "frames": torch.rand(T, 3, H, W, generator=g),
-            "actions": 0.1 * torch.randn(T - 1, 6, generator=g),
-            "index": i,
-        }
 
 
 class Record(L.Callback):
@@ -138,7 +120,7 @@ def _run(case: str) -> tuple[str, str]:
     module = grpo_module(base, **overrides)
     record = Record()
     cpu_trainer(2 * module.options.update.inner_epochs, callbacks=[record]).fit(
-        module, DataLoader(Contexts(), batch_size=2)
+        module, DataLoader(RandomContexts(T, H, W, seed=100), batch_size=2)
     )
     assert len(record.logged) == 2
     metrics = [(f"{i}/{k}", v) for i, m in enumerate(record.logged) for k, v in sorted(m.items())]

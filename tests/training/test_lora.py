@@ -13,13 +13,14 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 from rlwg.diffusion import recompute_transition
 
 pytest.importorskip("peft")
 
-from grpo_testing import assert_fsdp2_matches_single_device, cpu_trainer, grpo_module  # noqa: E402
+from grpo_testing import Brightness as BrightnessBase
+from grpo_testing import RandomContexts, assert_fsdp2_matches_single_device, cpu_trainer, grpo_module  # noqa: E402
 
 from rlwg.diffusion import transition_log_prob  # noqa: E402
 from rlwg.models import ActionDiT, PixelAutoencoder, load_pretrained  # noqa: E402
@@ -176,27 +177,8 @@ def test_bad_input_raises_clear_errors(monkeypatch):
 
 
 @register_reward("lora_test_brightness", overwrite=True)
-class Brightness:
-    """Higher for brighter generated frames, ``(N,)``."""
-
+class Brightness(BrightnessBase):
     name = "lora_test_brightness"
-    higher_is_better = True
-
-    def __call__(self, rollout, context, evaluation):
-        return rollout.video[:, 1:].mean(dim=(1, 2, 3, 4))
-
-
-class Contexts(Dataset):
-    def __len__(self):
-        return 4
-
-    def __getitem__(self, i):
-        g = torch.Generator().manual_seed(i)
-        return {
-            "frames": torch.rand(T, 3, H, W, generator=g),
-            "actions": 0.1 * torch.randn(T - 1, 6, generator=g),
-            "index": i,
-        }
 
 
 def _grpo(world_model, **overrides) -> GRPOModule:
@@ -216,7 +198,7 @@ def _grpo(world_model, **overrides) -> GRPOModule:
 def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
     module = _grpo(_tiny_dit())
     assert module.reference is None
-    batch = next(iter(DataLoader(Contexts(), batch_size=1)))
+    batch = next(iter(DataLoader(RandomContexts(T, H, W), batch_size=1)))
     traj = module.sample(batch, 4, module.context_seeds(batch, 0, 0))
     rows = torch.arange(4)
     module.world_model.eval()
@@ -249,7 +231,7 @@ def test_first_update_has_ratio_one_and_zero_kl_then_only_the_policy_moves():
 def test_two_grpo_iterations_train_only_the_adapters():
     base = _tiny_dit()
     module = _grpo(copy.deepcopy(base))
-    cpu_trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
+    cpu_trainer(2).fit(module, DataLoader(RandomContexts(T, H, W), batch_size=1))
     assert module.global_step == 2
     assert module.trainer.callback_metrics["kl_ref"] > 0, "iteration 2 sees the policy moved by step 1"
     opt = module.trainer.optimizers[0]
@@ -267,7 +249,7 @@ def test_two_grpo_iterations_train_only_the_adapters():
 def test_fsdp2_one_process_matches_single_device_with_lora(monkeypatch):
     def fit(strategy):
         module = _grpo(_tiny_dit(), activation_checkpointing=True)
-        cpu_trainer(2, strategy=strategy).fit(module, DataLoader(Contexts(), batch_size=1))
+        cpu_trainer(2, strategy=strategy).fit(module, DataLoader(RandomContexts(T, H, W), batch_size=1))
         return module
 
     assert_fsdp2_matches_single_device(fit, monkeypatch)
@@ -308,7 +290,7 @@ def test_resume_repeats_the_uninterrupted_lora_run(tmp_path):
     def run(max_steps, ckpt_path=None, save=False):
         module = _grpo(_tiny_dit())
         callbacks = [ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=1, save_top_k=-1)] if save else []
-        loader = ResumableDataLoader(Contexts(), batch_size=1, shuffle=True, seed=3)
+        loader = ResumableDataLoader(RandomContexts(T, H, W), batch_size=1, shuffle=True, seed=3)
         trainer = cpu_trainer(
             max_steps, callbacks=callbacks, enable_checkpointing=save, default_root_dir=tmp_path
         )
@@ -325,7 +307,7 @@ def test_merged_export_loads_as_a_plain_model_and_matches(tmp_path):
     from rlwg.models import load_world_model
 
     module = _grpo(_tiny_dit(), export_path=str(tmp_path / "grpo_lora"))
-    cpu_trainer(2).fit(module, DataLoader(Contexts(), batch_size=1))
+    cpu_trainer(2).fit(module, DataLoader(RandomContexts(T, H, W), batch_size=1))
     weights = tmp_path / "grpo_lora.safetensors"
     assert weights.is_file() and has_lora(module.world_model)
     loaded = load_pretrained(weights)
