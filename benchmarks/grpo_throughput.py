@@ -18,6 +18,8 @@ Paths (``--paths``, run one after the other in one process, so on one machine an
   context rendered;
 - ``fast``: every context in one sampler call and one update forward per trained step (the defaults),
   only frame 0 of each context rendered (``context_only``), and on CUDA ``compile_blocks``.
+- ``fast_eval``: ``fast`` with the 3D evaluator's inference options ``FAST_EVAL_OPTIONS`` (channels-last,
+  compiled network and Gauss-Newton stage; ``benchmarks/evaluator_speed.py`` times each alone).
 
 Printed: a table per path (rollouts/s, seconds per phase, peak memory, FLOPs, MFU per phase against
 the FLOP floor from counted FLOPs and the matmul rate measured in the same run) and the ratio fast/today;
@@ -99,13 +101,28 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
             "--model.init_args.sampler.batch_size=1",
             f"--model.init_args.update.micro_batch_size={group}",
         ]
-    elif path == "fast":
+    elif path in ("fast", "fast_eval"):
         args += ["--data.init_args.context_only=true"]
         if device != "cpu":
             args += ["--model.init_args.compile_blocks=true"]
     else:
-        raise ValueError(f"unknown path {path!r}; choose today or fast")
+        raise ValueError(f"unknown path {path!r}; choose today, fast or fast_eval")
     return args
+
+
+# the fast path with the 3D evaluator's inference options (rlwg.evaluators.tiny_geometry.InferenceOptions):
+# channels-last convolutions, compiled network and Gauss-Newton stage, its trunk at the trainer's precision
+FAST_EVAL_OPTIONS = {"channels_last": True, "compile_net": True, "compile_refine": True}
+
+
+class ConfigureEvaluator(Callback):
+    """At the start of fit, the module's geometry evaluator takes these inference options."""
+
+    def __init__(self, **options):
+        self.options = options
+
+    def on_fit_start(self, trainer, pl_module):
+        pl_module.geometry_evaluator.configure_inference(**self.options)
 
 
 class IterationTimer(Callback):
@@ -190,6 +207,8 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
     cli = build_cli(cli_args(size, path, device, warmup + iters, workers))  # what python -m rlwg.fit builds
     timer = IterationTimer()
     cli.trainer.callbacks.append(timer)
+    if path == "fast_eval":
+        cli.trainer.callbacks.append(ConfigureEvaluator(**FAST_EVAL_OPTIONS))
     if device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
@@ -278,6 +297,10 @@ def table(results: list[dict], rate: dict, hardware: str) -> str:
         lines.append(
             f"fast / today rollouts/s: {by['fast']['rollouts_per_s'] / by['today']['rollouts_per_s']:.2f}x"
         )
+    if "fast" in by and "fast_eval" in by:
+        lines.append(
+            f"fast_eval / fast rollouts/s: {by['fast_eval']['rollouts_per_s'] / by['fast']['rollouts_per_s']:.2f}x"
+        )
     return "\n".join(lines)
 
 
@@ -315,7 +338,7 @@ def side_by_side(args, copies: int) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", choices=tuple(SIZES), default="demo")
-    p.add_argument("--paths", default="today,fast", help="comma-separated: today, fast")
+    p.add_argument("--paths", default="today,fast", help="comma-separated: today, fast, fast_eval")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--iters", type=int, default=3, help="timed iterations per path")
     p.add_argument("--warmup", type=int, default=1, help="untimed first iterations per path (compilation)")
@@ -328,8 +351,14 @@ def main(argv: list[str] | None = None) -> dict:
     hardware = hardware_name(args.device)
     rate = matmul_rate(device)
     results = []
+    failed = {}
     for path in [x.strip() for x in args.paths.split(",") if x.strip()]:
-        r = run_path(args.size, path, args.device, args.iters, args.warmup, args.workers)
+        try:
+            r = run_path(args.size, path, args.device, args.iters, args.warmup, args.workers)
+        except Exception as err:  # the other paths' figures stand; the JSON says why this one has none
+            print(f"[grpo_throughput] path {path} failed: {err!r}", file=sys.stderr)
+            failed[path] = f"{type(err).__name__}: {err}"[:1000]
+            continue
         add_rates(r, rate["flops_per_s"])
         results.append(r)
     out = {
@@ -340,10 +369,13 @@ def main(argv: list[str] | None = None) -> dict:
         "matmul": rate,
         "results": results,
         "rollouts_per_s": {r["path"]: r["rollouts_per_s"] for r in results},
+        "failed_paths": failed,
     }
     by = out["rollouts_per_s"]
     if "today" in by and "fast" in by:
         out["speedup_fast_over_today"] = by["fast"] / by["today"]
+    if "today" in by and "fast_eval" in by:
+        out["speedup_fast_eval_over_today"] = by["fast_eval"] / by["today"]
     if args.side_by_side:
         out["side_by_side"] = side_by_side(args, args.side_by_side)
         alone = by.get("fast")

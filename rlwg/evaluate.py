@@ -47,10 +47,10 @@ from rlwg.usage import ArgumentParser, UsageError, count, positive, run_program
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
     "data", "unseen_data", "split", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale",
-    "seed", "evaluator", "dtri_gamma", "size",
+    "seed", "evaluator", "dtri_gamma", "size", "sde_steps",
 )  # fmt: skip
 # what a run stored before a setting existed meant
-SETTING_DEFAULTS = {"size": [64, 64]}
+SETTING_DEFAULTS = {"size": [64, 64], "sde_steps": None}
 
 
 def _name_spec(text: str) -> tuple[str, str]:
@@ -104,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rollouts", type=count(1), default=4, help="K stochastic rollouts per sequence")
     p.add_argument("--eta", type=float, default=1.0, help="sampler stochasticity (0 = ODE)")
     p.add_argument("--steps", type=count(1), default=35, help="sampler steps (the paper: 35)")
+    p.add_argument(
+        "--sde-steps", type=count(1), default=None,
+        help="only the first k steps draw noise (eta > 0), the rest are ODE steps (default: every step)",
+    )  # fmt: skip
     p.add_argument("--shift", type=positive, default=3.0, help="timestep shift of the sampler's schedule")
     p.add_argument("--cfg-scale", type=float, default=0.0, help="classifier-free guidance over the actions")
     p.add_argument("--batch-size", type=count(1), default=4, help="sequences scored per evaluator call")
@@ -234,7 +238,7 @@ def _load_methods(args: argparse.Namespace) -> list:
         try:
             method = build_method(
                 name, spec, num_steps=args.steps, eta=args.eta, shift=args.shift,
-                cfg_scale=args.cfg_scale, device=args.device,
+                cfg_scale=args.cfg_scale, device=args.device, sde_steps=args.sde_steps,
             )  # fmt: skip
         except FileNotFoundError as err:
             raise UsageError(
@@ -272,7 +276,8 @@ def _sampling_line(args: argparse.Namespace, sources) -> str:
         else ""
     )
     return (
-        f"{sequences} x {args.rollouts} rollouts{capped}, {args.steps} steps, eta {args.eta}, "
+        f"{sequences} x {args.rollouts} rollouts{capped}, {args.steps} steps, eta {args.eta}"
+        f"{'' if args.sde_steps is None else f' on the first {args.sde_steps}'}, "
         f"shift {args.shift}, cfg {args.cfg_scale}, seed {args.seed}"
     )
 
@@ -290,6 +295,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
             )
     if args.eta < 0:
         parser.error(f"argument --eta: must be >= 0 (0: the deterministic ODE), got {args.eta}")
+    if args.sde_steps is not None and args.sde_steps > args.steps:
+        parser.error(f"argument --sde-steps: at most --steps ({args.steps}), got {args.sde_steps}")
     height, width = args.size
     if height < 8 or width < 8:
         parser.error(f"argument --size: frames must be at least 8 x 8 pixels, got {height} {width}")

@@ -35,6 +35,18 @@ def test_the_paths_build_through_the_library_cli(bench):
         assert cli.datamodule.options["context_only"] is (path == "fast")
 
 
+def test_fast_eval_is_the_fast_path_with_the_evaluator_options(bench):
+    from rlwg.fit import build_cli
+
+    assert bench.cli_args("grounding", "fast_eval", "cuda", 5, 2) == bench.cli_args("grounding", "fast", "cuda", 5, 2)
+    cli = build_cli(bench.cli_args("demo", "fast_eval", "cpu", 2, 0))
+    evaluator = cli.model.geometry_evaluator
+    assert evaluator.inference.channels_last is False
+    bench.ConfigureEvaluator(**bench.FAST_EVAL_OPTIONS).on_fit_start(cli.trainer, cli.model)
+    assert evaluator.inference.channels_last and evaluator.inference.compile_refine
+    assert evaluator.encoder.s1[0].weight.is_contiguous(memory_format=__import__("torch").channels_last)
+
+
 def test_rates_and_table_from_a_measured_result(bench):
     r = {
         "path": "fast",

@@ -108,7 +108,9 @@ timeout $left python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${
   --seed 0 --device $EVAL_DEVICE --out $OUT/eval --no-figures --no-progress > $OUT/logs/eval.log 2>&1
 echo "[sft_base] evaluation rc $? after $(elapsed) s"
 cat $OUT/eval/table1.md 2>/dev/null
-(cd $OUT && tar czf eval.tgz eval logs && rm -rf eval logs)
+# a file comes back only under 16 MiB: the records and logs in one, the exhibits' videos (tens of MB) apart
+(cd $OUT && tar czf eval.tgz --exclude=eval/exhibits eval logs && tar czf eval_exhibits.tgz eval/exhibits && rm -rf eval logs
+ [ "$(stat -c %s eval_exhibits.tgz)" -lt 16000000 ] || { echo "[sft_base] exhibits over 16 MB: not kept"; rm eval_exhibits.tgz; })
 for v in $VARIANTS; do rm -rf "$OUT/sft_${v%%:*}"; done
 ls -la $OUT
 echo "[sft_base] done after $(elapsed) s"

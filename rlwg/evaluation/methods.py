@@ -78,6 +78,7 @@ class ModelMethod:
         shift: float = 3.0,
         cfg_scale: float = 0.0,
         device: str | torch.device = "cpu",
+        sde_steps: int | None = None,
     ) -> None:
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
@@ -91,6 +92,7 @@ class ModelMethod:
         self.model = model.to(self.device).eval()
         self.autoencoder = autoencoder.to(self.device) if isinstance(autoencoder, nn.Module) else autoencoder
         self.num_steps, self.eta, self.shift, self.cfg_scale = num_steps, eta, shift, cfg_scale
+        self.sde_steps = sde_steps  # None: every step draws noise; k: the first k (rlwg.diffusion.rollout)
 
     @torch.no_grad()
     def __call__(
@@ -111,6 +113,7 @@ class ModelMethod:
             num_steps=self.num_steps,
             shift=self.shift,
             eta=eta,
+            sde_steps=self.sde_steps if eta > 0 else None,
             cfg_scale=self.cfg_scale,
             seed=[int(seed) for seed in seeds],
         )
@@ -126,6 +129,7 @@ def build_method(
     shift: float,
     cfg_scale: float,
     device: str | torch.device,
+    sde_steps: int | None = None,
 ) -> Method:
     """``copy-x0`` / ``oracle`` pseudo-checkpoints, or a world model for ``rlwg.models.load_world_model``."""
     if spec == COPY_X0:
@@ -136,5 +140,6 @@ def build_method(
 
     model = load_world_model(spec, device=device)
     return ModelMethod(
-        name, model, num_steps=num_steps, eta=eta, shift=shift, cfg_scale=cfg_scale, device=device
-    )
+        name, model, num_steps=num_steps, eta=eta, shift=shift, cfg_scale=cfg_scale, device=device,
+        sde_steps=sde_steps,
+    )  # fmt: skip

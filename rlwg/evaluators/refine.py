@@ -91,18 +91,26 @@ def align_pair(
             6, device=A.device, dtype=A.dtype
         )
         enough = inside.sum(1) >= 64  # (N,) too little overlap: keep the estimate
-        xi = torch.linalg.solve(A, -b[..., None])[..., 0] * enough[:, None]  # (N, 6)
+        # solve_ex: the same LU solve without solve's error check, which waits for the GPU every iteration
+        xi = torch.linalg.solve_ex(A, -b[..., None])[0][..., 0] * enough[:, None]  # (N, 6)
         dR = torch.linalg.matrix_exp(skew(xi[:, 3:]))  # (N, 3, 3)
         R, t = compose(dR, xi[:, :3], R, t)  # exp(xi) T, with the translation part to first order
     return R, t
 
 
 def refine_consecutive(
-    video: Tensor, depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, iters: tuple[int, ...] = (8, 8)
+    video: Tensor,
+    depth: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    K: Tensor,
+    iters: tuple[int, ...] = (8, 8),
+    align=align_pair,
 ) -> tuple[Tensor, Tensor]:
     """Refine the consecutive relative poses ``(B, T-1, 3, 3), (B, T-1, 3)`` of ``video (B, T, 3, H, W)``.
 
-    One Gauss-Newton stage per entry of ``iters``, on images blurred by sigma 1.5, then 0.7 px.
+    One Gauss-Newton stage per entry of ``iters``, on images blurred by sigma 1.5, then 0.7 px, each by
+    ``align`` (:func:`align_pair`, or a compiled version of it).
     """
     B, T, _, H, W = video.shape
     gray = video.float().mean(2)  # (B, T, H, W)
@@ -111,7 +119,7 @@ def refine_consecutive(
     for stage, (sigma, n) in enumerate(zip((1.5, 0.7), iters)):
         blurred = gaussian_blur(gray[:, :, None], sigma, radius=4 - stage)[:, :, 0]  # (B, T, H, W)
         src, dst = blurred[:, :-1].reshape(-1, H, W), blurred[:, 1:].reshape(-1, H, W)
-        R, t = align_pair(src, dst, src_depth, K.float(), R, t, iters=n)
+        R, t = align(src, dst, src_depth, K.float(), R, t, iters=n)
     return R.view(B, T - 1, 3, 3), t.view(B, T - 1, 3)
 
 
@@ -156,21 +164,28 @@ def depth_ratio(depth_src: Tensor, depth_dst: Tensor, R: Tensor, t: Tensor, K: T
 
 
 def refine_clip(
-    video: Tensor, depth: Tensor, R_rel: Tensor, t_rel: Tensor, K: Tensor, iters: tuple[int, ...] = (8, 8)
+    video: Tensor,
+    depth: Tensor,
+    R_rel: Tensor,
+    t_rel: Tensor,
+    K: Tensor,
+    iters: tuple[int, ...] = (8, 8),
+    align=align_pair,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Refine a clip's geometry frame by frame: each consecutive pose by :func:`refine_consecutive`,
     then the next depth map rescaled so that it agrees with the depth carried from the previous one
     (a per-frame depth scale is what a monocular regressor gets least consistent across frames).
 
     ``video (B, T, 3, H, W)``, ``depth (B, T, H, W)``, ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)``
-    -> refined ``(R_rel, t_rel, depth)``, every frame in frame 0's depth scale.
+    -> refined ``(R_rel, t_rel, depth)``, every frame in frame 0's depth scale. ``align``: the
+    Gauss-Newton stage (:func:`align_pair` or a compiled version of it).
     """
     T = video.shape[1]
     depth = depth.float().clone()
     Rs, ts = [], []
     for i in range(T - 1):
         R, t = refine_consecutive(
-            video[:, i : i + 2], depth[:, i : i + 2], R_rel[:, i : i + 1], t_rel[:, i : i + 1], K, iters
+            video[:, i : i + 2], depth[:, i : i + 2], R_rel[:, i : i + 1], t_rel[:, i : i + 1], K, iters, align
         )
         scale = depth_ratio(depth[:, i], depth[:, i + 1], R[:, 0], t[:, 0], K.float())  # (B,)
         depth[:, i + 1] = depth[:, i + 1] / scale[:, None, None]

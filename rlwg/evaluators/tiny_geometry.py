@@ -23,6 +23,7 @@ Weights travel as an export, ``NAME.safetensors`` (fp16) + ``NAME.json`` (config
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -32,9 +33,10 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from rlwg.evaluators.protocols import GeometryEstimate, check_video
-from rlwg.evaluators.refine import chain, refine_clip
+from rlwg.evaluators.refine import align_pair, chain, refine_clip
 from rlwg.geometry import backproject, consecutive_relative_poses, default_intrinsics, project
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
@@ -52,6 +54,31 @@ class TinyGeometryConfig:
     refine_iters: tuple[int, ...] = (8, 8)  # Gauss-Newton iterations per stage of refine_clip; () = off
     valid_ratio: float = 0.6  # photometric_consistency threshold for valid=True
     valid_min_contrast: float = 0.01  # mean |I - unrelated I| below this: a flat video, nothing to read
+
+
+@dataclass(frozen=True)
+class InferenceOptions:
+    """How a frozen :class:`TinyGeometryNet` runs its ``__call__`` (set with ``configure_inference``).
+
+    precision: the network trunk's arithmetic: ``"ambient"`` follows the caller's autocast (bf16 inside a
+        ``bf16-mixed`` trainer, fp32 elsewhere), ``"fp32"`` or ``"bf16"`` force it. The pose and depth heads,
+        the refinement and the consistency check are fp32 in every case.
+    channels_last: the convolutions read and write NHWC (faster on tensor cores).
+    compile_net / compile_refine: ``torch.compile`` the network's forward / the pose refinement's
+        Gauss-Newton stage (``rlwg.evaluators.refine.align_pair``).
+    """
+
+    precision: str = "ambient"
+    channels_last: bool = False
+    compile_net: bool = False
+    compile_refine: bool = False
+
+    def __post_init__(self):
+        if self.precision not in ("ambient", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'ambient', 'fp32' or 'bf16', got {self.precision!r}")
+        for name in ("channels_last", "compile_net", "compile_refine"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
 
 
 def rotation_6d_to_matrix(d6: Tensor) -> Tensor:
@@ -166,6 +193,19 @@ class TinyGeometryNet(nn.Module):
         self.depth_head = DepthDecoder(cfg.widths, cfg.dim)
         self.register_buffer("K_net", default_intrinsics(cfg.image_size, cfg.image_size, cfg.hfov_deg))
         self.initialize_weights()
+        self.inference = InferenceOptions()
+        self._compiled_net = self._compiled_align = None
+
+    def configure_inference(self, options: InferenceOptions | None = None, **fields) -> TinyGeometryNet:
+        """How the frozen evaluator runs (``__call__``): see :class:`InferenceOptions`; what it computes
+        is unchanged up to the precision chosen. Returns ``self``."""
+        opts = replace(options or InferenceOptions(), **fields)
+        if opts.channels_last != self.inference.channels_last:
+            self.to(memory_format=torch.channels_last if opts.channels_last else torch.contiguous_format)
+        self._compiled_net = torch.compile(self.forward, dynamic=False) if opts.compile_net else None
+        self._compiled_align = torch.compile(align_pair, dynamic=False) if opts.compile_refine else None
+        self.inference = opts
+        return self
 
     def initialize_weights(self) -> None:
         # Zero pose output: every frame starts at the identity pose, the right prior at frame 0 and
@@ -183,6 +223,8 @@ class TinyGeometryNet(nn.Module):
         ``valid_logit``, each ``(B, T, S, S)``."""
         B, T, _, S, _ = video.shape
         x = (video.flatten(0, 1) - 0.5) / 0.25  # (BT, 3, S, S)
+        if self.inference.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)  # NHWC, the layout the weights were given
         skips, tokens = self.encoder(x)  # tokens (BT, n, D)
         D = tokens.shape[-1]
         tokens = tokens.view(B, T, -1, D)  # (B, T, n, D)
@@ -220,16 +262,25 @@ class TinyGeometryNet(nn.Module):
         frames = video.to(self.K_net.device, torch.float32).clamp(0, 1)
         if frames.shape[-2:] != (S, S):
             frames = F.interpolate(frames.flatten(0, 1), size=(S, S), mode="area").view(B, T, 3, S, S)
-        R, t, log_depth, valid_logit = self.forward(frames)
+        opts = self.inference
+        if opts.precision == "ambient":
+            precision = contextlib.nullcontext()  # the caller's autocast, if any
+        else:
+            precision = torch.autocast(frames.device.type, torch.bfloat16, enabled=opts.precision == "bf16")
+        with record_function("tiny_geometry.net"), precision:
+            R, t, log_depth, valid_logit = (self._compiled_net or self.forward)(frames)
         depth = torch.where(valid_logit > 0, log_depth.exp(), torch.full_like(log_depth, float("inf")))
         with torch.autocast(frames.device.type, enabled=False):  # geometry in fp32 even under AMP
             if self.config.refine_iters:
                 R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
-                R_rel, t_rel, depth = refine_clip(
-                    frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters
-                )
+                with record_function("tiny_geometry.refine"):
+                    R_rel, t_rel, depth = refine_clip(
+                        frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters,
+                        self._compiled_align or align_pair,
+                    )  # fmt: skip
                 R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
-            ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
+            with record_function("tiny_geometry.consistency"):
+                ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
         K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
         valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
         return GeometryEstimate(R=R, t=t, depth=depth, K=K.clone(), metric_scale=None, valid=valid)

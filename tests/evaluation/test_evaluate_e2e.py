@@ -249,3 +249,21 @@ def test_the_report_says_how_many_sequences_were_evaluated(cli, tmp_path):
     report = (out / "report.md").read_text()
     assert "2 sequences x 2 rollouts (asked 50 per regime; seen had fewer" in report
     assert "50 sequences" not in report
+
+
+def test_sde_window_reaches_the_sampler_and_is_a_frozen_setting(cli, full_run, tmp_path):
+    """``--sde-steps k``: only the first k of the sampler's steps draw noise. k = --steps is the default
+    run exactly; k = 1 changes the model's rollouts and nothing else; a run cannot resume across k."""
+    _, records = _outputs(full_run)
+    key = lambda r: (r["checkpoint"], r["regime"], r["index"], r["rollout"])  # noqa: E731
+    cli(tmp_path / "every", "--sde-steps", "3")
+    assert _outputs(tmp_path / "every")[1] == records
+    cli(tmp_path / "first", "--sde-steps", "1")
+    first = {key(r): r for r in _outputs(tmp_path / "first")[1]}
+    for r in records:
+        moved = first[key(r)]["psnr"] != r["psnr"]
+        assert moved == (r["checkpoint"] == "tiny"), key(r)
+    with pytest.raises(SystemExit, match="sde_steps"):
+        cli(tmp_path / "first", "--resume")
+    with pytest.raises(SystemExit, match="--sde-steps: at most --steps"):
+        cli(tmp_path / "bad", "--sde-steps", "4")
