@@ -22,7 +22,7 @@ TORCH_LIBRARY(rlwg, m) {
   // memory); all give the same counts, the CPU ignores it.
   m.def(
       "dtri_counts(Tensor depth_src, Tensor depth_tgt, Tensor R, Tensor t, Tensor K_src, Tensor K_tgt, "
-      "float gamma, float min_depth, str sampling, str cuda_kernel=\"flat\") -> (Tensor inliers, Tensor valid)");
+      "float gamma, float min_depth, str sampling, str cuda_kernel=\"tiled_gather\") -> (Tensor inliers, Tensor valid)");
   // Geodesic angle of R1 @ R2^T: (P, 3, 3) twice -> (P,), fp32 (fp64 for fp64 inputs).
   m.def("so3_geodesic(Tensor R1, Tensor R2) -> Tensor");
   // Per-row Gaussian log-density over all non-batch dims, x and mean (B, ...), std (B,) in the

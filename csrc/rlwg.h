@@ -117,9 +117,14 @@ RLWG_HD int dtri_pixel(T d, int i, int j, const T* p, int H, int W, T gamma, T m
 }
 
 // Geodesic angle of A @ B^T for row-major 3x3 A, B: atan2(|axis part|, trace part), accurate near
-// 0 and pi where acos((tr - 1) / 2) is not.
+// 0 and pi where acos((tr - 1) / 2) is not. NaN when any entry of A or B is NaN or inf (no rotation
+// has an angle then; inf alone can give a finite atan2), decided here in registers so that callers
+// need no separate pass over the inputs.
 template <typename T>
 RLWG_HD T so3_angle(const T* a, const T* b) {
+  T poison = T(0);  // x - x is 0 for a finite x and NaN for NaN and +-inf (IEEE, no fast math)
+#pragma unroll
+  for (int i = 0; i < 9; ++i) poison += (a[i] - a[i]) + (b[i] - b[i]);
   // M_rc = sum_k a[r][k] * b[c][k]
   auto m = [&](int r, int c) { return a[3 * r] * b[3 * c] + a[3 * r + 1] * b[3 * c + 1] + a[3 * r + 2] * b[3 * c + 2]; };
   const T wx = m(2, 1) - m(1, 2);
@@ -127,7 +132,7 @@ RLWG_HD T so3_angle(const T* a, const T* b) {
   const T wz = m(1, 0) - m(0, 1);
   const T s = rsqrt_(wx * wx + wy * wy + wz * wz) * T(0.5);  // sin(theta)
   const T c = (m(0, 0) + m(1, 1) + m(2, 2) - T(1)) * T(0.5);  // cos(theta)
-  return ratan2(s, c);
+  return ratan2(s, c) + poison;
 }
 
 }  // namespace rlwg

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One GPU call: how the shipped SFT model reads under three samplers, and the speed of the evaluator and loop.
 #   1. python -m rlwg.evaluate of sft_default (with copy-x0 and the oracle) on seen and counterfactual,
-#      EVAL_SEQ sequences x 4 rollouts, 10 steps, seed 0, under three samplers side by side on the card:
+#      EVAL_SEQ sequences x 4 rollouts, 10 steps, seed 0, under three samplers one after the other (three
+#      evaluations side by side on the host's 16 cores wrote no record in 100 s each; alone they take 26-39 s):
 #      every step an SDE step (eta 1, what GRPO samples today), SDE on the first 3 steps only, the ODE;
 #   2. benchmarks/evaluator_speed.py: TinyGeometryNet.__call__ on 128 videos per inference option;
 #   3. benchmarks/grpo_throughput.py at the grounding size (today, fast, fast_eval) and at 512 rollouts per
@@ -18,29 +19,29 @@ python3 -c "import jsonargparse, omegaconf" || { echo "[speed_eval] .whl must ho
 T0=$(date +%s)
 elapsed() { echo $(( $(date +%s) - T0 )); }
 EVAL_SEQ=${EVAL_SEQ:-48}
-EVAL_S=${EVAL_S:-100}
+EVAL_S=${EVAL_S:-60}               # each of the three evaluations
 SPEED_S=${SPEED_S:-140}
 TP_S=${TP_S:-190}
-TP512_S=${TP512_S:-100}
+TP512_S=${TP512_S:-200}            # the compiled evaluator's first call at 512 clips took over 100 s
 L=/tmp/speed_eval_logs
 mkdir -p $L
 { nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>/dev/null; python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)"; } > $L/machine.txt
 
-# 1. three samplers side by side (a model of 5 M parameters leaves the card mostly idle)
+# 1. three samplers, one after the other (fresh output folders: evaluate refuses to overwrite a run)
 ev() {  # name extra-args...
   local name=$1; shift
-  local t=$(date +%s)
+  local t=$(date +%s) out=/tmp/eval_$name.$$
+  rm -rf $out
   timeout $EVAL_S python3 -m rlwg.evaluate "$@" --regimes seen counterfactual --num-sequences $EVAL_SEQ \
-    --rollouts 4 --steps 10 --batch-size 16 --seed 0 --device cuda --out /tmp/eval_$name --no-figures \
+    --rollouts 4 --steps 10 --batch-size 16 --seed 0 --device cuda --out $out --no-figures \
     --num-exhibits 0 --no-progress > $L/eval_$name.log 2>&1
   echo "[speed_eval] evaluate $name rc $? in $(( $(date +%s) - t )) s"
-  (cd /tmp && tar czf $OUT/eval_$name.tgz eval_$name)
+  cat $out/table1.md 2>/dev/null
+  (cd /tmp && tar czf $OUT/eval_$name.tgz $(basename $out))
 }
-ev sde --checkpoints sft_default=sft_default copy-x0 oracle --eta 1 &
-ev win3 --checkpoints sft_default=sft_default --eta 1 --sde-steps 3 &
-ev ode --checkpoints sft_default=sft_default --eta 0 &
-wait
-for n in sde win3 ode; do echo "== $n"; cat /tmp/eval_$n/table1.md 2>/dev/null; done
+ev ode --checkpoints sft_default=sft_default copy-x0 oracle --eta 0
+ev win3 --checkpoints sft_default=sft_default --eta 1 --sde-steps 3
+ev sde --checkpoints sft_default=sft_default --eta 1
 
 # 2. the evaluator's inference options, alone on the card
 timeout $SPEED_S python3 benchmarks/evaluator_speed.py --device cuda --videos 128 --repeats 3 --warmup 2 \

@@ -12,7 +12,7 @@ def _acc(dtype: torch.dtype) -> torch.dtype:
 
 @torch.library.register_fake("rlwg::dtri_counts")
 def _dtri_counts_fake(
-    depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling, cuda_kernel="flat"
+    depth_src, depth_tgt, R, t, K_src, K_tgt, gamma, min_depth, sampling, cuda_kernel="tiled_gather"
 ):
     N = depth_src.shape[0]
     return depth_src.new_empty((N,), dtype=torch.int64), depth_src.new_empty((N,), dtype=torch.int64)

@@ -59,14 +59,15 @@ def dtri_counts(
     gamma: float = reference.DTRI_DEFAULTS["gamma"],
     min_depth: float = reference.DTRI_DEFAULTS["min_depth"],
     sampling: str = reference.DTRI_DEFAULTS["sampling"],
-    cuda_kernel: str = "flat",
+    cuda_kernel: str = "tiled_gather",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """DTRI inlier and valid counts, ``(N, H, W)`` depth pairs -> two ``(N,)`` int64 tensors.
 
     See ``rlwg.ops.reference.dtri_counts`` for the definition (docs/conventions.md, DTRI). ``cuda_kernel``
     picks the GPU kernel: ``"flat"`` (one pixel per thread), ``"tiled"`` (32 x 32 source tiles, four
     pixels per thread, each tile's target footprint staged in shared memory) or ``"tiled_gather"``
-    (the same tiles gathering from global memory); all give the same counts, other devices ignore it.
+    (the same tiles gathering from global memory; the default, the fastest measured:
+    benchmarks/results/kernels.md); all give the same counts, other devices ignore it.
     """
     reference.check_tensors("dtri_counts", depth_src=depth_src)
     if cuda_kernel not in DTRI_CUDA_KERNELS:
@@ -88,15 +89,14 @@ def so3_geodesic(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     reference.check_tensors("so3_geodesic", R1=R1)
     if not _compiled("so3_geodesic", R1.device):
         angle = reference.so3_geodesic(R1, R2)  # (...)
-    else:
-        reference.check_so3_inputs(R1, R2)
-        batch = torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
-        dtype = torch.promote_types(R1.dtype, R2.dtype)
-        A = R1.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
-        B = R2.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
-        angle = torch.ops.rlwg.so3_geodesic(A, B).reshape(batch)  # (...)
-    finite = torch.isfinite(R1).flatten(-2).all(-1) & torch.isfinite(R2).flatten(-2).all(-1)  # (...)
-    return torch.where(finite, angle, float("nan"))  # (...)
+        finite = torch.isfinite(R1).flatten(-2).all(-1) & torch.isfinite(R2).flatten(-2).all(-1)  # (...)
+        return torch.where(finite, angle, float("nan"))  # (...)
+    reference.check_so3_inputs(R1, R2)
+    batch = torch.broadcast_shapes(R1.shape[:-2], R2.shape[:-2])
+    dtype = torch.promote_types(R1.dtype, R2.dtype)
+    A = R1.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+    B = R2.to(dtype).expand(*batch, 3, 3).reshape(-1, 3, 3)  # (P, 3, 3)
+    return torch.ops.rlwg.so3_geodesic(A, B).reshape(batch)  # (...), NaN where an input is not finite
 
 
 def gaussian_logprob(x: torch.Tensor, mean: torch.Tensor, std, *, reduction: str = "mean") -> torch.Tensor:

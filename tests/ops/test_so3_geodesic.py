@@ -6,6 +6,10 @@ import pytest
 import torch
 from _ops_helpers import needs_ext, random_rotations, rodrigues
 
+import rlwg.ops as ops
+
+HAS_EXT_OPS = ops.ops.EXTENSION.source is not None
+
 
 def angle64(R1, R2):
     """float64 oracle: project R1 R2^T onto SO(3) (SVD; the float32-rounded inputs are orthogonal only
@@ -154,3 +158,22 @@ def test_opcheck_and_compile(poison):
     loss(a2, b2).backward()
     torch.testing.assert_close(a.grad, a2.grad)
     torch.testing.assert_close(b.grad, b2.grad)
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("-inf"), float("nan")])
+def test_a_non_finite_entry_anywhere_gives_nan_for_that_pair_only(bad):
+    """Every one of the 18 entries of a pair, poisoned in turn: that pair's angle is NaN (an inf can
+    otherwise leave a finite atan2), every other pair's equals the clean float64 angle. Checked on the
+    public op and, where the extension is loaded, on its raw kernel (which decides this in registers)."""
+    gen = torch.Generator().manual_seed(5)
+    R1, R2 = random_rotations(18, gen).float(), random_rotations(18, gen).float()
+    A, B = R1.clone(), R2.clone()
+    for i in range(18):
+        (A if i < 9 else B)[i].view(-1)[i % 9] = bad
+    ref = angle64(R1, R2)
+    fns = [ops.so3_geodesic] + ([torch.ops.rlwg.so3_geodesic] if HAS_EXT_OPS else [])
+    for fn in fns:
+        got = fn(A, B)
+        assert got.isnan().all(), (fn, got)
+        clean = fn(torch.cat([A, R1]), torch.cat([B, R2]))[18:]
+        assert torch.allclose(clean.double(), ref, atol=2e-6), fn
