@@ -238,11 +238,11 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
         "iterations": rows,
         "cli_args": cli_args(size, path, device, warmup + iters, workers),
     }
-    dev = module.device
+    # Lightning hands the module back on the CPU after fit: the device is the one the run was asked for
+    dev = torch.device("cuda", 0) if device != "cpu" else torch.device("cpu")
     if dev.type == "cuda":
         result["peak_mem_gb"] = torch.cuda.max_memory_allocated(dev) / 2**30
-    else:
-        result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    result["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     batch = next(iter(cli.datamodule.train_dataloader()))
     T = batch["actions"].shape[1] + 1
     try:  # FLOPs do not depend on compilation: count them on the eager code
