@@ -27,8 +27,14 @@ def main() -> None:
     p.add_argument("--budget-s", type=float, default=60.0)
     p.add_argument("--device", default="cuda")
     p.add_argument("--count", action="store_true", help="print the contiguous cached prefix and exit")
+    p.add_argument(
+        "--speed-scale", type=float, nargs=2, default=(1.0, 1.0), metavar=("LO", "HI"),
+        help="RenderOptions.speed_scale of the clips (the SFT run must pass the same: it is in the cache key)",
+    )  # fmt: skip
     a = p.parse_args()
-    ds = SyntheticSequenceDataset(a.regime, a.split, a.max_clips, cache_dir=a.cache_dir, device=a.device)
+    ds = SyntheticSequenceDataset(
+        a.regime, a.split, a.max_clips, cache_dir=a.cache_dir, device=a.device, speed_scale=tuple(a.speed_scale)
+    )
     if a.count:
         n = 0
         while n < a.max_clips and (ds.cache / f"{n:07d}.pt").exists():

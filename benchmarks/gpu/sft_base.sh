@@ -37,6 +37,8 @@ EVAL_SEQ=${EVAL_SEQ:-48}
 EVAL_DEVICE=${EVAL_DEVICE:-cuda}
 VARIANTS=${VARIANTS:-"B:sft_default:3e-4:0 R:sft_default:3e-4:1"}
 CACHE=${CACHE:-/tmp/cache}
+SPEED_SCALE=${SPEED_SCALE:-"1.0 1.0"}  # RenderOptions.speed_scale of every training clip (lo hi)
+read -r SS_LO SS_HI <<< "$SPEED_SCALE"
 mkdir -p $OUT/logs
 elapsed() { echo $(( $(date +%s) - T0 )); }
 { nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null; python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)"; } > $OUT/logs/machine.txt
@@ -46,7 +48,7 @@ P=$(( CPU_RENDERERS + GPU_RENDERERS ))
 R=()
 for (( j = GPU_RENDERERS; j < P; j++ )); do
   OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P \
-    --budget-s $RENDER_S --device cpu >> $OUT/logs/render.log 2>&1 &
+    --budget-s $RENDER_S --device cpu --speed-scale $SS_LO $SS_HI >> $OUT/logs/render.log 2>&1 &
   R+=($!)
 done
 if [ "$THROUGHPUT" = 1 ]; then
@@ -57,13 +59,13 @@ fi
 left=$(( RENDER_S - $(elapsed) - 15 ))  # a GPU renderer's start and last clip take about 15 s
 for (( j = 0; j < GPU_RENDERERS; j++ )); do
   [ $left -gt 5 ] || break
-  python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $left --device $RDEV \
+  python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $left --device $RDEV --speed-scale $SS_LO $SS_HI \
     >> $OUT/logs/render.log 2>&1 &
   R+=($!)
 done
 wait "${R[@]}"
 # every worker renders indices j, j + P, ...: a GPU worker that started late leaves holes; train on the prefix
-N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count)
+N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count --speed-scale $SS_LO $SS_HI)
 echo "[sft_base] $N contiguous clips cached after $(elapsed) s" | tee -a $OUT/logs/render.log
 
 # 2. the SFT variants side by side, for what the slot leaves after the renders, the runs' start (about 25 s),
@@ -83,6 +85,7 @@ sft() {  # name init lr rays
     --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
     --data.init_args.num_train $N --data.init_args.batch_size $BATCH \
     --data.init_args.num_workers $SFT_WORKERS --data.init_args.cache_dir $CACHE \
+    --data.init_args.speed_scale "[$SS_LO, $SS_HI]" \
     --model.init_args.world_model $init --model.init_args.world_model_kwargs "$grow" --model.init_args.sigma_data 0.5 \
     --model.init_args.lr $lr --model.init_args.warmup_steps 100 --model.init_args.val_num_rollouts 8 \
     --model.init_args.lr_schedule cosine --model.init_args.schedule_seconds $SCHED_S \

@@ -89,3 +89,35 @@ def test_cache_folders_keep_their_names(tmp_path):
         "seen", "val", 1, height=16, width=16, cache_dir=tmp_path, context_only=True
     )
     assert ds.cache.name == f"seen_val_{hashlib.sha1(context.encode()).hexdigest()[:12]}"
+
+
+def test_speed_scale_scales_translation_alone_and_leaves_the_default_clips_unchanged(tmp_path):
+    """(1, 1) films exactly the clips of no option (the cache key is unchanged too); (2, 2) doubles every
+    translation of the same clip and leaves its rotations; a range draws one factor per clip inside it."""
+    small = dict(height=8, width=8, num_frames=7)
+    plain = sample_sequence("seen", "train", 3, **small)
+    same = sample_sequence("seen", "train", 3, speed_scale=(1.0, 1.0), **small)
+    for key in ("frames", "R", "t", "actions"):
+        assert torch.equal(plain[key], same[key]), key
+    double = sample_sequence("seen", "train", 3, speed_scale=[2.0, 2.0], **small)  # a config's list
+    torch.testing.assert_close(double["R"], plain["R"], rtol=0, atol=1e-6)
+    # the ground path (x, z) doubles; the bob (y) is body motion, not speed, so it stays
+    torch.testing.assert_close(double["t"][:, [0, 2]], 2 * plain["t"][:, [0, 2]], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(double["t"][:, 1], plain["t"][:, 1], rtol=0, atol=1e-6)
+    factors = []
+    for i in range(12):
+        a = sample_sequence("seen", "train", i, num_frames=3, height=8, width=8)
+        b = sample_sequence("seen", "train", i, num_frames=3, height=8, width=8, speed_scale=(0.25, 2.0))
+        factors.append(float(b["t"][-1, 2] / a["t"][-1, 2]))
+    assert all(0.25 - 1e-4 <= f <= 2.0 + 1e-4 for f in factors) and max(factors) - min(factors) > 0.5
+    key_default = SyntheticSequenceDataset("seen", "val", 1, cache_dir=tmp_path, speed_scale=(1, 1)).cache
+    assert key_default == SyntheticSequenceDataset("seen", "val", 1, cache_dir=tmp_path).cache
+    scaled = SyntheticSequenceDataset("seen", "val", 1, cache_dir=tmp_path, speed_scale=(0.5, 2.0)).cache
+    assert scaled != key_default and '"speed_scale": [0.5, 2.0]' in (scaled / "options.json").read_text()
+    assert SyntheticDataModule(speed_scale=(0.5, 2.0)).dataset("seen", "val").options.speed_scale == (0.5, 2.0)
+
+
+@pytest.mark.parametrize("bad", [(2.0, 1.0), (-0.5, 1.0), (1.0,), (0.0, math.inf), "fast"])
+def test_a_bad_speed_scale_is_named(bad):
+    with pytest.raises(ValueError, match="speed_scale must be two finite numbers 0 <= lo <= hi"):
+        RenderOptions(speed_scale=bad)

@@ -48,6 +48,8 @@ class SyntheticSequenceDataset(Dataset):
         self.cache = None
         if cache_dir is not None:
             pixels = {**asdict(self.options), "counterfactual": counterfactual}
+            if not self.options.scales_speed:  # in the key only when set, so existing caches keep their names
+                del pixels["speed_scale"]
             if context_only:  # part of the cache key only when set, so existing caches keep their names
                 pixels["context_only"] = True
             key = json.dumps({"regime": regime, "split": split, **pixels}, sort_keys=True)
@@ -122,8 +124,9 @@ class PreloadedSequences(Dataset):
 class SyntheticDataModule(DataModuleLoaders, L.LightningDataModule):
     """Train / val loaders of ``regime`` and test loaders of every evaluation regime.
 
-    ``height``, ``width``, ``num_frames``, ``fps``, ``hfov_deg``, ``ssaa``: the fields of the
-    :class:`RenderOptions` (``render_options``) every sequence is filmed with.
+    ``height``, ``width``, ``num_frames``, ``fps``, ``hfov_deg``, ``ssaa``, ``speed_scale``: the fields of
+    the :class:`RenderOptions` (``render_options``) every sequence is filmed with (``speed_scale`` applies to
+    every split: a training augmentation belongs on the module that trains, the evaluation builds its own).
 
     ``train`` and ``val`` draw from disjoint scene seeds of ``regime``; the test loaders (``eval`` split,
     ``num_eval`` each, in the order of ``eval_regimes``) are disjoint from both. ``render_device="cuda"``
@@ -146,6 +149,7 @@ class SyntheticDataModule(DataModuleLoaders, L.LightningDataModule):
         fps: float = RenderOptions.fps,
         hfov_deg: float = RenderOptions.hfov_deg,
         ssaa: int = RenderOptions.ssaa,
+        speed_scale: tuple[float, float] = RenderOptions.speed_scale,
         batch_size: int = 8,
         num_workers: int = 0,
         cache_dir: str | None = None,
@@ -163,7 +167,7 @@ class SyntheticDataModule(DataModuleLoaders, L.LightningDataModule):
             raise ValueError(
                 "render_device='cuda' needs num_workers=0 (CUDA cannot be used in forked workers)"
             )
-        self.render_options = RenderOptions(height, width, num_frames, fps, hfov_deg, ssaa)
+        self.render_options = RenderOptions(height, width, num_frames, fps, hfov_deg, ssaa, speed_scale)
         self.save_hyperparameters()
         self.regime, self.eval_regimes = regime, tuple(eval_regimes)
         self.batch_size, self.num_workers, self.shuffle_seed = batch_size, num_workers, shuffle_seed

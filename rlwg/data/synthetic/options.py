@@ -1,4 +1,5 @@
-"""How the synthetic world is filmed: frame size, clip length and frame rate, field of view, supersampling."""
+"""How the synthetic world is filmed: frame size, clip length and frame rate, field of view, supersampling,
+and how fast the camera moves relative to its motion style."""
 
 from __future__ import annotations
 
@@ -14,7 +15,10 @@ from rlwg.geometry import default_intrinsics
 class RenderOptions:
     """The camera and clip of every synthetic sequence: ``height x width`` frames, ``num_frames`` of them
     at ``fps``, a pinhole camera of horizontal field of view ``hfov_deg`` (``intrinsics()``), each pixel
-    the mean of ``ssaa x ssaa`` rays.
+    the mean of ``ssaa x ssaa`` rays. ``speed_scale (lo, hi)``: every clip's forward speed is its motion
+    style's times a factor drawn uniformly from ``[lo, hi]`` per clip (from the clip's seed), its turns
+    unchanged, so translation varies independently of rotation; ``(1, 1)``, the default, films each style
+    as it is (and draws nothing: every clip is the same as without the option).
 
     Every bad value raises one ``ValueError`` naming each bad option. The datasets, data modules and
     clip renderers of ``rlwg.data.synthetic`` take their flat keyword arguments through :meth:`of`.
@@ -26,8 +30,10 @@ class RenderOptions:
     fps: float = 4.0
     hfov_deg: float = 70.0
     ssaa: int = 1
+    speed_scale: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "speed_scale", _pair(self.speed_scale))
         bad = [
             f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
             for name, low in (("height", 1), ("width", 1), ("num_frames", 2), ("ssaa", 1))
@@ -37,8 +43,18 @@ class RenderOptions:
             bad.append(f"fps must be a finite number > 0, got {self.fps!r}")
         if not _is_number(self.hfov_deg) or not 0 < self.hfov_deg < 180:
             bad.append(f"hfov_deg must be a number > 0 and < 180, got {self.hfov_deg!r}")
+        lo_hi = self.speed_scale
+        if not (
+            isinstance(lo_hi, tuple) and len(lo_hi) == 2 and all(_is_number(v) and math.isfinite(v) for v in lo_hi)
+        ) or not 0 <= lo_hi[0] <= lo_hi[1]:
+            bad.append(f"speed_scale must be two finite numbers 0 <= lo <= hi, got {self.speed_scale!r}")
         if bad:
             raise ValueError("RenderOptions: " + "; ".join(bad))
+
+    @property
+    def scales_speed(self) -> bool:
+        """Whether ``speed_scale`` changes any clip (anything but ``(1, 1)``)."""
+        return tuple(self.speed_scale) != (1.0, 1.0)
 
     @classmethod
     def of(cls, base: RenderOptions | None = None, **changes) -> RenderOptions:
@@ -54,6 +70,11 @@ class RenderOptions:
     def intrinsics(self) -> torch.Tensor:
         """``(3, 3)`` intrinsics of the camera (``rlwg.geometry.default_intrinsics``)."""
         return default_intrinsics(self.height, self.width, self.hfov_deg)
+
+
+def _pair(value):
+    """A list or tuple of two (as a config gives it) as a tuple; anything else unchanged, for the check."""
+    return tuple(value) if isinstance(value, (list, tuple)) else value
 
 
 def _is_int(value) -> bool:

@@ -89,7 +89,9 @@ def build_sequence(
     seed = scene_seed(regime, split, index)
     cf = counterfactual if counterfactual is not None else spec.counterfactual
     transform = None if cf is None else counterfactual_transform(cf)
-    traj = sample_trajectory(MOTION_STYLES[spec.motion], seed, options.num_frames, options.fps)
+    traj = sample_trajectory(
+        MOTION_STYLES[spec.motion], seed, options.num_frames, options.fps, speed_scale=options.speed_scale
+    )
     actions = traj.actions if transform is None else transform(traj.actions)
     R, t = actions_to_poses(torch.cat([torch.zeros(1, 6), actions]))  # (T, 3, 3), (T, 3)
     # Keep the scene clear of the path and of its mirror, so every counterfactual of it is collision-free.

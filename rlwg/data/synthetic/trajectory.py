@@ -70,8 +70,11 @@ def sample_trajectory(
     num_frames: int = RenderOptions.num_frames,
     fps: float = RenderOptions.fps,
     substeps: int = 16,
+    speed_scale: tuple[float, float] = (1.0, 1.0),
 ) -> Trajectory:
-    """Draw a trajectory of ``num_frames`` frames at ``fps`` from ``style`` and ``seed``."""
+    """Draw a trajectory of ``num_frames`` frames at ``fps`` from ``style`` and ``seed``; its speed times a
+    factor drawn from ``speed_scale`` (``RenderOptions.speed_scale``; from a stream of its own, so every
+    other draw is the same at any ``speed_scale``)."""
     if isinstance(style, str):
         if style not in MOTION_STYLES:
             raise ValueError(f"unknown motion style {style!r}; choose one of {tuple(MOTION_STYLES)}")
@@ -85,6 +88,8 @@ def sample_trajectory(
     # Integrate heading and position finely between frames so turns bend the path, not just the view.
     tau = np.arange((num_frames - 1) * substeps + 1) / (fps * substeps)  # (F,) seconds
     speed = u(style.speed) * (1 + style.speed_change * np.sin(2 * math.pi * u((0.1, 0.4)) * tau + phase()))
+    if tuple(speed_scale) != (1.0, 1.0):
+        speed = speed * float(np.random.default_rng([seed, 13]).uniform(*speed_scale))
     turn_sign = -1.0 if rng.uniform() < style.p_left else 1.0
     yaw_rate = turn_sign * u(style.turn_rate) + u(style.weave) * np.sin(
         2 * math.pi * u(style.weave_freq) * tau + phase()
