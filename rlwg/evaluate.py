@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 
 from rlwg.data.regime_source import REGIMES
+from rlwg.diffusion import DEFAULT_ETA, DEFAULT_SHIFT, PAPER_NUM_STEPS
 from rlwg.evaluation.methods import COPY_X0, ORACLE, build_method
 from rlwg.evaluation.regimes import COUNTERFACTUAL_NAMES, build_sources
 from rlwg.evaluation.report import select, write_outputs
@@ -102,9 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--num-sequences", type=count(1), default=200, help="sequences per regime (the paper: 200)"
     )
     p.add_argument("--rollouts", type=count(1), default=4, help="K stochastic rollouts per sequence")
-    p.add_argument("--eta", type=float, default=1.0, help="sampler stochasticity (0 = ODE)")
-    p.add_argument("--steps", type=count(1), default=35, help="sampler steps (the paper: 35)")
-    p.add_argument("--shift", type=positive, default=3.0, help="timestep shift of the sampler's schedule")
+    p.add_argument("--eta", type=float, default=DEFAULT_ETA, help="sampler stochasticity (0 = ODE)")
+    p.add_argument("--steps", type=count(1), default=PAPER_NUM_STEPS, help="sampler steps (the paper: 35)")
+    p.add_argument(
+        "--shift", type=positive, default=DEFAULT_SHIFT, help="timestep shift of the sampler's schedule"
+    )
     p.add_argument("--cfg-scale", type=float, default=0.0, help="classifier-free guidance over the actions")
     p.add_argument("--batch-size", type=count(1), default=4, help="sequences scored per evaluator call")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

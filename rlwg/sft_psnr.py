@@ -11,8 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rlwg.diffusion.rollout import DEFAULT_SHIFT
-from rlwg.diffusion.schedule import CPU_NUM_STEPS
+from rlwg.diffusion.schedule import CPU_NUM_STEPS, DEFAULT_SHIFT
 from rlwg.models import load_world_model
 from rlwg.text_tables import markdown_table, print_table
 from rlwg.training.sft import evaluate_regimes

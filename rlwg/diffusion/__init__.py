@@ -1,8 +1,17 @@
 """Rectified-flow sampling of the world model with per-step Gaussian log-probs (paper 3.3)."""
 
 from rlwg.diffusion.rollout import Trajectory, concat_trajectories, predict, recompute_transition, rollout
-from rlwg.diffusion.schedule import CPU_NUM_STEPS, PAPER_NUM_STEPS, add_noise, timesteps, velocity_target
+from rlwg.diffusion.schedule import (
+    CPU_NUM_STEPS,
+    DEFAULT_SHIFT,
+    PAPER_NUM_STEPS,
+    add_noise,
+    timesteps,
+    velocity_target,
+)
 from rlwg.diffusion.sde import (
+    DEFAULT_ETA,
+    DEFAULT_NOISE_FORM,
     NOISE_FORMS,
     StepOutput,
     ode_step,
@@ -14,6 +23,9 @@ from rlwg.diffusion.sde import (
 
 __all__ = [
     "CPU_NUM_STEPS",
+    "DEFAULT_ETA",
+    "DEFAULT_NOISE_FORM",
+    "DEFAULT_SHIFT",
     "NOISE_FORMS",
     "PAPER_NUM_STEPS",
     "StepOutput",

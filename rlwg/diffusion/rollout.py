@@ -18,13 +18,12 @@ from dataclasses import dataclass
 
 import torch
 
-from rlwg.diffusion.schedule import PAPER_NUM_STEPS, timesteps
-from rlwg.diffusion.sde import ode_step, sde_step, sde_transition
+from rlwg.diffusion.schedule import DEFAULT_SHIFT, PAPER_NUM_STEPS, timesteps
+from rlwg.diffusion.sde import DEFAULT_ETA, DEFAULT_NOISE_FORM, ode_step, sde_step, sde_transition
 from rlwg.seeds import rollout_seed
 
 CONTEXT_T = 0.0  # flow time of the clean context frame (EDM's sigma_cond ~ 0)
 NUM_CONTEXT_FRAMES = 1  # x_0 is one latent frame for the pixel and the causal video autoencoders
-DEFAULT_SHIFT = 3.0
 
 
 @dataclass
@@ -93,8 +92,8 @@ def rollout(
     *,
     num_steps: int = PAPER_NUM_STEPS,
     shift: float = DEFAULT_SHIFT,
-    eta: float = 0.0,
-    noise_form: str = "flow_grpo",
+    eta: float = DEFAULT_ETA,
+    noise_form: str = DEFAULT_NOISE_FORM,
     cfg_scale: float = 0.0,
     same_noise: bool = True,
     seed: int | Sequence[int] | None = None,

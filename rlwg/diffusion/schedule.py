@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import torch
 
-PAPER_NUM_STEPS = 35  # the paper's diffusion timesteps (appendix table)
+PAPER_NUM_STEPS = 35  # the paper's diffusion timesteps (appendix table): the sampler's default
 CPU_NUM_STEPS = 10  # the CPU default: a GRPO iteration stays cheap on 2 cores
+DEFAULT_SHIFT = 3.0  # the sampler's default timestep shift (shift_time)
 
 
 def shift_time(t: torch.Tensor, shift: float) -> torch.Tensor:
@@ -17,7 +18,7 @@ def shift_time(t: torch.Tensor, shift: float) -> torch.Tensor:
     return shift * t / (1.0 + (shift - 1.0) * t)
 
 
-def timesteps(num_steps: int, shift: float = 1.0, *, device=None, dtype=torch.float32) -> torch.Tensor:
+def timesteps(num_steps: int, shift: float = DEFAULT_SHIFT, *, device=None, dtype=torch.float32) -> torch.Tensor:
     """``(num_steps + 1,)`` flow times from 1 down to 0 (both ends included)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")

@@ -19,6 +19,8 @@ import torch
 from rlwg.ops import gaussian_logprob
 
 NOISE_FORMS = ("flow_grpo", "constant")
+DEFAULT_NOISE_FORM = "flow_grpo"
+DEFAULT_ETA = 1.0  # the sampler's default stochasticity (Flow-GRPO's); eta = 0 is the ODE
 
 
 class StepOutput(NamedTuple):
@@ -70,7 +72,7 @@ def _hold_context(new: torch.Tensor, x_t: torch.Tensor, num_context_frames: int)
 
 
 def sde_sigma(
-    t: torch.Tensor, t_next: torch.Tensor, eta: float, noise_form: str = "flow_grpo"
+    t: torch.Tensor, t_next: torch.Tensor, eta: float, noise_form: str = DEFAULT_NOISE_FORM
 ) -> torch.Tensor:
     """Diffusion coefficient ``sigma_t`` of the reverse SDE, ``(N,)``.
 
@@ -95,7 +97,7 @@ def sde_transition(
     t_next,
     *,
     eta: float,
-    noise_form: str = "flow_grpo",
+    noise_form: str = DEFAULT_NOISE_FORM,
     num_context_frames: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean ``(N, C, T', h, w)`` and std ``(N,)`` of the Euler-Maruyama step of the reverse SDE.
@@ -151,7 +153,7 @@ def sde_step(
     t_next,
     *,
     eta: float,
-    noise_form: str = "flow_grpo",
+    noise_form: str = DEFAULT_NOISE_FORM,
     noise: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
     num_context_frames: int = 1,

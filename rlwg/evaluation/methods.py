@@ -19,6 +19,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import nn
 
+from rlwg.diffusion import DEFAULT_ETA, DEFAULT_SHIFT, PAPER_NUM_STEPS
+
 COPY_X0 = "copy-x0"
 ORACLE = "oracle"
 PSEUDO_METHODS = (COPY_X0, ORACLE)
@@ -73,9 +75,9 @@ class ModelMethod:
         model: nn.Module,
         autoencoder: nn.Module | None = None,
         *,
-        num_steps: int = 35,
-        eta: float = 1.0,
-        shift: float = 3.0,
+        num_steps: int = PAPER_NUM_STEPS,
+        eta: float = DEFAULT_ETA,
+        shift: float = DEFAULT_SHIFT,
         cfg_scale: float = 0.0,
         device: str | torch.device = "cpu",
     ) -> None:

@@ -1,19 +1,19 @@
 """Helpers shared by the training stages: the paper's AdamW, EMA weights, the learning-rate schedule
-(warm-up, then constant or a cosine over steps or wall-clock seconds), frozen copies, option checks."""
+(warm-up, then constant or a cosine over steps or wall-clock seconds), frozen copies. Their options are
+``rlwg.training.options.AdamWOptions`` and ``LRScheduleOptions``."""
 
 from __future__ import annotations
 
 import copy
+import inspect
 import math
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 import torch
 from torch import nn
 
-# Paper appendix, hyperparameter table (SFT and GRPO): fused AdamW, constant learning rate.
-ADAMW_DEFAULTS = {"lr": 1e-4, "weight_decay": 0.1, "betas": (0.9, 0.99), "eps": 1e-8}
-
+from rlwg.training.options import AdamWOptions, LRScheduleOptions, Options
 
 def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -> float:
     """The learning-rate factor of a linear warm-up then a cosine to ``floor``: at optimizer step ``step``
@@ -23,9 +23,6 @@ def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -
     warm = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
     cosine = 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
     return warm * (floor + (1.0 - floor) * cosine)
-
-
-LR_SCHEDULES = ("constant", "cosine")
 
 
 class WallClock:
@@ -55,58 +52,46 @@ class WallClock:
 
 
 class LRSchedule:
-    """The learning-rate factor of a training stage at optimizer step ``k``.
+    """The learning-rate factor of a training stage at optimizer step ``k`` (:class:`LRScheduleOptions`).
 
     A linear warm-up ``w(k) = min(1, (k + 1) / warmup_steps)`` (1 when ``warmup_steps <= 0``), then
     ``"constant"``: ``w(k)``; or ``"cosine"``: :func:`warmup_cosine` down to ``min_lr_ratio``, whose
-    progress is ``clock.elapsed / schedule_seconds`` when ``schedule_seconds`` is given (rank 0's clock
-    under DDP), else ``k / schedule_steps``, else ``k`` over the trainer's ``estimated_stepping_batches``.
+    progress is ``clock.elapsed / seconds`` when ``seconds`` is given (rank 0's clock under DDP), else
+    ``k / steps``, else ``k`` over the trainer's ``estimated_stepping_batches``.
     The owning module starts ``clock`` at its first training step.
     """
 
-    def __init__(
-        self,
-        kind: str = "constant",
-        warmup_steps: int = 0,
-        *,
-        schedule_seconds: float | None = None,
-        schedule_steps: int | None = None,
-        min_lr_ratio: float = 0.02,
-    ):
-        if kind not in LR_SCHEDULES:
-            raise ValueError(f"lr schedule must be one of {LR_SCHEDULES}, got {kind!r}")
-        self.kind, self.warmup_steps, self.min_lr_ratio = kind, warmup_steps, min_lr_ratio
-        self.schedule_seconds, self.schedule_steps = schedule_seconds, schedule_steps
+    def __init__(self, options: LRScheduleOptions = LRScheduleOptions()):
+        self.options = options
         self.clock = WallClock()
 
     def factor(self, step: int, horizon_steps: float | None = None, elapsed_s: float | None = None) -> float:
         """The factor on ``lr`` at optimizer step ``step``, ``elapsed_s`` seconds into the wall-clock
         schedule or ``horizon_steps`` the step horizon of the cosine."""
-        if self.kind == "constant":
-            return min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
-        if self.schedule_seconds is not None:
-            progress = elapsed_s / self.schedule_seconds
-        else:
-            progress = step / horizon_steps
-        return warmup_cosine(step, self.warmup_steps, progress, self.min_lr_ratio)
+        o = self.options
+        if o.kind == "constant":
+            return min(1.0, (step + 1) / o.warmup_steps) if o.warmup_steps > 0 else 1.0
+        progress = elapsed_s / o.seconds if o.seconds is not None else step / horizon_steps
+        return warmup_cosine(step, o.warmup_steps, progress, o.min_lr_ratio)
 
     def configure(self, optimizer: torch.optim.Optimizer, module):
         """What ``module.configure_optimizers`` returns: ``optimizer`` alone for a constant lr without
         warm-up, else with a per-step ``LambdaLR`` of :meth:`factor`."""
-        if self.kind == "constant" and self.warmup_steps <= 0:
+        o = self.options
+        if o.kind == "constant" and o.warmup_steps <= 0:
             return optimizer
         horizon = None
-        if self.kind == "cosine" and self.schedule_seconds is None:
-            horizon = self.schedule_steps or module.trainer.estimated_stepping_batches
+        if o.kind == "cosine" and o.seconds is None:
+            horizon = o.steps or module.trainer.estimated_stepping_batches
             if not math.isfinite(horizon):
                 raise ValueError(
-                    "lr_schedule='cosine' needs a horizon: the trainer's estimated_stepping_batches is "
-                    "infinite (max_steps -1 with max_time only?); set schedule_seconds (e.g. max_time "
-                    "in seconds) or schedule_steps, or give the trainer max_steps"
+                    "schedule.kind='cosine' needs a horizon: the trainer's estimated_stepping_batches is "
+                    "infinite (max_steps -1 with max_time only?); set schedule.seconds (e.g. max_time "
+                    "in seconds) or schedule.steps, or give the trainer max_steps"
                 )
 
         def scale(step: int) -> float:  # a plain function: LambdaLR's state_dict leaves it out
-            elapsed = self.elapsed_s(module._trainer) if self.schedule_seconds is not None else None
+            elapsed = self.elapsed_s(module._trainer) if o.seconds is not None else None
             return self.factor(step, horizon, elapsed)
 
         schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, scale)
@@ -120,15 +105,8 @@ class LRSchedule:
         return elapsed
 
 
-def build_adamw(
-    modules: Iterable[nn.Module],
-    *,
-    lr: float = ADAMW_DEFAULTS["lr"],
-    weight_decay: float = ADAMW_DEFAULTS["weight_decay"],
-    betas: tuple[float, float] = ADAMW_DEFAULTS["betas"],
-    eps: float = ADAMW_DEFAULTS["eps"],
-) -> torch.optim.AdamW:
-    """AdamW over the trainable parameters of ``modules``; fused when they all live on CUDA.
+def build_adamw(modules: Iterable[nn.Module], options: AdamWOptions = AdamWOptions()) -> torch.optim.AdamW:
+    """AdamW with ``options`` over the trainable parameters of ``modules``; fused when they all live on CUDA.
 
     Weight decay applies to matrices only: decaying biases and the learned null-action embedding
     would pull them toward 0 for no regularising benefit.
@@ -138,9 +116,10 @@ def build_adamw(
         raise ValueError("build_adamw: no trainable parameters in the given modules")
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
-    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    o = options
+    groups = [{"params": decay, "weight_decay": o.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     fused = all(p.is_cuda for p in params)
-    return torch.optim.AdamW(groups, lr=lr, betas=betas, eps=eps, fused=fused)
+    return torch.optim.AdamW(groups, lr=o.lr, betas=tuple(o.betas), eps=o.eps, fused=fused)
 
 
 def freeze(module):
@@ -201,49 +180,11 @@ def world_model_config(model: nn.Module) -> dict | None:
     return {"architecture": type(model).__name__, "model_kwargs": config}
 
 
-def check_number(
-    value,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-    integer: bool = False,
-    allow_none: bool = False,
-) -> str | None:
-    """What is wrong with a numeric option, as the rest of a sentence ("must be ..., got ..."), or ``None``.
-
-    ``low`` / ``high`` bound it (``*_open``: strictly); NaN, inf and booleans are always wrong.
-    """
-    if value is None:
-        return None if allow_none else "must be set, got None"
-    bounds = []
-    if low is not None:
-        bounds.append(f"{'>' if low_open else '>='} {low:g}")
-    if high is not None:
-        bounds.append(f"{'<' if high_open else '<='} {high:g}")
-    kind = "an integer" if integer else "a finite number"
-    want = f"{kind} {' and '.join(bounds)}".rstrip()
-    wrong = isinstance(value, bool) or not isinstance(value, int if integer else (int, float))
-    wrong = wrong or not math.isfinite(value)
-    wrong = wrong or (low is not None and (value < low or (low_open and value == low)))
-    wrong = wrong or (high is not None and (value > high or (high_open and value == high)))
-    return f"must be {want}, got {value!r}" if wrong else None
-
-
-def check_choice(value, choices) -> str | None:
-    """``None`` when ``value`` is one of ``choices``, else what is wrong with it."""
-    return None if value in tuple(choices) else f"must be one of {tuple(choices)}, got {value!r}"
-
-
-def raise_bad_options(owner: str, problems: dict[str, str | None]) -> None:
-    """Raise one ``ValueError`` listing every bad option of ``owner``, one line each; nothing if all are fine.
-
-    ``problems`` maps an option's name to what is wrong with it (``None``: nothing), as
-    :func:`check_number` and :func:`check_choice` return.
-    """
-    bad = [f"{name} {why}" for name, why in problems.items() if why]
-    if len(bad) == 1:
-        raise ValueError(f"{owner}: {bad[0]}")
-    if bad:
-        raise ValueError(f"{owner}: {len(bad)} bad options:\n" + "\n".join(f"  {line}" for line in bad))
+def save_hparams(module, ignore: Iterable[str], groups: Mapping[str, Options]) -> None:
+    """``module.save_hyperparameters()`` from its ``__init__`` (the caller): the constructor's arguments less
+    ``ignore``, each option group of ``groups`` as a plain dict (checkpoints and loggers hold plain values,
+    and the module takes a dict back)."""
+    frame = inspect.currentframe().f_back
+    module.save_hyperparameters(ignore=[*ignore, *groups], frame=frame)
+    plain = {name: group.as_dict() for name, group in groups.items()}
+    module.save_hyperparameters({**module.hparams, **plain}, frame=frame)

@@ -31,7 +31,7 @@ from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
 from rlwg.training.callbacks import heldout_batch, heldout_summary
-from rlwg.training.common import build_adamw, freeze, world_model_config
+from rlwg.training.common import build_adamw, freeze, save_hparams, world_model_config
 from rlwg.training.grpo_iteration import IterationResult, PhaseTimer
 from rlwg.training.grpo_loss import GRPOStepLoss, accumulate_update, clip_gradients, trained_steps
 from rlwg.training.grpo_options import (
@@ -39,9 +39,7 @@ from rlwg.training.grpo_options import (
     GRPOOptions,
     SamplerOptions,
     UpdateOptions,
-    as_options,
     check_module_options,
-    options_dict,
 )
 from rlwg.training.lora import LoRAConfig, adapters_disabled, as_lora_config, export_merged
 from rlwg.training.policy import (
@@ -120,18 +118,14 @@ class GRPOModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.options = GRPOOptions(
-            sampler=as_options(SamplerOptions, sampler, "sampler"),
-            advantage=as_options(AdvantageOptions, advantage, "advantage"),
-            update=as_options(UpdateOptions, update, "update"),
+            sampler=SamplerOptions.coerce(sampler, "GRPOModule", "sampler"),
+            advantage=AdvantageOptions.coerce(advantage, "GRPOModule", "advantage"),
+            update=UpdateOptions.coerce(update, "GRPOModule", "update"),
         )
         check_module_options(self.options, locals())
-        # the groups as plain dicts in the checkpoint and the loggers' hparams (a dict is accepted back);
-        # save_hyperparameters reads these locals
         o = self.options
-        sampler, advantage, update = (options_dict(g) for g in (o.sampler, o.advantage, o.update))
-        self.save_hyperparameters(
-            ignore=["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
-        )
+        nets = ["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
+        save_hparams(self, nets, {"sampler": o.sampler, "advantage": o.advantage, "update": o.update})
         self.automatic_optimization = False
         u = self.options.update
         if isinstance(world_model, str):
@@ -161,8 +155,7 @@ class GRPOModule(L.LightningModule):
         prepare_blocks(nets, h.compile_blocks, h.activation_checkpointing, self.device_mesh)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        u, modules = self.options.update, policy_modules(self.world_model)
-        return build_adamw(modules, lr=u.lr, weight_decay=u.weight_decay, betas=tuple(u.betas), eps=u.eps)
+        return build_adamw(policy_modules(self.world_model), self.options.update)
 
     def policy_parameters(self) -> list[nn.Parameter]:
         """The trained parameters: those of ``world_model.trainable_modules()`` that require grad."""

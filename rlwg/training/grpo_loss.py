@@ -9,7 +9,9 @@ reduction so that ``beta`` weighs the two on one scale.
 
 Every function here is pure and batched over rollouts ``N``; :class:`GRPOStepLoss` puts them together
 into the loss of one trained step, the one callable that ``GRPOModule`` and every benchmark of the
-update call.
+update call. Their settings are checked where they are options (``rlwg.training.grpo_options``:
+``update.clip_range``, ``update.kl_beta``, ``update.kl_form``, ``update.timestep_fraction``,
+``advantage.clip_max``), not again here.
 
 The KL term's scale (``kl_form``). Both transitions are Gaussians with the sampler's std
 ``s = sigma_t sqrt(|dt|)``, so ``KL(N(mu_theta, s^2) || N(mu_ref, s^2)) = ||mu_theta - mu_ref||^2 / (2 s^2)``:
@@ -69,17 +71,14 @@ def clipped_surrogate(
 ) -> torch.Tensor:
     """Per-rollout GRPO loss ``-min(rho A, clip(rho, 1 - eps, 1 + eps) A)`` (eq. 11, negated), ``(N,)``.
 
-    ``adv_clip_max`` bounds ``|A|`` first (the normalised advantage can be large in a group whose
-    rewards barely differ, appendix "Failure Modes"); ``None`` leaves it unbounded.
+    ``clip_range`` is ``eps > 0``; ``adv_clip_max > 0`` bounds ``|A|`` first (the normalised advantage can
+    be large in a group whose rewards barely differ, appendix "Failure Modes"); ``None`` leaves it
+    unbounded.
     """
     if ratio.shape != advantages.shape:
         raise ValueError(f"ratio {tuple(ratio.shape)} and advantages {tuple(advantages.shape)} must match")
-    if not clip_range > 0:
-        raise ValueError(f"clip_range must be > 0, got {clip_range}")
     A = advantages.to(ratio.dtype)
     if adv_clip_max is not None:
-        if not adv_clip_max > 0:
-            raise ValueError(f"adv_clip_max must be > 0 or None, got {adv_clip_max}")
         A = A.clamp(-adv_clip_max, adv_clip_max)
     unclipped = ratio * A  # (N,)
     clipped = ratio.clamp(1.0 - clip_range, 1.0 + clip_range) * A  # (N,)
@@ -127,12 +126,9 @@ def clip_fraction(ratio: torch.Tensor, clip_range: float) -> torch.Tensor:
 def num_trained_steps(num_steps: int, timestep_fraction: float) -> int:
     """How many of the ``num_steps`` sampler steps are trained: ``round(fraction * num_steps)``, at least 1.
 
-    The paper trains the first 60 % of 35 steps, i.e. 21 (Table 5).
+    The paper trains the first 60 % of 35 steps, i.e. 21 (Table 5). ``num_steps >= 1`` and
+    ``0 < timestep_fraction <= 1``.
     """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-    if not 0.0 < timestep_fraction <= 1.0:
-        raise ValueError(f"timestep_fraction must lie in (0, 1], got {timestep_fraction}")
     return max(1, min(num_steps, int(timestep_fraction * num_steps + 0.5)))
 
 
@@ -184,7 +180,8 @@ class GRPOStepLoss:
     ``rho_i = exp(log pi_theta(x_{k+1} | x_k) - log pi_old(x_{k+1} | x_k))`` at the stored states,
     ``KL_i`` of ``kl_form`` (module docstring) between the current and the reference transition.
     ``reference(traj, k, rows)`` returns the reference policy's mean (no gradient); it is needed only
-    when ``beta > 0``.
+    when ``beta > 0``. The settings are ``UpdateOptions``' ``clip_range``, ``kl_beta``, ``kl_form`` and
+    ``AdvantageOptions.clip_max``, checked there.
     """
 
     def __init__(
@@ -195,14 +192,6 @@ class GRPOStepLoss:
         kl_form: str = "transition",
         adv_clip_max: float | None = None,
     ):
-        if not epsilon > 0:
-            raise ValueError(f"clip_range (epsilon) must be > 0, got {epsilon}")
-        if not (beta >= 0 and math.isfinite(beta)):
-            raise ValueError(f"kl_beta must be a finite number >= 0, got {beta}")
-        if kl_form not in KL_FORMS:
-            raise ValueError(f"kl_form must be one of {KL_FORMS}, got {kl_form!r}")
-        if adv_clip_max is not None and not adv_clip_max > 0:
-            raise ValueError(f"adv_clip_max must be > 0 or None, got {adv_clip_max}")
         self.epsilon, self.beta, self.kl_form, self.adv_clip_max = epsilon, beta, kl_form, adv_clip_max
 
     def __call__(

@@ -3,20 +3,21 @@ rollouts, the group advantage that scores them, and the update that trains on th
 
 ``GRPOModule(sampler=..., advantage=..., update=...)`` takes each group as its dataclass or as a dict of
 its fields; in a config each group is a mapping under ``model.init_args``
-(``--model.init_args.sampler.num_steps 10`` on the command line).
-Every option is checked at construction, before any model, logger or loader is built.
+(``--model.init_args.sampler.num_steps 10`` on the command line). Each group checks its own fields when it
+is built (``rlwg.training.options``), :class:`GRPOOptions` what ties two groups together, and
+:func:`check_module_options` the module's own arguments: every option once, before any model, logger or
+loader is built.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
-from rlwg.diffusion import NOISE_FORMS
+from rlwg.diffusion import DEFAULT_ETA, DEFAULT_NOISE_FORM, DEFAULT_SHIFT, NOISE_FORMS, PAPER_NUM_STEPS
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES
-from rlwg.training.common import check_choice, check_number, raise_bad_options
 from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
+from rlwg.training.options import AdamWOptions, Options, check_choice, check_number, raise_bad_options
 
 __all__ = [
     "ADVANTAGE_SOURCES",
@@ -24,17 +25,14 @@ __all__ = [
     "GRPOOptions",
     "SamplerOptions",
     "UpdateOptions",
-    "as_options",
     "check_module_options",
-    "option_problems",
-    "options_dict",
 ]
 
 TIMESTEP_SELECTIONS = ("first", "random")
 
 
 @dataclass(frozen=True)
-class SamplerOptions:
+class SamplerOptions(Options):
     """How the rollouts are drawn (``rlwg.diffusion.rollout``, paper 3.3).
 
     Args:
@@ -63,10 +61,10 @@ class SamplerOptions:
             alone; the trained steps (``update.timestep_selection`` ``"first"``) must lie among them.
     """
 
-    num_steps: int = 35
-    eta: float = 1.0
-    shift: float = 3.0
-    noise_form: str = "flow_grpo"
+    num_steps: int = PAPER_NUM_STEPS
+    eta: float = DEFAULT_ETA
+    shift: float = DEFAULT_SHIFT
+    noise_form: str = DEFAULT_NOISE_FORM
     cfg_scale: float = 0.0
     same_noise: bool = True
     seed: int = 0
@@ -74,9 +72,28 @@ class SamplerOptions:
     batch_size: int | None = None
     sde_steps: int | None = None
 
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        steps = n(self.num_steps, low=1, integer=True)
+        return {
+            **super().problems(),
+            "num_steps": steps,
+            "eta": n(self.eta, low=0, high=1, low_open=True)
+            and f"must lie in (0, 1], got {self.eta!r}: GRPO needs a stochastic sampler (eta = 0 is the ODE)",
+            "shift": n(self.shift, low=0, low_open=True),
+            "noise_form": check_choice(self.noise_form, NOISE_FORMS),
+            "cfg_scale": n(self.cfg_scale, low=0),
+            "seed": n(self.seed, low=0, integer=True),
+            "noise_period": n(self.noise_period, low=1, integer=True, allow_none=True),
+            "batch_size": n(self.batch_size, low=1, integer=True, allow_none=True),
+            "sde_steps": None
+            if steps
+            else n(self.sde_steps, low=1, high=self.num_steps, integer=True, allow_none=True),
+        }
+
 
 @dataclass(frozen=True)
-class AdvantageOptions:
+class AdvantageOptions(Options):
     """How a group's rewards become advantages (eq. 10, ``rlwg.rewards.group_advantages``).
 
     Args:
@@ -97,10 +114,20 @@ class AdvantageOptions:
     unreadable_weight: float = 0.0
     clip_max: float | None = 5.0
 
+    def problems(self) -> dict[str, str | None]:
+        return {
+            **super().problems(),
+            "source": check_choice(self.source, ADVANTAGE_SOURCES),
+            "unreadable_weight": check_number(self.unreadable_weight, low=0),
+            "clip_max": check_number(self.clip_max, low=0, low_open=True, allow_none=True),
+        }
+
 
 @dataclass(frozen=True)
-class UpdateOptions:
-    """How the policy is trained on the rollouts (eq. 11 plus the KL, AdamW).
+class UpdateOptions(AdamWOptions):
+    """How the policy is trained on the rollouts (eq. 11 plus the KL): AdamW's options
+    (:class:`rlwg.training.options.AdamWOptions`: ``lr``, ``weight_decay``, ``betas``, ``eps``, the paper's
+    Table 5 by default; ``lr`` 0 draws rollouts and rewards without moving the policy, a probe) and these.
 
     Args:
         timestep_fraction: the share of the sampler's steps that is trained, ``round(fraction * num_steps)``
@@ -117,11 +144,6 @@ class UpdateOptions:
             Flow-GRPO's per-step form (``/ (2 sigma_t^2)``, i.e. ``|dt|`` times the exact KL). A
             ``kl_beta`` copied from Flow-GRPO means the same anchoring only under ``"flow_grpo"``; both
             forms are logged (``kl/transition``, ``kl/flow_grpo``) either way.
-        lr: AdamW's learning rate (Table 5), constant; 0 draws rollouts and rewards without moving the
-            policy (a probe).
-        weight_decay: AdamW's decoupled weight decay (Table 5).
-        betas: AdamW's moment coefficients (Table 5).
-        eps: AdamW's epsilon.
         max_grad_norm: gradient-norm clip (``None``: off).
         micro_batch_size: rollouts per forward in the update (``None``: those of one sampler call, so the
             recomputed log-probs of the first update equal the stored ones bit for bit).
@@ -133,103 +155,47 @@ class UpdateOptions:
     clip_range: float = 1e-4
     kl_beta: float = 0.04
     kl_form: str = "transition"
-    lr: float = 1e-4
-    weight_decay: float = 0.1
-    betas: tuple[float, float] = (0.9, 0.99)
-    eps: float = 1e-8
     max_grad_norm: float | None = 1.0
     micro_batch_size: int | None = None
 
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        return {
+            **super().problems(),
+            "timestep_fraction": n(self.timestep_fraction, low=0, high=1, low_open=True),
+            "timestep_selection": check_choice(self.timestep_selection, TIMESTEP_SELECTIONS),
+            "inner_epochs": n(self.inner_epochs, low=1, integer=True),
+            "clip_range": n(self.clip_range, low=0, low_open=True),
+            "kl_beta": n(self.kl_beta, low=0),
+            "kl_form": check_choice(self.kl_form, KL_FORMS),
+            "max_grad_norm": n(self.max_grad_norm, low=0, low_open=True, allow_none=True),
+            "micro_batch_size": n(self.micro_batch_size, low=1, integer=True, allow_none=True),
+        }
+
 
 @dataclass(frozen=True)
-class GRPOOptions:
-    """The three groups together, as ``GRPOModule.options`` holds them."""
+class GRPOOptions(Options):
+    """The three groups together, as ``GRPOModule.options`` holds them; checks what ties two groups
+    together (each group checked its own fields)."""
 
     sampler: SamplerOptions
     advantage: AdvantageOptions
     update: UpdateOptions
 
-
-def as_options(cls: type, value: Any, name: str):
-    """``value`` as an instance of the options dataclass ``cls``: an instance is kept, a mapping of its
-    fields is converted (a checkpoint's hparams hold plain dicts), ``None`` gives the defaults."""
-    if value is None:
-        return cls()
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, Mapping):
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(value) - known)
-        if unknown:
-            raise ValueError(
-                f"GRPOModule: {name} has no option(s) {', '.join(map(repr, unknown))}; "
-                f"its options are {', '.join(sorted(known))}"
-            )
-        value = dict(value)
-        if "betas" in value and isinstance(value["betas"], list):
-            value["betas"] = tuple(value["betas"])
-        return cls(**value)
-    raise TypeError(
-        f"GRPOModule: {name} must be a {cls.__name__} or a dict of its fields, got {type(value).__name__}"
-    )
-
-
-def option_problems(
-    sampler: SamplerOptions, advantage: AdvantageOptions, update: UpdateOptions
-) -> dict[str, str | None]:
-    """What is wrong with each grouped option (``"sampler.num_steps"`` ...), ``None`` where nothing is."""
-    n = check_number
-    s, a, u = sampler, advantage, update
-    betas = u.betas
-    betas_ok = isinstance(betas, (tuple, list)) and len(betas) == 2
-    problems = {
-        "sampler.num_steps": n(s.num_steps, low=1, integer=True),
-        "sampler.shift": n(s.shift, low=0, low_open=True),
-        "sampler.cfg_scale": n(s.cfg_scale, low=0),
-        "sampler.noise_form": check_choice(s.noise_form, NOISE_FORMS),
-        "sampler.seed": n(s.seed, low=0, integer=True),
-        "sampler.noise_period": n(s.noise_period, low=1, integer=True, allow_none=True),
-        "sampler.batch_size": n(s.batch_size, low=1, integer=True, allow_none=True),
-        "sampler.eta": n(s.eta, low=0, high=1, low_open=True)
-        and f"must lie in (0, 1], got {s.eta!r}: GRPO needs a stochastic sampler (eta = 0 is the ODE)",
-        "advantage.source": check_choice(a.source, ADVANTAGE_SOURCES),
-        "advantage.unreadable_weight": n(a.unreadable_weight, low=0),
-        "advantage.clip_max": n(a.clip_max, low=0, low_open=True, allow_none=True),
-        "update.timestep_fraction": n(u.timestep_fraction, low=0, high=1, low_open=True),
-        "update.timestep_selection": check_choice(u.timestep_selection, TIMESTEP_SELECTIONS),
-        "update.inner_epochs": n(u.inner_epochs, low=1, integer=True),
-        "update.clip_range": n(u.clip_range, low=0, low_open=True),
-        "update.kl_beta": n(u.kl_beta, low=0),
-        "update.kl_form": check_choice(u.kl_form, KL_FORMS),
-        "update.lr": n(u.lr, low=0),
-        "update.weight_decay": n(u.weight_decay, low=0),
-        "update.betas": None
-        if betas_ok and all(n(b, low=0, high=1, high_open=True) is None for b in betas)
-        else f"must be two numbers in [0, 1), got {betas!r}",
-        "update.eps": n(u.eps, low=0, low_open=True),
-        "update.max_grad_norm": n(u.max_grad_norm, low=0, low_open=True, allow_none=True),
-        "update.micro_batch_size": n(u.micro_batch_size, low=1, integer=True, allow_none=True),
-    }
-    problems["sampler.sde_steps"] = (
-        _sde_steps_problem(s, u) if problems["sampler.num_steps"] is None else None
-    )
-    return problems
+    def problems(self) -> dict[str, str | None]:
+        return {**super().problems(), "sampler.sde_steps": _sde_steps_problem(self.sampler, self.update)}
 
 
 def _sde_steps_problem(s: SamplerOptions, u: UpdateOptions) -> str | None:
-    """``sampler.sde_steps`` must be a step count whose SDE steps hold every trained step."""
-    bad = check_number(s.sde_steps, low=1, high=s.num_steps, integer=True, allow_none=True)
-    if bad is not None or s.sde_steps is None:
-        return bad
+    """With ``sampler.sde_steps`` set, every trained step must be one of the SDE steps."""
+    if s.sde_steps is None:
+        return None
     if u.timestep_selection != "first":
         return (
             f"is {s.sde_steps}, but update.timestep_selection {u.timestep_selection!r} may train ODE steps "
             "(no density): use timestep_selection 'first' or sde_steps null"
         )
-    try:
-        trained = num_trained_steps(s.num_steps, u.timestep_fraction)
-    except ValueError:
-        return None  # update.timestep_fraction reports its own problem
+    trained = num_trained_steps(s.num_steps, u.timestep_fraction)
     if trained > s.sde_steps:
         return (
             f"is {s.sde_steps}, fewer than the {trained} trained steps (update.timestep_fraction "
@@ -238,24 +204,15 @@ def _sde_steps_problem(s: SamplerOptions, u: UpdateOptions) -> str | None:
     return None
 
 
-def options_dict(options) -> dict[str, Any]:
-    """An options dataclass as a plain dict (hparams.yaml and checkpoints hold plain values)."""
-    out = asdict(options)
-    if "betas" in out:
-        out["betas"] = list(out["betas"])
-    return out
-
-
 def check_module_options(options: GRPOOptions, args: dict[str, Any]) -> None:
-    """Every option of ``GRPOModule`` (``args``: its arguments) checked at construction, before any model,
-    logger or loader is built: one ``ValueError`` listing each bad option on its own line."""
+    """The arguments of ``GRPOModule`` outside the groups (``args``), and how they combine with the groups'
+    options, checked at construction: one ``ValueError`` listing each bad option on its own line."""
     n = check_number
     problems = {
         "group_size": n(args["group_size"], low=2, integer=True),
         "val_group_size": n(args["val_group_size"], low=1, integer=True),
         "start_iteration": n(args["start_iteration"], low=0, integer=True),
         "reference_device": check_choice(args["reference_device"], ("same", "cpu")),
-        **option_problems(options.sampler, options.advantage, options.update),
     }
     raise_bad_options("GRPOModule", problems)
     if args["lora"] is not None and args["reference_device"] != "same":
