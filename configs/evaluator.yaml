@@ -2,8 +2,8 @@
 # A GPU job (bf16, clips rendered on the GPU beside the CPU render workers, a replay buffer); it also
 # runs on the CPU at small settings (fewer render workers and threads, a smaller batch, a shorter max_time):
 #   python -m rlwg.fit --config configs/evaluator.yaml
-# writes runs/evaluator/weights/tiny_geometry.safetensors + .json (export_dir follows
-# --trainer.default_root_dir; --model.init_args.export_dir DIR puts them elsewhere). A run never writes
+# writes runs/evaluator/weights/tiny_geometry.safetensors + .json (export_path follows
+# --trainer.default_root_dir; --model.init_args.export_path DIR/NAME puts them elsewhere). A run never writes
 # into the package: shipping new weights is a deliberate step, copying the two files over
 # rlwg/weights/tiny_geometry.* of a clone (after `python -m rlwg.evaluator_report` on them) and committing.
 # Each step's batch of 112 clips: fresh clips from the CPU render workers (indices [0, 500000) of each
@@ -12,8 +12,8 @@
 # Continuing from exported weights instead of training from scratch: --model.init_args.init_weights
 # tiny_geometry (the shipped weights) or PATH/NAME.safetensors of an earlier export; `net` stays unset
 # (the export's architecture is taken). When continuing, a lower peak lr and a short warm-up are usually
-# right: --model.init_args.lr 5e-4 --model.init_args.warmup_steps 50 (the cosine over schedule_seconds
-# runs again from the top; the optimizer state starts afresh). The export's json then records
+# right: --model.init_args.optimizer.lr 5e-4 --model.init_args.schedule.warmup_steps 50 (the cosine over
+# schedule.seconds runs again from the top; the optimizer state starts afresh). The export's json then records
 # `init_weights` (source, path, sha256, the totals it started from) and `cumulative` (trained_steps,
 # train_seconds, clips_seen, runs over the chain).
 seed_everything: 0
@@ -39,18 +39,21 @@ trainer:
 model:
   class_path: rlwg.training.evaluator.EvaluatorModule
   init_args:
-    schedule_seconds: 455
-    depth_loss: split
-    w_clip_scale: 1.0
-    w_frame_scale: 1.0
-    w_temporal: 2.0
-    replay_size: 24000
-    batch_total: 112
-    render_threads: 2
-    render_builders: 2
-    render_per_step: 16
-    render_queue: 256
-    export_dir: ${trainer.default_root_dir}/weights
+    schedule:
+      seconds: 455
+    loss:
+      depth_form: split
+      w_clip_scale: 1.0
+      w_frame_scale: 1.0
+      w_temporal: 2.0
+    clips:
+      replay_size: 24000
+      batch_total: 112
+      render_threads: 2
+      render_builders: 2
+      render_per_step: 16
+      render_queue: 256
+    export_path: ${trainer.default_root_dir}/weights/tiny_geometry
     print_every: 250
     init_weights: null  # scratch; tiny_geometry or PATH.safetensors continues an export (see above)
 data:

@@ -51,16 +51,19 @@ model:
     world_model_kwargs:
       parametrisation: context_edm
       residual_std: 0.5
-    sigma_data: 0.5
-    # lr after the warm-up: constant (the paper). "cosine" falls to min_lr_ratio * lr over
-    # schedule_seconds of wall clock (for runs bounded by --trainer.max_time), or schedule_steps, or
-    # the trainer's max_steps; benchmarks/gpu/train_defaults.sh variant B passes
-    #   --model.init_args.lr_schedule cosine --model.init_args.schedule_seconds <max_time - 20 s>
-    lr_schedule: constant
-    action_dropout: 0.1
+    loss:
+      sigma_data: 0.5
+      action_dropout: 0.1
+    schedule:
+      # lr after the warm-up: constant (the paper). "cosine" falls to min_lr_ratio * lr over `seconds`
+      # of wall clock (for runs bounded by --trainer.max_time), or `steps`, or the trainer's max_steps;
+      # benchmarks/gpu/train_defaults.sh variant B passes
+      #   --model.init_args.schedule.kind cosine --model.init_args.schedule.seconds <max_time - 20 s>
+      kind: constant
     ema_decay: 0.999
-    val_num_rollouts: 4
-    val_num_steps: 10
+    validation:
+      num_rollouts: 4
+      num_steps: 10
     # the sampling weights (EMA) at the end of fit, for load_pretrained / rlwg.evaluate / GRPO's
     # world_model: DIR/sft_world_model.safetensors + .json
     export_path: ${trainer.default_root_dir}/sft_world_model

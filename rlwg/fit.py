@@ -43,6 +43,7 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from rlwg.training.callbacks import quiet_lightning
 from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
+from rlwg.training.options import OptionsError
 from rlwg.usage import UsageError, parse_error, run_program
 
 CONFIG_SUFFIXES = (".yaml", ".yml")
@@ -128,12 +129,19 @@ def _typed_flag(argv: list[str], name: str) -> str | None:
     return None
 
 
+def _class(class_path: str):
+    module, _, name = class_path.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError):
+        return None
+
+
 def _close_parameters(class_path: str, name: str) -> list[str]:
     """The constructor parameters of ``class_path`` spelled like ``name`` (for "did you mean")."""
-    module, _, cls = class_path.rpartition(".")
     try:
-        params = inspect.signature(getattr(importlib.import_module(module), cls)).parameters
-    except (ImportError, AttributeError, TypeError, ValueError):
+        params = inspect.signature(_class(class_path)).parameters
+    except (TypeError, ValueError):
         return []
     return difflib.get_close_matches(name, [p for p in params if p not in ("self", "args", "kwargs")], n=1)
 
@@ -151,8 +159,11 @@ def condense_parser_error(message: str, argv: list[str], option_strings: list[st
         key, cls = match["key"], match["cls"]
         name = match["option"] or match["nested"]
         flag = _typed_flag(argv, name) or f"--{key}.init_args.{name}"
+        renamed = getattr(_class(cls), "RENAMED_OPTIONS", {}).get(name)
         close = _close_parameters(cls, name.split(".", 1)[0]) if match["option"] else []
         hint = f" (did you mean {close[0]!r}?)" if close else ""
+        if renamed:
+            hint = f" (it is {renamed} now: the options are grouped)"
         return (
             f"{flag}: {cls.rpartition('.')[2]} has no option {name!r}{hint}; "
             f"`{PROG} --{key}.help {cls}` lists its options"
@@ -299,8 +310,13 @@ def _built_class(err: BaseException) -> str | None:
 
 
 def configuration_error(err: BaseException) -> UsageError:
-    """A ``ValueError`` or ``OSError`` of building a configured class, as one line naming the class."""
+    """A ``ValueError`` or ``OSError`` of building a configured class, as one line naming the class, or
+    for bad options typed on the command line, naming their flags."""
     cause = _root_cause(err)
+    if isinstance(cause, OptionsError):
+        flags = {name: _typed_flag(RLWGArgumentParser.typed_argv, name) for name in cause.problems}
+        if all(flags.values()):
+            return UsageError("; ".join(f"{flags[name]} {why}" for name, why in cause.problems.items()))
     message = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
     built = _built_class(cause)
     if built and not message.startswith(built):

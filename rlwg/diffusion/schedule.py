@@ -18,7 +18,9 @@ def shift_time(t: torch.Tensor, shift: float) -> torch.Tensor:
     return shift * t / (1.0 + (shift - 1.0) * t)
 
 
-def timesteps(num_steps: int, shift: float = DEFAULT_SHIFT, *, device=None, dtype=torch.float32) -> torch.Tensor:
+def timesteps(
+    num_steps: int, shift: float = DEFAULT_SHIFT, *, device=None, dtype=torch.float32
+) -> torch.Tensor:
     """``(num_steps + 1,)`` flow times from 1 down to 0 (both ends included)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")

@@ -10,8 +10,9 @@ honoured.
   rewrites every ``ModelCheckpoint``'s ``last.ckpt`` after each ``every_n_steps`` training steps whatever
   its ``monitor``, and again after each validation (Lightning refreshes it only with a top-k save, so a
   run whose monitored value stops improving would resume from an early step), and on resume applies the
-  optimizer options the module was given (``lr``, ``weight_decay``, ``betas``, ``eps``) to the restored
-  optimizer: the run records and uses one value. A resume whose train loader has another layout than the
+  optimizer options the module was given (``lr``, ``weight_decay``, ``betas``, ``eps``: the hparams'
+  AdamW group, ``optimizer`` or GRPO's ``update``, or flat hparams) to the restored optimizer: the run
+  records and uses one value. A resume whose train loader has another layout than the
   checkpoint's (batch size, data set size, shuffle, seed, drop_last) is refused: the restored data
   position would point at other samples.
 
@@ -35,8 +36,19 @@ from rlwg.files import atomic_file, load_torch, remove_stale_temps
 __all__ = ["AtomicCheckpointIO", "ResumeGuard", "check_resume_checkpoint"]
 
 # Optimizer options the restored optimizer state carries (so it would keep the checkpoint's value), each
-# both a module hyperparameter and a param-group key.
+# both a module hyperparameter (of its AdamW group, OPTIMIZER_GROUPS, or flat) and a param-group key.
 OPTIMIZER_OPTIONS = ("lr", "weight_decay", "betas", "eps")
+OPTIMIZER_GROUPS = ("optimizer", "update")
+
+
+def _optimizer_hparams(hparams) -> dict:
+    """The optimizer options of a module's hparams: its AdamW group's (``optimizer``, GRPO's ``update``)
+    where it has one, else its flat ones (a module without groups, a checkpoint written before them)."""
+    for group in OPTIMIZER_GROUPS:
+        value = hparams.get(group)
+        if hasattr(value, "get") and "lr" in value:
+            return dict(value)
+    return dict(hparams)
 RESUME_REMEDY = (
     "resume from another checkpoint (the ModelCheckpoint folder keeps last.ckpt and the top-k files)"
 )
@@ -139,7 +151,7 @@ class ResumeGuard(Callback):
             )
         if self._restored_hparams is None:
             return
-        before, now = self._restored_hparams, pl_module.hparams
+        before, now = _optimizer_hparams(self._restored_hparams), _optimizer_hparams(pl_module.hparams)
         self._restored_hparams = None
         for name in OPTIMIZER_OPTIONS:
             if name in before and name in now and _differ(before[name], now[name]):

@@ -8,12 +8,14 @@ import copy
 import inspect
 import math
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
+from dataclasses import fields
 
 import torch
 from torch import nn
 
-from rlwg.training.options import AdamWOptions, LRScheduleOptions, Options
+from rlwg.training.options import AdamWOptions, LRScheduleOptions
+
 
 def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -> float:
     """The learning-rate factor of a linear warm-up then a cosine to ``floor``: at optimizer step ``step``
@@ -180,11 +182,12 @@ def world_model_config(model: nn.Module) -> dict | None:
     return {"architecture": type(model).__name__, "model_kwargs": config}
 
 
-def save_hparams(module, ignore: Iterable[str], groups: Mapping[str, Options]) -> None:
+def save_hparams(module, ignore: Iterable[str], options) -> None:
     """``module.save_hyperparameters()`` from its ``__init__`` (the caller): the constructor's arguments less
-    ``ignore``, each option group of ``groups`` as a plain dict (checkpoints and loggers hold plain values,
-    and the module takes a dict back)."""
+    ``ignore``, and each option group (a field of the dataclass ``options``, an :class:`Options`) as a plain
+    dict (checkpoints and loggers hold plain values, and the module takes a dict back)."""
     frame = inspect.currentframe().f_back
+    groups = [f.name for f in fields(options)]
     module.save_hyperparameters(ignore=[*ignore, *groups], frame=frame)
-    plain = {name: group.as_dict() for name, group in groups.items()}
+    plain = {name: getattr(options, name).as_dict() for name in groups}
     module.save_hyperparameters({**module.hparams, **plain}, frame=frame)

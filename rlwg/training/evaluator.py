@@ -12,9 +12,10 @@ Data: fresh clips from the CPU render workers of the data loader
 (``rlwg.data.synthetic.EvaluatorDataModule``), plus (``render_threads > 0``) clips rendered on the
 training device by background threads (``rlwg.data.synthetic.DeviceClipSource``), plus a device-side
 replay buffer (``rlwg.training.replay.ClipReplay``) that reuses every rendered clip a few times under fresh
-augmentations. The learning rate warms up, then follows a cosine over ``schedule_seconds`` of wall
-clock or over the trainer's steps (``rlwg.training.common.LRSchedule``, SFT's schedule). At the end of
-fit the net is exported with ``rlwg.evaluators.tiny_geometry.save_pretrained``.
+augmentations (``clips``: :class:`ClipSupplyOptions`). The learning rate warms up, then follows a cosine
+over ``schedule.seconds`` of wall clock or over the trainer's steps (``rlwg.training.common.LRSchedule``,
+SFT's schedule). At the end of fit the net is exported to ``export_path`` with
+``rlwg.evaluators.tiny_geometry.save_pretrained``.
 
 ``init_weights`` continues from an earlier export (``rlwg.evaluators.tiny_geometry.load_init_weights``;
 fp16 in the file, fp32 in training; the optimizer state and the schedule start afresh). The export's
@@ -24,7 +25,7 @@ runs (``cumulative``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import lightning as L
@@ -46,14 +47,55 @@ from rlwg.evaluators.tiny_geometry import (
 )
 from rlwg.geometry import consecutive_relative_poses
 from rlwg.metrics.functional.geometry_accuracy import geometry_errors
-from rlwg.training.common import LRSchedule, check_choice, check_number, raise_bad_options
+from rlwg.training.common import LRSchedule, save_hparams
+from rlwg.training.options import (
+    AdamWOptions,
+    LRScheduleOptions,
+    Options,
+    check_choice,
+    check_number,
+    check_renamed_hparams,
+    raise_bad_options,
+)
 from rlwg.training.replay import ClipReplay
+
+DEPTH_FORMS = ("l1", "split")
 
 
 @dataclass(frozen=True)
-class Augment:
-    """Strength ranges of the training corruptions (each drawn uniformly per clip)."""
+class GeometryLossOptions(Options):
+    """The weights of the evaluator's loss terms (:meth:`EvaluatorModule.losses`).
 
+    ``loss = w_depth (depth + 0.1 sky) + w_rot (rot + w_rel rot_rel) + w_trans (trans + w_rel trans_rel)
+    + w_temporal temporal``. ``depth_form``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"``
+    (:func:`depth_loss_terms`: ``shape + grad + w_clip_scale clip_scale + w_frame_scale frame_scale``);
+    ``w_temporal`` weighs :func:`temporal_depth_loss` (0: not computed).
+    """
+
+    w_depth: float = 1.0
+    w_rot: float = 20.0
+    w_trans: float = 2.0
+    w_rel: float = 1.0
+    depth_form: str = "l1"
+    w_clip_scale: float = 1.0
+    w_frame_scale: float = 1.0
+    w_temporal: float = 0.0
+
+    def problems(self) -> dict[str, str | None]:
+        weights = ("w_depth", "w_rot", "w_trans", "w_rel", "w_clip_scale", "w_frame_scale", "w_temporal")
+        return {
+            **super().problems(),
+            **{name: check_number(getattr(self, name), low=0) for name in weights},
+            "depth_form": check_choice(self.depth_form, DEPTH_FORMS),
+        }
+
+
+@dataclass(frozen=True)
+class Augment(Options):
+    """The training augmentations: the mirror (``mirror_p`` of the clips flipped with their poses) and
+    the strength ranges of the corruptions (each drawn uniformly per clip)."""
+
+    mirror_p: float = 0.5
     p: float = 0.8  # probability that a clip is corrupted at all
     blur_sigma: float = 1.5
     noise_sigma: float = 0.08
@@ -63,6 +105,81 @@ class Augment:
     gamma: float = 0.25
     jpeg_p: float = 0.3
     jpeg_quality: tuple[int, int] = (30, 90)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.jpeg_quality, list):  # a YAML file's or a checkpoint's list
+            object.__setattr__(self, "jpeg_quality", tuple(self.jpeg_quality))
+        super().__post_init__()
+
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        q = self.jpeg_quality
+        q_ok = (
+            isinstance(q, tuple)
+            and len(q) == 2
+            and all(n(v, low=1, high=100, integer=True) is None for v in q)
+        )
+        return {
+            **super().problems(),
+            **{k: n(getattr(self, k), low=0, high=1) for k in ("mirror_p", "p", "jpeg_p")},
+            **{k: n(getattr(self, k), low=0) for k in ("blur_sigma", "noise_sigma")},
+            **{
+                k: n(getattr(self, k), low=0, high=1)
+                for k in ("brightness", "contrast", "saturation", "gamma")
+            },
+            "jpeg_quality": None
+            if q_ok and q[0] <= q[1]
+            else f"must be two integers 1 <= low <= high <= 100, got {q!r}",
+        }
+
+
+@dataclass(frozen=True)
+class ClipSupplyOptions(Options):
+    """Where each step's clips come from, beside the data loader's fresh ones.
+
+    Args:
+        replay_size: clips the device-side replay buffer holds (0: no replay).
+        replay_batch: replayed clips added to each step (with ``batch_total`` 0).
+        batch_total: ``> 0``: every step trains on exactly that many clips, the fresh ones topped up from
+            the replay buffer.
+        render_threads: ``> 0``: that many :class:`DeviceClipSource` threads render clips on the training
+            device (0 on the CPU, where the loader's workers render on the same cores).
+        render_builders: forked processes that build the threads' scenes (0: in the threads).
+        render_per_step: at most that many device-rendered clips join each step's fresh clips.
+        render_queue: rendered clips waiting at most.
+    """
+
+    replay_size: int = 0
+    replay_batch: int = 0
+    batch_total: int = 0
+    render_threads: int = 0
+    render_builders: int = 0
+    render_per_step: int = 16
+    render_queue: int = 256
+
+    def problems(self) -> dict[str, str | None]:
+        count = lambda name, low=0: check_number(getattr(self, name), low=low, integer=True)  # noqa: E731
+        problems = {
+            **super().problems(),
+            **{k: count(k) for k in ("replay_size", "replay_batch", "batch_total")},
+            **{k: count(k) for k in ("render_threads", "render_builders")},
+            "render_per_step": count("render_per_step", 1),
+            "render_queue": count("render_queue", 1),
+        }
+        if not any(problems.values()) and (self.replay_batch or self.batch_total) and not self.replay_size:
+            problems["replay_size"] = "must be > 0 when replay_batch or batch_total asks for replayed clips"
+        return problems
+
+
+@dataclass(frozen=True)
+class EvaluatorOptions:
+    """The option groups of ``EvaluatorModule``, as ``EvaluatorModule.options`` holds them."""
+
+    optimizer: AdamWOptions
+    schedule: LRScheduleOptions
+    loss: GeometryLossOptions
+    augment: Augment
+    clips: ClipSupplyOptions
 
 
 def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) -> tuple[Tensor, ...]:
@@ -77,98 +194,77 @@ def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) ->
     return frames, depth, R, t
 
 
-DEPTH_LOSSES = ("l1", "split")
-LR_FLOOR = 0.02  # the cosine ends at this fraction of lr
 # Clips per step on the CPU: a 64 x 64 clip of 13 frames costs about 1.5 s of one core forward and
 # backward, so a GPU batch of 112 would make one step take minutes and max_time could not stop the run.
 CPU_BATCH_TOTAL = 8
 
 
-def _check_options(args: dict) -> None:
-    """Every option of EvaluatorModule checked at construction, one line per bad one."""
-    count = lambda name, low=0: check_number(args[name], low=low, integer=True)  # noqa: E731
-    weight = lambda name: check_number(args[name], low=0)  # noqa: E731
-    problems = {
-        "lr": check_number(args["lr"], low=0, low_open=True),
-        "weight_decay": weight("weight_decay"),
-        "warmup_steps": count("warmup_steps"),
-        "schedule_seconds": check_number(args["schedule_seconds"], low=0, low_open=True, allow_none=True),
-        **{name: weight(name) for name in ("w_depth", "w_rot", "w_trans", "w_rel")},
-        "depth_loss": check_choice(args["depth_loss"], DEPTH_LOSSES),
-        **{name: weight(name) for name in ("w_clip_scale", "w_frame_scale", "w_temporal")},
-        "mirror_p": check_number(args["mirror_p"], low=0, high=1),
-        **{name: count(name) for name in ("replay_size", "replay_batch", "batch_total", "render_threads")},
-        "render_builders": count("render_builders"),
-        "render_per_step": count("render_per_step", 1),
-        "render_queue": count("render_queue", 1),
-        "print_every": count("print_every"),
-        "export_name": None
-        if isinstance(args["export_name"], str) and args["export_name"]
-        else (f"must be a non-empty file name, got {args['export_name']!r}"),
-    }
-    augment = args["augment"] or {}
-    unknown = sorted(set(augment) - {f.name for f in fields(Augment)}) if isinstance(augment, dict) else None
-    if unknown is None or unknown:
-        problems["augment"] = f"takes the keys {[f.name for f in fields(Augment)]}, got {augment!r}"
-    if (args["replay_batch"] or args["batch_total"]) and not args["replay_size"]:
-        problems["replay_size"] = "must be > 0 when replay_batch or batch_total asks for replayed clips"
-    raise_bad_options("EvaluatorModule", problems)
-
-
 class EvaluatorModule(L.LightningModule):
-    """Trains :class:`TinyGeometryNet` with exact supervision; see the module docstring."""
+    """Trains :class:`TinyGeometryNet` with exact supervision; see the module docstring.
+
+    Args:
+        net: ``TinyGeometryConfig`` fields of a fresh net (``None``: the defaults, or with ``init_weights``
+            the export's architecture).
+        optimizer: AdamW (``AdamWOptions``; decay on matrices other than positional embeddings).
+        schedule: the learning rate: a linear warm-up, then a cosine to ``min_lr_ratio * lr`` over
+            ``seconds`` of wall clock from the first step, else over the trainer's steps
+            (``LRScheduleOptions``).
+        loss: the loss terms' weights (:class:`GeometryLossOptions`).
+        augment: the mirror and the corruptions (:class:`Augment`).
+        clips: the replay buffer and the device renderers (:class:`ClipSupplyOptions`).
+        export_path: at the end of fit, write the net as ``PATH.safetensors`` + ``PATH.json``
+            (``rlwg.evaluators.tiny_geometry.save_pretrained``; ``None``: no export).
+        print_every: a line of the losses every that many steps, kept in the export's ``history``
+            (0: none).
+        init_weights: start from exported weights instead of a fresh net, either a shipped name
+            (``"tiny_geometry"``: ``rlwg/weights/tiny_geometry.safetensors``) or a path to an exported
+            ``.safetensors`` (:func:`load_init_weights`; with ``net`` left at ``None`` the architecture is
+            the export's, else it must match it). The export then records ``init_weights`` (source, path,
+            sha256, the totals it started from) and ``cumulative`` (``trained_steps``, ``train_seconds``,
+            ``clips_seen``, ``runs``: the previous totals plus this run's).
+
+    Each group is its dataclass or a dict of its fields (``--model.init_args.loss.w_rot 10``).
+    """
+
+    # the flat names of the options before they were grouped (a checkpoint's hparams, an old command line)
+    RENAMED_OPTIONS = {
+        "lr": "optimizer.lr",
+        "weight_decay": "optimizer.weight_decay",
+        "warmup_steps": "schedule.warmup_steps",
+        "schedule_seconds": "schedule.seconds",
+        **{k: f"loss.{k}" for k in ("w_depth", "w_rot", "w_trans", "w_rel", "w_clip_scale", "w_frame_scale")},
+        "w_temporal": "loss.w_temporal",
+        "depth_loss": "loss.depth_form",
+        "mirror_p": "augment.mirror_p",
+        **{k: f"clips.{k}" for k in ("replay_size", "replay_batch", "batch_total", "render_threads")},
+        **{k: f"clips.{k}" for k in ("render_builders", "render_per_step", "render_queue")},
+        "export_dir": "export_path (DIR/NAME, without the suffix)",
+        "export_name": "export_path (DIR/NAME, without the suffix)",
+    }
 
     def __init__(
         self,
         net: dict | None = None,
-        lr: float = 1e-3,
-        weight_decay: float = 0.05,
-        warmup_steps: int = 300,
-        schedule_seconds: float | None = None,
-        w_depth: float = 1.0,
-        w_rot: float = 20.0,
-        w_trans: float = 2.0,
-        w_rel: float = 1.0,
-        depth_loss: str = "l1",
-        w_clip_scale: float = 1.0,
-        w_frame_scale: float = 1.0,
-        w_temporal: float = 0.0,
-        mirror_p: float = 0.5,
-        augment: dict | None = None,
-        replay_size: int = 0,
-        replay_batch: int = 0,
-        batch_total: int = 0,
-        render_threads: int = 0,
-        render_builders: int = 0,
-        render_per_step: int = 16,
-        render_queue: int = 256,
-        export_dir: str | None = None,
-        export_name: str = "tiny_geometry",
+        optimizer: AdamWOptions = AdamWOptions(lr=1e-3, weight_decay=0.05),
+        schedule: LRScheduleOptions = LRScheduleOptions(kind="cosine", warmup_steps=300),
+        loss: GeometryLossOptions = GeometryLossOptions(),
+        augment: Augment = Augment(),
+        clips: ClipSupplyOptions = ClipSupplyOptions(),
+        export_path: str | None = None,
         print_every: int = 0,
         init_weights: str | None = None,
     ):
-        """``lr``, ``warmup_steps``, ``schedule_seconds``: a linear warm-up, then a cosine to
-        ``LR_FLOOR * lr`` over ``schedule_seconds`` of wall clock from the first step, else over the
-        trainer's steps (:class:`rlwg.training.common.LRSchedule`).
-
-        ``depth_loss``: ``"l1"`` (:func:`log_depth_loss`) or ``"split"`` (:func:`depth_loss_terms`:
-        ``shape + grad + w_clip_scale * clip_scale + w_frame_scale * frame_scale``); ``w_temporal``
-        weighs :func:`temporal_depth_loss`. ``batch_total > 0``: every step trains on exactly that many
-        clips, the fresh ones topped up from the replay buffer (else ``replay_batch`` replays are
-        added). ``render_threads > 0``: that many :class:`DeviceClipSource` threads render clips on
-        the training device (their scenes built by ``render_builders`` forked processes, 0: in the
-        threads), at most ``render_per_step`` of them joining each step's fresh clips.
-
-        ``init_weights``: start from exported weights instead of a fresh net, either a shipped name
-        (``"tiny_geometry"``: ``rlwg/weights/tiny_geometry.safetensors``) or a path to an exported
-        ``.safetensors`` (:func:`load_init_weights`; with ``net`` left at ``None`` the architecture is
-        the export's, else it must match it). The export then records ``init_weights`` (source, path,
-        sha256, the totals it started from) and ``cumulative`` (``trained_steps``, ``train_seconds``,
-        ``clips_seen``, ``runs``: the previous totals plus this run's).
-        """
         super().__init__()
-        _check_options(locals())
-        self.save_hyperparameters()
+        owner = type(self).__name__
+        self.options = EvaluatorOptions(
+            optimizer=AdamWOptions.coerce(optimizer, owner, "optimizer"),
+            schedule=LRScheduleOptions.coerce(schedule, owner, "schedule"),
+            loss=GeometryLossOptions.coerce(loss, owner, "loss"),
+            augment=Augment.coerce(augment, owner, "augment"),
+            clips=ClipSupplyOptions.coerce(clips, owner, "clips"),
+        )
+        raise_bad_options(owner, {"print_every": check_number(print_every, low=0, integer=True)})
+        save_hparams(self, [], self.options)
         self._init_info: dict | None = None
         if init_weights:
             self.net, self._init_info = load_init_weights(init_weights, net)
@@ -176,11 +272,10 @@ class EvaluatorModule(L.LightningModule):
             self.net = TinyGeometryNet(
                 TinyGeometryConfig(**{k: tuple(v) if k == "widths" else v for k, v in (net or {}).items()})
             )
-        self.augment = Augment(**(augment or {}))
-        self.replay = ClipReplay(replay_size) if replay_size > 0 else None
-        self.schedule = LRSchedule(
-            "cosine", warmup_steps, schedule_seconds=schedule_seconds, min_lr_ratio=LR_FLOOR
-        )
+        self.augment = self.options.augment
+        clips = self.options.clips
+        self.replay = ClipReplay(clips.replay_size) if clips.replay_size > 0 else None
+        self.schedule = LRSchedule(self.options.schedule)
         self._clips_seen = 0
         self._fresh = {"loader": 0, "device": 0}
         self._source: DeviceClipSource | None = None
@@ -222,9 +317,9 @@ class EvaluatorModule(L.LightningModule):
     def _losses(self, R_hat, t_hat, log_depth, valid_logit, depth, R, t) -> dict[str, Tensor]:
         Rr_hat, tr_hat = consecutive_relative_poses(R_hat, t_hat)  # (B, T-1, 3, 3), (B, T-1, 3)
         Rr, tr = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
-        h = self.hparams
+        h = self.options.loss
         log_depth = log_depth.float()
-        if h.depth_loss == "split":
+        if h.depth_form == "split":
             terms = depth_loss_terms(log_depth, depth)
             depth_term = (
                 terms["shape"] + terms["grad"] + h.w_clip_scale * terms["clip_scale"]
@@ -259,12 +354,13 @@ class EvaluatorModule(L.LightningModule):
         num_train = getattr(dm, "num", {}).get("train", SEED_BLOCK // 2)
         # the loader's clips are indices [0, num_train) of each regime; the renderers take the rest
         lo = min(num_train, SEED_BLOCK - 1)
+        clips = self.options.clips
         return DeviceClipSource(
             regimes,
             self.device,
-            threads=self.hparams.render_threads,
-            builders=self.hparams.render_builders,
-            queue_size=self.hparams.render_queue,
+            threads=clips.render_threads,
+            builders=clips.render_builders,
+            queue_size=clips.render_queue,
             index_range=(lo, SEED_BLOCK),
             options=getattr(dm, "render_options", None),
             seed=int(torch.initial_seed()) % (1 << 30),
@@ -274,7 +370,8 @@ class EvaluatorModule(L.LightningModule):
         """The loader's clips plus whatever the device renderers have ready (never waits for them)."""
         fresh = {k: batch[k].to(self.device).float() for k in CLIP_KEYS}
         self._fresh["loader"] += fresh["frames"].shape[0]
-        if self.hparams.render_threads > 0:
+        clips = self.options.clips
+        if clips.render_threads > 0:
             if self._source is None:
                 self._source = self._source_for()
             if self._source.error is not None and not getattr(self, "_warned", False):
@@ -282,7 +379,7 @@ class EvaluatorModule(L.LightningModule):
                 self.print(
                     f"device clip renderer failed, going on with the loader's clips: {self._source.error!r}"
                 )
-            extra = self._source.take(self.hparams.render_per_step)
+            extra = self._source.take(clips.render_per_step)
             if extra is not None:
                 if extra["frames"].shape[1:] != fresh["frames"].shape[1:]:
                     raise ValueError(
@@ -305,12 +402,12 @@ class EvaluatorModule(L.LightningModule):
         parts = [fresh]
         if self.replay is not None:
             self.replay.add(fresh)
-            n_fresh, h = fresh["frames"].shape[0], self.hparams
-            n_replay = max(0, h.batch_total - n_fresh) if h.batch_total > 0 else h.replay_batch
+            n_fresh, c = fresh["frames"].shape[0], self.options.clips
+            n_replay = max(0, c.batch_total - n_fresh) if c.batch_total > 0 else c.replay_batch
             if n_replay > 0:
                 parts.append(self.replay.sample(n_replay))
         data = {k: torch.cat([p[k] for p in parts]) for k in fresh}
-        flip = torch.rand(data["frames"].shape[0], device=self.device) < self.hparams.mirror_p
+        flip = torch.rand(data["frames"].shape[0], device=self.device) < self.augment.mirror_p
         frames, depth, R, t = mirror(data["frames"], data["depth"], data["R"], data["t"], flip)
         with torch.no_grad():
             frames = self.corrupt(frames)
@@ -345,11 +442,10 @@ class EvaluatorModule(L.LightningModule):
     def configure_optimizers(self):
         decay = [p for n, p in self.net.named_parameters() if p.ndim >= 2 and "pos" not in n]
         rest = [p for n, p in self.net.named_parameters() if not (p.ndim >= 2 and "pos" not in n)]
-        groups = [
-            {"params": decay, "weight_decay": self.hparams.weight_decay},
-            {"params": rest, "weight_decay": 0},
-        ]
-        return self.schedule.configure(torch.optim.AdamW(groups, lr=self.hparams.lr, betas=(0.9, 0.99)), self)
+        o = self.options.optimizer
+        groups = [{"params": decay, "weight_decay": o.weight_decay}, {"params": rest, "weight_decay": 0}]
+        optimizer = torch.optim.AdamW(groups, lr=o.lr, betas=o.betas, eps=o.eps)
+        return self.schedule.configure(optimizer, self)
 
     def setup(self, stage: str) -> None:
         if stage == "fit" and self.trainer.strategy.root_device.type == "cpu":
@@ -359,24 +455,27 @@ class EvaluatorModule(L.LightningModule):
         """On the CPU: no device render threads (the loader's workers render on the same cores) and at
         most :data:`CPU_BATCH_TOTAL` clips a step; the options are changed where they are recorded, so
         the export's ``hparams`` say what ran, and a line says so."""
-        h, changes = self.hparams, []
-        if h.render_threads > 0:
+        c, fit, changes = self.options.clips, {}, []
+        if c.render_threads > 0:
             changes.append(
-                f"render_threads {h.render_threads} -> 0 (the loader's workers render on these cores)"
+                f"clips.render_threads {c.render_threads} -> 0 (the loader's workers render on these cores)"
             )
-            h.render_threads = 0
-        if h.batch_total > CPU_BATCH_TOTAL:
+            fit["render_threads"] = 0
+        if c.batch_total > CPU_BATCH_TOTAL:
             changes.append(
-                f"batch_total {h.batch_total} -> {CPU_BATCH_TOTAL} (about 1.5 s a clip on one core)"
+                f"clips.batch_total {c.batch_total} -> {CPU_BATCH_TOTAL} (about 1.5 s a clip on one core)"
             )
-            h.batch_total = CPU_BATCH_TOTAL
+            fit["batch_total"] = CPU_BATCH_TOTAL
+        if fit:
+            self.options = replace(self.options, clips=replace(c, **fit))
+            self.hparams["clips"] = self.options.clips.as_dict()
         if changes:
             self.print("[rlwg] EvaluatorModule on the CPU: " + "; ".join(changes))
 
     def on_fit_start(self) -> None:
         # TF32 for the fp32 parts (pose head, pose algebra), except while clips are rendered on this
         # device: the switch is process-wide, and the renderer's ray algebra must stay exact fp32
-        torch.set_float32_matmul_precision("highest" if self.hparams.render_threads > 0 else "high")
+        torch.set_float32_matmul_precision("highest" if self.options.clips.render_threads > 0 else "high")
 
     def _close_source(self) -> None:
         if self._source is not None:
@@ -388,9 +487,13 @@ class EvaluatorModule(L.LightningModule):
     def teardown(self, stage: str) -> None:
         self._close_source()
 
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        stored = checkpoint.get("hyper_parameters") or {}
+        check_renamed_hparams(type(self).__name__, stored, self.RENAMED_OPTIONS, self.hparams)
+
     def on_fit_end(self) -> None:
         self._close_source()
-        if self.hparams.export_dir and self.trainer.is_global_zero:
+        if self.hparams.export_path and self.trainer.is_global_zero:
             src = self._source
             run = {
                 "trained_steps": int(self.global_step),
@@ -409,5 +512,6 @@ class EvaluatorModule(L.LightningModule):
                 "hparams": {k: v for k, v in self.hparams.items() if k != "net"},
                 "history": self._history,
             }
-            path = save_pretrained(self.net, self.hparams.export_name, Path(self.hparams.export_dir), extra)
+            export = Path(self.hparams.export_path)
+            path = save_pretrained(self.net, export.name, export.parent, extra)
             print(f"exported {path} ({path.stat().st_size / 1e6:.2f} MB)")

@@ -123,9 +123,8 @@ class GRPOModule(L.LightningModule):
             update=UpdateOptions.coerce(update, "GRPOModule", "update"),
         )
         check_module_options(self.options, locals())
-        o = self.options
         nets = ["world_model", "autoencoder", "geometry_evaluator", "video_evaluator", "reference_model"]
-        save_hparams(self, nets, {"sampler": o.sampler, "advantage": o.advantage, "update": o.update})
+        save_hparams(self, nets, self.options)
         self.automatic_optimization = False
         u = self.options.update
         if isinstance(world_model, str):

@@ -89,10 +89,12 @@ def raise_bad_options(owner: str, problems: dict[str, str | None]) -> None:
         raise OptionsError(owner, bad)
 
 
+@dataclass(frozen=True)
 class Options:
     """What every option group shares. A subclass is a frozen dataclass whose :meth:`problems` says what
     is wrong with each field it defines (a subclass of a group adds its own fields' to its parent's);
-    construction raises one :class:`OptionsError` naming every bad field."""
+    construction raises one :class:`OptionsError` naming every bad field. (A dataclass itself, so that
+    jsonargparse reads its subclasses as plain nested options, not as classes to pick.)"""
 
     def __post_init__(self) -> None:
         raise_bad_options(type(self).__name__, self.problems())

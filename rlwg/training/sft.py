@@ -10,6 +10,7 @@ that repeats x_0). ``python -m rlwg.fit --config configs/sft.yaml`` runs it.
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass, fields
 
 import lightning as L
 import torch
@@ -18,9 +19,8 @@ from lightning.pytorch.utilities import rank_zero_only, rank_zero_warn
 from torch import nn
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
-from rlwg.diffusion import add_noise, rollout, velocity_target
-from rlwg.diffusion.rollout import CONTEXT_T, DEFAULT_SHIFT, NUM_CONTEXT_FRAMES
-from rlwg.diffusion.schedule import CPU_NUM_STEPS
+from rlwg.diffusion import CPU_NUM_STEPS, DEFAULT_SHIFT, add_noise, rollout, velocity_target
+from rlwg.diffusion.rollout import CONTEXT_T, NUM_CONTEXT_FRAMES
 from rlwg.models import (
     ACTIONDIT_PRESETS,
     GROWABLE_OPTIONS,
@@ -30,16 +30,14 @@ from rlwg.models import (
     read_pretrained_config,
     save_pretrained,
 )
-from rlwg.training.common import (
-    ADAMW_DEFAULTS,
-    EMA,
-    LR_SCHEDULES,
-    LRSchedule,
-    build_adamw,
+from rlwg.training.common import EMA, LRSchedule, build_adamw, save_hparams, world_model_config
+from rlwg.training.options import (
+    AdamWOptions,
+    LRScheduleOptions,
+    Options,
     check_choice,
     check_number,
-    raise_bad_options,
-    world_model_config,
+    check_renamed_hparams,
 )
 
 WEIGHTINGS = ("edm", "uniform")
@@ -57,26 +55,40 @@ def edm_velocity_weight(t: torch.Tensor, sigma_data: float = 1.0) -> torch.Tenso
     return (t**2 + sigma_data**2 * (1 - t) ** 2) / sigma_data**2
 
 
-class FlowMatchingLoss:
-    """Per-sample rectified-flow velocity MSE over the generated latent frames, ``(B,)``.
+@dataclass(frozen=True)
+class FlowMatchingLoss(Options):
+    """Per-sample rectified-flow velocity MSE over the generated latent frames, ``(B,)``; SFT's ``loss``.
 
     ``t = sigmoid(P_mean + P_std n)`` is logit-normal, which is EDM's log-normal ``sigma = t / (1 - t)``
-    with the same ``P_mean``, ``P_std``. ``weighting="edm"`` multiplies by ``edm_velocity_weight``;
-    ``loss_scale`` is the paper's EDM loss scale (10).
+    with the same ``P_mean``, ``P_std``.
+
+    Args:
+        weighting: ``"edm"`` multiplies by ``edm_velocity_weight``, ``"uniform"`` by 1.
+        loss_scale: the paper's EDM loss scale (10).
+        sigma_data: EDM's data std in the weight.
+        p_mean, p_std: the logit-normal's location and scale.
+        action_dropout: probability that a training sample's actions are dropped (``action_mask``), so
+            that classifier-free guidance works at sampling time.
     """
 
-    def __init__(
-        self,
-        weighting: str = "edm",
-        loss_scale: float = 10.0,
-        sigma_data: float = 1.0,
-        p_mean: float = 0.0,
-        p_std: float = 1.0,
-    ):
-        if weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting must be one of {WEIGHTINGS}, got {weighting!r}")
-        self.weighting, self.loss_scale, self.sigma_data = weighting, loss_scale, sigma_data
-        self.p_mean, self.p_std = p_mean, p_std
+    weighting: str = "edm"
+    loss_scale: float = 10.0
+    sigma_data: float = 1.0
+    p_mean: float = 0.0
+    p_std: float = 1.0
+    action_dropout: float = 0.1
+
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        return {
+            **super().problems(),
+            "weighting": check_choice(self.weighting, WEIGHTINGS),
+            "loss_scale": n(self.loss_scale, low=0, low_open=True),
+            "sigma_data": n(self.sigma_data, low=0, low_open=True),
+            "p_mean": n(self.p_mean),
+            "p_std": n(self.p_std, low=0, low_open=True),
+            "action_dropout": n(self.action_dropout, low=0, high=1, high_open=True),
+        }
 
     def __call__(self, model, x_0, actions, action_mask=None, generator=None) -> torch.Tensor:
         B, _, Tl = x_0.shape[:3]
@@ -106,6 +118,44 @@ def video_grid(*videos: torch.Tensor) -> torch.Tensor:
     return torch.cat(rows, dim=-2)  # (3, rows*H, T*W)
 
 
+@dataclass(frozen=True)
+class ValidationOptions(Options):
+    """The ODE rollouts SFT's validation scores by PSNR against the true frames (and the export records
+    as its sampling settings).
+
+    Args:
+        num_rollouts: rollouts per validation run (from the first batches).
+        num_steps: ODE steps of each rollout.
+        shift: timestep shift of their schedule.
+        cfg_scale: classifier-free guidance over the actions.
+    """
+
+    num_rollouts: int = 4
+    num_steps: int = CPU_NUM_STEPS
+    shift: float = DEFAULT_SHIFT
+    cfg_scale: float = 0.0
+
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        return {
+            **super().problems(),
+            "num_rollouts": n(self.num_rollouts, low=0, integer=True),
+            "num_steps": n(self.num_steps, low=1, integer=True),
+            "shift": n(self.shift, low=0, low_open=True),
+            "cfg_scale": n(self.cfg_scale),
+        }
+
+
+@dataclass(frozen=True)
+class SFTOptions:
+    """The option groups of ``SFTModule``, as ``SFTModule.options`` holds them."""
+
+    optimizer: AdamWOptions
+    schedule: LRScheduleOptions
+    loss: FlowMatchingLoss
+    validation: ValidationOptions
+
+
 class SFTModule(L.LightningModule):
     """SFT of ``world_model`` on sequence batches (``frames (B, T, 3, H, W)``, ``actions (B, T-1, 6)``).
 
@@ -116,63 +166,55 @@ class SFTModule(L.LightningModule):
             weights only options that add zero-initialised modules (``GROWABLE_OPTIONS``, e.g.
             ``{camera_rays: true}``) are accepted: the weights are grown into that architecture.
         autoencoder: frozen; default ``PixelAutoencoder``.
-        lr, weight_decay, betas, eps: AdamW (paper defaults).
-        warmup_steps: linear warm-up of the learning rate, ``min(1, (k + 1) / warmup_steps)`` at
-            optimizer step ``k`` (0: none, the paper).
-        lr_schedule: after the warm-up, ``"constant"`` (the paper: ``lr``) or ``"cosine"``: at step ``k``
-            ``lr * warm(k) * (r + (1 - r) (1 + cos(pi min(1, p))) / 2)`` with ``r = min_lr_ratio``, so it
-            falls from ``lr`` to ``r * lr`` and stays there. The progress ``p`` is the wall clock
-            since the first training step (rank 0's under DDP) over ``schedule_seconds`` when given
-            (GPU runs are bounded by ``--trainer.max_time``), else ``k / schedule_steps``, else ``k``
-            over the trainer's ``estimated_stepping_batches`` (an error when that is infinite). The
-            elapsed seconds are stored in checkpoints (``"sft_schedule_elapsed_s"``), so a resumed
-            run continues its cosine. The lr in use is logged as ``train/lr``.
-        schedule_seconds, schedule_steps, min_lr_ratio: the cosine's horizon and floor (``"cosine"`` only).
-        weighting, loss_scale, sigma_data, p_mean, p_std: ``FlowMatchingLoss``.
-        action_dropout: probability that a sample's actions are dropped (classifier-free guidance).
+        optimizer: AdamW (``AdamWOptions``, the paper's defaults).
+        schedule: the learning rate over training (``LRScheduleOptions``: warm-up, then constant, the
+            paper, or a cosine over steps or wall-clock seconds). The elapsed seconds are stored in
+            checkpoints (``"sft_schedule_elapsed_s"``), so a resumed run continues its cosine. The lr in
+            use is logged as ``train/lr``.
+        loss: the denoising loss and its action dropout (``FlowMatchingLoss``).
+        validation: the validation ODE rollouts (``ValidationOptions``).
         ema_decay: EMA of the weights for validation and export (``None``: off).
-        val_num_rollouts, val_num_steps, val_shift, val_cfg_scale: the validation ODE rollouts.
         export_path: at the end of ``fit``, write the sampling weights (EMA when kept) there as
             ``.safetensors`` + ``.json`` (``rlwg.models.save_pretrained``).
+
+    Each group is its dataclass or a dict of its fields (``--model.init_args.optimizer.lr 3e-4``).
     """
+
+    # the flat names of the options before they were grouped (a checkpoint's hparams, an old command line)
+    RENAMED_OPTIONS = {
+        **{k: f"optimizer.{k}" for k in ("lr", "weight_decay", "betas", "eps")},
+        "warmup_steps": "schedule.warmup_steps",
+        "lr_schedule": "schedule.kind",
+        "schedule_seconds": "schedule.seconds",
+        "schedule_steps": "schedule.steps",
+        "min_lr_ratio": "schedule.min_lr_ratio",
+        **{f.name: f"loss.{f.name}" for f in fields(FlowMatchingLoss)},
+        **{f"val_{k}": f"validation.{k}" for k in ("num_rollouts", "num_steps", "shift", "cfg_scale")},
+    }
 
     def __init__(
         self,
         world_model: nn.Module | str = "ActionDiT_CPU",
         world_model_kwargs: dict | None = None,
         autoencoder: nn.Module | None = None,
-        lr: float = ADAMW_DEFAULTS["lr"],
-        weight_decay: float = ADAMW_DEFAULTS["weight_decay"],
-        betas: tuple[float, float] = ADAMW_DEFAULTS["betas"],
-        eps: float = ADAMW_DEFAULTS["eps"],
-        warmup_steps: int = 0,
-        lr_schedule: str = "constant",
-        schedule_seconds: float | None = None,
-        schedule_steps: int | None = None,
-        min_lr_ratio: float = 0.02,
-        weighting: str = "edm",
-        loss_scale: float = 10.0,
-        sigma_data: float = 1.0,
-        p_mean: float = 0.0,
-        p_std: float = 1.0,
-        action_dropout: float = 0.1,
+        optimizer: AdamWOptions = AdamWOptions(),
+        schedule: LRScheduleOptions = LRScheduleOptions(),
+        loss: FlowMatchingLoss = FlowMatchingLoss(),
+        validation: ValidationOptions = ValidationOptions(),
         ema_decay: float | None = 0.999,
-        val_num_rollouts: int = 4,
-        val_num_steps: int = CPU_NUM_STEPS,
-        val_shift: float = DEFAULT_SHIFT,
-        val_cfg_scale: float = 0.0,
         export_path: str | None = None,
     ):
         super().__init__()
-        _check_options(locals())
-        self.save_hyperparameters(ignore=["world_model", "autoencoder"])
-        self.schedule = LRSchedule(
-            lr_schedule,
-            warmup_steps,
-            schedule_seconds=schedule_seconds,
-            schedule_steps=schedule_steps,
-            min_lr_ratio=min_lr_ratio,
+        owner = type(self).__name__
+        self.options = SFTOptions(
+            optimizer=AdamWOptions.coerce(optimizer, owner, "optimizer"),
+            schedule=LRScheduleOptions.coerce(schedule, owner, "schedule"),
+            loss=FlowMatchingLoss.coerce(loss, owner, "loss"),
+            validation=ValidationOptions.coerce(validation, owner, "validation"),
         )
+        o = self.options
+        save_hparams(self, ["world_model", "autoencoder"], o)
+        self.schedule = LRSchedule(o.schedule)
         if isinstance(world_model, str):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
@@ -187,7 +229,7 @@ class SFTModule(L.LightningModule):
                 world_model = load_pretrained(world_model, grow=world_model_kwargs).train()
         self.world_model = world_model
         self.autoencoder = (autoencoder or PixelAutoencoder()).requires_grad_(False)
-        self.loss_fn = FlowMatchingLoss(weighting, loss_scale, sigma_data, p_mean, p_std)
+        self.loss_fn = o.loss
         self.ema = EMA(world_model, ema_decay) if ema_decay is not None else None
 
     @property
@@ -200,14 +242,7 @@ class SFTModule(L.LightningModule):
         return self.schedule.clock.elapsed
 
     def configure_optimizers(self):
-        hp = self.hparams
-        opt = build_adamw(
-            self.world_model.trainable_modules(),
-            lr=hp.lr,
-            weight_decay=hp.weight_decay,
-            betas=hp.betas,
-            eps=hp.eps,
-        )
+        opt = build_adamw(self.world_model.trainable_modules(), self.options.optimizer)
         return self.schedule.configure(opt, self)  # the paper's constant lr: the optimizer alone
 
     def on_train_start(self) -> None:
@@ -222,7 +257,7 @@ class SFTModule(L.LightningModule):
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
         with torch.no_grad():
             x_0 = self.autoencoder.encode(frames)  # (B, C, T', h, w)
-        keep = torch.rand(frames.shape[0], device=frames.device) >= self.hparams.action_dropout  # (B,)
+        keep = torch.rand(frames.shape[0], device=frames.device) >= self.loss_fn.action_dropout  # (B,)
         loss = self.loss_fn(self.world_model, x_0, actions, action_mask=keep).mean()
         self.log("train/loss", loss, prog_bar=True, batch_size=frames.shape[0])
         if self._trainer is not None and self.trainer.optimizers:
@@ -235,29 +270,23 @@ class SFTModule(L.LightningModule):
             self.ema.update(self.world_model, step=self.global_step)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        hp = self.hparams
+        v = self.options.validation
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
         B = frames.shape[0]
         x_0 = self.autoencoder.encode(frames)  # (B, C, T', h, w)
         gen = torch.Generator(device=frames.device).manual_seed(batch_idx)
         loss = self.loss_fn(self.sampling_model, x_0, actions, generator=gen).mean()
         self.log("val/loss", loss, batch_size=B)
-        n = min(B, hp.val_num_rollouts - batch_idx * B)
+        n = min(B, v.num_rollouts - batch_idx * B)
         if n <= 0:
             return
-        traj = rollout(
-            self.sampling_model, self.autoencoder, frames[:n, 0], actions[:n], 1,
-            num_steps=hp.val_num_steps, shift=hp.val_shift, eta=0.0, cfg_scale=hp.val_cfg_scale,
-            seed=batch_idx,
-        )  # fmt: skip
-        target = frames[:n, 1:]  # (n, T-1, 3, H, W)
-        psnr = video_psnr(traj.video[:, 1:], target)  # (n,)
-        copy = video_psnr(frames[:n, :1].expand_as(target), target)  # (n,)
+        out = rollout_psnr(self.sampling_model, self.autoencoder, frames[:n], actions[:n], v, seed=batch_idx)
+        psnr, copy, video = out["psnr"], out["psnr_copy_x0"], out["video"]  # (n,), (n,), (n, T, 3, H, W)
         self.log("val/psnr", psnr.mean(), batch_size=n)
         self.log("val/psnr_copy_x0", copy.mean(), batch_size=n)
         self.log("val/psnr_gain", (psnr - copy).mean(), prog_bar=True, batch_size=n)
         if batch_idx == 0 and isinstance(self.logger, TensorBoardLogger):
-            grid = video_grid(*(v for i in range(min(n, 2)) for v in (frames[i], traj.video[i])))
+            grid = video_grid(*(v for i in range(min(n, 2)) for v in (frames[i], video[i])))
             self.logger.experiment.add_image("val/true_vs_rollout", grid, self.global_step)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
@@ -268,8 +297,10 @@ class SFTModule(L.LightningModule):
         checkpoint[ELAPSED_KEY] = self.schedule_elapsed_s
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        hp = self.hparams
-        if ELAPSED_KEY not in checkpoint and hp.lr_schedule == "cosine" and hp.schedule_seconds is not None:
+        stored = checkpoint.get("hyper_parameters") or {}
+        check_renamed_hparams(type(self).__name__, stored, self.RENAMED_OPTIONS, self.hparams)
+        sched = self.options.schedule
+        if ELAPSED_KEY not in checkpoint and sched.kind == "cosine" and sched.seconds is not None:
             rank_zero_warn(
                 f"the checkpoint has no {ELAPSED_KEY!r} (written before the SFT lr schedule stored its "
                 "clock): the wall-clock cosine restarts at 0 seconds"
@@ -280,14 +311,14 @@ class SFTModule(L.LightningModule):
     def on_fit_end(self) -> None:
         if self.hparams.export_path is None:
             return
-        hp = self.hparams
+        hp, v = self.hparams, self.options.validation
         metadata = {
             "stage": "sft",
             "global_step": int(self.global_step),
             "total_steps": int(self.global_step) + self._source_steps(),
             "source": hp.get("world_model", type(self.world_model).__name__),
             "ema": self.ema is not None,
-            "sampling": {"num_steps": hp.val_num_steps, "shift": hp.val_shift, "cfg_scale": hp.val_cfg_scale},
+            "sampling": {"num_steps": v.num_steps, "shift": v.shift, "cfg_scale": v.cfg_scale},
             "training": self._training_record(),
         }
         weights, _ = save_pretrained(self.sampling_model, hp.export_path, metadata=metadata)
@@ -318,74 +349,26 @@ class SFTModule(L.LightningModule):
         }
 
 
-def _check_options(args: dict) -> None:
-    """Every option of SFTModule checked at construction, one line per bad one."""
-    betas = args["betas"]
-    betas_ok = isinstance(betas, (tuple, list)) and len(betas) == 2
-    problems = {
-        "lr": check_number(args["lr"], low=0, low_open=True),
-        "weight_decay": check_number(args["weight_decay"], low=0),
-        "betas": None if betas_ok else f"must be two numbers (beta1, beta2), got {betas!r}",
-        "eps": check_number(args["eps"], low=0, low_open=True),
-        "warmup_steps": check_number(args["warmup_steps"], low=0, integer=True),
-        "lr_schedule": check_choice(args["lr_schedule"], LR_SCHEDULES),
-        "schedule_seconds": check_number(args["schedule_seconds"], low=0, low_open=True, allow_none=True),
-        "schedule_steps": check_number(args["schedule_steps"], low=1, integer=True, allow_none=True),
-        "min_lr_ratio": check_number(args["min_lr_ratio"], low=0, high=1),
-        "weighting": check_choice(args["weighting"], WEIGHTINGS),
-        "loss_scale": check_number(args["loss_scale"], low=0, low_open=True),
-        "sigma_data": check_number(args["sigma_data"], low=0, low_open=True),
-        "p_mean": check_number(args["p_mean"]),
-        "p_std": check_number(args["p_std"], low=0, low_open=True),
-        "action_dropout": check_number(args["action_dropout"], low=0, high=1, high_open=True),
-        "ema_decay": check_number(
-            args["ema_decay"], low=0, high=1, low_open=True, high_open=True, allow_none=True
-        ),
-        "val_num_rollouts": check_number(args["val_num_rollouts"], low=0, integer=True),
-        "val_num_steps": check_number(args["val_num_steps"], low=1, integer=True),
-        "val_shift": check_number(args["val_shift"], low=0, low_open=True),
-        "val_cfg_scale": check_number(args["val_cfg_scale"]),
-    }
-    if betas_ok:
-        problems["betas"] = check_number(betas[0], low=0, high=1, high_open=True) or check_number(
-            betas[1], low=0, high=1, high_open=True
-        )
-    if args["lr_schedule"] == "constant" and (
-        args["schedule_seconds"] is not None or args["schedule_steps"] is not None
-    ):
-        problems["lr_schedule"] = (
-            "is 'constant', but schedule_seconds / schedule_steps set the horizon of lr_schedule='cosine'"
-        )
-    raise_bad_options("SFTModule", problems)
-
-
 @torch.no_grad()
 def rollout_psnr(
     model,
     autoencoder,
     frames: torch.Tensor,
     actions: torch.Tensor,
+    sampling: ValidationOptions = ValidationOptions(),
     *,
-    num_steps: int = CPU_NUM_STEPS,
-    shift: float = DEFAULT_SHIFT,
-    cfg_scale: float = 0.0,
     seed: int = 0,
 ) -> dict[str, torch.Tensor]:
-    """ODE rollouts of ``frames[:, 0]`` under ``actions``: per-video PSNR against ``frames`` and copy-x_0's.
+    """ODE rollouts of ``frames[:, 0]`` under ``actions`` with ``sampling``'s steps, shift and guidance:
+    per-video PSNR against ``frames`` and copy-x_0's.
 
     Returns ``{"psnr" (B,), "psnr_copy_x0" (B,), "video" (B, T, 3, H, W)}``.
     """
+    s = sampling
     traj = rollout(
-        model,
-        autoencoder,
-        frames[:, 0],
-        actions,
-        1,
-        num_steps=num_steps,
-        shift=shift,
-        cfg_scale=cfg_scale,
-        seed=seed,
-    )
+        model, autoencoder, frames[:, 0], actions, 1,
+        num_steps=s.num_steps, shift=s.shift, eta=0.0, cfg_scale=s.cfg_scale, seed=seed,
+    )  # fmt: skip
     target = frames[:, 1:]  # (B, T-1, 3, H, W)
     return {
         "psnr": video_psnr(traj.video[:, 1:], target),
@@ -434,9 +417,9 @@ def evaluate_regimes(
     split: str = "eval",
     cache_dir: str | None = "runs/cache",
     device: str | torch.device = "cpu",
-    **sampler,
+    sampling: ValidationOptions = ValidationOptions(),
 ) -> list[dict]:
-    """PSNR of ODE rollouts against the true render, per regime, beside the copy-x_0 baseline.
+    """PSNR of ODE rollouts (``sampling``) against the true render, per regime, beside the copy-x_0 baseline.
 
     Rows: ``seen``, ``counterfactual`` (mirrored actions, true mirrored render), ``unseen``, and
     ``mirror_control``: the rollouts under the *original* actions scored against the mirrored
@@ -449,7 +432,7 @@ def evaluate_regimes(
     share_start_frames(data["seen"], data["counterfactual"])
     data = {r: {k: v.to(device) for k, v in d.items()} for r, d in data.items()}
     model = model.to(device)
-    out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], **sampler) for r, d in data.items()}
+    out = {r: rollout_psnr(model, ae, d["frames"], d["actions"], sampling) for r, d in data.items()}
     mirrored = data["counterfactual"]
     target = mirrored["frames"][:, 1:]
     control = video_psnr(out["seen"]["video"][:, 1:], target)
