@@ -49,6 +49,8 @@ def _optimizer_hparams(hparams) -> dict:
         if hasattr(value, "get") and "lr" in value:
             return dict(value)
     return dict(hparams)
+
+
 RESUME_REMEDY = (
     "resume from another checkpoint (the ModelCheckpoint folder keeps last.ckpt and the top-k files)"
 )
