@@ -11,10 +11,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from rlwg.diffusion.schedule import CPU_NUM_STEPS, DEFAULT_SHIFT
 from rlwg.models import load_world_model
 from rlwg.text_tables import markdown_table, print_table
-from rlwg.training.sft import evaluate_regimes
+from rlwg.training.sft import ValidationOptions, evaluate_regimes
 
 
 def main(args: list[str] | None = None) -> None:
@@ -22,8 +21,8 @@ def main(args: list[str] | None = None) -> None:
     p.add_argument("--weights", default="sft_default", help="shipped name, .safetensors or SFT .ckpt")
     p.add_argument("--num", type=int, default=16)
     p.add_argument("--split", default="eval", choices=("train", "val", "eval"))
-    p.add_argument("--num-steps", type=int, nargs="+", default=[CPU_NUM_STEPS])
-    p.add_argument("--shift", type=float, default=DEFAULT_SHIFT)
+    p.add_argument("--num-steps", type=int, nargs="+", default=[ValidationOptions.num_steps])
+    p.add_argument("--shift", type=float, default=ValidationOptions.shift)
     p.add_argument("--cfg-scale", type=float, nargs="+", default=[0.0])
     p.add_argument("--cache-dir", default="runs/cache")
     p.add_argument("--device", default="cpu", help="where the rollouts run, e.g. cuda")
@@ -41,9 +40,7 @@ def main(args: list[str] | None = None) -> None:
                 split=a.split,
                 cache_dir=a.cache_dir,
                 device=a.device,
-                num_steps=steps,
-                shift=a.shift,
-                cfg_scale=cfg,
+                sampling=ValidationOptions(num_steps=steps, shift=a.shift, cfg_scale=cfg),
             )
             for row in rows:
                 if "value" in row:

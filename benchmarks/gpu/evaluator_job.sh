@@ -10,8 +10,8 @@
 # EV_ARGS: further rlwg.fit overrides; EV_NUM / EV_WORKERS: the report's clips per regime / workers.
 # CPU smoke run (seconds):
 #   EV_TIME=00:00:00:20 EV_SCHEDULE_S=20 EV_NUM=2 EV_WORKERS=0 EV_ARGS="--trainer.accelerator cpu
-#   --trainer.precision 32-true --model.init_args.render_threads 0 --model.init_args.replay_size 64
-#   --model.init_args.batch_total 4 --model.init_args.print_every 2 --data.init_args.num_workers 1"
+#   --trainer.precision 32-true --model.init_args.clips.render_threads 0 --model.init_args.clips.replay_size 64
+#   --model.init_args.clips.batch_total 4 --model.init_args.print_every 2 --data.init_args.num_workers 1"
 #   EV_INIT=tiny_geometry bash benchmarks/gpu/evaluator_job.sh /tmp/ev_smoke
 EV=$1 && mkdir -p $EV
 EV_TIME=${EV_TIME:-00:00:07:15}
@@ -20,11 +20,11 @@ EV_NUM=${EV_NUM:-32}
 EV_WORKERS=${EV_WORKERS:-8}
 INIT=()
 [ -n "${EV_INIT:-}" ] && INIT+=(--model.init_args.init_weights "$EV_INIT")
-[ -n "${EV_LR:-}" ] && INIT+=(--model.init_args.lr "$EV_LR")
-[ -n "${EV_WARMUP:-}" ] && INIT+=(--model.init_args.warmup_steps "$EV_WARMUP")
+[ -n "${EV_LR:-}" ] && INIT+=(--model.init_args.optimizer.lr "$EV_LR")
+[ -n "${EV_WARMUP:-}" ] && INIT+=(--model.init_args.schedule.warmup_steps "$EV_WARMUP")
 # shellcheck disable=SC2086  # EV_ARGS is split into its words on purpose
-python3 -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_dir $EV \
-  --trainer.max_time $EV_TIME --model.init_args.schedule_seconds $EV_SCHEDULE_S "${INIT[@]}" ${EV_ARGS:-} \
+python3 -m rlwg.fit --config configs/evaluator.yaml --model.init_args.export_path $EV/tiny_geometry \
+  --trainer.max_time $EV_TIME --model.init_args.schedule.seconds $EV_SCHEDULE_S "${INIT[@]}" ${EV_ARGS:-} \
   > $EV/fit.log 2>&1
 python3 -m rlwg.evaluator_report --weights $EV/tiny_geometry --num $EV_NUM --workers $EV_WORKERS \
   --compare-network --out $EV/report.json --markdown $EV/report.md >> $EV/fit.log 2>&1

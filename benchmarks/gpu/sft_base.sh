@@ -83,9 +83,9 @@ sft() {  # name init lr rays
     --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
     --data.init_args.num_train $N --data.init_args.batch_size $BATCH \
     --data.init_args.num_workers $SFT_WORKERS --data.init_args.cache_dir $CACHE \
-    --model.init_args.world_model $init --model.init_args.world_model_kwargs "$grow" --model.init_args.sigma_data 0.5 \
-    --model.init_args.lr $lr --model.init_args.warmup_steps 100 --model.init_args.val_num_rollouts 8 \
-    --model.init_args.lr_schedule cosine --model.init_args.schedule_seconds $SCHED_S \
+    --model.init_args.world_model $init --model.init_args.world_model_kwargs "$grow" --model.init_args.loss.sigma_data 0.5 \
+    --model.init_args.optimizer.lr $lr --model.init_args.schedule.warmup_steps 100 --model.init_args.validation.num_rollouts 8 \
+    --model.init_args.schedule.kind cosine --model.init_args.schedule.seconds $SCHED_S \
     --model.init_args.export_path $OUT/sft_$name/sft_$name > $OUT/logs/sft_$name.log 2>&1
   echo "[sft_base] SFT $name rc $? after $(elapsed) s"
   (cd $OUT && tar czf sft_$name.tgz sft_$name)

@@ -7,7 +7,7 @@
 # Run from the repo root on the device machine with $OUT set; lightning/jsonargparse wheels in .whl/.
 #   bash benchmarks/gpu/train_defaults.sh
 # Variant B decays its lr by default (SFT_SCHEDULE=cosine): after the warm-up, a cosine from lr to 2 % of
-# it over SFT_TIME less SFT_STARTUP_S seconds of wall clock (SFTModule lr_schedule/schedule_seconds);
+# it over SFT_TIME less SFT_STARTUP_S seconds of wall clock (SFTModule schedule.kind/schedule.seconds);
 # SFT_SCHEDULE=constant gives the paper's constant lr, as before. Variant A is always constant.
 # CPU smoke run (a fake $OUT, the venv's python first on PATH):
 #   OUT=$(mktemp -d) CACHE=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu SFT_TIME=00:00:00:40 \
@@ -39,7 +39,7 @@ case "$SFT_SCHEDULE" in
     if [ "$SCHED_S" -lt 1 ]; then
       echo "SFT_TIME ($SFT_S s) must exceed SFT_STARTUP_S ($SFT_STARTUP_S s) for the cosine" >&2; exit 1
     fi
-    B_SCHED=(--model.init_args.lr_schedule cosine --model.init_args.schedule_seconds "$SCHED_S");;
+    B_SCHED=(--model.init_args.schedule.kind cosine --model.init_args.schedule.seconds "$SCHED_S");;
   constant) B_SCHED=();;
   *) echo "SFT_SCHEDULE must be cosine or constant, got $SFT_SCHEDULE" >&2; exit 1;;
 esac
@@ -85,7 +85,7 @@ sft() {  # name, extra overrides...
     --trainer.logger lightning.pytorch.loggers.CSVLogger --trainer.logger.init_args.save_dir $OUT/sft_$name \
     --data.init_args.num_train $N --data.init_args.preload true --data.init_args.batch_size $BATCH \
     --data.init_args.num_workers 2 --data.init_args.cache_dir $CACHE \
-    --model.init_args.warmup_steps 300 --model.init_args.val_num_rollouts 8 \
+    --model.init_args.schedule.warmup_steps 300 --model.init_args.validation.num_rollouts 8 \
     --model.init_args.export_path $OUT/sft_$name/sft_default "$@" > $OUT/logs/sft_$name.log 2>&1
   (cd $OUT && tar czf sft_$name.tgz sft_$name)
   python3 -m rlwg.sft_psnr --weights $OUT/sft_$name/sft_default.safetensors --num $EVAL_NUM --split eval \
@@ -93,10 +93,10 @@ sft() {  # name, extra overrides...
   rm -rf $OUT/sft_$name
 }
 S=()
-case " $VARIANTS " in *" A "*) sft A --model.init_args.lr 3e-4 & S+=($!);; esac
+case " $VARIANTS " in *" A "*) sft A --model.init_args.optimizer.lr 3e-4 & S+=($!);; esac
 # B continues the shipped model (context_edm since session 3: its kwargs come from sft_default.json)
-case " $VARIANTS " in *" B "*) sft B --model.init_args.lr 1.5e-4 --model.init_args.world_model sft_default \
-  --model.init_args.world_model_kwargs null --model.init_args.sigma_data 0.5 ${B_SCHED[@]+"${B_SCHED[@]}"} \
+case " $VARIANTS " in *" B "*) sft B --model.init_args.optimizer.lr 1.5e-4 --model.init_args.world_model sft_default \
+  --model.init_args.world_model_kwargs null --model.init_args.loss.sigma_data 0.5 ${B_SCHED[@]+"${B_SCHED[@]}"} \
   & S+=($!);; esac
 wait "${S[@]}"
 echo "[train_defaults] SFT done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/sft_data.txt

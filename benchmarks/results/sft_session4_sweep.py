@@ -32,8 +32,8 @@ def run(weights: str, steps: int, cfg: float, num: int, cache_dir: str) -> dict:
     targets: list[torch.Tensor] = []
     original = sft.rollout_psnr
 
-    def keep(model_, ae, frames, actions, **kw):
-        out = original(model_, ae, frames, actions, **kw)
+    def keep(model_, ae, frames, actions, *args, **kw):
+        out = original(model_, ae, frames, actions, *args, **kw)
         videos.append(out["video"])
         targets.append(frames)
         return out
@@ -42,7 +42,11 @@ def run(weights: str, steps: int, cfg: float, num: int, cache_dir: str) -> dict:
     t0 = time.perf_counter()
     try:
         rows = sft.evaluate_regimes(
-            model, num=num, split="eval", cache_dir=cache_dir, num_steps=steps, cfg_scale=cfg
+            model,
+            num=num,
+            split="eval",
+            cache_dir=cache_dir,
+            sampling=sft.ValidationOptions(num_steps=steps, cfg_scale=cfg),
         )
     finally:
         sft.rollout_psnr = original

@@ -348,7 +348,7 @@ def resolve_init_weights(init_weights: str | Path) -> tuple[Path, Path]:
         if not path.is_file():
             raise FileNotFoundError(
                 f"init_weights {text!r}: {path} is missing (an export is NAME.safetensors + NAME.json, "
-                "written by EvaluatorModule's export_dir or rlwg.evaluators.tiny_geometry.save_pretrained)"
+                "written by EvaluatorModule's export_path or rlwg.evaluators.tiny_geometry.save_pretrained)"
             )
     return weights, meta
 

@@ -11,13 +11,15 @@ import importlib
 from typing import Any
 
 _WHERE = {
-    "ADAMW_DEFAULTS": "rlwg.training.common",
+    "AdamWOptions": "rlwg.training.options",
+    "LRScheduleOptions": "rlwg.training.options",
     "EMA": "rlwg.training.common",
     "LRSchedule": "rlwg.training.common",
     "build_adamw": "rlwg.training.common",
     "frozen_copy": "rlwg.training.common",
     "load_world_model": "rlwg.models.loading",
     "FlowMatchingLoss": "rlwg.training.sft",
+    "ValidationOptions": "rlwg.training.sft",
     "SFTModule": "rlwg.training.sft",
     "GRPOModule": "rlwg.training.grpo",
     "EvaluatorModule": "rlwg.training.evaluator",

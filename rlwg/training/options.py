@@ -196,17 +196,18 @@ class LRScheduleOptions(Options):
     min_lr_ratio: float = 0.02
 
     def problems(self) -> dict[str, str | None]:
-        kind = check_choice(self.kind, LR_SCHEDULES)
-        if kind is None and self.kind == "constant" and (self.seconds is not None or self.steps is not None):
-            kind = "is 'constant', but seconds / steps set the horizon of kind='cosine'"
-        return {
+        problems = {
             **super().problems(),
-            "kind": kind,
+            "kind": check_choice(self.kind, LR_SCHEDULES),
             "warmup_steps": check_number(self.warmup_steps, low=0, integer=True),
             "seconds": check_number(self.seconds, low=0, low_open=True, allow_none=True),
             "steps": check_number(self.steps, low=1, integer=True, allow_none=True),
             "min_lr_ratio": check_number(self.min_lr_ratio, low=0, high=1),
         }
+        horizon = self.seconds is not None or self.steps is not None
+        if not any(problems.values()) and self.kind == "constant" and horizon:
+            problems["kind"] = "is 'constant', but seconds / steps set the horizon of kind='cosine'"
+        return problems
 
 
 def _same(a, b) -> bool:

@@ -28,14 +28,14 @@ def test_a_file_path_wins_over_a_shipped_name(tmp_path, monkeypatch):
 def test_evaluator_config_exports_under_the_run_folder_never_into_the_package(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     cli = build_cli(["--config", "evaluator", "--trainer.accelerator", "cpu"])
-    assert cli.model.hparams.export_dir == "runs/evaluator/weights"
+    assert cli.model.hparams.export_path == "runs/evaluator/weights/tiny_geometry"
     cli = build_cli(["--config", "evaluator", "--trainer.accelerator", "cpu",
                      "--trainer.default_root_dir", str(tmp_path / "ev")])  # fmt: skip
-    assert cli.model.hparams.export_dir == str(tmp_path / "ev" / "weights")
+    assert cli.model.hparams.export_path == str(tmp_path / "ev" / "weights" / "tiny_geometry")
     from rlwg.training.callbacks import IterationProgressBar
 
     assert any(isinstance(cb, IterationProgressBar) for cb in cli.trainer.callbacks)  # progress on the CPU
-    assert "rlwg/weights" not in (REPO / "configs" / "evaluator.yaml").read_text().split("export_dir:")[1]
+    assert "rlwg/weights" not in (REPO / "configs" / "evaluator.yaml").read_text().split("export_path:")[1]
 
 
 @pytest.mark.parametrize("config", ["grpo", "sft"])

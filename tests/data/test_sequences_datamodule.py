@@ -75,7 +75,7 @@ def test_sft_through_the_cli_on_converted_data(converted, tmp_path):
         "--trainer.default_root_dir", str(tmp_path / "run"),
         "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
         "--trainer.logger.init_args.save_dir", str(tmp_path / "logs"),
-        "--model.init_args.val_num_rollouts", "2", "--model.init_args.val_num_steps", "2",
+        "--model.init_args.validation.num_rollouts", "2", "--model.init_args.validation.num_steps", "2",
         "--model.init_args.export_path", str(tmp_path / "export" / "sft"),
     ])  # fmt: skip
     rows = list(csv.DictReader(open(next((tmp_path / "logs").rglob("metrics.csv")))))

@@ -142,34 +142,42 @@ def test_sft_module_lists_every_bad_option_on_its_own_line():
 
     model = ActionDiT(patch_size=4, dim=16, depth=1, heads=2)
     with pytest.raises(ValueError) as err:
-        SFTModule(model, lr=-1e-4, eps=float("nan"), action_dropout=1.0, val_num_steps=0, betas=(0.9, 1.5))
+        SFTModule(model, optimizer={"lr": -1e-4, "eps": float("nan"), "betas": (0.9, 1.5)})
     lines = str(err.value).splitlines()
-    assert lines[0] == "SFTModule: 5 bad options:"
+    assert lines[0] == "SFTModule: 3 bad options:"
     assert lines[1:] == [
-        "  lr must be a finite number > 0, got -0.0001",
-        "  betas must be a finite number >= 0 and < 1, got 1.5",
-        "  eps must be a finite number > 0, got nan",
-        "  action_dropout must be a finite number >= 0 and < 1, got 1.0",
-        "  val_num_steps must be an integer >= 1, got 0",
+        "  optimizer.lr must be a finite number >= 0, got -0.0001",
+        "  optimizer.betas must be two numbers in [0, 1), got (0.9, 1.5)",
+        "  optimizer.eps must be a finite number > 0, got nan",
     ]
+    with pytest.raises(ValueError) as err:
+        SFTModule(model, loss={"action_dropout": 1.0}, validation={"num_steps": 0})
+    assert str(err.value) == "SFTModule: loss.action_dropout must be a finite number >= 0 and < 1, got 1.0"
     with pytest.raises(
-        ValueError, match=r"^SFTModule: weighting must be one of \('edm', 'uniform'\), got 'l2'$"
+        ValueError, match=r"^SFTModule: loss.weighting must be one of \('edm', 'uniform'\), got 'l2'$"
     ):
-        SFTModule(model, weighting="l2")
+        SFTModule(model, loss={"weighting": "l2"})
 
 
 def test_evaluator_module_lists_every_bad_option_on_its_own_line():
     from rlwg.training.evaluator import EvaluatorModule
 
     with pytest.raises(ValueError) as err:
-        EvaluatorModule(lr=0.0, mirror_p=1.5, batch_total=8, depth_loss="l2", augment={"blurr": 1.0})
+        EvaluatorModule(loss={"depth_form": "l2", "w_rot": -1.0})
     lines = str(err.value).splitlines()
-    assert lines[0] == "EvaluatorModule: 5 bad options:"
-    assert "  lr must be a finite number > 0, got 0.0" in lines
-    assert "  mirror_p must be a finite number >= 0 and <= 1, got 1.5" in lines
-    assert "  depth_loss must be one of ('l1', 'split'), got 'l2'" in lines
-    assert any(line.startswith("  augment takes the keys") for line in lines)
-    assert "  replay_size must be > 0 when replay_batch or batch_total asks for replayed clips" in lines
+    assert lines == [
+        "EvaluatorModule: 2 bad options:",
+        "  loss.w_rot must be a finite number >= 0, got -1.0",
+        "  loss.depth_form must be one of ('l1', 'split'), got 'l2'",
+    ]
+    with pytest.raises(ValueError, match=r"^EvaluatorModule: augment.mirror_p must be .* <= 1, got 1.5$"):
+        EvaluatorModule(augment={"mirror_p": 1.5})
+    with pytest.raises(
+        ValueError, match=r"^EvaluatorModule: augment has no option\(s\) 'blurr'; its options"
+    ):
+        EvaluatorModule(augment={"blurr": 1.0})
+    with pytest.raises(ValueError, match="clips.replay_size must be > 0 when replay_batch or batch_total"):
+        EvaluatorModule(clips={"batch_total": 8})
 
 
 def test_numpy_inputs_to_the_sequence_writer_are_still_welcome(tmp_path):

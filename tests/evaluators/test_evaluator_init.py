@@ -95,9 +95,8 @@ def _fit(export_dir, steps, init_weights=None):
     module = EvaluatorModule(
         net=None if init_weights else dict(TINY),
         init_weights=init_weights,
-        warmup_steps=1,
-        export_dir=str(export_dir),
-        export_name="w",
+        schedule={"warmup_steps": 1},
+        export_path=str(export_dir / "w"),
     )
     data = EvaluatorDataModule(
         regimes=("seen",), num_train=4, num_val=1, height=32, width=32, num_frames=5, batch_size=2
@@ -157,7 +156,7 @@ def _reference_lr(lr, k, warmup, progress):
 
 
 def test_learning_rate_warms_up_then_follows_a_cosine_over_the_trainers_steps(tmp_path):
-    module = EvaluatorModule(net=dict(TINY), lr=2e-3, warmup_steps=3)
+    module = EvaluatorModule(net=dict(TINY), optimizer={"lr": 2e-3}, schedule={"warmup_steps": 3})
     data = EvaluatorDataModule(
         regimes=("seen",), num_train=4, height=32, width=32, num_frames=5, batch_size=2
     )
@@ -182,7 +181,9 @@ def test_learning_rate_warms_up_then_follows_a_cosine_over_the_trainers_steps(tm
 def test_learning_rate_over_wall_clock_seconds_counts_from_the_first_step(monkeypatch):
     now = [1000.0]
     monkeypatch.setattr("rlwg.training.common.time", types.SimpleNamespace(monotonic=lambda: now[0]))
-    module = EvaluatorModule(net=dict(TINY), lr=1e-3, warmup_steps=2, schedule_seconds=50.0)
+    module = EvaluatorModule(
+        net=dict(TINY), optimizer={"lr": 1e-3}, schedule={"warmup_steps": 2, "seconds": 50.0}
+    )
     out = module.configure_optimizers()
     opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
     assert [g["lr"] for g in opt.param_groups] == [_reference_lr(1e-3, 0, 2, 0.0)] * 2

@@ -92,8 +92,7 @@ def test_training_step_runs_with_replay_and_all_augmentations():
     batch = {"frames": pair(rgb), "depth": pair(depth), "R": pair(traj.R), "t": pair(traj.t), "K": pair(K)}
     module = EvaluatorModule(
         net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16]},
-        replay_size=4,
-        replay_batch=3,
+        clips={"replay_size": 4, "replay_batch": 3},
         augment={"p": 1.0, "jpeg_p": 1.0},
     )
     module.log_dict = module.log = lambda *a, **k: None
@@ -243,14 +242,15 @@ def test_training_step_mixes_loader_and_rendered_clips_into_a_fixed_batch():
     batch = {k: torch.stack([train[0][k], train[1][k]]) for k in ("frames", "depth", "R", "t", "K")}
     module = EvaluatorModule(
         net={"dim": 32, "depth": 2, "heads": 2, "widths": [8, 8, 16], "image_size": 32},
-        depth_loss="split",
-        w_temporal=1.0,
-        replay_size=16,
-        batch_total=6,
-        render_threads=1,
-        render_builders=1,
-        render_per_step=3,
-        render_queue=2,
+        loss={"depth_form": "split", "w_temporal": 1.0},
+        clips={
+            "replay_size": 16,
+            "batch_total": 6,
+            "render_threads": 1,
+            "render_builders": 1,
+            "render_per_step": 3,
+            "render_queue": 2,
+        },
     )
     # the renderers film as the trainer's data module does (other clips would not stack with the loader's)
     module._trainer = types.SimpleNamespace(datamodule=data, optimizers=[])

@@ -43,7 +43,7 @@ def test_sft_two_iterations_through_the_cli(tmp_path):
     from rlwg.fit import main
     from rlwg.models.cosmos import CosmosActionWorldModel, WanAutoencoder
 
-    swap = ["--model=rlwg.training.SFTModule", "--model.init_args.val_num_rollouts=1"]
+    swap = ["--model=rlwg.training.SFTModule", "--model.init_args.validation.num_rollouts=1"]
     cli = main(["--config", CONFIG, *SHORT, *swap, f"--trainer.default_root_dir={tmp_path}"])
     assert cli.trainer.global_step == 2
     assert isinstance(cli.model.world_model, CosmosActionWorldModel)

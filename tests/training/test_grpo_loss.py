@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from rlwg.training.grpo_loss import (
-    GRPOStepLoss,
     approx_kl,
     clip_fraction,
     clipped_surrogate,
@@ -112,9 +111,7 @@ def test_trained_steps_paper_and_random():
     "call, match",
     [
         (lambda: clipped_surrogate(torch.ones(3), torch.ones(4), clip_range=0.1), "must match"),
-        (lambda: clipped_surrogate(torch.ones(3), torch.ones(3), clip_range=0.0), "clip_range"),
         (lambda: likelihood_ratio(torch.ones(3), torch.ones(2)), "must match"),
-        (lambda: num_trained_steps(10, 1.5), "timestep_fraction"),
         (lambda: trained_steps(10, 0.5, 2, selection="last"), "selection"),
     ],
 )
@@ -151,16 +148,16 @@ def test_flow_grpo_kl_form_is_flow_grpos_formula_and_dt_times_the_exact_kl():
         kl_std(std, dt, "exact")
 
 
-@pytest.mark.parametrize(
-    ("kwargs", "match"),
-    [
-        ({"epsilon": 0.0}, "clip_range"),
-        ({"epsilon": 1e-4, "beta": -1.0}, "kl_beta"),
-        ({"epsilon": 1e-4, "beta": float("nan")}, "kl_beta"),
-        ({"epsilon": 1e-4, "kl_form": "exact"}, "kl_form"),
-        ({"epsilon": 1e-4, "adv_clip_max": 0.0}, "adv_clip_max"),
-    ],
-)
-def test_step_loss_rejects_bad_settings(kwargs, match):
-    with pytest.raises(ValueError, match=match):
-        GRPOStepLoss(**kwargs)
+def test_the_step_loss_settings_are_checked_where_they_are_options():
+    """``GRPOStepLoss`` takes ``UpdateOptions``' and ``AdvantageOptions``' values, which those check."""
+    from rlwg.training.grpo_options import AdvantageOptions, UpdateOptions
+
+    for build, match in [
+        (lambda: UpdateOptions(clip_range=0.0), "clip_range"),
+        (lambda: UpdateOptions(kl_beta=float("nan")), "kl_beta"),
+        (lambda: UpdateOptions(kl_form="exact"), "kl_form"),
+        (lambda: AdvantageOptions(clip_max=0.0), "clip_max"),
+        (lambda: UpdateOptions(timestep_fraction=1.5), "timestep_fraction"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            build()

@@ -36,6 +36,7 @@ from rlwg.training.lora import (  # noqa: E402
     has_lora,
     merged_copy,
 )
+from rlwg.training.options import AdamWOptions  # noqa: E402
 
 T, H, W = 3, 8, 8  # frames (context + 2), pixels
 D, DEPTH, RANK, ALPHA = 32, 2, 4, 8.0
@@ -61,7 +62,7 @@ def _inputs(B: int = 2, seed: int = 1):
 
 
 def _train_a_few_steps(model, steps: int = 3, lr: float = 1e-2) -> None:
-    opt = build_adamw([model], lr=lr, weight_decay=0.1)
+    opt = build_adamw([model], AdamWOptions(lr=lr, weight_decay=0.1))
     x_t, sigma, context, actions = _inputs(seed=5)
     for _ in range(steps):
         loss = (model(x_t, sigma, context, actions) - 0.3).square().mean()
@@ -367,7 +368,7 @@ def test_cosmos_defaults_keep_the_action_mlps_in_full_and_export_merged(tmp_path
     )
     with torch.no_grad():
         assert torch.equal(model(*inputs), base(*inputs))
-    opt = build_adamw(model.trainable_modules(), lr=1e-2)
+    opt = build_adamw(model.trainable_modules(), AdamWOptions(lr=1e-2))
     for _ in range(2):
         loss = (model(*inputs)[:, :, 1:] - 0.5).square().mean()
         opt.zero_grad()

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from rlwg.models import ActionDiT, PixelAutoencoder, load_pretrained
-from rlwg.training import ADAMW_DEFAULTS, EMA, FlowMatchingLoss, SFTModule, build_adamw, load_world_model
+from rlwg.training import EMA, AdamWOptions, FlowMatchingLoss, SFTModule, build_adamw, load_world_model
 from rlwg.training.sft import edm_velocity_weight, video_psnr
 
 REPO = Path(__file__).resolve().parents[2]
@@ -58,7 +58,9 @@ def test_loss_value_matches_a_naive_reference():
 
 def test_loss_decreases_on_a_tiny_overfit_set():
     torch.manual_seed(0)
-    module = SFTModule(ActionDiT(patch_size=4, dim=32, depth=1, heads=2), lr=3e-3, ema_decay=None)
+    module = SFTModule(
+        ActionDiT(patch_size=4, dim=32, depth=1, heads=2), optimizer={"lr": 3e-3}, ema_decay=None
+    )
     module.log = lambda *args, **kwargs: None  # no Trainer attached
     ramp = torch.linspace(0, 1, 8)
     colours = [(torch.tensor([1.0, 0.5, 0.2]), 0.1), (torch.tensor([0.2, 0.9, 0.4]), -0.1)]
@@ -90,7 +92,7 @@ def test_loss_decreases_on_a_tiny_overfit_set():
 
 
 def test_adamw_defaults_are_the_papers_and_decay_skips_vectors():
-    assert ADAMW_DEFAULTS == {"lr": 1e-4, "weight_decay": 0.1, "betas": (0.9, 0.99), "eps": 1e-8}
+    assert AdamWOptions().as_dict() == {"lr": 1e-4, "weight_decay": 0.1, "betas": [0.9, 0.99], "eps": 1e-8}
     model = ActionDiT(patch_size=4, dim=32, depth=1, heads=2)
     opt = build_adamw([model])
     decay, no_decay = opt.param_groups
@@ -139,7 +141,7 @@ def test_two_step_cpu_run_of_configs_sft_yaml_through_the_cli(tmp_path, capsys):
         "--data.init_args.num_train", "4", "--data.init_args.num_val", "2",
         "--data.init_args.batch_size", "2",
         "--data.init_args.num_workers", "0", "--data.init_args.cache_dir", "null",
-        "--model.init_args.val_num_rollouts", "2", "--model.init_args.val_num_steps", "2",
+        "--model.init_args.validation.num_rollouts", "2", "--model.init_args.validation.num_steps", "2",
     ])  # fmt: skip
     # the config's checkpoint, logs and export all follow default_root_dir, and the export says where it went
     export = root / "sft_world_model.safetensors"

@@ -15,9 +15,11 @@ from rlwg.training.sft import ELAPSED_KEY
 LR = 1e-3
 
 
-def tiny(**kwargs) -> SFTModule:
+def tiny(**schedule) -> SFTModule:
+    """A small SFTModule with the ``schedule`` options given."""
     torch.manual_seed(0)
-    return SFTModule(ActionDiT(patch_size=4, dim=16, depth=1, heads=2), lr=LR, ema_decay=None, **kwargs)
+    model = ActionDiT(patch_size=4, dim=16, depth=1, heads=2)
+    return SFTModule(model, optimizer={"lr": LR}, schedule=schedule, ema_decay=None)
 
 
 def reference_lr(k: int, warmup: int, progress: float, ratio: float) -> float:
@@ -45,7 +47,7 @@ def lrs_of(module: SFTModule, n: int) -> list[float]:
 
 @pytest.mark.parametrize(("warmup", "ratio"), [(0, 0.02), (3, 0.1), (5, 0.0)])
 def test_step_horizon_cosine_follows_the_closed_form(warmup, ratio):
-    module = tiny(warmup_steps=warmup, lr_schedule="cosine", schedule_steps=10, min_lr_ratio=ratio)
+    module = tiny(warmup_steps=warmup, kind="cosine", steps=10, min_lr_ratio=ratio)
     got = lrs_of(module, 16)
     want = [reference_lr(k, warmup, k / 10, ratio) for k in range(16)]
     for k in range(16):
@@ -79,7 +81,7 @@ def clock(monkeypatch):
 
 
 def test_wall_clock_horizon_uses_seconds_since_the_first_training_step(clock):
-    module = tiny(warmup_steps=2, lr_schedule="cosine", schedule_seconds=100.0, min_lr_ratio=0.05)
+    module = tiny(warmup_steps=2, kind="cosine", seconds=100.0, min_lr_ratio=0.05)
     out = module.configure_optimizers()
     opt, sched = out["optimizer"], out["lr_scheduler"]["scheduler"]
     assert opt.param_groups[0]["lr"] == pytest.approx(reference_lr(0, 2, 0.0, 0.05))
@@ -99,14 +101,23 @@ def test_wall_clock_horizon_uses_seconds_since_the_first_training_step(clock):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"lr_schedule": "linear"}, "lr_schedule must be one of"),
-        ({"lr_schedule": "cosine", "schedule_seconds": -5.0}, "schedule_seconds"),
-        ({"lr_schedule": "cosine", "schedule_seconds": 0.0}, "schedule_seconds"),
-        ({"lr_schedule": "cosine", "schedule_seconds": math.inf}, "schedule_seconds"),
-        ({"lr_schedule": "cosine", "schedule_steps": 0}, "schedule_steps"),
-        ({"lr_schedule": "cosine", "min_lr_ratio": 1.5}, "min_lr_ratio"),
-        ({"lr_schedule": "cosine", "min_lr_ratio": -0.1}, "min_lr_ratio"),
-        ({"schedule_seconds": 60.0}, "constant"),
+        (
+            {"kind": "linear"},
+            r"^SFTModule: schedule.kind must be one of \('constant', 'cosine'\), got 'linear'$",
+        ),
+        ({"kind": "cosine", "seconds": -5.0}, "schedule.seconds must be a finite number > 0, got -5.0"),
+        ({"kind": "cosine", "seconds": 0.0}, "schedule.seconds must be a finite number > 0"),
+        ({"kind": "cosine", "seconds": math.inf}, "schedule.seconds must be a finite number > 0, got inf"),
+        ({"kind": "cosine", "steps": 0}, "schedule.steps must be an integer >= 1, got 0"),
+        ({"kind": "cosine", "steps": 2.5}, "schedule.steps must be an integer >= 1, got 2.5"),
+        (
+            {"kind": "cosine", "min_lr_ratio": 1.5},
+            "schedule.min_lr_ratio must be a finite number >= 0 and <= 1",
+        ),
+        ({"kind": "cosine", "min_lr_ratio": -0.1}, "schedule.min_lr_ratio"),
+        ({"kind": "cosine", "warmup_steps": -1}, "schedule.warmup_steps must be an integer >= 0, got -1"),
+        ({"seconds": 60.0}, "schedule.kind is 'constant', but seconds / steps set the horizon"),
+        ({"kind": "cosine", "second": 60.0}, "schedule has no option.*'second'.*seconds"),
     ],
 )
 def test_bad_schedule_values_raise(kwargs, match):
@@ -147,7 +158,7 @@ def logged_lrs(tmp_path, name) -> dict[int, float]:
 
 
 def test_cosine_over_the_trainers_steps_and_an_infinite_horizon_errors(tmp_path):
-    module = tiny(warmup_steps=2, lr_schedule="cosine", min_lr_ratio=0.1)
+    module = tiny(warmup_steps=2, kind="cosine", min_lr_ratio=0.1)
     trainer(tmp_path, "steps", max_steps=6, enable_checkpointing=False).fit(module, loader())
     got = logged_lrs(tmp_path, "steps")
     assert sorted(got) == list(range(6))
@@ -155,7 +166,7 @@ def test_cosine_over_the_trainers_steps_and_an_infinite_horizon_errors(tmp_path)
         assert lr == pytest.approx(reference_lr(k, 2, k / 6, 0.1), rel=1e-6)  # the CSV rounds
     with pytest.raises(ValueError, match="infinite"):
         t = trainer(tmp_path, "inf", max_steps=-1, max_time="00:00:00:30", enable_checkpointing=False)
-        t.fit(tiny(lr_schedule="cosine"), loader())
+        t.fit(tiny(kind="cosine"), loader())
 
 
 class Tick(L.Callback):
@@ -169,7 +180,7 @@ class Tick(L.Callback):
 
 
 def test_resumed_wall_clock_cosine_continues_from_the_checkpoints_elapsed_seconds(tmp_path, clock):
-    kwargs = dict(warmup_steps=2, lr_schedule="cosine", schedule_seconds=60.0, min_lr_ratio=0.1)
+    kwargs = dict(warmup_steps=2, kind="cosine", seconds=60.0, min_lr_ratio=0.1)
     ckpt_cb = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path / "ckpt", every_n_train_steps=4)
     trainer(tmp_path, "a", max_steps=4, callbacks=[Tick(clock), ckpt_cb]).fit(tiny(**kwargs), loader())
     (path,) = (tmp_path / "ckpt").glob("*.ckpt")
@@ -189,13 +200,13 @@ def test_resumed_wall_clock_cosine_continues_from_the_checkpoints_elapsed_second
 
 
 def test_checkpoint_hooks_round_trip_the_elapsed_seconds(clock):
-    a = tiny(lr_schedule="cosine", schedule_seconds=100.0)
+    a = tiny(kind="cosine", seconds=100.0)
     a.on_train_start()
     a.on_train_batch_start(None, 0)
     clock.now += 37.5
     ckpt = {}
     a.on_save_checkpoint(ckpt)
-    b = tiny(lr_schedule="cosine", schedule_seconds=100.0)
+    b = tiny(kind="cosine", seconds=100.0)
     b.on_load_checkpoint(ckpt)
     assert ckpt[ELAPSED_KEY] == 37.5 and b.schedule_elapsed_s == 37.5
     b.on_train_start()
@@ -204,7 +215,7 @@ def test_checkpoint_hooks_round_trip_the_elapsed_seconds(clock):
     clock.now += 2.5
     assert b.schedule_elapsed_s == 40.0
     with pytest.warns(UserWarning, match="restarts at 0"):
-        tiny(lr_schedule="cosine", schedule_seconds=100.0).on_load_checkpoint({})
+        tiny(kind="cosine", seconds=100.0).on_load_checkpoint({})
 
 
 class _SlowRecord(L.Callback):
@@ -230,7 +241,7 @@ def test_wall_clock_cosine_gives_every_ddp_rank_rank_zeros_lr(tmp_path, monkeypa
     with socket.socket() as s:  # a free port: an earlier test's process group may hold the default one
         s.bind(("127.0.0.1", 0))
         monkeypatch.setenv("MASTER_PORT", str(s.getsockname()[1]))
-    module = tiny(lr_schedule="cosine", schedule_seconds=1.0, min_lr_ratio=0.1)
+    module = tiny(kind="cosine", seconds=1.0, min_lr_ratio=0.1)
     L.Trainer(
         accelerator="cpu", devices=2, strategy="ddp_spawn", max_steps=8, logger=False,
         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
