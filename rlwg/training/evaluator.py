@@ -171,6 +171,11 @@ class ClipSupplyOptions(Options):
         return problems
 
 
+# the evaluator's own AdamW and schedule: a higher lr, less decay, a cosine after a warm-up
+ADAMW = AdamWOptions(lr=1e-3, weight_decay=0.05)
+SCHEDULE = LRScheduleOptions(kind="cosine", warmup_steps=300)
+
+
 @dataclass(frozen=True)
 class EvaluatorOptions:
     """The option groups of ``EvaluatorModule``, as ``EvaluatorModule.options`` holds them."""
@@ -245,8 +250,8 @@ class EvaluatorModule(L.LightningModule):
     def __init__(
         self,
         net: dict | None = None,
-        optimizer: AdamWOptions = AdamWOptions(lr=1e-3, weight_decay=0.05),
-        schedule: LRScheduleOptions = LRScheduleOptions(kind="cosine", warmup_steps=300),
+        optimizer: AdamWOptions = ADAMW,
+        schedule: LRScheduleOptions = SCHEDULE,
         loss: GeometryLossOptions = GeometryLossOptions(),
         augment: Augment = Augment(),
         clips: ClipSupplyOptions = ClipSupplyOptions(),
@@ -257,8 +262,8 @@ class EvaluatorModule(L.LightningModule):
         super().__init__()
         owner = type(self).__name__
         self.options = EvaluatorOptions(
-            optimizer=AdamWOptions.coerce(optimizer, owner, "optimizer"),
-            schedule=LRScheduleOptions.coerce(schedule, owner, "schedule"),
+            optimizer=AdamWOptions.coerce(optimizer, owner, "optimizer", ADAMW),
+            schedule=LRScheduleOptions.coerce(schedule, owner, "schedule", SCHEDULE),
             loss=GeometryLossOptions.coerce(loss, owner, "loss"),
             augment=Augment.coerce(augment, owner, "augment"),
             clips=ClipSupplyOptions.coerce(clips, owner, "clips"),

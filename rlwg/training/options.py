@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, TypeVar
 
 __all__ = [
@@ -104,11 +104,14 @@ class Options:
         return {}
 
     @classmethod
-    def coerce(cls: type[O], value: Any, owner: str, name: str) -> O:
-        """``value`` as an instance: an instance is kept, a mapping of the fields is converted, ``None``
-        gives the defaults. ``owner`` and ``name`` (the module and its argument) name a wrong value."""
+    def coerce(cls: type[O], value: Any, owner: str, name: str, default: O | None = None) -> O:
+        """``value`` as an instance: an instance is kept, a mapping of fields replaces those of ``default``
+        (the module's default for the argument; the class's defaults when ``None``), as a config's mapping
+        does, and ``None`` gives ``default``. ``owner`` and ``name`` (the module and its argument) name a
+        wrong value."""
+        base = cls() if default is None else default
         if value is None:
-            return cls()
+            return base
         if isinstance(value, cls):
             return value
         if isinstance(value, Mapping):
@@ -120,7 +123,7 @@ class Options:
                     f"its options are {', '.join(sorted(known))}"
                 )
             try:
-                return cls(**value)
+                return replace(base, **value)
             except OptionsError as err:  # named as the module's argument: "sampler.num_steps"
                 raise OptionsError(owner, {f"{name}.{k}": v for k, v in err.problems.items()}) from None
         raise TypeError(

@@ -177,6 +177,9 @@ def test_the_evaluators_defaults_are_its_own():
     assert (o.optimizer.lr, o.optimizer.weight_decay, o.optimizer.betas) == (1e-3, 0.05, (0.9, 0.99))
     assert (o.schedule.kind, o.schedule.warmup_steps, o.schedule.min_lr_ratio) == ("cosine", 300, 0.02)
     assert _sft().options.optimizer == AdamWOptions(lr=1e-4, weight_decay=0.1, betas=(0.9, 0.99), eps=1e-8)
+    o = _evaluator(optimizer={"lr": 5e-4}, schedule={"seconds": 60.0}).options
+    assert (o.optimizer.lr, o.optimizer.weight_decay) == (5e-4, 0.05)
+    assert (o.schedule.kind, o.schedule.warmup_steps, o.schedule.seconds) == ("cosine", 300, 60.0)
     from rlwg.fit import build_cli
 
     cli = build_cli(
