@@ -109,6 +109,31 @@ def test_fit_bad_sampler_eta_names_the_group_field_and_the_range(cwd):
     assert_nothing_left(cwd)
 
 
+def test_fit_old_flat_option_name_says_its_grouped_name(cwd):
+    res = run(cwd, "fit", "--config", "evaluator", "--model.init_args.schedule_seconds", "60")
+    assert_answer(
+        res, "fit", "--model.init_args.schedule_seconds", "it is schedule.seconds now", "--model.help"
+    )
+    assert_nothing_left(cwd)
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "needle"),
+    [
+        (
+            "--model.init_args.optimizer.lr",
+            "-1",
+            "--model.init_args.optimizer.lr must be a finite number >= 0",
+        ),
+        ("--model.init_args.loss.weighting", "l2", "--model.init_args.loss.weighting must be one of"),
+    ],
+)
+def test_fit_bad_grouped_sft_option_names_its_flag(cwd, flag, value, needle):
+    res = run(cwd, "fit", "--config", "sft", "--trainer.accelerator", "cpu", flag, value)
+    assert_answer(res, "fit", needle, value)
+    assert_nothing_left(cwd)
+
+
 def test_fit_missing_ckpt_path_says_where_checkpoints_are(cwd):
     res = run(cwd, "fit", "--config", "grpo", "--ckpt_path", "runs/grpo/checkpoints/last.ckpt")
     assert_answer(
