@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from rlwg.data.regime_source import REGIMES
+from rlwg.metrics import METRICS
 from rlwg.text_tables import markdown_table
 
 
@@ -32,12 +33,11 @@ class MetricSpec:
     digits: int
 
 
-TABLE1_METRICS = (
-    MetricSpec("T", "T", False, 1.0, 3),
-    MetricSpec("R", "R", False, 1.0, 3),
-    MetricSpec("V", "V", True, 1.0, 3),
-    MetricSpec("DTRI", "DTRI (%)", True, 100.0, 1),
-)
+TABLE1_METRICS = tuple(
+    MetricSpec(name, label, METRICS[name].higher_is_better, scale, digits)
+    for name, label, scale, digits in (("T", "T", 1.0, 3), ("R", "R", 1.0, 3), ("V", "V", 1.0, 3),
+                                       ("DTRI", "DTRI (%)", 100.0, 1))
+)  # fmt: skip
 TABLE2_METRICS = TABLE1_METRICS[:2]
 GT_METRICS = (
     MetricSpec("psnr", "PSNR (dB)", True, 1.0, 2),

@@ -307,15 +307,20 @@ class RewardSet:
     def __call__(
         self, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation
     ) -> dict[str, Tensor]:
+        return {name: self.score(name, rollout, context, evaluation) for name in self.names}
+
+    def score(
+        self, name: str, rollout: Rollout, context: Mapping[str, Any], evaluation: Evaluation
+    ) -> Tensor:
+        """The reward ``name`` of every rollout, ``(N,)``, pointed so that higher is better: the one place
+        a reward's ``higher_is_better`` is read."""
+        reward = self[name]
         n = rollout.video.shape[0]
-        out = {}
-        for reward in self.rewards:
-            r = reward(rollout, context, evaluation)
-            if not isinstance(r, Tensor) or tuple(r.shape) != (n,):
-                got = tuple(r.shape) if isinstance(r, Tensor) else type(r).__name__
-                raise ValueError(f"reward {reward.name!r} must return ({n},), one per rollout, not {got}")
-            out[reward.name] = r if reward.higher_is_better else -r
-        return out
+        r = reward(rollout, context, evaluation)
+        if not isinstance(r, Tensor) or tuple(r.shape) != (n,):
+            got = tuple(r.shape) if isinstance(r, Tensor) else type(r).__name__
+            raise ValueError(f"reward {reward.name!r} must return ({n},), one per rollout, not {got}")
+        return r if reward.higher_is_better else -r
 
     def weighted_sum(self, scores: Mapping[str, Tensor]) -> Tensor:
         """``sum_k w_k r_k`` per rollout, ``(N,)``, of the oriented ``scores`` this set returned."""

@@ -1,8 +1,10 @@
 """The paper's metrics T, R, V and DTRI of rollouts, computed by the rewards GRPO trains on.
 
-The metrics are the rewards with their sign turned (section 4.4): ``T = -r_trans`` (m), ``R = -r_rot``
-(rad), ``V = r_v`` and ``DTRI = r_dtr``. Training's validation, its held-out table and ``rlwg.evaluate``
-all score through :func:`metric_scores`, so a table and a training curve measure the same thing.
+A reward is its metric pointed so that higher is better (section 4.4): ``T = -r_trans`` (m), ``R = -r_rot``
+(rad), ``V = r_v`` and ``DTRI = r_dtr``. Two statements decide the signs, each once: a reward's
+``higher_is_better`` (``RewardSet.score`` orients it) and a metric's (``rlwg.metrics.METRICS``).
+Training's validation, its held-out table and ``rlwg.evaluate`` all score through :func:`metric_scores`,
+so a table and a training curve measure the same thing.
 """
 
 from __future__ import annotations
@@ -12,11 +14,11 @@ from typing import Any
 
 from torch import Tensor
 
+from rlwg.metrics import METRICS
 from rlwg.rewards.registry import Evaluation, RewardSet, Rollout, build_rewards
 
 METRIC_REWARDS = {"T": "trans", "R": "rot", "V": "video", "DTRI": "dtri"}
 """Each metric and the registered reward it is read from."""
-_LOWER_IS_BETTER = ("T", "R")
 
 
 def default_rewards(options: Mapping[str, Mapping[str, Any]] | None = None) -> RewardSet:
@@ -43,8 +45,6 @@ def metric_scores(
     for metric, name in METRIC_REWARDS.items():
         if (evaluation.video if metric == "V" else evaluation.geometry) is None:
             continue
-        reward = rewards[name]
-        r = reward(rollout, context, evaluation)  # (N,)
-        r = r if reward.higher_is_better else -r
-        out[metric] = -r if metric in _LOWER_IS_BETTER else r
+        r = rewards.score(name, rollout, context, evaluation)  # (N,), higher is better
+        out[metric] = r if METRICS[metric].higher_is_better else -r
     return out

@@ -93,3 +93,20 @@ def test_a_missing_reward_is_named():
     rollout, context, geometry, video = _case()
     with pytest.raises(KeyError, match="no reward named 'dtri'"):
         metric_scores(rollout, context, Evaluation(geometry, video), build_rewards(["trans", "rot", "video"]))
+
+
+def test_a_lower_is_better_reward_gives_the_same_metric():
+    """A reward stated as its error (``higher_is_better = False``) is oriented once by the reward set and
+    once by the metric's ``higher_is_better``: T is the same error as the built-in reward gives."""
+    from rlwg.metrics import METRICS
+    from rlwg.rewards.registry import FunctionReward, RewardSet
+
+    rollout, context, geometry, video = _case()
+    evaluation = Evaluation(geometry, video)
+    builtin = build_rewards(["trans", "rot", "dtri", "video"])
+    error = FunctionReward("trans", lambda *a: -builtin["trans"](*a), higher_is_better=False)
+    rewards = RewardSet([error, *(builtin[n] for n in ("rot", "dtri", "video"))])
+    assert METRICS["T"].higher_is_better is False and METRICS["DTRI"].higher_is_better is True
+    scores = metric_scores(rollout, context, evaluation, rewards)
+    _expect(scores["T"], [0.18, 0.0, nan])
+    torch.testing.assert_close(rewards(rollout, context, evaluation)["trans"], -scores["T"], equal_nan=True)
