@@ -24,11 +24,11 @@ import math
 
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
 from rlwg.geometry.camera import default_intrinsics, pixel_grid
 from rlwg.geometry.se3 import actions_to_poses
-from rlwg.models.protocols import check_world_model_inputs
+from rlwg.models.protocols import WorldModelModule
 
 ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
 PARAMETRISATIONS = ("velocity", "context_edm")
@@ -203,7 +203,7 @@ class FinalLayer(nn.Module):
         return self.linear(modulate(self.norm(x), shift, scale))  # (B, T', N, p*p*C)
 
 
-class ActionDiT(nn.Module):
+class ActionDiT(WorldModelModule):
     """Velocity-predicting spatio-temporal DiT over latent videos ``(B, C, T', h, w)``.
 
     ``spatial_compression`` and ``temporal_compression`` describe the autoencoder whose latents the
@@ -225,8 +225,6 @@ class ActionDiT(nn.Module):
       the SFT loss's EDM weighting at ``sigma_data = residual_std``, the velocity loss equals
       ``||F - F_target||^2`` with a unit-variance target.
     """
-
-    prediction_type = "velocity"
 
     def __init__(
         self,
@@ -348,14 +346,8 @@ class ActionDiT(nn.Module):
             h, w = x_t.shape[3:]
             raise ValueError(f"latent size {h}x{w} is not divisible by patch_size {self.patch_size}")
         B, Tl = x_t.shape[0], x_t.shape[2] if x_t.ndim == 5 else 0
-        check_world_model_inputs(
-            x_t,
-            sigma,
-            context_latent,
-            actions,
-            latent_channels=self.latent_channels,
-            num_actions=(Tl - 1) * self.temporal_compression,
-            action_dim=self.action_dim,
+        self._check_shapes(
+            x_t, sigma, context_latent, actions, num_actions=(Tl - 1) * self.temporal_compression
         )
         if action_mask is not None and (action_mask.shape != (B,) or action_mask.dtype != torch.bool):
             raise ValueError(
@@ -363,16 +355,9 @@ class ActionDiT(nn.Module):
                 f"got {action_mask.dtype} {tuple(action_mask.shape)}"
             )
 
-    def forward(
-        self,
-        x_t: torch.Tensor,
-        sigma: torch.Tensor,
-        context_latent: torch.Tensor,
-        actions: torch.Tensor,
-        *,
-        action_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        self._check_inputs(x_t, sigma, context_latent, actions, action_mask)
+    def velocity(
+        self, x_t: Tensor, sigma: Tensor, context_latent: Tensor, actions: Tensor, action_mask: Tensor | None
+    ) -> Tensor:
         B, C, Tl, h, w = x_t.shape
         p = self.patch_size
         x = torch.cat([context_latent.to(x_t.dtype), x_t[:, :, 1:]], dim=2)  # (B, C, T', h, w)

@@ -46,9 +46,10 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
+from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from rlwg.models.protocols import check_world_model_inputs
+from rlwg.models.protocols import WorldModelModule
 
 try:
     from diffusers import AutoencoderKLWan, CosmosTransformer3DModel
@@ -190,7 +191,7 @@ def _require_folder(path: Path, sub: str) -> Path:
     return folder
 
 
-class CosmosActionWorldModel(nn.Module):
+class CosmosActionWorldModel(WorldModelModule):
     """``WorldModel`` around ``CosmosTransformer3DModel``: actions, frame-replace context, no text.
 
     Build from a named preset with random weights (``preset="cosmos_predict2_2b"``) or load a local
@@ -204,8 +205,6 @@ class CosmosActionWorldModel(nn.Module):
     first call at a shape takes tens of seconds). ``configure_blocks`` changes both later; which
     setting is fastest where is measured in ``benchmarks/results/cosmos.md``.
     """
-
-    prediction_type = "velocity"
 
     def __init__(
         self,
@@ -328,21 +327,14 @@ class CosmosActionWorldModel(nn.Module):
         """Full SFT / GRPO of the DiT and the action MLPs (paper: all DiT parameters, VAE frozen)."""
         return [self.transformer, self.action_embedder]
 
-    def forward(
-        self,
-        x_t: torch.Tensor,
-        sigma: torch.Tensor,
-        context_latent: torch.Tensor,
-        actions: torch.Tensor,
-        *,
-        action_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+    def velocity(
+        self, x_t: Tensor, sigma: Tensor, context_latent: Tensor, actions: Tensor, action_mask: Tensor | None
+    ) -> Tensor:
         """Velocity ``eps - x_0`` at rectified-flow time ``sigma``; zero on the context frame (kept fixed).
 
         ``action_mask`` ``(B,)`` (or per action ``(B, T-1)``), False where the actions are dropped for
         classifier-free guidance: those actions enter the MLPs as zeros (Cosmos has no null embedding).
         """
-        self._check_inputs(x_t, sigma, context_latent, actions, action_mask)
         tr = self.transformer
         cfg = tr.config
         B, C, Tl, h, w = x_t.shape
@@ -390,15 +382,7 @@ class CosmosActionWorldModel(nn.Module):
         return torch.cat([torch.zeros_like(v[:, :, :1]), v[:, :, 1:]], dim=2)  # (B, C, T', h, w)
 
     def _check_inputs(self, x_t, sigma, context_latent, actions, action_mask) -> None:
-        check_world_model_inputs(
-            x_t,
-            sigma,
-            context_latent,
-            actions,
-            latent_channels=self.latent_channels,
-            num_actions=self.num_actions,
-            action_dim=self.action_dim,
-        )
+        self._check_shapes(x_t, sigma, context_latent, actions, num_actions=self.num_actions)
         B, _, _, h, w = x_t.shape
         if action_mask is not None and action_mask.shape not in ((B,), (B, self.num_actions)):
             raise ValueError(

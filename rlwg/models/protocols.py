@@ -8,6 +8,7 @@ and is frozen in every stage.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -46,6 +47,48 @@ def check_world_model_inputs(
         )
 
 
+class WorldModelModule(nn.Module, ABC):
+    """The base of rlwg's world models (``ActionDiT``, ``CosmosActionWorldModel``): :meth:`forward` is the
+    :class:`WorldModel` call. A subclass has ``latent_channels`` and ``action_dim`` and defines
+    ``_check_inputs`` (:meth:`_check_shapes` and its own checks), :meth:`velocity`, ``latent_shape`` and
+    ``trainable_modules``."""
+
+    latent_channels: int
+    action_dim: int
+
+    prediction_type = "velocity"
+
+    def forward(
+        self,
+        x_t: torch.Tensor,
+        sigma: torch.Tensor,
+        context_latent: torch.Tensor,
+        actions: torch.Tensor,
+        *,
+        action_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The velocity ``(B, C, T', h, w)`` of the noisy latent video ``x_t (B, C, T', h, w)`` at flow times
+        ``sigma (B, T')``, given the clean context latent ``(B, C, 1, h, w)`` and the actions
+        ``(B, T-1, A)``; the inputs are checked first."""
+        self._check_inputs(x_t, sigma, context_latent, actions, action_mask)
+        return self.velocity(x_t, sigma, context_latent, actions, action_mask)
+
+    def _check_shapes(self, x_t, sigma, context_latent, actions, *, num_actions: int) -> None:
+        """:func:`check_world_model_inputs` with this model's ``latent_channels`` and ``action_dim``."""
+        check_world_model_inputs(
+            x_t, sigma, context_latent, actions,
+            latent_channels=self.latent_channels, num_actions=num_actions, action_dim=self.action_dim,
+        )  # fmt: skip
+
+    @abstractmethod
+    def _check_inputs(self, x_t, sigma, context_latent, actions, action_mask) -> None:
+        """Raise, naming the input, unless the inputs of :meth:`forward` fit the model."""
+
+    @abstractmethod
+    def velocity(self, x_t, sigma, context_latent, actions, action_mask) -> torch.Tensor:
+        """The model's velocity of checked inputs (those of :meth:`forward`)."""
+
+
 @runtime_checkable
 class WorldModel(Protocol):
     """Predicts the rectified-flow velocity ``v = eps - x_0`` of a noisy latent video.
@@ -57,15 +100,8 @@ class WorldModel(Protocol):
 
     prediction_type: str
 
-    def __call__(
-        self,
-        x_t: torch.Tensor,
-        sigma: torch.Tensor,
-        context_latent: torch.Tensor,
-        actions: torch.Tensor,
-        *,
-        action_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor: ...
+    # the call's one signature, (x_t, sigma, context_latent, actions, *, action_mask=None) -> velocity
+    __call__ = WorldModelModule.forward
 
     def latent_shape(self, T: int, H: int, W: int) -> tuple[int, int, int, int]: ...
 

@@ -14,7 +14,7 @@ from dataclasses import fields
 import torch
 from torch import nn
 
-from rlwg.training.options import AdamWOptions, LRScheduleOptions
+from rlwg.training.options import AdamWOptions, LRScheduleOptions, check_renamed_hparams
 
 
 def warmup_cosine(step: int, warmup_steps: int, progress: float, floor: float) -> float:
@@ -191,3 +191,16 @@ def save_hparams(module, ignore: Iterable[str], options) -> None:
     module.save_hyperparameters(ignore=[*ignore, *groups], frame=frame)
     plain = {name: getattr(options, name).as_dict() for name in groups}
     module.save_hyperparameters({**module.hparams, **plain}, frame=frame)
+
+
+class GroupedOptions:
+    """A LightningModule whose options were grouped after checkpoints with flat ones were written:
+    ``RENAMED_OPTIONS`` maps each old flat name to its ``"group.field"`` (the CLI's answer to an old name
+    quotes it), and loading or resuming a checkpoint whose flat hparams differ from the module's options
+    is refused by name (Lightning would drop them silently)."""
+
+    RENAMED_OPTIONS: dict[str, str] = {}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        stored = checkpoint.get("hyper_parameters") or {}
+        check_renamed_hparams(type(self).__name__, stored, self.RENAMED_OPTIONS, self.hparams)

@@ -47,14 +47,13 @@ from rlwg.evaluators.tiny_geometry import (
 )
 from rlwg.geometry import consecutive_relative_poses
 from rlwg.metrics.functional.geometry_accuracy import geometry_errors
-from rlwg.training.common import LRSchedule, save_hparams
+from rlwg.training.common import GroupedOptions, LRSchedule, save_hparams
 from rlwg.training.options import (
     AdamWOptions,
     LRScheduleOptions,
     Options,
     check_choice,
     check_number,
-    check_renamed_hparams,
     raise_bad_options,
 )
 from rlwg.training.replay import ClipReplay
@@ -204,7 +203,7 @@ def mirror(frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, flip: Tensor) ->
 CPU_BATCH_TOTAL = 8
 
 
-class EvaluatorModule(L.LightningModule):
+class EvaluatorModule(GroupedOptions, L.LightningModule):
     """Trains :class:`TinyGeometryNet` with exact supervision; see the module docstring.
 
     Args:
@@ -491,10 +490,6 @@ class EvaluatorModule(L.LightningModule):
 
     def teardown(self, stage: str) -> None:
         self._close_source()
-
-    def on_load_checkpoint(self, checkpoint: dict) -> None:
-        stored = checkpoint.get("hyper_parameters") or {}
-        check_renamed_hparams(type(self).__name__, stored, self.RENAMED_OPTIONS, self.hparams)
 
     def on_fit_end(self) -> None:
         self._close_source()

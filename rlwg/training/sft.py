@@ -30,14 +30,20 @@ from rlwg.models import (
     read_pretrained_config,
     save_pretrained,
 )
-from rlwg.training.common import EMA, LRSchedule, build_adamw, save_hparams, world_model_config
+from rlwg.training.common import (
+    EMA,
+    GroupedOptions,
+    LRSchedule,
+    build_adamw,
+    save_hparams,
+    world_model_config,
+)
 from rlwg.training.options import (
     AdamWOptions,
     LRScheduleOptions,
     Options,
     check_choice,
     check_number,
-    check_renamed_hparams,
 )
 
 WEIGHTINGS = ("edm", "uniform")
@@ -156,7 +162,7 @@ class SFTOptions:
     validation: ValidationOptions
 
 
-class SFTModule(L.LightningModule):
+class SFTModule(GroupedOptions, L.LightningModule):
     """SFT of ``world_model`` on sequence batches (``frames (B, T, 3, H, W)``, ``actions (B, T-1, 6)``).
 
     Args:
@@ -297,8 +303,7 @@ class SFTModule(L.LightningModule):
         checkpoint[ELAPSED_KEY] = self.schedule_elapsed_s
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        stored = checkpoint.get("hyper_parameters") or {}
-        check_renamed_hparams(type(self).__name__, stored, self.RENAMED_OPTIONS, self.hparams)
+        super().on_load_checkpoint(checkpoint)
         sched = self.options.schedule
         if ELAPSED_KEY not in checkpoint and sched.kind == "cosine" and sched.seconds is not None:
             rank_zero_warn(
