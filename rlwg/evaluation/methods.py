@@ -65,7 +65,8 @@ class Oracle:
 
 
 class ModelMethod:
-    """A world model's stochastic rollouts: ``K`` per sequence from the sequence's own seed."""
+    """A world model's stochastic rollouts: ``K`` per sequence from the sequence's own seed. The sampler's
+    settings are checked where they enter: ``python -m rlwg.evaluate``'s arguments and the sampler itself."""
 
     needs_truth = False
 
@@ -81,10 +82,6 @@ class ModelMethod:
         cfg_scale: float = 0.0,
         device: str | torch.device = "cpu",
     ) -> None:
-        if num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        if eta < 0:
-            raise ValueError(f"eta must be >= 0 (0 = deterministic ODE sampling), got {eta}")
         if autoencoder is None:
             from rlwg.models import PixelAutoencoder
 
