@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import sys
 import time
 import warnings
@@ -52,9 +53,13 @@ LIGHTNING_NOISE_WARNINGS = (r".*isinstance\(treespec, LeafSpec\)", r"Found \d+ m
 LIGHTNING_NOISE_LOGS = ("💡 Tip:", "Seed set to", "GPU available:", "TPU available:", "HPU available:")
 
 
+# Lightning prefixes its rank-zero lines with the rank where a launcher set one (RANK, LOCAL_RANK)
+_RANK_PREFIX = re.compile(r"^\[rank: \d+\] ")
+
+
 class _DropNotices(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.getMessage()).startswith(LIGHTNING_NOISE_LOGS)
+        return not _RANK_PREFIX.sub("", str(record.getMessage())).startswith(LIGHTNING_NOISE_LOGS)
 
 
 def quiet_lightning() -> None:

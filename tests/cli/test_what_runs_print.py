@@ -43,8 +43,13 @@ def test_lightning_notices_are_filtered_and_other_messages_are_not(caplog):
     with caplog.at_level(logging.INFO, logger=logger.name):
         rank_zero_info("💡 Tip: For seamless cloud logging and experiment tracking, try installing litlogger")
         rank_zero_info("GPU available: False, used: False")
+        rank_zero_info("[rank: 0] Seed set to 0")  # the prefix where a launcher set RANK / LOCAL_RANK
         rank_zero_info("`Trainer.fit` stopped: `max_steps=2` reached.")
-    assert [r.getMessage() for r in caplog.records] == ["`Trainer.fit` stopped: `max_steps=2` reached."]
+        rank_zero_info("[rank: 0] resumed with lr = 0.01")
+    assert [r.getMessage() for r in caplog.records] == [
+        "`Trainer.fit` stopped: `max_steps=2` reached.",
+        "[rank: 0] resumed with lr = 0.01",
+    ]
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("default")
         quiet_lightning()  # catch_warnings restored the filters: install them again inside
