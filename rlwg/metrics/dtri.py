@@ -8,8 +8,8 @@ from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
 from rlwg.metrics._base import check_device
-from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, check_dtri_options, dtri_ratio
-from rlwg.ops.reference import DTRI_DEFAULTS
+from rlwg.metrics.functional.dtri import _dtri_compute, _dtri_update, dtri_ratio
+from rlwg.ops.reference import DTRI_DEFAULTS, check_dtri_options
 
 
 class DTRI(Metric):

@@ -123,15 +123,24 @@ def dtri_counts(
     return inlier.sum((1, 2)), ok.sum((1, 2))
 
 
+def check_dtri_options(gamma, min_depth, sampling, who: str) -> None:
+    """Raise a ValueError naming ``who`` unless ``gamma`` is a finite number > 0, ``min_depth`` a finite
+    number >= 0 and ``sampling`` one of :data:`SAMPLING_MODES`: the one check of DTRI's options, called where
+    they enter (``dtri_counts``, and the metric and reward classes when built)."""
+    if not (_finite_number(gamma) and gamma > 0):
+        raise ValueError(
+            f"{who}: gamma must be a finite number > 0 (a relative depth tolerance, e.g. 0.03), got {gamma!r}"
+        )
+    if not (_finite_number(min_depth) and min_depth >= 0):
+        raise ValueError(f"{who}: min_depth must be a finite number >= 0 metres, got {min_depth!r}")
+    if sampling not in SAMPLING_MODES:
+        raise ValueError(f"{who}: sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+
+
 def check_dtri_inputs(depth_src, depth_tgt, R, t, K_src, K_tgt, sampling, gamma, min_depth) -> None:
     """Raise a ValueError naming the first argument whose shape, dtype, device or value is off."""
     check_tensors("dtri_counts", depth_src=depth_src, depth_tgt=depth_tgt, R=R, t=t, K_src=K_src, K_tgt=K_tgt)
-    if not (_finite_number(gamma) and gamma > 0):
-        raise ValueError(f"dtri_counts: gamma must be a finite number > 0 (e.g. 0.03), got {gamma!r}")
-    if not (_finite_number(min_depth) and min_depth >= 0):
-        raise ValueError(f"dtri_counts: min_depth must be a finite number >= 0 metres, got {min_depth!r}")
-    if sampling not in SAMPLING_MODES:
-        raise ValueError(f"dtri_counts: sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+    check_dtri_options(gamma, min_depth, sampling, "dtri_counts")
     if depth_src.dim() != 3:
         raise ValueError(f"dtri_counts: depth_src must be (N, H, W), got shape {tuple(depth_src.shape)}")
     N = depth_src.shape[0]

@@ -29,9 +29,10 @@ from torch import Tensor
 
 from rlwg.evaluators.protocols import GeometryEstimate, VideoScores
 from rlwg.geometry import actions_to_poses, consecutive_relative_poses
-from rlwg.metrics.functional.dtri import DTRI_DEFAULTS, check_dtri_options
+from rlwg.metrics.functional.dtri import DTRI_DEFAULTS
 from rlwg.metrics.functional.pose import check_scale_mode
 from rlwg.metrics.functional.video import check_quality_weights
+from rlwg.ops.reference import check_dtri_options
 from rlwg.rewards.functional import (
     dtri_reward,
     rotation_reward,

@@ -219,7 +219,7 @@ def test_build_rewards_specs_weights_and_options():
         ([{"weight": 2.0}], "one of 'name'"),
         (["trans", "trans"], "unique"),
         ([{"name": "dtri", "gama": 0.1}], "bad options"),
-        ([{"name": "dtri", "gamma": -0.1}], "gamma must be > 0"),
+        ([{"name": "dtri", "gamma": -0.1}], "DTRIReward: gamma must be a finite number > 0"),
         ([{"name": "dtri", "sampling": "cubic"}], "sampling must be one of"),
         ([{"name": "video", "alpha": -1.0}], "must be >= 0"),
         ([{"name": "dtri", "gamma": 0.1, "init_args": {"gamma": 0.2}}], "both inline and in init_args"),

@@ -8,7 +8,6 @@ metrics, which also refuse what a table cannot average (NaN, non-rotations, scor
 """
 
 from rlwg.metrics.functional.dtri import (
-    check_dtri_options,
     dtri,
     dtri_pair_ratios,
     dtri_ratio,
@@ -24,6 +23,7 @@ from rlwg.metrics.functional.pose import (
     translation_scale,
 )
 from rlwg.metrics.functional.video import check_quality_weights, sequence_video_quality, video_quality
+from rlwg.ops.reference import check_dtri_options
 
 __all__ = [
     "SCALE_MODES",

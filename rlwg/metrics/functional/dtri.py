@@ -2,8 +2,9 @@
 
 ``dtri`` scores ``N`` frame pairs, ``dtri_pair_ratios`` the consecutive pairs of each video and
 ``sequence_dtri`` their mean per video (``r_dtr``, which the DTRI reward is). A ratio over no valid
-pixel is NaN (no evidence), and a mean over pairs keeps it. Every entry checks its options with
-:func:`check_dtri_options`.
+pixel is NaN (no evidence), and a mean over pairs keeps it. The options are checked by
+``rlwg.ops.reference.check_dtri_options`` where they enter: ``dtri_counts``, and the ``DTRI`` metric and
+the DTRI reward when built.
 
 A pair's pose and intrinsics must describe a camera: finite ``R``, ``t``, ``K`` with focal lengths
 ``fx, fy > 0``. ``dtri`` and the ``DTRI`` metric refuse a pair that does not (a pooled count would
@@ -18,20 +19,7 @@ from torch import Tensor
 
 from rlwg.metrics.functional._checks import check_float
 from rlwg.ops import dtri_counts
-from rlwg.ops.reference import DTRI_DEFAULTS, SAMPLING_MODES
-
-
-def check_dtri_options(gamma: float, min_depth: float, sampling: str, who: str) -> None:
-    """Raise a ValueError naming ``who`` unless ``gamma > 0``, ``min_depth >= 0`` and ``sampling`` is known.
-
-    Every DTRI entry calls it where its options enter: the metric and reward classes when built, the
-    functions when called."""
-    if not gamma > 0:
-        raise ValueError(f"{who} gamma must be > 0 (a relative depth tolerance such as 0.03), got {gamma}")
-    if not min_depth >= 0:
-        raise ValueError(f"{who} min_depth must be >= 0 metres, got {min_depth}")
-    if sampling not in SAMPLING_MODES:
-        raise ValueError(f"{who} sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
+from rlwg.ops.reference import DTRI_DEFAULTS
 
 
 def dtri_ratio(inliers: Tensor, valid: Tensor) -> Tensor:
@@ -70,7 +58,6 @@ def _dtri_update(
     if not isinstance(depth_src, Tensor) or depth_src.ndim != 3:
         got = tuple(depth_src.shape) if isinstance(depth_src, Tensor) else type(depth_src).__name__
         raise ValueError(f"depth_src must be a (N, H, W) tensor of z-depths, got {got}")
-    check_dtri_options(gamma, min_depth, sampling, who)
     n = depth_src.shape[0]
     K_src = _pair_intrinsics(K_src, n, "K_src")  # (N, 3, 3)
     K_tgt = _pair_intrinsics(K_tgt, n, "K_tgt")  # (N, 3, 3)
