@@ -41,9 +41,9 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
+from rlwg.options import OptionsError
 from rlwg.training.callbacks import quiet_lightning
 from rlwg.training.checkpointing import ResumeGuard, check_resume_checkpoint
-from rlwg.training.options import OptionsError
 from rlwg.usage import UsageError, parse_error, run_program
 
 CONFIG_SUFFIXES = (".yaml", ".yml")

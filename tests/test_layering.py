@@ -30,6 +30,7 @@ FLOORS: dict[str, int] = {
     "text_tables": 1,
     "seeds": 1,
     "usage": 1,
+    "options": 1,
     "data": 2,
     "models": 2,
     "diffusion": 2,

@@ -47,15 +47,9 @@ from rlwg.evaluators.tiny_geometry import (
 )
 from rlwg.geometry import consecutive_relative_poses
 from rlwg.metrics.functional.geometry_accuracy import geometry_errors
+from rlwg.options import Options, check_choice, check_number, raise_bad_options
 from rlwg.training.common import GroupedOptions, LRSchedule, save_hparams
-from rlwg.training.options import (
-    AdamWOptions,
-    LRScheduleOptions,
-    Options,
-    check_choice,
-    check_number,
-    raise_bad_options,
-)
+from rlwg.training.options import AdamWOptions, LRScheduleOptions
 from rlwg.training.replay import ClipReplay
 
 DEPTH_FORMS = ("l1", "split")

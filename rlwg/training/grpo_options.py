@@ -4,7 +4,7 @@ rollouts, the group advantage that scores them, and the update that trains on th
 ``GRPOModule(sampler=..., advantage=..., update=...)`` takes each group as its dataclass or as a dict of
 its fields; in a config each group is a mapping under ``model.init_args``
 (``--model.init_args.sampler.num_steps 10`` on the command line). Each group checks its own fields when it
-is built (``rlwg.training.options``), :class:`GRPOOptions` what ties two groups together, and
+is built (``rlwg.options``), :class:`GRPOOptions` what ties two groups together, and
 :func:`check_module_options` the module's own arguments: every option once, before any model, logger or
 loader is built.
 """
@@ -15,9 +15,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from rlwg.diffusion import DEFAULT_ETA, DEFAULT_NOISE_FORM, DEFAULT_SHIFT, NOISE_FORMS, PAPER_NUM_STEPS
+from rlwg.options import Options, check_choice, check_number, raise_bad_options
 from rlwg.rewards.advantage import ADVANTAGE_SOURCES
 from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
-from rlwg.training.options import AdamWOptions, Options, check_choice, check_number, raise_bad_options
+from rlwg.training.options import AdamWOptions
 
 __all__ = [
     "ADVANTAGE_SOURCES",

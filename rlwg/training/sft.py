@@ -30,6 +30,7 @@ from rlwg.models import (
     read_pretrained_config,
     save_pretrained,
 )
+from rlwg.options import Options, check_choice, check_number
 from rlwg.training.common import (
     EMA,
     GroupedOptions,
@@ -38,13 +39,7 @@ from rlwg.training.common import (
     save_hparams,
     world_model_config,
 )
-from rlwg.training.options import (
-    AdamWOptions,
-    LRScheduleOptions,
-    Options,
-    check_choice,
-    check_number,
-)
+from rlwg.training.options import AdamWOptions, LRScheduleOptions
 
 WEIGHTINGS = ("edm", "uniform")
 ELAPSED_KEY = "sft_schedule_elapsed_s"  # the wall clock of the lr schedule, in SFT checkpoints

@@ -32,7 +32,7 @@ def test_defaults_are_the_embedded_worlds():
         ({"ssaa": True}, "ssaa must be an integer >= 1, got True"),
         ({"fps": 0.0}, "fps must be a finite number > 0, got 0.0"),
         ({"fps": math.inf}, "fps must be a finite number > 0, got inf"),
-        ({"hfov_deg": 180.0}, "hfov_deg must be a number > 0 and < 180, got 180.0"),
+        ({"hfov_deg": 180.0}, "hfov_deg must be a finite number > 0 and < 180, got 180.0"),
     ],
 )
 def test_a_bad_option_is_named(changes, message):

@@ -1,6 +1,6 @@
-"""The options pattern (``rlwg.training.options``): every field of every option group refuses a bad value
-with a line naming it, a module names it as its argument's field, a checkpoint's plain dicts build the same
-options, and a checkpoint written with the old flat names is refused when they differ."""
+"""The training stages' options (``rlwg.options``' pattern): every field of every option group refuses a bad
+value with a line naming it, a module names it as its argument's field, a checkpoint's plain dicts build the
+same options, and a checkpoint written with the old flat names is refused when they differ."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from rlwg.models import ActionDiT
+from rlwg.options import OptionsError
 from rlwg.training.evaluator import Augment, ClipSupplyOptions, EvaluatorModule, GeometryLossOptions
 from rlwg.training.grpo_options import AdvantageOptions, SamplerOptions, UpdateOptions
-from rlwg.training.options import AdamWOptions, LRScheduleOptions, OptionsError
+from rlwg.training.options import AdamWOptions, LRScheduleOptions
 from rlwg.training.sft import FlowMatchingLoss, SFTModule, ValidationOptions
 
 NAN, INF = float("nan"), math.inf

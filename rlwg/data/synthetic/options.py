@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields, replace
 
 import torch
 
 from rlwg.geometry import default_intrinsics
+from rlwg.options import Options, check_number
 
 
 @dataclass(frozen=True)
-class RenderOptions:
+class RenderOptions(Options):
     """The camera and clip of every synthetic sequence: ``height x width`` frames, ``num_frames`` of them
     at ``fps``, a pinhole camera of horizontal field of view ``hfov_deg`` (``intrinsics()``), each pixel
     the mean of ``ssaa x ssaa`` rays.
 
-    Every bad value raises one ``ValueError`` naming each bad option. The datasets, data modules and
+    Every bad value raises one ``OptionsError`` naming each bad option. The datasets, data modules and
     clip renderers of ``rlwg.data.synthetic`` take their flat keyword arguments through :meth:`of`.
     """
 
@@ -27,18 +27,17 @@ class RenderOptions:
     hfov_deg: float = 70.0
     ssaa: int = 1
 
-    def __post_init__(self) -> None:
-        bad = [
-            f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
-            for name, low in (("height", 1), ("width", 1), ("num_frames", 2), ("ssaa", 1))
-            if not _is_int(getattr(self, name)) or getattr(self, name) < low
-        ]
-        if not _is_number(self.fps) or not math.isfinite(self.fps) or self.fps <= 0:
-            bad.append(f"fps must be a finite number > 0, got {self.fps!r}")
-        if not _is_number(self.hfov_deg) or not 0 < self.hfov_deg < 180:
-            bad.append(f"hfov_deg must be a number > 0 and < 180, got {self.hfov_deg!r}")
-        if bad:
-            raise ValueError("RenderOptions: " + "; ".join(bad))
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
+        return {
+            **super().problems(),
+            "height": n(self.height, low=1, integer=True),
+            "width": n(self.width, low=1, integer=True),
+            "num_frames": n(self.num_frames, low=2, integer=True),
+            "fps": n(self.fps, low=0, low_open=True),
+            "hfov_deg": n(self.hfov_deg, low=0, high=180, low_open=True, high_open=True),
+            "ssaa": n(self.ssaa, low=1, integer=True),
+        }
 
     @classmethod
     def of(cls, base: RenderOptions | None = None, **changes) -> RenderOptions:
@@ -54,11 +53,3 @@ class RenderOptions:
     def intrinsics(self) -> torch.Tensor:
         """``(3, 3)`` intrinsics of the camera (``rlwg.geometry.default_intrinsics``)."""
         return default_intrinsics(self.height, self.width, self.hfov_deg)
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
