@@ -19,6 +19,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import nn
 
+from rlwg.diffusion import DEFAULT_ETA, DEFAULT_SHIFT, PAPER_NUM_STEPS
+
 COPY_X0 = "copy-x0"
 ORACLE = "oracle"
 PSEUDO_METHODS = (COPY_X0, ORACLE)
@@ -63,7 +65,8 @@ class Oracle:
 
 
 class ModelMethod:
-    """A world model's stochastic rollouts: ``K`` per sequence from the sequence's own seed."""
+    """A world model's stochastic rollouts: ``K`` per sequence from the sequence's own seed. The sampler's
+    settings are checked where they enter: ``python -m rlwg.evaluate``'s arguments and the sampler itself."""
 
     needs_truth = False
 
@@ -73,17 +76,13 @@ class ModelMethod:
         model: nn.Module,
         autoencoder: nn.Module | None = None,
         *,
-        num_steps: int = 35,
-        eta: float = 1.0,
-        shift: float = 3.0,
+        num_steps: int = PAPER_NUM_STEPS,
+        eta: float = DEFAULT_ETA,
+        shift: float = DEFAULT_SHIFT,
         cfg_scale: float = 0.0,
         device: str | torch.device = "cpu",
         sde_steps: int | None = None,
     ) -> None:
-        if num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        if eta < 0:
-            raise ValueError(f"eta must be >= 0 (0 = deterministic ODE sampling), got {eta}")
         if autoencoder is None:
             from rlwg.models import PixelAutoencoder
 

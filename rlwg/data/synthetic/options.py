@@ -3,16 +3,16 @@ and how fast the camera moves relative to its motion style."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields, replace
 
 import torch
 
 from rlwg.geometry import default_intrinsics
+from rlwg.options import Options, check_number
 
 
 @dataclass(frozen=True)
-class RenderOptions:
+class RenderOptions(Options):
     """The camera and clip of every synthetic sequence: ``height x width`` frames, ``num_frames`` of them
     at ``fps``, a pinhole camera of horizontal field of view ``hfov_deg`` (``intrinsics()``), each pixel
     the mean of ``ssaa x ssaa`` rays. ``speed_scale (lo, hi)``: every clip's forward speed is its motion
@@ -20,7 +20,7 @@ class RenderOptions:
     unchanged, so translation varies independently of rotation; ``(1, 1)``, the default, films each style
     as it is (and draws nothing: every clip is the same as without the option).
 
-    Every bad value raises one ``ValueError`` naming each bad option. The datasets, data modules and
+    Every bad value raises one ``OptionsError`` naming each bad option. The datasets, data modules and
     clip renderers of ``rlwg.data.synthetic`` take their flat keyword arguments through :meth:`of`.
     """
 
@@ -33,23 +33,25 @@ class RenderOptions:
     speed_scale: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "speed_scale", _pair(self.speed_scale))
-        bad = [
-            f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
-            for name, low in (("height", 1), ("width", 1), ("num_frames", 2), ("ssaa", 1))
-            if not _is_int(getattr(self, name)) or getattr(self, name) < low
-        ]
-        if not _is_number(self.fps) or not math.isfinite(self.fps) or self.fps <= 0:
-            bad.append(f"fps must be a finite number > 0, got {self.fps!r}")
-        if not _is_number(self.hfov_deg) or not 0 < self.hfov_deg < 180:
-            bad.append(f"hfov_deg must be a number > 0 and < 180, got {self.hfov_deg!r}")
+        object.__setattr__(self, "speed_scale", _pair(self.speed_scale))  # a config gives a list
+        super().__post_init__()
+
+    def problems(self) -> dict[str, str | None]:
+        n = check_number
         lo_hi = self.speed_scale
-        if not (
-            isinstance(lo_hi, tuple) and len(lo_hi) == 2 and all(_is_number(v) and math.isfinite(v) for v in lo_hi)
-        ) or not 0 <= lo_hi[0] <= lo_hi[1]:
-            bad.append(f"speed_scale must be two finite numbers 0 <= lo <= hi, got {self.speed_scale!r}")
-        if bad:
-            raise ValueError("RenderOptions: " + "; ".join(bad))
+        pair = isinstance(lo_hi, tuple) and len(lo_hi) == 2 and all(n(v) is None for v in lo_hi)
+        return {
+            **super().problems(),
+            "height": n(self.height, low=1, integer=True),
+            "width": n(self.width, low=1, integer=True),
+            "num_frames": n(self.num_frames, low=2, integer=True),
+            "fps": n(self.fps, low=0, low_open=True),
+            "hfov_deg": n(self.hfov_deg, low=0, high=180, low_open=True, high_open=True),
+            "ssaa": n(self.ssaa, low=1, integer=True),
+            "speed_scale": None
+            if pair and 0 <= lo_hi[0] <= lo_hi[1]
+            else f"must be two finite numbers 0 <= lo <= hi, got {lo_hi!r}",
+        }
 
     @property
     def scales_speed(self) -> bool:
@@ -75,11 +77,3 @@ class RenderOptions:
 def _pair(value):
     """A list or tuple of two (as a config gives it) as a tuple; anything else unchanged, for the check."""
     return tuple(value) if isinstance(value, (list, tuple)) else value
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
