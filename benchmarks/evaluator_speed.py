@@ -17,7 +17,8 @@ rollouts of the shipped SFT model from the same contexts (10 steps, eta 1: what 
 Examples::
 
     python benchmarks/evaluator_speed.py --device cpu --videos 4 --repeats 2 --variants fp32,fp32_cl
-    python benchmarks/evaluator_speed.py --device cuda --videos 128 --out benchmarks/results/evaluator_speed_cuda.json
+    python benchmarks/evaluator_speed.py --device cuda --videos 128 \
+        --out benchmarks/results/evaluator_speed_h100.json
 """
 
 from __future__ import annotations
@@ -111,12 +112,19 @@ def phase_split(net, video: torch.Tensor) -> dict:
             cpu = ev.cpu_time_total / 1e6
             dev = getattr(ev, "device_time_total", getattr(ev, "cuda_time_total", 0.0)) / 1e6
             out[ev.key.split(".")[1]] = {"cpu_s": cpu, "device_s": dev}
-    top = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)[:12]
-    out["top_self_cpu"] = [{"op": e.key, "calls": e.count, "self_cpu_s": e.self_cpu_time_total / 1e6} for e in top]
+    events = prof.key_averages()
+    top = sorted(events, key=lambda e: -e.self_cpu_time_total)[:12]
+    out["top_self_cpu"] = [
+        {"op": e.key, "calls": e.count, "self_cpu_s": e.self_cpu_time_total / 1e6} for e in top
+    ]
     if video.is_cuda:
-        attr = "self_device_time_total" if hasattr(top[0], "self_device_time_total") else "self_cuda_time_total"
-        topd = sorted(prof.key_averages(), key=lambda e: -getattr(e, attr))[:12]
-        out["top_self_device"] = [{"op": e.key, "calls": e.count, "self_device_s": getattr(e, attr) / 1e6} for e in topd]
+        attr = (
+            "self_device_time_total" if hasattr(top[0], "self_device_time_total") else "self_cuda_time_total"
+        )
+        topd = sorted(events, key=lambda e: -getattr(e, attr))[:12]
+        out["top_self_device"] = [
+            {"op": e.key, "calls": e.count, "self_device_s": getattr(e, attr) / 1e6} for e in topd
+        ]
     return out
 
 
@@ -194,7 +202,8 @@ def run(args, on_variant=None) -> dict:
         results[name] = row
         if on_variant is not None:
             on_variant(summary(args, sources, rate, results))
-        print(f"[evaluator_speed] {name}: {row.get('rollout', {}).get('seconds', row.get('error'))}", flush=True)
+        seconds = row.get("rollout", {}).get("seconds", row.get("error"))
+        print(f"[evaluator_speed] {name}: {seconds}", flush=True)
     net.configure_inference(InferenceOptions())
     return summary(args, sources, rate, results)
 
@@ -213,11 +222,14 @@ def summary(args, sources: dict, rate: dict, results: dict) -> dict:
 
 def table(out: dict) -> str:
     lines = [
-        f"TinyGeometryNet.__call__ on {out['videos_per_source']} videos x {out['frames']} frames, {out['hardware']}",
-        "| variant | rollouts s/call | videos/s | net s | refine s | consistency s | net MFU | T rel diff | R rel diff | DTRI max diff | readable agree |",
+        f"TinyGeometryNet.__call__ on {out['videos_per_source']} videos x {out['frames']} frames, "
+        f"{out['hardware']}",
+        "| variant | rollouts s/call | videos/s | net s | refine s | consistency s | net MFU | T rel diff "
+        "| R rel diff | DTRI max diff | readable agree |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     key = "device_s" if "cuda" in out["hardware"].lower() or "nvidia" in out["hardware"].lower() else "cpu_s"
+    nan = float("nan")
     for name, row in out["variants"].items():
         if "error" in row:
             lines.append(f"| {name} | error: {row['error'][:80]} |" + " |" * 9)
@@ -226,7 +238,7 @@ def table(out: dict) -> str:
         mfu = f"{100 * row['net_mfu']:.1f} %" if row.get("net_mfu") else "-"
         lines.append(
             f"| {name} | {r['seconds']:.4f} | {r['videos_per_s']:.1f} | "
-            + " | ".join(f"{ph.get(p, {}).get(key, float('nan')):.4f}" for p in ("net", "refine", "consistency"))
+            + " | ".join(f"{ph.get(p, {}).get(key, nan):.4f}" for p in ("net", "refine", "consistency"))
             + f" | {mfu} | {acc['T']['rel_mean_abs']:.2e} | {acc['R']['rel_mean_abs']:.2e} | "
             f"{acc['DTRI']['max_abs']:.2e} | {acc['valid_agree']:.3f} |"
         )
@@ -244,7 +256,10 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.videos < 1 or args.repeats < 1 or args.warmup < 0:
         p.error("--videos and --repeats must be >= 1 and --warmup >= 0")
-    def write(out: dict) -> None:  # after every variant, so a run stopped by a time limit keeps what it measured
+
+    def write(
+        out: dict,
+    ) -> None:  # after every variant: a run stopped by its time limit keeps what it measured
         if args.out is not None:
             args.out.parent.mkdir(parents=True, exist_ok=True)
             args.out.write_text(json.dumps(out, indent=2) + "\n")

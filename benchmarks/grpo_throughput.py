@@ -19,7 +19,8 @@ Paths (``--paths``, run one after the other in one process, so on one machine an
 - ``fast``: every context in one sampler call and one update forward per trained step (the defaults),
   only frame 0 of each context rendered (``context_only``), and on CUDA ``compile_blocks``.
 - ``fast_eval``: ``fast`` with the 3D evaluator's inference options ``FAST_EVAL_OPTIONS`` (channels-last,
-  compiled network and Gauss-Newton stage; ``benchmarks/evaluator_speed.py`` times each alone).
+  compiled network and Gauss-Newton stage: ``configs/grounding.yaml``'s ``evaluator_inference``, which
+  ``today`` and ``fast`` set to null; ``benchmarks/evaluator_speed.py`` times each option alone).
 
 Printed: a table per path (rollouts/s, seconds per phase, peak memory, FLOPs, MFU per phase against
 the FLOP floor from counted FLOPs and the matmul rate measured in the same run) and the ratio fast/today;
@@ -95,6 +96,9 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
         args += ["--trainer.accelerator=cpu", "--trainer.precision=32-true"]
     else:
         args += ["--trainer.accelerator=gpu", "--trainer.devices=1", "--trainer.precision=bf16-mixed"]
+    # the evaluator's inference options: none on today's and the fast path, FAST_EVAL_OPTIONS on fast_eval
+    inference = json.dumps(FAST_EVAL_OPTIONS) if path == "fast_eval" else "null"
+    args += [f"--model.init_args.evaluator_inference={inference}"]
     if path == "today":
         group = 8 if size.startswith("grounding") else 4
         args += [
@@ -110,19 +114,10 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
     return args
 
 
-# the fast path with the 3D evaluator's inference options (rlwg.evaluators.tiny_geometry.InferenceOptions):
-# channels-last convolutions, compiled network and Gauss-Newton stage, its trunk at the trainer's precision
+# the fast path with the 3D evaluator's inference options (GRPOModule's evaluator_inference, the fields of
+# rlwg.evaluators.tiny_geometry.InferenceOptions), as configs/grounding.yaml sets them: channels-last
+# convolutions, compiled network and Gauss-Newton stage, the trunk at the trainer's precision
 FAST_EVAL_OPTIONS = {"channels_last": True, "compile_net": True, "compile_refine": True}
-
-
-class ConfigureEvaluator(Callback):
-    """At the start of fit, the module's geometry evaluator takes these inference options."""
-
-    def __init__(self, **options):
-        self.options = options
-
-    def on_fit_start(self, trainer, pl_module):
-        pl_module.geometry_evaluator.configure_inference(**self.options)
 
 
 class IterationTimer(Callback):
@@ -207,8 +202,6 @@ def run_path(size: str, path: str, device: str, iters: int, warmup: int, workers
     cli = build_cli(cli_args(size, path, device, warmup + iters, workers))  # what python -m rlwg.fit builds
     timer = IterationTimer()
     cli.trainer.callbacks.append(timer)
-    if path == "fast_eval":
-        cli.trainer.callbacks.append(ConfigureEvaluator(**FAST_EVAL_OPTIONS))
     if device != "cpu":
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
@@ -298,9 +291,8 @@ def table(results: list[dict], rate: dict, hardware: str) -> str:
             f"fast / today rollouts/s: {by['fast']['rollouts_per_s'] / by['today']['rollouts_per_s']:.2f}x"
         )
     if "fast" in by and "fast_eval" in by:
-        lines.append(
-            f"fast_eval / fast rollouts/s: {by['fast_eval']['rollouts_per_s'] / by['fast']['rollouts_per_s']:.2f}x"
-        )
+        ratio = by["fast_eval"]["rollouts_per_s"] / by["fast"]["rollouts_per_s"]
+        lines.append(f"fast_eval / fast rollouts/s: {ratio:.2f}x")
     return "\n".join(lines)
 
 

@@ -36,15 +36,24 @@ def test_the_paths_build_through_the_library_cli(bench):
 
 
 def test_fast_eval_is_the_fast_path_with_the_evaluator_options(bench):
+    """fast_eval differs from fast only in evaluator_inference, which reaches the module's evaluator."""
+    import torch
+
     from rlwg.fit import build_cli
 
-    assert bench.cli_args("grounding", "fast_eval", "cuda", 5, 2) == bench.cli_args("grounding", "fast", "cuda", 5, 2)
-    cli = build_cli(bench.cli_args("demo", "fast_eval", "cpu", 2, 0))
-    evaluator = cli.model.geometry_evaluator
-    assert evaluator.inference.channels_last is False
-    bench.ConfigureEvaluator(**bench.FAST_EVAL_OPTIONS).on_fit_start(cli.trainer, cli.model)
+    fast = bench.cli_args("grounding", "fast", "cuda", 5, 2)
+    fast_eval = bench.cli_args("grounding", "fast_eval", "cuda", 5, 2)
+    assert set(fast) ^ set(fast_eval) == {
+        "--model.init_args.evaluator_inference=null",
+        "--model.init_args.evaluator_inference="
+        '{"channels_last": true, "compile_net": true, "compile_refine": true}',
+    }
+    plain = build_cli(bench.cli_args("demo", "fast", "cpu", 2, 0)).model.geometry_evaluator
+    assert plain.inference == type(plain.inference)()
+    evaluator = build_cli(bench.cli_args("demo", "fast_eval", "cpu", 2, 0)).model.geometry_evaluator
     assert evaluator.inference.channels_last and evaluator.inference.compile_refine
-    assert evaluator.encoder.s1[0].weight.is_contiguous(memory_format=__import__("torch").channels_last)
+    assert evaluator.inference.compile_net and evaluator.inference.precision == "ambient"
+    assert evaluator.encoder.s1[0].weight.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_rates_and_table_from_a_measured_result(bench):

@@ -29,11 +29,12 @@ def main() -> None:
     p.add_argument("--count", action="store_true", help="print the contiguous cached prefix and exit")
     p.add_argument(
         "--speed-scale", type=float, nargs=2, default=(1.0, 1.0), metavar=("LO", "HI"),
-        help="RenderOptions.speed_scale of the clips (the SFT run must pass the same: it is in the cache key)",
+        help="RenderOptions.speed_scale of the clips (in the cache key: the SFT run must pass the same)",
     )  # fmt: skip
     a = p.parse_args()
+    scale = tuple(a.speed_scale)
     ds = SyntheticSequenceDataset(
-        a.regime, a.split, a.max_clips, cache_dir=a.cache_dir, device=a.device, speed_scale=tuple(a.speed_scale)
+        a.regime, a.split, a.max_clips, cache_dir=a.cache_dir, device=a.device, speed_scale=scale
     )
     if a.count:
         n = 0

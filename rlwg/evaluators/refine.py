@@ -185,8 +185,9 @@ def refine_clip(
     Rs, ts = [], []
     for i in range(T - 1):
         R, t = refine_consecutive(
-            video[:, i : i + 2], depth[:, i : i + 2], R_rel[:, i : i + 1], t_rel[:, i : i + 1], K, iters, align
-        )
+            video[:, i : i + 2], depth[:, i : i + 2], R_rel[:, i : i + 1], t_rel[:, i : i + 1], K, iters,
+            align,
+        )  # fmt: skip
         scale = depth_ratio(depth[:, i], depth[:, i + 1], R[:, 0], t[:, 0], K.float())  # (B,)
         depth[:, i + 1] = depth[:, i + 1] / scale[:, None, None]
         Rs.append(R[:, 0])

@@ -38,6 +38,7 @@ from torch.profiler import record_function
 from rlwg.evaluators.protocols import GeometryEstimate, check_video
 from rlwg.evaluators.refine import align_pair, chain, refine_clip
 from rlwg.geometry import backproject, consecutive_relative_poses, default_intrinsics, project
+from rlwg.options import Options, check_choice
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 
@@ -57,7 +58,7 @@ class TinyGeometryConfig:
 
 
 @dataclass(frozen=True)
-class InferenceOptions:
+class InferenceOptions(Options):
     """How a frozen :class:`TinyGeometryNet` runs its ``__call__`` (set with ``configure_inference``).
 
     precision: the network trunk's arithmetic: ``"ambient"`` follows the caller's autocast (bf16 inside a
@@ -73,12 +74,16 @@ class InferenceOptions:
     compile_net: bool = False
     compile_refine: bool = False
 
-    def __post_init__(self):
-        if self.precision not in ("ambient", "fp32", "bf16"):
-            raise ValueError(f"precision must be 'ambient', 'fp32' or 'bf16', got {self.precision!r}")
-        for name in ("channels_last", "compile_net", "compile_refine"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+    def problems(self) -> dict[str, str | None]:
+        def flag(name: str) -> str | None:
+            value = getattr(self, name)
+            return None if isinstance(value, bool) else f"must be True or False, got {value!r}"
+
+        return {
+            **super().problems(),
+            "precision": check_choice(self.precision, ("ambient", "fp32", "bf16")),
+            **{name: flag(name) for name in ("channels_last", "compile_net", "compile_refine")},
+        }
 
 
 def rotation_6d_to_matrix(d6: Tensor) -> Tensor:
@@ -199,7 +204,8 @@ class TinyGeometryNet(nn.Module):
     def configure_inference(self, options: InferenceOptions | None = None, **fields) -> TinyGeometryNet:
         """How the frozen evaluator runs (``__call__``): see :class:`InferenceOptions`; what it computes
         is unchanged up to the precision chosen. Returns ``self``."""
-        opts = replace(options or InferenceOptions(), **fields)
+        opts = InferenceOptions.coerce(options, "TinyGeometryNet", "inference")
+        opts = replace(opts, **fields) if fields else opts
         if opts.channels_last != self.inference.channels_last:
             self.to(memory_format=torch.channels_last if opts.channels_last else torch.contiguous_format)
         self._compiled_net = torch.compile(self.forward, dynamic=False) if opts.compile_net else None

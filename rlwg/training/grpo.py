@@ -44,6 +44,7 @@ from rlwg.training.grpo_options import (
 from rlwg.training.lora import LoRAConfig, adapters_disabled, as_lora_config, export_merged
 from rlwg.training.policy import (
     build_networks,
+    configure_evaluator,
     export_metadata,
     policy_modules,
     prepare_blocks,
@@ -91,6 +92,8 @@ class GRPOModule(L.LightningModule):
         compile_blocks: ``torch.compile`` each transformer block of the policy and the reference in
             place (no module replaced: state dicts, exports and FSDP2 are unchanged).
         offload_evaluators: keep the evaluators on the CPU and move them to the device only for their call.
+        evaluator_inference: the geometry evaluator's ``InferenceOptions`` (``rlwg.evaluators.tiny_geometry``)
+            as a dict, e.g. ``{"compile_refine": true}``; ``None`` leaves it as it comes.
         activation_checkpointing: recompute each transformer block in backward (``configure_model``).
         val_group_size: rollouts per context in validation and the held-out tables.
     """
@@ -109,6 +112,7 @@ class GRPOModule(L.LightningModule):
         reference_device: str = "same",
         compile_blocks: bool = False,
         offload_evaluators: bool = False,
+        evaluator_inference: dict | None = None,
         activation_checkpointing: bool = False,
         val_group_size: int = 2,
         lora: LoRAConfig | None = None,
@@ -137,6 +141,7 @@ class GRPOModule(L.LightningModule):
         nets = build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, u.kl_beta)
         self.world_model, self.autoencoder, self.geometry_evaluator, reference = nets
         self.video_evaluator = freeze(video_evaluator)
+        configure_evaluator(self.geometry_evaluator, evaluator_inference)
         self.reference = reference  # pi_ref, the KL anchor (paper I3); None: none kept (LoRA, or no KL)
         clip_max = self.options.advantage.clip_max
         self.step_loss = GRPOStepLoss(

@@ -248,3 +248,18 @@ def export_metadata(h, o, source: str, global_step: int, iterations: int) -> dic
             "cfg_scale": o.sampler.cfg_scale,
         },
     }
+
+
+def configure_evaluator(evaluator, inference: dict | None) -> None:
+    """Give the frozen geometry evaluator GRPOModule's ``evaluator_inference`` (``InferenceOptions`` fields);
+    ``None`` leaves it as it is. Refused for an evaluator without ``configure_inference``."""
+    if inference is None:
+        return
+    if not hasattr(evaluator, "configure_inference"):
+        raise ValueError(
+            f"GRPOModule: evaluator_inference is set, but {type(evaluator).__name__} has no "
+            "configure_inference: drop the option"
+        )
+    from rlwg.evaluators.tiny_geometry import InferenceOptions
+
+    evaluator.configure_inference(InferenceOptions.coerce(inference, "GRPOModule", "evaluator_inference"))

@@ -114,7 +114,8 @@ def test_speed_scale_scales_translation_alone_and_leaves_the_default_clips_uncha
     assert key_default == SyntheticSequenceDataset("seen", "val", 1, cache_dir=tmp_path).cache
     scaled = SyntheticSequenceDataset("seen", "val", 1, cache_dir=tmp_path, speed_scale=(0.5, 2.0)).cache
     assert scaled != key_default and '"speed_scale": [0.5, 2.0]' in (scaled / "options.json").read_text()
-    assert SyntheticDataModule(speed_scale=(0.5, 2.0)).dataset("seen", "val").options.speed_scale == (0.5, 2.0)
+    module = SyntheticDataModule(speed_scale=(0.5, 2.0))
+    assert module.dataset("seen", "val").options.speed_scale == (0.5, 2.0)
 
 
 @pytest.mark.parametrize("bad", [(2.0, 1.0), (-0.5, 1.0), (1.0,), (0.0, math.inf), "fast"])

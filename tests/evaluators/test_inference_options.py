@@ -56,7 +56,10 @@ def test_fp32_forced_inside_an_autocast_region():
 
 @pytest.mark.parametrize(
     "fields, match",
-    [({"precision": "fp16"}, "precision must be"), ({"channels_last": 1}, "channels_last must be True or False")],
+    [
+        ({"precision": "fp16"}, "precision must be one of"),
+        ({"channels_last": 1}, "channels_last must be True or False"),
+    ],
 )
 def test_bad_options_are_named(fields, match):
     with pytest.raises(ValueError, match=match):

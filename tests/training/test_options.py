@@ -231,3 +231,33 @@ def test_a_checkpoint_with_differing_flat_hparams_is_refused_by_name(tmp_path):
     ev = _evaluator()
     with pytest.raises(ValueError, match=r"depth_loss \(now loss.depth_form\) differ"):
         ev.on_load_checkpoint({"hyper_parameters": {"depth_loss": "split", "lr": 1e-3}})
+
+
+def test_evaluator_inference_reaches_the_evaluator_and_is_checked_by_its_group():
+    """GRPOModule(evaluator_inference=...) configures TinyGeometryNet's inference once, by its own option
+    group (a bad field is named as the module's argument); an evaluator without configure_inference is refused."""
+    import torch
+
+    from rlwg.evaluators.tiny_geometry import TinyGeometryNet
+    from rlwg.models import ActionDiT_CPU
+    from rlwg.options import OptionsError
+    from rlwg.training.grpo import GRPOModule
+
+    def module(evaluator, inference):
+        wm = ActionDiT_CPU(dim=32, depth=1, heads=2, adaln_rank=8, patch_size=8)
+        kw = dict(rewards=["trans"], group_size=2, update={"kl_beta": 0.0})
+        return GRPOModule(world_model=wm, geometry_evaluator=evaluator, evaluator_inference=inference, **kw)
+
+    net = TinyGeometryNet(dim=32, depth=2, heads=2, widths=(8, 16, 32), image_size=32).eval()
+    m = module(net, {"channels_last": True, "precision": "fp32"})
+    assert m.geometry_evaluator.inference.channels_last and m.geometry_evaluator.inference.precision == "fp32"
+    assert m.geometry_evaluator.encoder.s1[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert m.hparams.evaluator_inference == {"channels_last": True, "precision": "fp32"}
+    with pytest.raises(OptionsError, match=r"GRPOModule: evaluator_inference\.precision must be one of"):
+        module(net, {"precision": "fp16"})
+    with pytest.raises(ValueError, match="has no option.*'channel_last'"):
+        module(net, {"channel_last": True})
+    with pytest.raises(ValueError, match="evaluator_inference is set, but Oracle.* has no configure_inference"):
+        from rlwg.evaluators.oracle import OracleGeometryEvaluator as Oracle
+
+        module(Oracle(), {"compile_refine": True})
