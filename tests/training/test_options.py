@@ -234,8 +234,8 @@ def test_a_checkpoint_with_differing_flat_hparams_is_refused_by_name(tmp_path):
 
 
 def test_evaluator_inference_reaches_the_evaluator_and_is_checked_by_its_group():
-    """GRPOModule(evaluator_inference=...) configures TinyGeometryNet's inference once, by its own option
-    group (a bad field is named as the module's argument); an evaluator without configure_inference is refused."""
+    """GRPOModule(evaluator_inference=...) configures TinyGeometryNet's inference, checked by its own option
+    group (a bad field named as the module's argument); an evaluator without configure_inference is refused."""
     import torch
 
     from rlwg.evaluators.tiny_geometry import TinyGeometryNet
@@ -257,7 +257,7 @@ def test_evaluator_inference_reaches_the_evaluator_and_is_checked_by_its_group()
         module(net, {"precision": "fp16"})
     with pytest.raises(ValueError, match="has no option.*'channel_last'"):
         module(net, {"channel_last": True})
-    with pytest.raises(ValueError, match="evaluator_inference is set, but Oracle.* has no configure_inference"):
-        from rlwg.evaluators.oracle import OracleGeometryEvaluator as Oracle
+    from rlwg.evaluators.oracle import OracleGeometryEvaluator
 
-        module(Oracle(), {"compile_refine": True})
+    with pytest.raises(ValueError, match="evaluator_inference is set, but Oracle.* has no configure_inference"):
+        module(OracleGeometryEvaluator(), {"compile_refine": True})
