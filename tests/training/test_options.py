@@ -234,8 +234,9 @@ def test_a_checkpoint_with_differing_flat_hparams_is_refused_by_name(tmp_path):
 
 
 def test_evaluator_inference_reaches_the_evaluator_and_is_checked_by_its_group():
-    """GRPOModule(evaluator_inference=...) configures TinyGeometryNet's inference, checked by its own option
-    group (a bad field named as the module's argument); an evaluator without configure_inference is refused."""
+    """GRPOModule(evaluator_inference=...) configures TinyGeometryNet's inference, checked by its own
+    option group (a bad field named as the module's argument); an evaluator without configure_inference
+    is refused."""
     import torch
 
     from rlwg.evaluators.tiny_geometry import TinyGeometryNet
@@ -259,5 +260,7 @@ def test_evaluator_inference_reaches_the_evaluator_and_is_checked_by_its_group()
         module(net, {"channel_last": True})
     from rlwg.evaluators.oracle import OracleGeometryEvaluator
 
-    with pytest.raises(ValueError, match="evaluator_inference is set, but Oracle.* has no configure_inference"):
+    with pytest.raises(
+        ValueError, match="evaluator_inference is set, but Oracle.* has no configure_inference"
+    ):
         module(OracleGeometryEvaluator(), {"compile_refine": True})
