@@ -5,7 +5,10 @@
 #   2. SFT variants side by side on the same clips for the rest of the slot (VARIANTS, below), each exported
 #      fp16 and packed as soon as it ends;
 #   3. python -m rlwg.evaluate on the exports, the shipped sft_default, copy-x0 and the oracle: seen and
-#      counterfactual, EVAL_SEQ held-out sequences x 4 rollouts, 10 SDE steps, the same seed for all.
+#      counterfactual, EVAL_SEQ held-out sequences x 4 rollouts, 10 steps at EVAL_ETA (0: the ODE), the same
+#      seed for all; then benchmarks/action_response.py of each model (does it follow the commanded motion).
+# SPEED_SCALE="lo hi" renders the training clips with RenderOptions.speed_scale (translation varied apart
+# from rotation).
 # Run from the repo root on the device machine with $OUT set and .whl carried:
 #   SLOT_S=550 bash benchmarks/gpu/sft_base.sh
 # Variants (name:init:lr:rays): init is a shipped name or an export carried in the tree; rays=1 grows the
@@ -26,7 +29,7 @@ TP_TIMEOUT=${TP_TIMEOUT:-170}
 RENDER_S=${RENDER_S:-150}          # CPU renderers' budget from the start; GPU renderers fill the rest of it
 CPU_RENDERERS=${CPU_RENDERERS:-10}
 GPU_RENDERERS=${GPU_RENDERERS:-3}
-EVAL_S=${EVAL_S:-90}               # kept for the evaluation at the end; SFT gets what is left after the renders
+EVAL_S=${EVAL_S:-150}              # kept for the evaluation and the action probes; SFT gets what is left after the renders
 SFT_WORKERS=${SFT_WORKERS:-6}      # loader workers per SFT run (clips are read from the cache, not preloaded:
                                    # preloading 14509 clips in three runs had not finished after 2 minutes)
 ACCEL=${ACCEL:-gpu}
@@ -35,6 +38,7 @@ RDEV=${RDEV:-cuda}
 BATCH=${BATCH:-256}
 EVAL_SEQ=${EVAL_SEQ:-48}
 EVAL_DEVICE=${EVAL_DEVICE:-cuda}
+EVAL_ETA=${EVAL_ETA:-0}            # 0: the ODE, clean frames (at eta 1 every step's noise leaves grain the evaluator misreads)
 VARIANTS=${VARIANTS:-"B:sft_default:3e-4:0 R:sft_default:3e-4:1"}
 CACHE=${CACHE:-/tmp/cache}
 SPEED_SCALE=${SPEED_SCALE:-"1.0 1.0"}  # RenderOptions.speed_scale of every training clip (lo hi)
@@ -106,11 +110,18 @@ wait "${S[@]}"
 # 3. the evaluation, bounded by what is left of the slot
 left=$(( SLOT_S - $(elapsed) - 10 ))
 echo "[sft_base] evaluation with $left s left"
-timeout $left python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
-  --regimes seen counterfactual --num-sequences $EVAL_SEQ --rollouts 4 --steps 10 --eta 1 --batch-size 16 \
+timeout $(( left - 40 )) python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
+  --regimes seen counterfactual --num-sequences $EVAL_SEQ --rollouts 4 --steps 10 --eta $EVAL_ETA --batch-size 16 \
   --seed 0 --device $EVAL_DEVICE --out $OUT/eval --no-figures --no-progress > $OUT/logs/eval.log 2>&1
 echo "[sft_base] evaluation rc $? after $(elapsed) s"
 cat $OUT/eval/table1.md 2>/dev/null
+# 4. does each model respond to the commanded translation and rotation (benchmarks/action_response.py)
+for spec in sft_default "${CKPTS[@]}"; do
+  name=${spec%%=*}; model=${spec#*=}
+  timeout 30 python3 benchmarks/action_response.py --model $model --sequences 32 --device $EVAL_DEVICE \
+    --out $OUT/logs/action_response_$name.json > $OUT/logs/action_response_$name.log 2>&1
+  tail -n 4 $OUT/logs/action_response_$name.log
+done
 # a file comes back only under 16 MiB: the records and logs in one, the exhibits' videos (tens of MB) apart
 (cd $OUT && tar czf eval.tgz --exclude=eval/exhibits eval logs && tar czf eval_exhibits.tgz eval/exhibits && rm -rf eval logs
  [ "$(stat -c %s eval_exhibits.tgz)" -lt 16000000 ] || { echo "[sft_base] exhibits over 16 MB: not kept"; rm eval_exhibits.tgz; })
