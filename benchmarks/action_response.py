@@ -80,7 +80,7 @@ def run(args) -> dict:
 
     device = torch.device(args.device)
     n = args.sequences
-    seqs = [sample_sequence(args.regime, args.split, i) for i in range(n)]
+    seqs = [sample_sequence(args.regime, args.split, i, device=device) for i in range(n)]
     frames = torch.stack([s["frames"] for s in seqs]).to(device)  # (B, T, 3, H, W)
     actions = torch.stack([s["actions"] for s in seqs]).to(device)  # (B, T-1, 6)
     t_cmd = torch.stack([s["t"] for s in seqs]).to(device)  # (B, T, 3)
@@ -107,7 +107,10 @@ def run(args) -> dict:
         _, R_read = read(sample(scaled(actions, rot=s)))
         rows["model"]["rotation"][s] = (angle(R_read) / cmd_angle).tolist()
         truth = torch.stack(
-            [sample_sequence(args.regime, args.split, i, speed_scale=(s, s))["frames"] for i in range(n)]
+            [
+                sample_sequence(args.regime, args.split, i, speed_scale=(s, s), device=device)["frames"]
+                for i in range(n)
+            ]
         ).to(device)
         t_true, _ = read(truth)
         rows["truth"]["translation"][s] = along(t_true, t_cmd).tolist()

@@ -110,15 +110,18 @@ wait "${S[@]}"
 # 3. the evaluation, bounded by what is left of the slot
 left=$(( SLOT_S - $(elapsed) - 10 ))
 echo "[sft_base] evaluation with $left s left"
-timeout $(( left - 40 )) python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
+timeout $(( left - 60 )) python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
   --regimes seen counterfactual --num-sequences $EVAL_SEQ --rollouts 4 --steps 10 --eta $EVAL_ETA --batch-size 16 \
   --seed 0 --device $EVAL_DEVICE --out $OUT/eval --no-figures --no-progress > $OUT/logs/eval.log 2>&1
 echo "[sft_base] evaluation rc $? after $(elapsed) s"
 cat $OUT/eval/table1.md 2>/dev/null
 # 4. does each model respond to the commanded translation and rotation (benchmarks/action_response.py)
-for spec in sft_default "${CKPTS[@]}"; do
+PROBES=(sft_default "${CKPTS[@]}")
+for spec in "${PROBES[@]}"; do
   name=${spec%%=*}; model=${spec#*=}
-  timeout 30 python3 benchmarks/action_response.py --model $model --sequences 32 --device $EVAL_DEVICE \
+  each=$(( (SLOT_S - $(elapsed) - 15) / ${#PROBES[@]} ))
+  [ $each -gt 10 ] || { echo "[sft_base] no time left for the action probe of $name"; continue; }
+  timeout $each python3 benchmarks/action_response.py --model $model --sequences 32 --device $EVAL_DEVICE \
     --out $OUT/logs/action_response_$name.json > $OUT/logs/action_response_$name.log 2>&1
   tail -n 4 $OUT/logs/action_response_$name.log
 done
