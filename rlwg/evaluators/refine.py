@@ -98,29 +98,18 @@ def align_pair(
     return R, t
 
 
-def refine_consecutive(
-    video: Tensor,
-    depth: Tensor,
-    R_rel: Tensor,
-    t_rel: Tensor,
-    K: Tensor,
-    iters: tuple[int, ...] = (8, 8),
-    align=align_pair,
+def refine_pair(
+    gray: Tensor, depth_src: Tensor, R: Tensor, t: Tensor, K: Tensor, iters=(8, 8), align=align_pair
 ) -> tuple[Tensor, Tensor]:
-    """Refine the consecutive relative poses ``(B, T-1, 3, 3), (B, T-1, 3)`` of ``video (B, T, 3, H, W)``.
-
-    One Gauss-Newton stage per entry of ``iters``, on images blurred by sigma 1.5, then 0.7 px, each by
-    ``align`` (:func:`align_pair`, or a compiled version of it).
-    """
-    B, T, _, H, W = video.shape
-    gray = video.float().mean(2)  # (B, T, H, W)
-    src_depth = depth[:, :-1].reshape(-1, H, W).float()  # (B(T-1), H, W)
-    R, t = R_rel.reshape(-1, 3, 3).float(), t_rel.reshape(-1, 3).float()
+    """Refine ``X_1 = R X_0 + t`` of ``B`` grey image pairs ``gray (B, 2, H, W)`` given image 0's depth
+    ``depth_src (B, H, W)``, from ``R (B, 3, 3)``, ``t (B, 3)``: one Gauss-Newton stage per entry of
+    ``iters``, on images blurred by sigma 1.5, then 0.7 px, each by ``align`` (:func:`align_pair`, or a
+    compiled version of it)."""
+    R, t, K = R.float(), t.float(), K.float()
     for stage, (sigma, n) in enumerate(zip((1.5, 0.7), iters)):
-        blurred = gaussian_blur(gray[:, :, None], sigma, radius=4 - stage)[:, :, 0]  # (B, T, H, W)
-        src, dst = blurred[:, :-1].reshape(-1, H, W), blurred[:, 1:].reshape(-1, H, W)
-        R, t = align(src, dst, src_depth, K.float(), R, t, iters=n)
-    return R.view(B, T - 1, 3, 3), t.view(B, T - 1, 3)
+        blurred = gaussian_blur(gray[:, :, None], sigma, radius=4 - stage)[:, :, 0]  # (B, 2, H, W)
+        R, t = align(blurred[:, 0], blurred[:, 1], depth_src.float(), K, R, t, iters=n)
+    return R, t
 
 
 def chain(R_rel: Tensor, t_rel: Tensor) -> tuple[Tensor, Tensor]:
@@ -172,7 +161,7 @@ def refine_clip(
     iters: tuple[int, ...] = (8, 8),
     align=align_pair,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Refine a clip's geometry frame by frame: each consecutive pose by :func:`refine_consecutive`,
+    """Refine a clip's geometry frame by frame: each consecutive pose by :func:`refine_pair`,
     then the next depth map rescaled so that it agrees with the depth carried from the previous one
     (a per-frame depth scale is what a monocular regressor gets least consistent across frames).
 
@@ -181,15 +170,13 @@ def refine_clip(
     Gauss-Newton stage (:func:`align_pair` or a compiled version of it).
     """
     T = video.shape[1]
+    gray = video.float().mean(2)  # (B, T, H, W)
     depth = depth.float().clone()
     Rs, ts = [], []
     for i in range(T - 1):
-        R, t = refine_consecutive(
-            video[:, i : i + 2], depth[:, i : i + 2], R_rel[:, i : i + 1], t_rel[:, i : i + 1], K, iters,
-            align,
-        )  # fmt: skip
-        scale = depth_ratio(depth[:, i], depth[:, i + 1], R[:, 0], t[:, 0], K.float())  # (B,)
+        R, t = refine_pair(gray[:, i : i + 2], depth[:, i], R_rel[:, i], t_rel[:, i], K, iters, align)
+        scale = depth_ratio(depth[:, i], depth[:, i + 1], R, t, K.float())  # (B,)
         depth[:, i + 1] = depth[:, i + 1] / scale[:, None, None]
-        Rs.append(R[:, 0])
-        ts.append(t[:, 0])
+        Rs.append(R)
+        ts.append(t)
     return torch.stack(Rs, 1), torch.stack(ts, 1), depth
