@@ -3,7 +3,7 @@
 The evaluator is the largest phase of a GRPO iteration on the GPU (benchmarks/RESULTS.md). This times
 the library's own ``TinyGeometryNet.__call__`` on one iteration's worth of videos, once per variant of
 ``rlwg.evaluators.tiny_geometry.InferenceOptions`` (precision, channels-last, compiled network,
-compiled refinement), all in one process on the same videos:
+compiled refinement, all pairs refined at once), all in one process on the same videos:
 
 - the median wall time of a call over ``--repeats`` (after ``--warmup`` calls), videos/s, peak memory;
 - the split of one call into its phases (``tiny_geometry.net`` / ``.refine`` / ``.consistency``, the
@@ -51,6 +51,8 @@ VARIANTS = {
         precision="bf16", channels_last=True, compile_net=True, compile_refine=True
     ),
     "fp32_cref": InferenceOptions(precision="fp32", compile_refine=True),
+    "fp32_par": InferenceOptions(precision="fp32", parallel_pairs=True),
+    "fp32_cref_par": InferenceOptions(precision="fp32", compile_refine=True, parallel_pairs=True),
 }
 PHASES = ("tiny_geometry.net", "tiny_geometry.refine", "tiny_geometry.consistency")
 

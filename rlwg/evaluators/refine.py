@@ -160,6 +160,7 @@ def refine_clip(
     K: Tensor,
     iters: tuple[int, ...] = (8, 8),
     align=align_pair,
+    parallel: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Refine a clip's geometry frame by frame: each consecutive pose by :func:`refine_pair`,
     then the next depth map rescaled so that it agrees with the depth carried from the previous one
@@ -168,10 +169,26 @@ def refine_clip(
     ``video (B, T, 3, H, W)``, ``depth (B, T, H, W)``, ``R_rel (B, T-1, 3, 3)``, ``t_rel (B, T-1, 3)``
     -> refined ``(R_rel, t_rel, depth)``, every frame in frame 0's depth scale. ``align``: the
     Gauss-Newton stage (:func:`align_pair` or a compiled version of it).
+
+    ``parallel``: refine every pair at once, each with its own frame's depth as regressed, then chain the
+    depth scales (``c_0 = 1``, ``c_{i+1} = c_i r_i`` with ``r_i`` the depth ratio of pair ``i``) and divide
+    each pair's translation by its source frame's ``c_i``. One batch of ``B (T-1)`` pairs instead of ``T - 1``
+    batches of ``B``: the same result where the alignment is scale-equivariant; it is not exactly (the
+    damping, the depth floor, and the regressor's metric translation as the start), so its readings differ
+    from the sequential ones slightly.
     """
-    T = video.shape[1]
+    B, T = video.shape[:2]
     gray = video.float().mean(2)  # (B, T, H, W)
     depth = depth.float().clone()
+    if parallel:
+        H, W = gray.shape[-2:]
+        pairs = torch.stack([gray[:, :-1], gray[:, 1:]], 2).reshape(-1, 2, H, W)  # (B(T-1), 2, H, W)
+        src, dst = depth[:, :-1].reshape(-1, H, W), depth[:, 1:].reshape(-1, H, W)  # (B(T-1), H, W)
+        R, t = refine_pair(pairs, src, R_rel.reshape(-1, 3, 3), t_rel.reshape(-1, 3), K, iters, align)
+        ratio = depth_ratio(src, dst, R, t, K.float()).view(B, T - 1)  # (B, T-1)
+        c = torch.cat([ratio.new_ones(B, 1), ratio.cumprod(1)], 1)  # (B, T), frame i's scale
+        t = t.view(B, T - 1, 3) / c[:, :-1, None]  # (B, T-1, 3)
+        return R.view(B, T - 1, 3, 3), t, depth / c[:, :, None, None]
     Rs, ts = [], []
     for i in range(T - 1):
         R, t = refine_pair(gray[:, i : i + 2], depth[:, i], R_rel[:, i], t_rel[:, i], K, iters, align)

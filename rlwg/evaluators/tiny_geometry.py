@@ -67,12 +67,16 @@ class InferenceOptions(Options):
     channels_last: the convolutions read and write NHWC (faster on tensor cores).
     compile_net / compile_refine: ``torch.compile`` the network's forward / the pose refinement's
         Gauss-Newton stage (``rlwg.evaluators.refine.align_pair``).
+    parallel_pairs: refine all consecutive pairs of a clip at once and chain the depth scales after
+        (``rlwg.evaluators.refine.refine_clip``'s ``parallel``): a twelfth of the refinement's launches,
+        readings slightly different from the sequential refinement's.
     """
 
     precision: str = "ambient"
     channels_last: bool = False
     compile_net: bool = False
     compile_refine: bool = False
+    parallel_pairs: bool = False
 
     def problems(self) -> dict[str, str | None]:
         def flag(name: str) -> str | None:
@@ -82,7 +86,10 @@ class InferenceOptions(Options):
         return {
             **super().problems(),
             "precision": check_choice(self.precision, ("ambient", "fp32", "bf16")),
-            **{name: flag(name) for name in ("channels_last", "compile_net", "compile_refine")},
+            **{
+                name: flag(name)
+                for name in ("channels_last", "compile_net", "compile_refine", "parallel_pairs")
+            },
         }
 
 
@@ -282,7 +289,7 @@ class TinyGeometryNet(nn.Module):
                 with record_function("tiny_geometry.refine"):
                     R_rel, t_rel, depth = refine_clip(
                         frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters,
-                        self._compiled_align or align_pair,
+                        self._compiled_align or align_pair, parallel=opts.parallel_pairs,
                     )  # fmt: skip
                 R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
             with record_function("tiny_geometry.consistency"):

@@ -64,3 +64,19 @@ def test_fp32_forced_inside_an_autocast_region():
 def test_bad_options_are_named(fields, match):
     with pytest.raises(ValueError, match=match):
         InferenceOptions(**fields)
+
+
+def test_parallel_pairs_reads_true_renders_as_the_sequential_refinement_does():
+    """All pairs at once, scales chained after: on true renders of the synthetic world the shipped
+    evaluator's poses and depth scales agree with the pair-by-pair refinement (to 1e-3 m, 1e-3 rad)."""
+    from rlwg.data.synthetic import sample_sequence
+    from rlwg.evaluators.tiny_geometry import load_pretrained
+
+    video = torch.stack([sample_sequence("seen", "eval", i, num_frames=5)["frames"] for i in range(2)])
+    net = load_pretrained()
+    seq = net(video)
+    par = net.configure_inference(parallel_pairs=True)(video)
+    assert (par.t - seq.t).abs().max() < 1e-3 and (par.R - seq.R).abs().max() < 1e-3
+    finite = seq.depth.isfinite() & par.depth.isfinite()
+    assert torch.equal(seq.depth.isfinite(), par.depth.isfinite())
+    assert ((par.depth - seq.depth)[finite].abs() / seq.depth[finite]).max() < 1e-3
