@@ -172,9 +172,11 @@ def effective_dimension(gram: torch.Tensor) -> float:
 
 
 def parameter_group(name: str) -> str:
-    """The lever group of an ``ActionDiT`` parameter (the trained-parameter levers are unions of these)."""
+    """The lever group of an ``ActionDiT`` parameter (the trained-parameter levers are unions of these).
+    ``action`` is the pathway of the commanded motion: the action embedder and, in a model with
+    ``camera_rays``, the projection of the commanded pose's rays."""
     rules = [
-        (r"action_embedder\.", "action"),
+        (r"(action_embedder|ray_embed)\.", "action"),
         (r"blocks\.\d+\.adaLN_modulation\.", "adaln"),
         (r"blocks\.\d+\.attns\.", "attn"),
         (r"blocks\.\d+\.mlp\.", "mlp"),
