@@ -138,7 +138,8 @@ class GRPOModule(L.LightningModule):
         if lora is not None:
             lora = as_lora_config(lora)
             self.hparams["lora"] = asdict(lora)  # a plain dict in the checkpoint and hparams.yaml
-        nets = build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, u.kl_beta)
+        given = (world_model, reference_model, geometry_evaluator, autoencoder, lora)
+        nets = build_networks(*given, u.kl_beta, u.trained_parameters)
         self.world_model, self.autoencoder, self.geometry_evaluator, reference = nets
         self.video_evaluator = freeze(video_evaluator)
         configure_evaluator(self.geometry_evaluator, evaluator_inference)

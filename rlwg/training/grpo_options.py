@@ -11,6 +11,7 @@ loader is built.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -148,6 +149,9 @@ class UpdateOptions(AdamWOptions):
         max_grad_norm: gradient-norm clip (``None``: off).
         micro_batch_size: rollouts per forward in the update (``None``: those of one sampler call, so the
             recomputed log-probs of the first update equal the stored ones bit for bit).
+        trained_parameters: a regular expression; only the world model's parameters whose names it
+            matches from the start (``re.match``) are trained, the rest stay frozen (``None``: all of
+            them). :data:`ACTION_ADALN` is ``ActionDiT``'s action pathway and adaLN modulation.
     """
 
     timestep_fraction: float = 0.6
@@ -158,10 +162,12 @@ class UpdateOptions(AdamWOptions):
     kl_form: str = "transition"
     max_grad_norm: float | None = 1.0
     micro_batch_size: int | None = None
+    trained_parameters: str | None = None
 
     def problems(self) -> dict[str, str | None]:
         n = check_number
         return {
+            "trained_parameters": _pattern_problem(self.trained_parameters),
             **super().problems(),
             "timestep_fraction": n(self.timestep_fraction, low=0, high=1, low_open=True),
             "timestep_selection": check_choice(self.timestep_selection, TIMESTEP_SELECTIONS),
@@ -172,6 +178,24 @@ class UpdateOptions(AdamWOptions):
             "max_grad_norm": n(self.max_grad_norm, low=0, low_open=True, allow_none=True),
             "micro_batch_size": n(self.micro_batch_size, low=1, integer=True, allow_none=True),
         }
+
+
+ACTION_ADALN = r"(action_embedder|ray_embed|blocks\.\d+\.adaLN_modulation)\."
+"""``update.trained_parameters`` for ``ActionDiT``: the action embedder, the camera-ray projection and each
+block's adaLN modulation (about a fifth of its parameters), the pathway that carries the command into the
+network (``benchmarks/results/grpo_snr.md``: twice the per-rollout signal of training every parameter)."""
+
+
+def _pattern_problem(pattern: str | None) -> str | None:
+    if pattern is None:
+        return None
+    if not isinstance(pattern, str) or not pattern:
+        return f"must be a regular expression over parameter names or null, got {pattern!r}"
+    try:
+        re.compile(pattern)
+    except re.error as err:
+        return f"is not a regular expression ({err}): {pattern!r}"
+    return None
 
 
 @dataclass(frozen=True)
@@ -220,6 +244,10 @@ def check_module_options(options: GRPOOptions, args: dict[str, Any]) -> None:
         raise ValueError(
             "reference_device='cpu' moves the frozen reference copy; with lora the reference is the policy "
             "with its adapters off (no copy), so leave reference_device at 'same'"
+        )
+    if args["lora"] is not None and options.update.trained_parameters is not None:
+        raise ValueError(
+            "update.trained_parameters with lora: LoRA trains its adapters only; set one of the two"
         )
     if args["reference_model"] is not None:
         if options.update.kl_beta == 0:

@@ -14,6 +14,7 @@ from rlwg.training.grpo_options import SamplerOptions
 
 __all__ = [
     "build_networks",
+    "freeze_untrained",
     "check_reference",
     "export_metadata",
     "load_policy",
@@ -64,15 +65,18 @@ def check_reference(policy: nn.Module, reference: nn.Module) -> None:
         )
 
 
-def build_networks(world_model, reference_model, geometry_evaluator, autoencoder, lora, kl_beta: float):
+def build_networks(
+    world_model, reference_model, geometry_evaluator, autoencoder, lora, kl_beta: float, trained=None
+):
     """``GRPOModule``'s networks from its arguments, in this order (a preset's fresh weights and LoRA's
     initialisation draw from the global generator): the policy (a name loaded by :func:`load_policy`), the
     reference (likewise, checked by :func:`check_reference`), the geometry evaluator (a name of shipped
     ``TinyGeometryNet`` weights), the autoencoder (default ``PixelAutoencoder``), LoRA adapters on the
-    policy (``lora``, a ``LoRAConfig`` or ``None``). Returns the policy in train mode, the frozen
-    autoencoder and evaluator, and the frozen reference policy: the given reference, else (``kl_beta > 0``,
-    no LoRA) a frozen copy of the policy as given, else ``None`` (with LoRA the reference is the policy
-    with its adapters off)."""
+    policy (``lora``, a ``LoRAConfig`` or ``None``); ``trained`` (``UpdateOptions.trained_parameters``)
+    leaves only the matching parameters trainable (:func:`freeze_untrained`). Returns the policy in train
+    mode, the frozen autoencoder and evaluator, and the frozen reference policy: the given reference, else
+    (``kl_beta > 0``, no LoRA) a frozen copy of the policy as given, else ``None`` (with LoRA the
+    reference is the policy with its adapters off)."""
     from rlwg.training.common import freeze, frozen_copy
     from rlwg.training.lora import add_lora
 
@@ -94,12 +98,31 @@ def build_networks(world_model, reference_model, geometry_evaluator, autoencoder
     autoencoder, geometry_evaluator = freeze(autoencoder), freeze(geometry_evaluator)
     if lora is not None:
         add_lora(world_model, lora)
+    if trained is not None:
+        freeze_untrained(world_model, trained)
     reference = None
     if reference_model is not None:
         reference = freeze(reference_model)
     elif kl_beta > 0 and lora is None:
         reference = frozen_copy(world_model)
     return world_model, autoencoder, geometry_evaluator, reference
+
+
+def freeze_untrained(world_model: nn.Module, pattern: str) -> list[str]:
+    """In place: only the parameters of ``world_model`` whose names ``pattern`` matches from the start
+    (``re.match``) keep ``requires_grad``; returns their names. A clear error if it matches none."""
+    import re
+
+    names = [n for n, _ in world_model.named_parameters()]
+    kept = [n for n in names if re.match(pattern, n)]
+    if not kept:
+        raise ValueError(
+            f"update.trained_parameters {pattern!r} matches none of the world model's {len(names)} parameter "
+            f"names (e.g. {', '.join(names[:3])}): match the start of a name, e.g. 'blocks\\.'"
+        )
+    for n, p in world_model.named_parameters():
+        p.requires_grad_(n in kept)
+    return kept
 
 
 def transformer_blocks(net: nn.Module) -> nn.ModuleList:

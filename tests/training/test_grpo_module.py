@@ -532,3 +532,45 @@ def test_sampler_sde_steps_reaches_the_rollouts(toy_flow):
     assert (traj.stds[:5] > 0).all() and (traj.stds[5:] == 0).all()
     with pytest.raises(ValueError, match="fewer than the 5 trained steps"):
         _module(toy_flow, sampler={"num_steps": 8, "eta": 1.0, "shift": 1.0, "sde_steps": 4})
+
+
+def test_trained_parameters_train_only_the_matching_ones(toy_flow):
+    """update.trained_parameters freezes every other parameter: one iteration moves the matching ones and
+    leaves the rest bit for bit; a gradient check against the all-parameter update on the same rollouts
+    (same seeds): the trained parameters' gradients are the same."""
+    batch = next(iter(DataLoader(Contexts(2), batch_size=2)))
+
+    def step(pattern):
+        module = _module(
+            copy.deepcopy(toy_flow), sampler={"num_steps": 4}, update={"trained_parameters": pattern}
+        )
+        before = {n: p.detach().clone() for n, p in module.world_model.named_parameters()}
+        opt = module.configure_optimizers()
+        module.grpo_iteration(batch, 0, opt, backward=lambda loss: loss.backward())
+        named = dict(module.world_model.named_parameters())
+        return module, before, named
+
+    module, before, after = step(r"blocks\.")
+    assert {n for n, p in after.items() if p.requires_grad} == {"blocks.0.1.weight", "blocks.0.1.bias"}
+    for name, p in after.items():
+        moved = not torch.equal(p, before[name])
+        assert moved == name.startswith("blocks."), name
+    _, _, full = step(None)
+    assert all(p.requires_grad for p in full.values())
+    # the frozen parameters do not change the trained ones' gradient (max_grad_norm rescales both alike)
+    g_sub = torch.cat([after[n].grad.flatten() for n in ("blocks.0.1.weight", "blocks.0.1.bias")])
+    g_full = torch.cat([full[n].grad.flatten() for n in ("blocks.0.1.weight", "blocks.0.1.bias")])
+    torch.testing.assert_close(g_sub, g_full, rtol=1e-5, atol=1e-8)
+
+
+def test_trained_parameters_is_checked(toy_flow):
+    from rlwg.training.lora import LoRAConfig
+
+    with pytest.raises(
+        ValueError, match=r"trained_parameters 'decoder\\\\\.' matches none of the world model's 6"
+    ):
+        _module(toy_flow, update={"trained_parameters": r"decoder\."})
+    with pytest.raises(ValueError, match="update.trained_parameters with lora"):
+        _module(
+            toy_flow, update={"trained_parameters": "blocks"}, lora=LoRAConfig(rank=2, target_modules=["inp"])
+        )

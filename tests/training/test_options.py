@@ -97,6 +97,7 @@ BAD = {
         "kl_form": ("exact", "must be one of ('transition', 'flow_grpo'), got 'exact'"),
         "max_grad_norm": (0.0, "must be a finite number > 0, got 0.0"),
         "micro_batch_size": (0, "must be an integer >= 1, got 0"),
+        "trained_parameters": ("blocks(", "is not a regular expression (missing ), unterminated subpattern"),
     },
 }
 CASES = [(cls, field, *bad) for cls, table in BAD.items() for field, bad in table.items()]
