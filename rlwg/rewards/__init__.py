@@ -2,8 +2,10 @@
 (eq. 10)."""
 
 from rlwg.rewards.advantage import (
+    ADVANTAGE_BASELINES,
     ADVANTAGE_SOURCES,
     AdvantageStats,
+    batch_advantages,
     group_advantages,
     leave_one_out_advantages,
     null_control_advantages,
@@ -38,6 +40,7 @@ from rlwg.rewards.registry import (
 from rlwg.rewards.scores import METRIC_REWARDS, default_rewards, metric_scores
 
 __all__ = [
+    "ADVANTAGE_BASELINES",
     "ADVANTAGE_SOURCES",
     "METRIC_REWARDS",
     "REWARDS",
@@ -58,6 +61,7 @@ __all__ = [
     "dtri_pair_ratios",
     "dtri_ratio",
     "dtri_reward",
+    "batch_advantages",
     "group_advantages",
     "null_control_advantages",
     "source_advantages",

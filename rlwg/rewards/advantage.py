@@ -28,6 +28,7 @@ STD_EPS = 1e-8
 
 # what a GRPO update trains on: the group advantages of eq. 10, a null control, or minus eq. 10
 ADVANTAGE_SOURCES = ("group", "random", "negated")
+ADVANTAGE_BASELINES = ("group", "leave_one_out")
 
 
 @dataclass(frozen=True)
@@ -277,3 +278,31 @@ def leave_one_out_advantages(
     dead = ~valid.reshape(N // G, G).any(dim=1, keepdim=True)  # (groups, 1) no readable rollout
     adv = torch.where(dead, s[valid].min() - s[valid].mean(), adv)  # (groups, G)
     return adv.reshape(N).to(out_dtype)
+
+
+def batch_advantages(
+    scores: Mapping[str, Tensor],
+    video: Tensor,
+    group_size: int,
+    weights: Mapping[str, float] | None = None,
+    baseline: str = "group",
+    unreadable_weight: float = 0.0,
+) -> tuple[Tensor, AdvantageStats, Tensor, Tensor]:
+    """``(advantages (N,), stats, valid (N,), trained (N,))`` of one batch of rollouts under ``baseline``
+    (:data:`ADVANTAGE_BASELINES`): ``"group"``, eq. 10 (:func:`group_advantages`, with
+    ``unreadable_weight``) on the rollouts :func:`trained_rollouts` picks; ``"leave_one_out"``,
+    :func:`leave_one_out_advantages` on every rollout whose ``video (N, T, 3, H, W)`` is finite (an
+    unreadable one scores the batch's floor, so ``unreadable_weight`` must be 0). ``stats`` are eq. 10's
+    either way (what is logged)."""
+    if baseline not in ADVANTAGE_BASELINES:
+        raise ValueError(f"baseline must be one of {ADVANTAGE_BASELINES}, got {baseline!r}")
+    advantages, stats = group_advantages(scores, group_size, weights, unreadable_weight=unreadable_weight)
+    valid, trained = trained_rollouts(scores, video, unreadable_weight)
+    if baseline == "leave_one_out":
+        if unreadable_weight > 0:
+            raise ValueError(
+                "the leave_one_out baseline scores unreadable rollouts itself: unreadable_weight 0"
+            )
+        advantages = leave_one_out_advantages(scores, group_size, weights).to(advantages.dtype)
+        trained = torch.isfinite(video).flatten(1).all(dim=1).to(valid.device)
+    return advantages, stats, valid, trained

@@ -26,7 +26,7 @@ from rlwg.data.loader import advance_fresh_loader
 from rlwg.diffusion import Trajectory, recompute_transition
 from rlwg.evaluators.offload import call_evaluator
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
-from rlwg.rewards.advantage import group_advantages, source_advantages, trained_rollouts
+from rlwg.rewards.advantage import batch_advantages, source_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
 from rlwg.seeds import Stream, mix_seed
@@ -285,10 +285,9 @@ class GRPOModule(L.LightningModule):
         lap("evaluate")
         scores = self.rewards(traj, batch, evaluation)  # name -> (N,)
         lap("rewards")
-        advantages, stats = group_advantages(
-            scores, G, self.rewards.weights, unreadable_weight=a.unreadable_weight
-        )  # (N,), eq. 10
-        valid, trained = trained_rollouts(scores, traj.video, a.unreadable_weight)  # (N,), (N,)
+        advantages, stats, valid, trained = batch_advantages(
+            scores, traj.video, G, self.rewards.weights, a.baseline, a.unreadable_weight
+        )  # (N,), eq. 10 or leave-one-out
         seed = self.iteration_seed(Stream.NULL_ADVANTAGES, iteration)
         advantages = source_advantages(source, advantages, trained, G, seed)  # (N,)
         gen = torch.Generator().manual_seed(self.iteration_seed(Stream.TRAINED_STEPS, iteration))

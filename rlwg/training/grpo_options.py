@@ -17,7 +17,7 @@ from typing import Any
 
 from rlwg.diffusion import DEFAULT_ETA, DEFAULT_NOISE_FORM, DEFAULT_SHIFT, NOISE_FORMS, PAPER_NUM_STEPS
 from rlwg.options import Options, check_choice, check_number, raise_bad_options
-from rlwg.rewards.advantage import ADVANTAGE_SOURCES
+from rlwg.rewards.advantage import ADVANTAGE_BASELINES, ADVANTAGE_SOURCES
 from rlwg.training.grpo_loss import KL_FORMS, num_trained_steps
 from rlwg.training.options import AdamWOptions
 
@@ -110,17 +110,29 @@ class AdvantageOptions(Options):
             cannot read; > 0: in a group that mixes readable and unreadable rollouts the unreadable ones
             get a negative advantage and are trained on too.
         clip_max: the bound on ``|A|`` (``None``: unbounded).
+        baseline: what a rollout's score is measured against: ``"group"``, eq. 10's per-reward z-scores
+            within its group; ``"leave_one_out"``, each reward standardised over the batch's readable
+            rollouts and the rollout's summed score minus the mean of the others of its group (no
+            per-group std), an unreadable rollout scoring the batch's lowest readable score
+            (``rlwg.rewards.leave_one_out_advantages``; then ``unreadable_weight`` must be 0).
     """
 
     source: str = "group"
     unreadable_weight: float = 0.0
     clip_max: float | None = 5.0
+    baseline: str = "group"
 
     def problems(self) -> dict[str, str | None]:
+        loo_weight = self.baseline == "leave_one_out" and self.unreadable_weight != 0
         return {
             **super().problems(),
+            "baseline": check_choice(self.baseline, ADVANTAGE_BASELINES),
+            "unreadable_weight": (
+                "must be 0 with baseline 'leave_one_out' (it scores unreadable rollouts at the batch's floor)"
+                if loo_weight
+                else check_number(self.unreadable_weight, low=0)
+            ),
             "source": check_choice(self.source, ADVANTAGE_SOURCES),
-            "unreadable_weight": check_number(self.unreadable_weight, low=0),
             "clip_max": check_number(self.clip_max, low=0, low_open=True, allow_none=True),
         }
 

@@ -249,3 +249,22 @@ def test_leave_one_out_matches_reference_and_punishes_unreadable_groups():
     assert (leave_one_out_advantages(torch.full((4, 1), float("nan")), 2) == 0).all()
     with pytest.raises(ValueError, match="group_size"):
         leave_one_out_advantages(readable, 1)
+
+
+def test_batch_advantages_picks_the_baseline_and_its_trained_rollouts():
+    from rlwg.rewards import batch_advantages, group_advantages, leave_one_out_advantages
+
+    scores = {"a": torch.tensor([1.0, float("nan"), 3.0, 0.5]), "b": torch.tensor([0.0, 1.0, 2.0, 2.0])}
+    video = torch.zeros(4, 2, 3, 2, 2)
+    video[3, 1] = float("nan")  # rollout 3: its video is not finite, so it is never trained
+    adv, stats, valid, trained = batch_advantages(scores, video, 2, {"a": 1.0, "b": 2.0}, "leave_one_out")
+    torch.testing.assert_close(adv, leave_one_out_advantages(scores, 2, {"a": 1.0, "b": 2.0}))
+    assert valid.tolist() == [True, False, True, True] and trained.tolist() == [True, True, True, False]
+    ref, _ = group_advantages(scores, 2, {"a": 1.0, "b": 2.0})
+    adv, _, _, trained = batch_advantages(scores, video, 2, {"a": 1.0, "b": 2.0})
+    torch.testing.assert_close(adv, ref)
+    assert trained.tolist() == [True, False, True, True]
+    with pytest.raises(ValueError, match="baseline must be one of"):
+        batch_advantages(scores, video, 2, baseline="median")
+    with pytest.raises(ValueError, match="unreadable_weight 0"):
+        batch_advantages(scores, video, 2, baseline="leave_one_out", unreadable_weight=1.0)

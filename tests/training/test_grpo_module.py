@@ -574,3 +574,26 @@ def test_trained_parameters_is_checked(toy_flow):
         _module(
             toy_flow, update={"trained_parameters": "blocks"}, lora=LoRAConfig(rank=2, target_modules=["inp"])
         )
+
+
+def test_leave_one_out_baseline_trains_on_its_advantages(toy_flow):
+    """advantage.baseline 'leave_one_out': the iteration trains on rlwg.rewards.leave_one_out_advantages of
+    its own scores, written out here by hand (batch z-scores, minus the mean of the group's others), and
+    every rollout with a finite video is trained."""
+    batch = next(iter(DataLoader(Contexts(2), batch_size=2)))
+    module = _module(
+        copy.deepcopy(toy_flow), sampler={"num_steps": 4}, advantage={"baseline": "leave_one_out"}
+    )
+    out = module.grpo_iteration(
+        batch, 0, module.configure_optimizers(), backward=lambda loss: loss.backward()
+    )
+    r = out.scores["toy_light"].double()  # (16,) all readable
+    z = (r - r.mean()) / r.std(correction=0)
+    g = z.reshape(2, 8)
+    expected = (g - (g.sum(1, keepdim=True) - g) / 7).reshape(16)
+    torch.testing.assert_close(out.advantages.double(), expected, rtol=1e-5, atol=1e-6)
+    assert out.trained.all()
+    eq10 = _module(copy.deepcopy(toy_flow), sampler={"num_steps": 4})
+    ref = eq10.grpo_iteration(batch, 0, eq10.configure_optimizers(), backward=lambda loss: loss.backward())
+    torch.testing.assert_close(ref.scores["toy_light"], out.scores["toy_light"])  # the same rollouts
+    assert not torch.allclose(ref.advantages.double(), expected, atol=1e-3)  # and another advantage

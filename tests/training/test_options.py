@@ -86,6 +86,7 @@ BAD = {
         "source": ("shuffled", "must be one of ('group', 'random', 'negated'), got 'shuffled'"),
         "unreadable_weight": (-1.0, "must be a finite number >= 0, got -1.0"),
         "clip_max": (0.0, "must be a finite number > 0, got 0.0"),
+        "baseline": ("median", "must be one of ('group', 'leave_one_out'), got 'median'"),
     },
     UpdateOptions: {
         **ADAMW,
@@ -129,6 +130,15 @@ def test_every_bad_field_of_a_group_is_listed_at_once():
         "  lr must be a finite number >= 0, got nan",
         "  eps must be a finite number > 0, got -1.0",
     ]
+
+
+def test_the_leave_one_out_baseline_refuses_an_unreadable_weight():
+    with pytest.raises(OptionsError) as err:
+        AdvantageOptions(baseline="leave_one_out", unreadable_weight=2.0)
+    assert str(err.value).startswith(
+        "AdvantageOptions: unreadable_weight must be 0 with baseline 'leave_one_out'"
+    )
+    AdvantageOptions(baseline="leave_one_out", unreadable_weight=0.0)
 
 
 def test_what_ties_fields_together_is_checked_once_the_fields_are_good():
