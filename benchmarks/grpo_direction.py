@@ -197,7 +197,7 @@ def _heldout(module, batch: dict, G: int, chunk: int) -> dict[str, torch.Tensor]
     """Per-rollout T, R and summed reward ``(B, G)`` of ``G`` rollouts per held-out context (fixed seeds;
     NaN where unreadable)."""
     seeds = module.context_seeds(batch, HELDOUT_STREAM, 0)
-    cols: dict[str, list] = {"T": [], "R": [], "sum": []}
+    cols: dict[str, list] = {"T": [], "logT": [], "R": [], "sum": []}
     B = batch["frames"].shape[0]
     for s in range(0, B, chunk):
         part = {k: v[s : s + chunk] if torch.is_tensor(v) else v for k, v in batch.items()}
@@ -205,6 +205,7 @@ def _heldout(module, batch: dict, G: int, chunk: int) -> dict[str, torch.Tensor]
             traj = module.sample(part, G, seeds[s : s + chunk])
             scores = module.rewards(traj, part, module.evaluate(traj.video))
         cols["T"].append(-scores["trans"].double())
+        cols["logT"].append(torch.log((-scores["trans"].double()).clamp_min(1e-6)))
         cols["R"].append(-scores["rot"].double())
         cols["sum"].append(module.rewards.weighted_sum(scores).double())
     return {k: torch.cat(v).reshape(B, G) for k, v in cols.items()}
@@ -214,7 +215,7 @@ def paired(delta: dict[str, torch.Tensor], ok: torch.Tensor) -> dict[str, dict]:
     """Mean over contexts of the per-context mean change ``delta`` (``(B, G)`` per key; only rollouts
     readable before and after, ``ok``), with a 95 % t-interval over contexts."""
     res = {}
-    for key in ("T", "R", "sum"):
+    for key in ("T", "logT", "R", "sum"):
         d = torch.where(ok, delta[key], torch.zeros_like(delta[key]))
         per_ctx = (d.sum(1) / ok.sum(1).clamp_min(1))[ok.any(1)]
         res[key] = _interval(per_ctx)
@@ -270,7 +271,7 @@ def cmd_check(args) -> dict:
                 with torch.no_grad():
                     for p, p0 in zip(params, theta0):
                         p.copy_(p0)
-                keys = ("T", "R", "sum")
+                keys = ("T", "logT", "R", "sum")
                 was = torch.isfinite(before["T"])
                 readable = {k: torch.isfinite(v["T"]) & was for k, v in changes.items()}
                 delta = {k: {key: v[key] - before[key] for key in keys} for k, v in changes.items()}
@@ -314,7 +315,8 @@ def _print_row(run: str, row: dict) -> None:
     for name in [k for k in row if k not in ("kind", "adam_steps")]:
         r = row[name]
         print(
-            f"| {run} | {row['kind']} x{row['adam_steps']} | {name} | dT {_fmt(r['T'])} | dR {_fmt(r['R'])} "
+            f"| {run} | {row['kind']} x{row['adam_steps']} | {name} | dT {_fmt(r['T'])} "
+            f"| dlogT {_fmt(r['logT'])} | dR {_fmt(r['R'])} "
             f"| dsum {_fmt(r['sum'])} | readable {r['readable_after']:.2f} |",
             flush=True,
         )

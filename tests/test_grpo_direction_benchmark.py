@@ -13,7 +13,7 @@ def bench(load_benchmark):
 
 
 def test_paired_interval_by_hand(bench):
-    delta = {k: torch.tensor([[1.0, 3.0], [2.0, 4.0], [6.0, 0.0]]) for k in ("T", "R", "sum")}
+    delta = {k: torch.tensor([[1.0, 3.0], [2.0, 4.0], [6.0, 0.0]]) for k in ("T", "logT", "R", "sum")}
     ok = torch.tensor([[True, True], [True, False], [True, True]])  # context 1 keeps one rollout
     res = bench.paired(delta, ok)["T"]
     per_ctx = torch.tensor([2.0, 2.0, 3.0])
@@ -63,3 +63,5 @@ def test_check_zero_step_is_exact_and_a_step_is_undone(bench, tmp_path):
     assert all(zero["grpo"][k]["mean"] == 0.0 and zero["grpo"][k]["hi"] == 0.0 for k in ("T", "R", "sum"))
     assert far["grpo"]["T"]["mean"] != 0.0  # the step reached the rollouts
     assert report["half_cosine"]["grpo"] == pytest.approx(1.0)
+    before = report["before"]  # log T's mean is finite and below log of T's mean (Jensen)
+    assert math.isfinite(before["logT"]) and before["logT"] <= math.log(before["T"])
