@@ -262,6 +262,11 @@ def _per_batch_record(module, meta, traj, scores, finite_video, steps, params, s
 
     scores = {k: v.detach().double().cpu() for k, v in scores.items()}
     advs = _advantages(meta, {"scores": scores, "finite_video": finite_video.cpu()})
+    if meta.get("advantages"):  # --advantages: only the named levers (each costs a backward per step)
+        unknown = [name for name in meta["advantages"] if name not in advs]
+        if unknown:
+            raise SystemExit(f"--advantages: unknown lever(s) {unknown}; choose from {list(advs)}")
+        advs = {name: advs[name] for name in meta["advantages"]}
     N, S = traj.video.shape[0], len(steps)
     weights = {
         name: (A * trained).float().to(traj.states.device) / (N * S) for name, (A, trained) in advs.items()
@@ -293,6 +298,8 @@ def cmd_record(args) -> None:
     from rlwg.rewards.advantage import group_advantages
     from rlwg.training.grpo_loss import trained_steps
 
+    if args.advantages and not args.per_batch:
+        raise SystemExit("--advantages names the levers of a --per-batch record; add --per-batch")
     torch.set_num_threads(args.threads)
     sampler = {"noise_period": None, "batch_size": 1}  # 4 rollouts per forward: faster on the CPU
     if args.sde_steps is not None:
@@ -316,6 +323,7 @@ def cmd_record(args) -> None:
     out.mkdir(parents=True, exist_ok=True)
     meta = {
         "per_batch": args.per_batch,
+        "advantages": args.advantages,
         "group_size": G,
         "num_steps": S,
         "trained_steps": steps,
@@ -436,6 +444,9 @@ PARAMETER_LEVERS = {
 }
 
 
+COMBINATIONS = [("leave-one-out, batch floor", "action pathway + adaLN")]  # advantage x parameter levers
+
+
 def batch_vectors(
     meta: dict, batches: list[dict], advantage: str, groups: list[str], steps=None
 ) -> torch.Tensor:
@@ -519,8 +530,13 @@ def cmd_analyse(args) -> None:
         if not per_batch:
             exact = torch.stack([b["exact_today"].double() for b in batches])
             rows.append(_row("eq9 (today), exact full gradient", run, [gram(exact)], n))
-        for adv in _advantages(meta, batches[0]):
+        levers = list(batches[0]["sketch_batch"]) if per_batch else list(_advantages(meta, batches[0]))
+        for adv in levers:
             rows.append(_row(adv, run, [gram(batch_vectors(meta, batches, adv, all_groups))], n, base))
+        for adv, lever in COMBINATIONS:
+            if adv in levers:
+                g = gram(batch_vectors(meta, batches, adv, PARAMETER_LEVERS[lever]))
+                rows.append(_row(f"{adv}, {lever}", run, [g], n, base))
         for lever, groups in PARAMETER_LEVERS.items():
             if lever != "all parameters":
                 g = gram(batch_vectors(meta, batches, base_name, groups))
@@ -604,6 +620,12 @@ def main() -> None:
     rec.add_argument("--world-model", default="sft_default")
     rec.add_argument("--threads", type=int, default=1)
     rec.add_argument("--device", default="cpu")
+    rec.add_argument(
+        "--advantages",
+        nargs="+",
+        default=None,
+        help="with --per-batch: only these advantage levers (eq9 (today) among them for the ratios)",
+    )
     rec.add_argument(
         "--per-batch",
         action="store_true",

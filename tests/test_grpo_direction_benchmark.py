@@ -33,7 +33,7 @@ def test_directions_half_cosine_by_hand(bench):
     assert torch.allclose(d["vector"], torch.tensor([0.5, 0.25, 0.0], dtype=torch.float64))
 
 
-def test_check_zero_step_is_exact_and_a_step_is_undone(bench, tmp_path):
+def test_check_zero_step_is_exact_and_a_step_moves_t(bench, tmp_path):
     """On 2 held-out contexts x 1 rollout: a step of length 0 leaves every rollout as it was (the pairing
     uses the same noise before and after), and a long step along a recorded direction moves T."""
     torch.set_num_threads(2)

@@ -134,3 +134,29 @@ def test_pooling_independent_batch_sets(snr):
     assert p["estimate"] == pytest.approx(2e-3) and p["se"] == pytest.approx(4e-4 / math.sqrt(2))
     q = snr.pool([a, {"estimate": 1.0, "se": 1.0}])
     assert q["estimate"] == pytest.approx(1e-3, rel=1e-3)
+
+
+def test_analyse_a_per_batch_run_with_named_levers(snr, tmp_path):
+    """``analyse`` on a ``record --per-batch --advantages`` folder: only the recorded advantage levers get
+    rows, the advantage x parameter combination is computed on its groups, and a lever whose direction is
+    a scaled copy of today's has r2 ratio exactly 1 (r2 does not depend on the scale of the update)."""
+    import argparse
+    import json
+
+    gen = torch.Generator().manual_seed(3)
+    groups = ["action", "adaln", "attn", "embed", "final", "mlp", "lora"]
+    (tmp_path / "meta.json").write_text(json.dumps({"group_size": 4, "per_batch": True}))
+    for b in range(6):
+        today = {g: torch.randn(16, generator=gen) + 0.5 for g in groups}
+        sketch = {"eq9 (today)": today, "leave-one-out, batch floor": {g: 3.0 * v for g, v in today.items()}}
+        torch.save({"sketch_batch": sketch, "seconds": {"total": 1.0}}, tmp_path / f"batch_{b:04d}.pt")
+    out = tmp_path / "analysis.json"
+    snr.cmd_analyse(argparse.Namespace(runs=[tmp_path], json=out, truth=False))
+    rows = {r["lever"]: r for r in json.loads(out.read_text())["rows"]}
+    assert "leave-one-out, T only" not in rows  # not recorded
+    loo = rows["leave-one-out, batch floor"]
+    assert loo["ratio_to_today"]["estimate"] == pytest.approx(1.0)
+    combo = rows["leave-one-out, batch floor, action pathway + adaLN"]
+    same = rows["eq9 (today), action pathway + adaLN"]
+    assert combo["pairwise"]["estimate"] == pytest.approx(same["pairwise"]["estimate"])
+    assert combo["batches"] == 6 and combo["rollouts_per_batch"] == 16
