@@ -23,7 +23,6 @@ sequences; a table and JSON::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import sys
@@ -37,7 +36,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)  # benchmarks/kernels.py would shadow the PyPI package `kernels`
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.action_response import interval, scaled  # noqa: E402
+from benchmarks.action_response import interval, report, scaled  # noqa: E402
 from benchmarks.grpo_throughput import hardware_name  # noqa: E402
 
 
@@ -125,12 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = p.parse_args(argv)
     if args.sequences < 2:
         p.error("--sequences must be >= 2 (an interval needs two)")
-    out = run(args)
-    print(table(out))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=2) + "\n")
-    return out
+    return report(run(args), table, args.out)
 
 
 if __name__ == "__main__":

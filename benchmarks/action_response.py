@@ -179,11 +179,15 @@ def main(argv: list[str] | None = None) -> dict:
         p.error("--sequences must be >= 2 (an interval needs two)")
     if args.steps < 1 or not math.isfinite(args.eta) or args.eta < 0:
         p.error("--steps must be >= 1 and --eta a finite number >= 0")
-    out = run(args)
+    return report(run(args), table, args.out)
+
+
+def report(out: dict, table, path: Path | None) -> dict:
+    """Print ``table(out)`` and, given ``path``, write ``out`` there as JSON; returns ``out``."""
     print(table(out))
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(out, indent=2) + "\n")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2) + "\n")
     return out
 
 

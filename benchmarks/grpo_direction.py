@@ -41,7 +41,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from grpo_snr import PARAMETER_LEVERS, _advantages, parameter_group, t_quantile  # noqa: E402
+from grpo_snr import (  # noqa: E402
+    ADVANTAGE_LEVERS,
+    PARAMETER_LEVERS,
+    _advantages,
+    parameter_group,
+    probe_module,
+    t_quantile,
+)
 
 NOISE_STREAM = 11  # the training batches' noise (grpo_snr.py record's default: training draws 0)
 NULL_STREAM = 19  # the null advantages' seeds (mix_seed(seed, 19, batch, j))
@@ -49,20 +56,8 @@ HELDOUT_STREAM = 20  # the held-out rollouts' noise, the same before and after e
 
 
 def _module(record: dict):
-    """``configs/grpo.yaml``'s module with a run's sampler and group size (rlwg's own ``GRPOModule``)."""
-    from grpo_signal import build
-
-    sampler = {"noise_period": None, "batch_size": 1}
-    if record["sde_steps"] is not None:
-        sampler["sde_steps"] = record["sde_steps"]
-    if record["eta"] is not None:
-        sampler["eta"] = record["eta"]
-    groups = {"sampler": sampler, "update": {"kl_beta": 0.0}}
-    if record["group_size"] is not None:
-        groups["group_size"] = record["group_size"]
-    module = build(record["world_model"], **groups)
-    module.world_model.eval()
-    return module
+    """The probe module of a run's configuration (``grpo_snr.probe_module``)."""
+    return probe_module(record["world_model"], record["sde_steps"], record["eta"], record["group_size"])
 
 
 def _trained(module, lever: str) -> list[tuple[str, torch.nn.Parameter]]:
@@ -114,8 +109,8 @@ def cmd_estimate(args) -> None:
         "clip_max": o.advantage.clip_max,
         "weights": dict(module.rewards.weights),
     }
-    if args.advantage not in _advantages(meta, _dummy_record(G)):
-        raise SystemExit(f"--advantage must be one of {list(_advantages(meta, _dummy_record(G)))}")
+    if args.advantage not in ADVANTAGE_LEVERS:
+        raise SystemExit(f"--advantage must be one of {list(ADVANTAGE_LEVERS)}, got {args.advantage!r}")
     names = ["grpo"] + [f"null{j}" for j in range(args.nulls)]
     if state is None:
         zeros = {n: [torch.zeros_like(p, dtype=torch.float64) for p in params] for n in names}
@@ -169,13 +164,6 @@ def cmd_estimate(args) -> None:
         torch.save(state, state_path.with_suffix(".tmp"))
         state_path.with_suffix(".tmp").replace(state_path)
         print(f"batch {b}: {state['seconds'][-1]:.1f} s, T mean {state['T_mean'][-1]:.2f}", flush=True)
-
-
-def _dummy_record(G: int) -> dict:
-    n = 2 * G
-    names = ("trans", "rot", "dtri", "video")
-    scores = {k: torch.randn(n, dtype=torch.float64) for k in names}
-    return {"scores": scores, "finite_video": torch.ones(n, dtype=torch.bool)}
 
 
 def _flat(tensors: list[torch.Tensor]) -> torch.Tensor:

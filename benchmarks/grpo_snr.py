@@ -263,9 +263,6 @@ def _per_batch_record(module, meta, traj, scores, finite_video, steps, params, s
     scores = {k: v.detach().double().cpu() for k, v in scores.items()}
     advs = _advantages(meta, {"scores": scores, "finite_video": finite_video.cpu()})
     if meta.get("advantages"):  # --advantages: only the named levers (each costs a backward per step)
-        unknown = [name for name in meta["advantages"] if name not in advs]
-        if unknown:
-            raise SystemExit(f"--advantages: unknown lever(s) {unknown}; choose from {list(advs)}")
         advs = {name: advs[name] for name in meta["advantages"]}
     N, S = traj.video.shape[0], len(steps)
     weights = {
@@ -291,27 +288,38 @@ def _per_batch_record(module, meta, traj, scores, finite_video, steps, params, s
     }
 
 
+def probe_module(world_model: str, sde_steps=None, eta=None, group_size=None):
+    """``configs/grpo.yaml``'s module (``grpo_signal.build``) with a probe's sampler and group size, no KL
+    reference (its gradient is 0 at the reference), the policy in eval mode as GRPO runs it."""
+    from grpo_signal import build
+
+    sampler = {"noise_period": None, "batch_size": 1}  # 4 rollouts per forward: faster on the CPU
+    if sde_steps is not None:
+        sampler["sde_steps"] = sde_steps
+    if eta is not None:
+        sampler["eta"] = eta
+    groups = {"sampler": sampler, "update": {"kl_beta": 0.0}}
+    if group_size is not None:
+        groups["group_size"] = group_size
+    module = build(world_model, **groups)
+    module.world_model.eval()
+    return module
+
+
 def cmd_record(args) -> None:
     """Sample batches, score them, and save each rollout's sketched per-step gradient of ``log p``."""
-    from grpo_signal import build, contexts
+    from grpo_signal import contexts
 
     from rlwg.rewards.advantage import group_advantages
     from rlwg.training.grpo_loss import trained_steps
 
     if args.advantages and not args.per_batch:
         raise SystemExit("--advantages names the levers of a --per-batch record; add --per-batch")
+    unknown = [name for name in args.advantages or [] if name not in ADVANTAGE_LEVERS]
+    if unknown:
+        raise SystemExit(f"--advantages: unknown lever(s) {unknown}; choose from {list(ADVANTAGE_LEVERS)}")
     torch.set_num_threads(args.threads)
-    sampler = {"noise_period": None, "batch_size": 1}  # 4 rollouts per forward: faster on the CPU
-    if args.sde_steps is not None:
-        sampler["sde_steps"] = args.sde_steps
-    if args.eta is not None:
-        sampler["eta"] = args.eta
-    update = {"kl_beta": 0.0}  # the KL's gradient is 0 at the reference; no reference copy needed
-    groups = {"sampler": sampler, "update": update}
-    if args.group_size is not None:
-        groups["group_size"] = args.group_size
-    module = build(args.world_model, **groups).to(args.device)
-    module.world_model.eval()
+    module = probe_module(args.world_model, args.sde_steps, args.eta, args.group_size).to(args.device)
     G, o = module.hparams.group_size, module.options
     S = o.sampler.num_steps
     steps = trained_steps(S, o.update.timestep_fraction, 1)[0].tolist()
@@ -430,8 +438,18 @@ def _advantages(meta: dict, record: dict) -> dict[str, tuple[torch.Tensor, torch
         "leave-one-out, batch floor": (leave_one_out_advantages(sc, G, w).double(), finite),
         "leave-one-out, T only": (leave_one_out_advantages({"trans": sc["trans"]}, G).double(), finite),
     }
+    assert tuple(out) == ADVANTAGE_LEVERS
     return out
 
+
+ADVANTAGE_LEVERS = (  # the names of _advantages' levers, in its order
+    "eq9 (today)",
+    "eq9, unreadable_weight 0",
+    "eq9, T + R only",
+    "eq9, T only",
+    "leave-one-out, batch floor",
+    "leave-one-out, T only",
+)
 
 PARAMETER_LEVERS = {
     "all parameters": ["action", "adaln", "attn", "embed", "final", "mlp"],

@@ -110,11 +110,12 @@ def build_networks(
 
 def freeze_untrained(world_model: nn.Module, pattern: str) -> list[str]:
     """In place: only the parameters of ``world_model`` whose names ``pattern`` matches from the start
-    (``re.match``) keep ``requires_grad``; returns their names. A clear error if it matches none."""
+    (``re.match``) keep ``requires_grad``; returns their names, in order. A clear error if it matches
+    none."""
     import re
 
     names = [n for n, _ in world_model.named_parameters()]
-    kept = [n for n in names if re.match(pattern, n)]
+    kept = {n for n in names if re.match(pattern, n)}
     if not kept:
         raise ValueError(
             f"update.trained_parameters {pattern!r} matches none of the world model's {len(names)} parameter "
@@ -122,7 +123,7 @@ def freeze_untrained(world_model: nn.Module, pattern: str) -> list[str]:
         )
     for n, p in world_model.named_parameters():
         p.requires_grad_(n in kept)
-    return kept
+    return [n for n in names if n in kept]
 
 
 def transformer_blocks(net: nn.Module) -> nn.ModuleList:
