@@ -61,7 +61,7 @@ def angle(R: torch.Tensor) -> torch.Tensor:
     from rlwg.ops import so3_geodesic
 
     last = R[:, -1]
-    return so3_geodesic(last, torch.eye(3, dtype=last.dtype).expand_as(last))
+    return so3_geodesic(last, torch.eye(3, dtype=last.dtype, device=last.device).expand_as(last))
 
 
 def scaled(actions: torch.Tensor, trans: float = 1.0, rot: float = 1.0) -> torch.Tensor:

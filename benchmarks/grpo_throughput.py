@@ -159,6 +159,7 @@ def counted_flops(module, batch_shape: tuple[int, ...], num_frames: int, device:
 
     from rlwg.diffusion import predict
 
+    module.to(device)  # after fit, Lightning may have moved some parts back to the CPU
     wm = module.world_model
     H, W = batch_shape[-2:]
     latent = torch.randn(1, *wm.latent_shape(num_frames, H, W), device=device)

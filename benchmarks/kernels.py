@@ -213,22 +213,26 @@ def logprob_case(device, shape, dtype, n_sets, compile_, tag=(), wrt="mean"):
 
 
 def cases(device, compile_):
-    """Paper sizes first, so a time budget that runs out skips the smaller sizes."""
+    """``(op, make)`` pairs, paper sizes first, so a time budget that runs out skips the smaller sizes."""
     big = device == "cuda"
     n_sets = 3 if big else 1
     lp_sets = 4 if big else 1
     paper_lp = (8, 16, 4, 88, 160)
-    yield lambda: dtri_case(device, 96 if big else 12, 518, 518, n_sets, compile_, (PAPER,))
-    yield lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,))
-    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,))
-    yield lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,), layout="column-major")
-    yield lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,), wrt="both")
-    yield lambda: dtri_case(
-        device, 12 if big else 96, 256 if big else 128, 256 if big else 128, n_sets, compile_
+    dtri, lp, so3 = "dtri_counts", "gaussian_logprob", "so3_geodesic"
+    yield dtri, lambda: dtri_case(device, 96 if big else 12, 518, 518, n_sets, compile_, (PAPER,))
+    yield lp, lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,))
+    yield so3, lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,))
+    yield so3, lambda: so3_case(device, 1 << 20, n_sets, compile_, (PAPER,), layout="column-major")
+    yield lp, lambda: logprob_case(device, paper_lp, torch.bfloat16, lp_sets, compile_, (PAPER,), wrt="both")
+    yield (
+        dtri,
+        lambda: dtri_case(
+            device, 12 if big else 96, 256 if big else 128, 256 if big else 128, n_sets, compile_
+        ),
     )
-    yield lambda: logprob_case(device, paper_lp, torch.float32, 3 if big else 1, compile_)
-    yield lambda: logprob_case(device, (8, 16, 4, 44, 80), torch.bfloat16, lp_sets, compile_)
-    yield lambda: so3_case(device, 1 << 16, n_sets, compile_)
+    yield lp, lambda: logprob_case(device, paper_lp, torch.float32, 3 if big else 1, compile_)
+    yield lp, lambda: logprob_case(device, (8, 16, 4, 44, 80), torch.bfloat16, lp_sets, compile_)
+    yield so3, lambda: so3_case(device, 1 << 16, n_sets, compile_)
 
 
 TARGETS = {
@@ -254,6 +258,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget-s", type=float, default=600.0, help="stop compiling new variants past this time")
     p.add_argument("--ncu", action="store_true", help="add Nsight Compute profiles (when ncu is on the PATH)")
     p.add_argument("--ncu-only", action="store_true", help="only the Nsight Compute profiles, no timings")
+    p.add_argument(
+        "--ops", nargs="+", choices=PROFILE_OPS, default=list(PROFILE_OPS), help="time only these ops"
+    )
     p.add_argument("--profile-op", choices=PROFILE_OPS, help=argparse.SUPPRESS)  # the process ncu profiles
     args = p.parse_args(argv)
     if args.profile_op:
@@ -275,7 +282,9 @@ def main(argv=None) -> int:
         flush=True,
     )
     modes = ["launch", "graph"] if dev == "cuda" else ["launch"]
-    for make in cases(dev, not args.no_compile):
+    for op, make in cases(dev, not args.no_compile):
+        if op not in args.ops:
+            continue
         if time.perf_counter() - t_start > args.budget_s:
             print("# time budget spent: remaining sizes skipped", flush=True)
             break

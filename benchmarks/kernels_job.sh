@@ -8,6 +8,7 @@
 set -u
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD
 JOB_S=${JOB_S:-560}  # seconds for the whole job (the call's limit less the transfers)
+# OPS="so3_geodesic ..." times only those ops (benchmarks/kernels.py --ops); NO_NCU=1 skips the profiles
 T0=$(date +%s)
 left() { echo $(( JOB_S - ( $(date +%s) - T0 ) )); }
 mkdir -p $OUT
@@ -30,11 +31,16 @@ timeout 150 python3 -m pytest -q -x -p no:cacheprovider tests/ops/test_cuda_vs_c
 echo "[job] tests rc $?: $(tail -n 1 $OUT/tests.log)"
 
 ncu_s=0
-command -v ncu > /dev/null && ncu_s=150  # kept back for the profiles
+[ -z "${NO_NCU:-}" ] && command -v ncu > /dev/null && ncu_s=150  # kept back for the profiles
+if [ $(( $(left) - ncu_s - 120 )) -lt 60 ]; then  # the timings come first: too little left for both
+  echo "[job] $(left) s left: too little for the timings and the profiles; profiles skipped (JOB_S >= 480 runs both)"
+  ncu_s=0
+  NO_NCU=1
+fi
 timeout $(( $(left) - ncu_s - 10 )) python3 benchmarks/kernels.py --device cuda --budget-s $(( $(left) - ncu_s - 120 )) \
-  --json $OUT/kernels_cuda.json > $OUT/kernels.log 2>&1
+  ${OPS:+--ops $OPS} --json $OUT/kernels_cuda.json > $OUT/kernels.log 2>&1
 echo "[job] benchmark rc $? after $(( $(date +%s) - T0 )) s"
-if [ $ncu_s -gt 0 ] && [ $(left) -gt 40 ]; then
+if [ -z "${NO_NCU:-}" ] && [ $ncu_s -gt 0 ] && [ $(left) -gt 40 ]; then
   timeout $(( $(left) - 5 )) python3 benchmarks/kernels.py --device cuda --ncu-only --json $OUT/kernels_ncu.json \
     > $OUT/ncu.log 2>&1
   echo "[job] ncu rc $? after $(( $(date +%s) - T0 )) s"

@@ -11,8 +11,9 @@
 # from rotation).
 # Run from the repo root on the device machine with $OUT set and .whl carried:
 #   SLOT_S=550 bash benchmarks/gpu/sft_base.sh
-# Variants (name:init:lr:rays): init is a shipped name or an export carried in the tree; rays=1 grows the
-# weights with camera_rays (rlwg.models.ActionDiT). CPU smoke run (about 3 minutes on 2 cores):
+# Variants (name:init:lr:rays[:parametrisation]): init is a shipped name or an export carried in the tree;
+# rays=1 grows the weights with camera_rays (rlwg.models.ActionDiT); a parametrisation (e.g. context_x)
+# retargets the weights' output layer (rlwg.models.load_pretrained). CPU smoke run (about 3 minutes on 2 cores):
 #   OUT=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu THROUGHPUT=0 SFT_S=40 SFT_WORKERS=1 \
 #     RENDER_S=15 CPU_RENDERERS=2 GPU_RENDERERS=0 BATCH=4 EVAL_SEQ=2 EVAL_DEVICE=cpu VARIANTS="R:sft_default:1.5e-4:1" \
 #     bash benchmarks/gpu/sft_base.sh
@@ -79,9 +80,11 @@ SFT_S=${SFT_S:-$(( SLOT_S - $(elapsed) - 40 - EVAL_S ))}
 SFT_TIME=$(printf "00:00:%02d:%02d" $(( SFT_S / 60 )) $(( SFT_S % 60 )))
 SCHED_S=$(( SFT_S - 10 ))
 echo "[sft_base] SFT for $SFT_TIME" | tee -a $OUT/logs/render.log
-sft() {  # name init lr rays
-  local name=$1 init=$2 lr=$3 rays=$4 grow=null
-  [ "$rays" = 1 ] && grow='{"camera_rays": true}'
+sft() {  # name init lr rays [parametrisation]
+  local name=$1 init=$2 lr=$3 rays=$4 par=${5:-} grow=()
+  [ "$rays" = 1 ] && grow+=('"camera_rays": true')
+  [ -n "$par" ] && grow+=("\"parametrisation\": \"$par\"")
+  grow=$( [ ${#grow[@]} -gt 0 ] && (IFS=,; echo "{${grow[*]}}") || echo null )
   mkdir -p $OUT/sft_$name
   python3 -m rlwg.fit --config configs/sft.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
     --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
@@ -100,8 +103,8 @@ sft() {  # name init lr rays
 S=()
 CKPTS=()
 for v in $VARIANTS; do
-  IFS=: read -r name init lr rays <<< "$v"
-  sft $name $init $lr $rays &
+  IFS=: read -r name init lr rays par <<< "$v"
+  sft $name $init $lr $rays "$par" &
   S+=($!)
   CKPTS+=("$name=$OUT/sft_$name/sft_$name.safetensors")
 done

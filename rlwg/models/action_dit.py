@@ -31,7 +31,7 @@ from rlwg.geometry.se3 import actions_to_poses
 from rlwg.models.protocols import WorldModelModule
 
 ATTENTION_AXES = {"factorised": ("space", "time"), "full": ("all",)}
-PARAMETRISATIONS = ("velocity", "context_edm")
+PARAMETRISATIONS = ("velocity", "context_edm", "context_x")
 # Constructor options that only add zero-initialised modules: exported weights without them load into a
 # model built with them and compute the same function (rlwg.models.load_pretrained's ``grow``).
 GROWABLE_OPTIONS = {"camera_rays": True}
@@ -224,6 +224,13 @@ class ActionDiT(WorldModelModule):
       embedding does not have to carry every pixel of the context through the transformer. With
       the SFT loss's EDM weighting at ``sigma_data = residual_std``, the velocity loss equals
       ``||F - F_target||^2`` with a unit-variance target.
+    - ``"context_x"``: x-prediction around the context frame, ``x0_hat = c + residual_std F`` and
+      ``v = (x_t - x0_hat) / t``. The network always outputs a clean residual, never noise: at low noise
+      ``context_edm`` asks ``F`` to cancel the noise that its skip ``k y`` carries, pixel by pixel,
+      through tokens of ``dim`` values per ``patch_size^2`` pixels; x-prediction asks only for the
+      image (Li & He 2025, "Back to Basics: Let Denoising Generative Models Denoise"). At ``F = 0`` it
+      samples the context frame. Under the SFT loss the error of ``F`` is weighted by
+      ``w_edm(t) residual_std^2 / t^2``.
     """
 
     def __init__(
@@ -380,6 +387,9 @@ class ActionDiT(WorldModelModule):
         out = self.unpatchify(self.final_layer(tokens, c), h, w)  # (B, C, T', h, w)
         if self.parametrisation == "context_edm":
             out = self._context_edm_velocity(out, x_t, sigma, context_latent)
+        elif self.parametrisation == "context_x":
+            c = context_latent.float()[:, :, :1]  # (B, C, 1, h, w)
+            out = self._velocity_of(c + self.residual_std * out.float(), x_t, sigma)
         return out.to(x_t.dtype)  # (B, C, T', h, w)
 
     def _context_edm_velocity(
@@ -397,8 +407,14 @@ class ActionDiT(WorldModelModule):
         c = context.float()[:, :, :1]  # (B, C, 1, h, w), broadcast over frames
         x = x_t.float()
         x0_hat = c + k * (x - (1 - t) * c) + c_out * F_out.float()  # (B, C, T', h, w)
+        return self._velocity_of(x0_hat, x_t, sigma)
+
+    @staticmethod
+    def _velocity_of(x0_hat: torch.Tensor, x_t: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        """The velocity ``(x_t - x0_hat) / t`` of a clean estimate ``(B, C, T', h, w)``, fp32; 0 at t = 0."""
+        t = sigma.float()[:, None, :, None, None]  # (B, 1, T', 1, 1)
         positive = t > 0
-        v = (x - x0_hat) / torch.where(positive, t, torch.ones_like(t))
+        v = (x_t.float() - x0_hat) / torch.where(positive, t, torch.ones_like(t))
         return torch.where(positive, v, torch.zeros_like(v))  # (B, C, T', h, w)
 
 

@@ -92,12 +92,18 @@ def load_pretrained(
     device: str | torch.device = "cpu",
     dtype=torch.float32,
     grow: dict | None = None,
+    parametrisation: str | None = None,
 ) -> nn.Module:
     """The world model of a shipped name (``"sft_default"``) or an exported path, in eval mode.
 
     ``grow`` turns on constructor options that only add zero-initialised modules (``GROWABLE_OPTIONS``,
     e.g. ``{"camera_rays": True}``): the saved weights load into the larger model, which computes the
     same function as the saved one until it is trained.
+
+    ``parametrisation`` other than the saved one (an ActionDiT's ``PARAMETRISATIONS``) changes what the
+    network's output means: every saved weight loads, and the output projection restarts at zero, so
+    the model starts from that parametrisation's zero-output function (for ``context_x``: copy the
+    context frame) on top of the trained trunk. Fine-tuning it is SFT's job.
     """
     weights, config_path = _resolve(name_or_path)
     config = read_pretrained_config(name_or_path)
@@ -108,6 +114,13 @@ def load_pretrained(
             f"grow={bad} is not an option that only adds modules; growable options: {GROWABLE_OPTIONS}"
         )
     kwargs = {**config["model_kwargs"], **grow}
+    retarget = parametrisation is not None and parametrisation != kwargs.get("parametrisation")
+    if retarget:
+        if "parametrisation" not in kwargs:
+            raise ValueError(
+                f"{name_or_path} is a {config['architecture']}, which has no parametrisation to change"
+            )
+        kwargs["parametrisation"] = parametrisation
     model = ARCHITECTURES[config["architecture"]](**kwargs)
     new = [k for k in grow if config["model_kwargs"].get(k) != grow[k]]
     state = load_safetensors(weights, sha256=config.get("weights_sha256"), recorded_in=config_path)
@@ -122,4 +135,7 @@ def load_pretrained(
             f"{weights} does not match the architecture in {config_path} grown with {grow}: "
             f"missing {sorted(missing)}, unexpected {sorted(unexpected)}"
         )
+    if retarget:
+        nn.init.zeros_(model.final_layer.linear.weight)
+        nn.init.zeros_(model.final_layer.linear.bias)
     return model.to(device=device, dtype=dtype).eval()

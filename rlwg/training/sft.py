@@ -165,7 +165,8 @@ class SFTModule(GroupedOptions, L.LightningModule):
             name or path of exported weights to fine-tune (``rlwg.models.load_pretrained``).
         world_model_kwargs: constructor overrides for a preset (e.g. ``parametrisation``). For exported
             weights only options that add zero-initialised modules (``GROWABLE_OPTIONS``, e.g.
-            ``{camera_rays: true}``) are accepted: the weights are grown into that architecture.
+            ``{camera_rays: true}``) and ``parametrisation`` are accepted: the weights are grown into
+            that architecture, and a new parametrisation restarts the output layer at zero.
         autoencoder: frozen; default ``PixelAutoencoder``.
         optimizer: AdamW (``AdamWOptions``, the paper's defaults).
         schedule: the learning rate over training (``LRScheduleOptions``: warm-up, then constant, the
@@ -220,14 +221,17 @@ class SFTModule(GroupedOptions, L.LightningModule):
             self.hparams["world_model"] = world_model
             if world_model in ACTIONDIT_PRESETS:
                 world_model = build_world_model(world_model, world_model_kwargs)
-            elif set(world_model_kwargs or {}) - set(GROWABLE_OPTIONS):
+            elif set(world_model_kwargs or {}) - {*GROWABLE_OPTIONS, "parametrisation"}:
                 raise ValueError(
                     f"world_model_kwargs {sorted(world_model_kwargs)} only apply to a preset "
                     f"({sorted(ACTIONDIT_PRESETS)}); {world_model!r} names exported weights, whose "
-                    f"architecture is fixed except for the options that add modules: {GROWABLE_OPTIONS}"
+                    f"architecture is fixed except for the options that add modules ({GROWABLE_OPTIONS}) "
+                    "and the parametrisation (its output layer restarts at zero)"
                 )
             else:
-                world_model = load_pretrained(world_model, grow=world_model_kwargs).train()
+                grow = dict(world_model_kwargs or {})
+                retarget = grow.pop("parametrisation", None)
+                world_model = load_pretrained(world_model, grow=grow, parametrisation=retarget).train()
         self.world_model = world_model
         self.autoencoder = (autoencoder or PixelAutoencoder()).requires_grad_(False)
         self.loss_fn = o.loss

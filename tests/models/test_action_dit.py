@@ -352,3 +352,53 @@ def test_grow_refuses_options_that_change_the_function(tmp_path):
         load_pretrained(tmp_path / "m", grow={"camera_rays": False})
     with pytest.raises(ValueError, match="camera_rays must be true or false"):
         ActionDiT(camera_rays="yes")
+
+
+def test_context_x_predicts_the_clean_residual_and_its_velocity_implies_it():
+    # x-prediction: the x0 implied by the velocity (x_t - t v) is c + s F for the raw output F, at every t,
+    # computed here in float64 from the same network run with the "velocity" parametrisation (v = F).
+    s = 0.4
+    model = _randomise(ActionDiT(patch_size=4, dim=32, depth=1, heads=2, parametrisation="context_x",
+                                 residual_std=s))  # fmt: skip
+    x, sigma, ctx, actions = _inputs(2, 3, 5, 8, 8)
+    sigma[:, 1:] = torch.tensor([0.02, 0.3, 0.7, 1.0])
+    with torch.no_grad():
+        v = model(x, sigma, ctx, actions).double()
+        model.parametrisation = "velocity"
+        F_raw = model(x, sigma, ctx, actions).double()
+    t = sigma.double()[:, None, :, None, None]
+    x0_from_v = x.double() - t * v
+    expected = ctx.double() + s * F_raw
+    torch.testing.assert_close(x0_from_v[:, :, 1:], expected[:, :, 1:], rtol=1e-5, atol=1e-5)
+    assert torch.equal(v[:, :, 0], torch.zeros_like(v[:, :, 0]))  # the clean context frame
+
+
+def test_context_x_at_zero_output_samples_the_context_frame_exactly():
+    # Known exact answer: with F = 0 every step's clean estimate is the context, so one Euler step of the
+    # ODE from any x_t to t = 0 lands on it, whatever the noise.
+    from rlwg.diffusion import ode_step
+
+    model = ActionDiT(patch_size=4, dim=32, depth=1, heads=2, parametrisation="context_x").eval()
+    x, _, ctx, actions = _inputs(1, 3, 5, 8, 8)
+    sigma = torch.full((1, 5), 0.6)
+    sigma[:, 0] = 0
+    with torch.no_grad():
+        v = model(x, sigma, ctx, actions)
+    x_next = ode_step(v.double(), x.double(), 0.6, 0.0).x_next
+    torch.testing.assert_close(x_next[:, :, 1:], ctx.double().expand_as(x_next[:, :, 1:]), rtol=0, atol=1e-6)
+
+
+def test_a_new_parametrisation_keeps_the_trunk_and_restarts_the_output_layer(tmp_path):
+    base = _randomise(ActionDiT(patch_size=8, dim=48, depth=2, heads=2, parametrisation="context_edm"))
+    save_pretrained(base, tmp_path / "base", dtype=torch.float32)
+    x_model = load_pretrained(tmp_path / "base", parametrisation="context_x")
+    assert x_model.parametrisation == "context_x" and x_model.config["parametrisation"] == "context_x"
+    head = ("final_layer.linear.weight", "final_layer.linear.bias")
+    state, saved = x_model.state_dict(), base.state_dict()
+    assert all(torch.count_nonzero(state[k]) == 0 for k in head)
+    assert all(torch.equal(v, saved[k]) for k, v in state.items() if k not in head)
+    # the same parametrisation as saved changes nothing
+    same = load_pretrained(tmp_path / "base", parametrisation="context_edm")
+    assert all(torch.equal(v, saved[k]) for k, v in same.state_dict().items())
+    with pytest.raises(ValueError, match="parametrisation"):
+        load_pretrained(tmp_path / "base", parametrisation="x0")

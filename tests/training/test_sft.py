@@ -214,3 +214,21 @@ def test_sft_grows_exported_weights_with_camera_rays_and_refuses_other_kwargs(tm
     assert SFTModule(
         world_model="sft_default", world_model_kwargs={"camera_rays": True}
     ).world_model.camera_rays
+
+
+def test_sft_retargets_exported_weights_to_another_parametrisation(tmp_path):
+    from rlwg.models import save_pretrained
+
+    torch.manual_seed(0)
+    base = ActionDiT(patch_size=8, dim=48, depth=1, heads=2, parametrisation="context_edm")
+    save_pretrained(base, tmp_path / "base", dtype=torch.float32)
+    module = SFTModule(
+        world_model=str(tmp_path / "base"),
+        world_model_kwargs={"camera_rays": True, "parametrisation": "context_x"},
+        ema_decay=None,
+    )
+    model = module.world_model
+    assert model.parametrisation == "context_x" and model.camera_rays and model.training
+    assert torch.count_nonzero(model.final_layer.linear.weight) == 0
+    with pytest.raises(ValueError, match="and the parametrisation"):
+        SFTModule(world_model=str(tmp_path / "base"), world_model_kwargs={"depth": 2})
