@@ -12,8 +12,14 @@ scaled by 0, 1 and 2 (rotation as commanded), and under the command with its rot
 
 The same readings of the **true renders** are the reference (translation only: the world is re-rendered
 with its speed scaled, ``RenderOptions.speed_scale``; that scales ``x, z`` of the path, not the bob), so
-the evaluator's own error is measured beside the model's. Mean and 95 % t-interval over sequences; prints
-a table and writes JSON::
+the evaluator's own error is measured beside the model's.
+
+Without the evaluator, in pixels: the change of the model's video from translation scale 0 to 2,
+``d_model``, regressed on the change of the true renders from speed 0 to 2, ``d_true``, over the later
+frames: ``beta = <d_model, d_true> / |d_true|^2`` (1: the video changes as the world does; 0: it changes,
+if at all, in another way), and ``|d_model| / |d_true|`` (how much it changes).
+
+Mean and 95 % t-interval over sequences; prints a table and writes JSON::
 
     python benchmarks/action_response.py --model sft_default --sequences 12 \
         --out benchmarks/results/action_response_cpu.json
@@ -64,6 +70,14 @@ def angle(R: torch.Tensor) -> torch.Tensor:
     return so3_geodesic(last, torch.eye(3, dtype=last.dtype, device=last.device).expand_as(last))
 
 
+def pixel_response(d_model: torch.Tensor, d_true: torch.Tensor) -> tuple[list[float], list[float]]:
+    """Per video ``(B, T, 3, H, W)`` changes over frames 1..: ``beta = <d_model, d_true> / |d_true|^2`` and
+    ``|d_model| / |d_true|``."""
+    dm, dt = d_model[:, 1:].flatten(1).double(), d_true[:, 1:].flatten(1).double()  # (B, n)
+    norm2 = dt.square().sum(-1).clamp_min(1e-30)
+    return ((dm * dt).sum(-1) / norm2).tolist(), (dm.norm(dim=-1) / norm2.sqrt()).tolist()
+
+
 def scaled(actions: torch.Tensor, trans: float = 1.0, rot: float = 1.0) -> torch.Tensor:
     """``actions (B, T-1, 6)`` (absolute x, y, z, roll, pitch, yaw) with translation and rotation scaled."""
     out = actions.clone()
@@ -101,8 +115,10 @@ def run(args) -> dict:
 
     cmd_angle = angle(R_cmd).clamp_min(1e-6)  # (B,)
     rows = {"model": {"translation": {}, "rotation": {}}, "truth": {"translation": {}}}
+    videos = {}  # (who, scale) -> (B, T, 3, H, W) at the ends of the translation range
     for s in SCALES:
-        t_read, _ = read(sample(scaled(actions, trans=s)))
+        video = sample(scaled(actions, trans=s))
+        t_read, _ = read(video)
         rows["model"]["translation"][s] = along(t_read, t_cmd).tolist()
         _, R_read = read(sample(scaled(actions, rot=s)))
         rows["model"]["rotation"][s] = (angle(R_read) / cmd_angle).tolist()
@@ -114,7 +130,13 @@ def run(args) -> dict:
         ).to(device)
         t_true, _ = read(truth)
         rows["truth"]["translation"][s] = along(t_true, t_cmd).tolist()
+        if s in (SCALES[0], SCALES[-1]):
+            videos["model", s], videos["truth", s] = video.float(), truth.float()
     seconds = time.perf_counter() - t0
+    lo, hi = SCALES[0], SCALES[-1]
+    beta, ratio = pixel_response(
+        videos["model", hi] - videos["model", lo], videos["truth", hi] - videos["truth", lo]
+    )
 
     summary = {}
     for who, kinds in rows.items():
@@ -127,6 +149,7 @@ def run(args) -> dict:
                 "at_2": interval(a2),
                 "response": interval(response),
             }
+    summary["model/translation (pixels)"] = {"beta": interval(beta), "norm_ratio": interval(ratio)}
     return {
         "benchmark": "action_response",
         "hardware": hardware_name(args.device),
@@ -157,9 +180,18 @@ def table(out: dict) -> str:
         "| reading | at scale 0 | at scale 1 | at scale 2 | response (a(2) - a(0)) / 2 |",
         "|---|---:|---:|---:|---:|",
     ]
+    pixels = None
     for key, row in out["summary"].items():
+        if "beta" in row:
+            pixels = row
+            continue
         cells = " | ".join(cell(row[k]) for k in ("at_0", "at_1", "at_2", "response"))
         lines.append(f"| {key} | {cells} |")
+    if pixels is not None:
+        lines.append(
+            f"in pixels, translation 0 -> 2 against the true renders' change: beta {cell(pixels['beta'])}, "
+            f"|d model| / |d true| {cell(pixels['norm_ratio'])}"
+        )
     return "\n".join(lines)
 
 

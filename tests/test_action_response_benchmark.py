@@ -34,5 +34,27 @@ def test_true_renders_read_as_moving_as_commanded(bench):
     truth = out["summary"]["truth/translation"]
     assert abs(truth["at_0"]["mean"]) < 0.1
     assert 0.8 < truth["at_1"]["mean"] < 1.2 and 1.6 < truth["at_2"]["mean"] < 2.4
-    assert set(out["summary"]) == {"model/translation", "model/rotation", "truth/translation"}
+    pixel = "model/translation (pixels)"
+    assert set(out["summary"]) == {"model/translation", "model/rotation", "truth/translation", pixel}
+    assert out["summary"][pixel]["beta"]["n"] == 2 and out["summary"][pixel]["norm_ratio"]["mean"] >= 0
     assert all(len(v) == 2 for v in out["per_sequence"]["model"]["rotation"].values())
+
+
+def test_pixel_response_by_hand(bench):
+    torch.manual_seed(0)
+    d_true = torch.randn(3, 4, 3, 8, 8)
+    other = torch.randn(3, 4, 3, 8, 8)
+    other -= (
+        (other[:, 1:] * d_true[:, 1:]).flatten(1).sum(-1).view(3, 1, 1, 1, 1)
+        / d_true[:, 1:].flatten(1).square().sum(-1).view(3, 1, 1, 1, 1)
+        * d_true
+    )  # orthogonal to the true change over frames 1..
+    beta, ratio = bench.pixel_response(0.5 * d_true, d_true)
+    assert beta == pytest.approx([0.5] * 3) and ratio == pytest.approx([0.5] * 3)
+    beta, _ = bench.pixel_response(other, d_true)
+    assert beta == pytest.approx([0.0] * 3, abs=1e-6)
+    # frame 0 (the shared context) does not count
+    first = torch.zeros_like(d_true)
+    first[:, 0] = 1.0
+    beta, ratio = bench.pixel_response(first, d_true)
+    assert beta == [0.0] * 3 and ratio == [0.0] * 3
