@@ -109,6 +109,10 @@ def write_outputs(
     sections = (
         ("table1", "Table 1: mean over sequences and rollouts"),
         ("table2", "Table 2: mean ± std of T and R over the stochastic rollouts"),
+        (
+            "table_median",
+            "Medians of T and R over sequences and rollouts (robust to the few far-off readings)",
+        ),
         ("table_gt", truth_title),
     )
     for name, title in sections:

@@ -5,7 +5,9 @@ lay those out as Markdown, CSV and JSON. Table 1: rows = methods, columns = regi
 means over every sequence and rollout. Table 2: mean +- std of T and R over the stochastic rollouts
 (the std pooled over sequences and rollouts, the paper's reliability statistic) with, beside it, the
 within-sequence std (the std over the K rollouts of one context, averaged over contexts), which isolates
-the sampler's noise from the spread between sequences. Standard deviations are population ones.
+the sampler's noise from the spread between sequences. Standard deviations are population ones. The median
+table: the medians of T and R over the same values, which a few rollouts read far off (T is heavy-tailed:
+single rollouts above 100 m beside a median near 10) cannot move.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -54,6 +57,7 @@ class Stat:
     std_within: float | None  # mean over sequences of the std over their rollouts; None with K = 1
     n: int  # valid (sequence, rollout) values
     n_invalid: int  # records whose value is missing (invalid rollout or metric not available)
+    median: float = math.nan  # over the same values as the mean
 
 
 def _pop_std(values: Sequence[float]) -> float:
@@ -88,6 +92,7 @@ def summarize(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, str], S
             std_within=math.fsum(within) / len(within) if within else None,
             n=len(flat),
             n_invalid=invalid[key],
+            median=statistics.median(flat),
         )
     return out
 
@@ -109,10 +114,10 @@ def _arrow(spec: MetricSpec) -> str:
     return "↑" if spec.higher_is_better else "↓"
 
 
-def _cell(stat: Stat | None, spec: MetricSpec, with_std: bool) -> str:
+def _cell(stat: Stat | None, spec: MetricSpec, with_std: bool, value: str = "mean") -> str:
     if stat is None:
         return "–"
-    mean = _fmt(stat.mean * spec.scale, spec.digits)
+    mean = _fmt(getattr(stat, value) * spec.scale, spec.digits)
     if not with_std:
         return mean
     return f"{mean} ± {_fmt(stat.std * spec.scale, spec.digits)}"
@@ -122,7 +127,7 @@ def _json_cell(stat: Stat | None, spec: MetricSpec) -> dict[str, Any] | None:
     if stat is None:
         return None
     d = asdict(stat)
-    for f in ("mean", "std", "std_within"):
+    for f in ("mean", "std", "std_within", "median"):
         if d[f] is not None:
             d[f] = d[f] * spec.scale if math.isfinite(d[f]) else None
     return d
@@ -136,14 +141,21 @@ def metric_table(
     regimes: Sequence[str] | None = None,
     with_std: bool = False,
     within: bool = False,
+    value: str = "mean",
 ) -> tuple[str, list[list[str]], dict[str, Any]]:
-    """One table: Markdown text, CSV rows (header first) and a JSON-ready dict, in displayed units."""
+    """One table: Markdown text, CSV rows (header first) and a JSON-ready dict, in displayed units.
+
+    ``value``: the statistic shown, ``"mean"`` or ``"median"`` (a CSV column ``regime/metric_median``).
+    """
+    if value not in ("mean", "median"):
+        raise ValueError(f"value must be 'mean' or 'median', got {value!r}")
+    suffix = "" if value == "mean" else f"_{value}"
     methods, regimes = _order(summary, methods, regimes)
     header = ["Method"] + [f"{g.capitalize()} {m.label} {_arrow(m)}" for g in regimes for m in metrics]
     csv_rows: list[list[str]] = [["method"]]
     for g in regimes:
         for m in metrics:
-            csv_rows[0] += [f"{g}/{m.name}"] + ([f"{g}/{m.name}_std"] if with_std else [])
+            csv_rows[0] += [f"{g}/{m.name}{suffix}"] + ([f"{g}/{m.name}_std"] if with_std else [])
             csv_rows[0] += [f"{g}/{m.name}_std_within"] if within else []
     md_rows, js = [], {}
     for method in methods:
@@ -152,9 +164,9 @@ def metric_table(
             js[method][g] = {}
             for m in metrics:
                 stat = summary.get((method, g, m.name))
-                md_row.append(_cell(stat, m, with_std))
-                mean = None if stat is None else stat.mean * m.scale
-                csv_row.append(_fmt(mean, 8))
+                md_row.append(_cell(stat, m, with_std, value))
+                shown = None if stat is None else getattr(stat, value) * m.scale
+                csv_row.append(_fmt(shown, 8))
                 if with_std:
                     csv_row.append(_fmt(None if stat is None else stat.std * m.scale, 8))
                 if within:
@@ -274,13 +286,15 @@ def write_tables(
     methods: Sequence[str] | None = None,
     regimes: Sequence[str] | None = None,
 ) -> dict[str, Path]:
-    """Write ``table1``, ``table2`` and ``table_gt`` as ``.md``, ``.csv`` and ``.json``; return the paths."""
+    """Write ``table1``, ``table2``, ``table_median`` and ``table_gt`` as ``.md``, ``.csv`` and ``.json``;
+    return the paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarize(records)
     specs = {
         "table1": dict(metrics=TABLE1_METRICS),
         "table2": dict(metrics=TABLE2_METRICS, with_std=True, within=True),
+        "table_median": dict(metrics=TABLE2_METRICS, value="median"),
         "table_gt": dict(metrics=GT_METRICS),
     }
     paths: dict[str, Path] = {}

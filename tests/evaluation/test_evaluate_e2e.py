@@ -80,7 +80,7 @@ def full_run(cli, tmp_path_factory):
     return out
 
 
-TABLES = [f"{t}.{e}" for t in ("table1", "table2", "table_gt") for e in ("md", "csv", "json")]
+TABLES = [f"{t}.{e}" for t in ("table1", "table2", "table_median", "table_gt") for e in ("md", "csv", "json")]
 
 
 def _outputs(out):

@@ -30,9 +30,11 @@ def test_summary_statistics_by_hand():
     t = s[("A", "seen", "T")]
     assert t.mean == pytest.approx(3.0) and t.std == pytest.approx(math.sqrt(3.5))
     assert t.std_within == pytest.approx(1.5) and (t.n, t.n_invalid) == (4, 0)
+    assert t.median == pytest.approx(2.5)  # of 1, 2, 3, 6
     r = s[("A", "seen", "R")]  # the invalid rollout is left out of every statistic, and counted
     assert r.mean == pytest.approx(0.2) and r.std == pytest.approx(math.sqrt(0.02 / 3))
     assert r.std_within == pytest.approx(0.1) and (r.n, r.n_invalid) == (3, 1)
+    assert r.median == pytest.approx(0.2)
     assert s[("A", "seen", "DTRI")].mean == pytest.approx(0.5)
     assert s[("B", "seen", "T")].std_within is None  # one rollout: no within-sequence spread
     assert ("B", "seen", "psnr") not in s
@@ -41,7 +43,7 @@ def test_summary_statistics_by_hand():
 def test_tables_layout_and_values(tmp_path):
     paths = write_tables(RECORDS, tmp_path, methods=["B", "A"])
     assert {p.name for p in paths.values()} == {
-        f"{t}.{e}" for t in ("table1", "table2", "table_gt") for e in ("md", "csv", "json")
+        f"{t}.{e}" for t in ("table1", "table2", "table_median", "table_gt") for e in ("md", "csv", "json")
     }
     t1 = (tmp_path / "table1.md").read_text().splitlines()
     assert t1[0].startswith(
@@ -59,6 +61,10 @@ def test_tables_layout_and_values(tmp_path):
     js = json.loads((tmp_path / "table2.json").read_text())
     assert js["A"]["seen"]["T"]["std"] == pytest.approx(math.sqrt(3.5))
     assert js["A"]["counterfactual"]["T"] is None
+    assert "| A | 2.500 | 0.200 | – | – |" in (tmp_path / "table_median.md").read_text()
+    med = list(csv.reader(open(tmp_path / "table_median.csv")))
+    assert med[0][:3] == ["method", "seen/T_median", "seen/R_median"] and float(med[2][1]) == 2.5
+    assert json.loads((tmp_path / "table_median.json").read_text())["A"]["seen"]["T"]["median"] == 2.5
     gt = (tmp_path / "table_gt.md").read_text()
     assert "| A | 23.00 | 0.6500 |" in gt and "| B | – | – |" in gt
 
