@@ -10,6 +10,10 @@ call. The same noise for every model. Per model and ``t``, over the generated fr
   it can leaves an error that does not follow the noise, so a value near 1 says the noise went through;
 - ``hf share``: the share of the error's energy above the 4 x 4-pixel block mean (detail and grain).
 
+``--ablate`` also runs every model with the commanded translation zeroed and with the rotation zeroed (the
+same noise): how much worse its estimate gets is what that part of the command is worth to the model at
+that noise level (0: the model does not use it).
+
 Two denoisers with no network are the references, computed from their definitions: ``no denoising``
 (``x0_hat = x_t``) and the Gaussian posterior mean around the context frame (``x0 = c + r``, ``r ~ N(0,
 s^2)`` per pixel, ``s = --residual-std``), which is what ``context_edm`` computes at zero output.
@@ -35,11 +39,12 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)  # benchmarks/kernels.py would shadow the PyPI package `kernels`
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.action_response import report  # noqa: E402
+from benchmarks.action_response import report, scaled  # noqa: E402
 from benchmarks.grpo_throughput import hardware_name  # noqa: E402
 
 TIMES = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
 NO_DENOISING, POSTERIOR = "no denoising", "posterior mean"
+NO_TRANSLATION, NO_ROTATION = ", translation zeroed", ", rotation zeroed"
 
 
 def block_mean(x: torch.Tensor, k: int = 4) -> torch.Tensor:
@@ -81,7 +86,11 @@ def run(args) -> dict:
     context = x0[:, :, :1]
     models = {name: load_world_model(name, device=device) for name in args.models}
     gen = torch.Generator(device=device).manual_seed(args.seed)
-    rows: dict[str, dict[str, dict]] = {name: {} for name in (*args.models, NO_DENOISING, POSTERIOR)}
+    commands = [("", actions)]
+    if args.ablate:
+        commands += [(NO_TRANSLATION, scaled(actions, trans=0.0)), (NO_ROTATION, scaled(actions, rot=0.0))]
+    names = [name + label for name in args.models for label, _ in commands]
+    rows: dict[str, dict[str, dict]] = {name: {} for name in (*names, NO_DENOISING, POSTERIOR)}
     for t in args.times:
         eps = torch.randn(x0.shape, device=device, generator=gen)
         sigma = torch.full(x0.shape[:1] + x0.shape[2:3], float(t), device=device)  # (B, T')
@@ -90,9 +99,10 @@ def run(args) -> dict:
         rows[NO_DENOISING][str(t)] = scores(x_t, x0, eps)
         rows[POSTERIOR][str(t)] = scores(posterior_mean(x_t, context, t, args.residual_std), x0, eps)
         for name, model in models.items():
-            with torch.no_grad():
-                v = model(x_t, sigma, context, actions).float()
-            rows[name][str(t)] = scores(x_t - t * v, x0, eps)
+            for label, a in commands:
+                with torch.no_grad():
+                    v = model(x_t, sigma, context, a).float()
+                rows[name + label][str(t)] = scores(x_t - t * v, x0, eps)
     return {
         "benchmark": "denoise_profile",
         "hardware": hardware_name(args.device),
@@ -104,6 +114,7 @@ def run(args) -> dict:
         "sequences": args.sequences,
         "times": list(args.times),
         "residual_std": args.residual_std,
+        "ablate": args.ablate,
         "seed": args.seed,
         "rows": rows,
     }
@@ -132,6 +143,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--split", default="eval")
     p.add_argument("--times", type=float, nargs="+", default=list(TIMES))
     p.add_argument("--residual-std", type=float, default=0.5, help="s of the posterior-mean reference")
+    p.add_argument("--ablate", action="store_true", help="also with the translation / the rotation zeroed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", type=Path, default=None)

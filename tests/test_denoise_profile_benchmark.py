@@ -47,3 +47,27 @@ def test_bad_arguments_are_refused(bench):
         bench.main(["--times", "0", "--sequences", "1"])
     with pytest.raises(SystemExit):
         bench.main(["--sequences", "0"])
+
+
+def test_ablated_commands_are_worth_nothing_to_a_model_that_ignores_them(bench, tmp_path):
+    # a fresh model's output is exactly 0 (adaLN-Zero): zeroing a part of its command changes nothing
+    model = ActionDiT(patch_size=8, dim=32, depth=1, heads=2, parametrisation="context_x")
+    save_pretrained(model, tmp_path / "fresh", dtype=torch.float32)
+    name = str(tmp_path / "fresh")
+    out = bench.main(["--models", name, "--sequences", "1", "--times", "0.5", "--ablate", "--device", "cpu"])
+    rows = out["rows"]
+    assert set(rows) >= {name, name + bench.NO_TRANSLATION, name + bench.NO_ROTATION}
+    for label in (bench.NO_TRANSLATION, bench.NO_ROTATION):
+        assert rows[name + label]["0.5"] == rows[name]["0.5"]
+    # with every weight set the actions act, and zeroing either part moves the estimate
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.05)
+    save_pretrained(model, tmp_path / "used", dtype=torch.float32)
+    used = str(tmp_path / "used")
+    rows = bench.main(
+        ["--models", used, "--sequences", "1", "--times", "0.5", "--ablate", "--device", "cpu"]
+    )["rows"]
+    for label in (bench.NO_TRANSLATION, bench.NO_ROTATION):
+        assert rows[used + label]["0.5"]["mse"] != rows[used]["0.5"]["mse"]
