@@ -1,8 +1,12 @@
 """Pre-render synthetic clips into a dataset cache on the GPU, for a wall-clock budget.
 
-Several processes can share one cache: process ``j`` of ``P`` renders indices ``j, j + P, ...`` so
-that together they fill a contiguous prefix. ``--count`` prints the length of that prefix (what
-``num_train`` may be set to without any clip being rendered later, on the CPU, during training).
+Several processes can share one cache. Each claims the lowest index no process has claimed yet (an
+exclusively created file under the cache's ``claims/``), so fast and slow renderers (GPU and CPU) fill one
+contiguous prefix at their combined rate; ``--no-claims`` gives process ``j`` of ``P`` the fixed indices
+``j, j + P, ...`` instead, where the slowest process sets the prefix. ``--until`` is an absolute deadline
+(seconds since the epoch): processes started at different times stop together, their start-up included.
+``--count`` prints the length of the contiguous prefix (what ``num_train`` may be set to without any clip
+being rendered later, on the CPU, during training).
 
     python benchmarks/gpu/prerender.py --cache-dir /tmp/cache --worker 0 --workers 3 --budget-s 70
     python benchmarks/gpu/prerender.py --cache-dir /tmp/cache --count
@@ -11,9 +15,23 @@ that together they fill a contiguous prefix. ``--count`` prints the length of th
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from pathlib import Path
 
 from rlwg.data.synthetic import SyntheticSequenceDataset
+
+
+def claimed(folder: Path, limit: int):
+    """The indices ``0 .. limit-1`` this process claims first, in order: each one exactly once over all the
+    processes that share ``folder`` (an index is claimed by creating ``<index>`` there exclusively)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for index in range(limit):
+        try:
+            os.close(os.open(folder / f"{index:07d}", os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            continue
+        yield index
 
 
 def main() -> None:
@@ -24,7 +42,9 @@ def main() -> None:
     p.add_argument("--max-clips", type=int, default=40000)
     p.add_argument("--worker", type=int, default=0)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--budget-s", type=float, default=60.0)
+    p.add_argument("--budget-s", type=float, default=60.0, help="seconds from this process's first clip")
+    p.add_argument("--until", type=float, default=None, help="absolute deadline, seconds since the epoch")
+    p.add_argument("--no-claims", action="store_true", help="fixed indices j, j + P, ... per process")
     p.add_argument("--device", default="cuda")
     p.add_argument("--count", action="store_true", help="print the contiguous cached prefix and exit")
     p.add_argument(
@@ -43,8 +63,14 @@ def main() -> None:
         print(n)
         return
     t0, n = time.time(), 0
-    for index in range(a.worker, a.max_clips, a.workers):
-        if time.time() - t0 > a.budget_s:
+    end = t0 + a.budget_s if a.until is None else min(t0 + a.budget_s, a.until)
+    indices = (
+        range(a.worker, a.max_clips, a.workers) if a.no_claims else claimed(ds.cache / "claims", a.max_clips)
+    )
+    indices = iter(indices)
+    while time.time() <= end:  # the deadline before each claim: a claimed index is always rendered
+        index = next(indices, None)
+        if index is None:
             break
         ds[index]
         n += 1

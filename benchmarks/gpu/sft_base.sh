@@ -49,11 +49,15 @@ elapsed() { echo $(( $(date +%s) - T0 )); }
 { nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null; python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)"; } > $OUT/logs/machine.txt
 
 # 1. CPU renderers in the background (niced: the benchmark keeps its cores), the benchmark alone on the GPU
+# Every renderer claims the next unrendered index (prerender.py), so the cache is one contiguous prefix at the
+# renderers' combined rate, and all stop at the same deadline, their start-up included.
 P=$(( CPU_RENDERERS + GPU_RENDERERS ))
 R=()
+UNTIL=$(( T0 + RENDER_S ))
+rm -rf $CACHE/*/claims  # claims of an earlier call on this machine (its clips stay cached)
 for (( j = GPU_RENDERERS; j < P; j++ )); do
   OMP_NUM_THREADS=1 nice -n 19 python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P \
-    --budget-s $RENDER_S --device cpu --speed-scale $SS_LO $SS_HI >> $OUT/logs/render.log 2>&1 &
+    --budget-s $RENDER_S --until $UNTIL --device cpu --speed-scale $SS_LO $SS_HI >> $OUT/logs/render.log 2>&1 &
   R+=($!)
 done
 if [ "$THROUGHPUT" = 1 ]; then
@@ -64,12 +68,12 @@ fi
 left=$(( RENDER_S - $(elapsed) - 15 ))  # a GPU renderer's start and last clip take about 15 s
 for (( j = 0; j < GPU_RENDERERS; j++ )); do
   [ $left -gt 5 ] || break
-  python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $left --device $RDEV --speed-scale $SS_LO $SS_HI \
+  python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --worker $j --workers $P --budget-s $left --until $UNTIL --device $RDEV --speed-scale $SS_LO $SS_HI \
     >> $OUT/logs/render.log 2>&1 &
   R+=($!)
 done
 wait "${R[@]}"
-# every worker renders indices j, j + P, ...: a GPU worker that started late leaves holes; train on the prefix
+# train on the contiguous prefix (a renderer killed mid-clip would leave a hole)
 N=$(python3 benchmarks/gpu/prerender.py --cache-dir $CACHE --count --speed-scale $SS_LO $SS_HI)
 echo "[sft_base] $N contiguous clips cached after $(elapsed) s" | tee -a $OUT/logs/render.log
 
