@@ -4,8 +4,9 @@ Reads the per-rollout records ``results.jsonl`` that ``python -m rlwg.evaluate``
 method, regime, sequence and rollout; every method sees the same sequences and rollout seeds) and, per regime
 and metric (T, R, DTRI), averages each method's readable rollouts per sequence, then takes the difference to
 the reference on every sequence both read: mean, 95 % interval over sequences (Student t), and how many
-sequences entered. The unreadable share (rollouts the 3D evaluator flagged) is compared the same way, on
-every sequence. A difference whose interval holds 0 is inside the noise of this evaluation.
+sequences entered. The image scores (V, and PSNR and SSIM where the records have a true video) average every
+rollout, readable or not. The unreadable share (rollouts the 3D evaluator flagged) is compared the same way,
+on every sequence. A difference whose interval holds 0 is inside the noise of this evaluation.
 
     python benchmarks/grounding_paired.py docs/results/grounding/eval_cpu/results.jsonl --reference sft \
         --out docs/results/grounding/eval_cpu/paired.json
@@ -23,7 +24,9 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-METRICS = ("T", "R", "DTRI")
+GEOMETRY = ("T", "R", "DTRI")  # need a readable rollout
+IMAGE = ("V", "psnr", "ssim")  # scored on every rollout
+METRICS = GEOMETRY + IMAGE
 Z975 = 1.959963984540054
 
 
@@ -75,10 +78,9 @@ def per_sequence(records: list[dict]) -> dict:
     for r in records:
         cell = acc[(r["checkpoint"], r["regime"])][r["index"]]
         cell["n"] += 1
-        if not r.get("valid", False):
-            cell["bad"] += 1
-            continue
-        for m in METRICS:
+        readable = bool(r.get("valid", False))
+        cell["bad"] += not readable
+        for m in METRICS if readable else IMAGE:
             if r.get(m) is not None and math.isfinite(r[m]):
                 cell[m].append(float(r[m]))
     out: dict = {}
@@ -139,8 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"\nmethod - {ref}, per regime: mean difference [95 % interval] (sequences); T, R lower is better"
         )
-        print("| method | regime | T | R | DTRI | unreadable share |")
-        print("|---|---|---:|---:|---:|---:|")
+        print("| method | regime | T | R | DTRI | V | PSNR (dB) | SSIM | unreadable share |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         for method in methods:
             if method == ref:
                 continue
@@ -156,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 print(
                     f"| {method} | {regime} | {cell(d['T'])} | {cell(d['R'])} | {cell(d['DTRI'], 100)} | "
-                    f"{cell(d['unreadable'])} |"
+                    f"{cell(d['V'])} | {cell(d['psnr'])} | {cell(d['ssim'])} | {cell(d['unreadable'])} |"
                 )
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,8 @@ def _record(method, index, rollout, T, valid=True):
         "T": T if valid else None,
         "R": 0.1 if valid else None,
         "DTRI": 0.5 if valid else None,
+        "V": 0.25 * (1 + rollout),  # image scores exist for unreadable rollouts too
+        "psnr": 20.0 + T if T is not None else 20.0,
         "valid": valid,
     }
 
@@ -46,6 +48,11 @@ def test_paired_differences_by_hand(tmp_path, load_benchmark):
     # unreadable share per sequence: 0, 0, 0.5 against 0
     assert d["unreadable"]["mean"] == pytest.approx(0.5 / 3)
     assert d["R"]["mean"] == pytest.approx(0.0) and d["DTRI"]["mean"] == pytest.approx(0.0)
+    # V averages every rollout, the unreadable one included: the same 0.375 per sequence for both methods
+    assert d["V"]["n"] == 3 and d["V"]["mean"] == pytest.approx(0.0)
+    # PSNR of grpo's unreadable rollout (20) enters: sequence 2 gives (26 + 20) / 2 - 26 = -3
+    assert d["psnr"]["mean"] == pytest.approx((-1.0 - 1.5 - 3.0) / 3)
+    assert d["ssim"]["n"] == 0  # no record has it
 
 
 def test_unknown_reference_is_a_clear_error(tmp_path, load_benchmark):
