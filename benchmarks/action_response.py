@@ -86,6 +86,15 @@ def scaled(actions: torch.Tensor, trans: float = 1.0, rot: float = 1.0) -> torch
     return out
 
 
+def held_out(regime: str, split: str, n: int, device) -> dict[str, torch.Tensor]:
+    """Sequences ``0 .. n-1`` of the synthetic ``regime`` / ``split``, each field stacked: ``frames (n, T, 3,
+    H, W)``, ``actions (n, T-1, 6)``, ``t (n, T, 3)``, ``R (n, T, 3, 3)``."""
+    from rlwg.data.synthetic import sample_sequence
+
+    seqs = [sample_sequence(regime, split, i, device=device) for i in range(n)]
+    return {k: torch.stack([s[k] for s in seqs]).to(device) for k in ("frames", "actions", "t", "R")}
+
+
 def run(args) -> dict:
     from rlwg.data.synthetic import sample_sequence
     from rlwg.diffusion.rollout import rollout
@@ -94,11 +103,8 @@ def run(args) -> dict:
 
     device = torch.device(args.device)
     n = args.sequences
-    seqs = [sample_sequence(args.regime, args.split, i, device=device) for i in range(n)]
-    frames = torch.stack([s["frames"] for s in seqs]).to(device)  # (B, T, 3, H, W)
-    actions = torch.stack([s["actions"] for s in seqs]).to(device)  # (B, T-1, 6)
-    t_cmd = torch.stack([s["t"] for s in seqs]).to(device)  # (B, T, 3)
-    R_cmd = torch.stack([s["R"] for s in seqs]).to(device)  # (B, T, 3, 3)
+    data = held_out(args.regime, args.split, n, device)
+    frames, actions, t_cmd, R_cmd = data["frames"], data["actions"], data["t"], data["R"]
     evaluator = load_pretrained(device=device)
     model = load_world_model(args.model, device=device)
     ae = PixelAutoencoder()

@@ -39,7 +39,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)  # benchmarks/kernels.py would shadow the PyPI package `kernels`
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.action_response import report, scaled  # noqa: E402
+from benchmarks.action_response import held_out, report, scaled  # noqa: E402
 from benchmarks.grpo_throughput import hardware_name  # noqa: E402
 
 TIMES = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
@@ -74,15 +74,14 @@ def posterior_mean(x_t: torch.Tensor, context: torch.Tensor, t: float, s: float)
 
 
 def run(args) -> dict:
-    from rlwg.data.synthetic import sample_sequence
+    from rlwg.diffusion.rollout import CONTEXT_T, NUM_CONTEXT_FRAMES, predict
     from rlwg.diffusion.schedule import add_noise
     from rlwg.models import PixelAutoencoder, load_world_model
 
     device = torch.device(args.device)
-    seqs = [sample_sequence(args.regime, args.split, i, device=device) for i in range(args.sequences)]
-    frames = torch.stack([s["frames"] for s in seqs]).to(device)  # (B, T, 3, H, W)
-    actions = torch.stack([s["actions"] for s in seqs]).to(device)  # (B, T-1, 6)
-    x0 = PixelAutoencoder().encode(frames)  # (B, 3, T, H, W)
+    data = held_out(args.regime, args.split, args.sequences, device)
+    actions = data["actions"]  # (B, T-1, 6)
+    x0 = PixelAutoencoder().encode(data["frames"])  # (B, 3, T, H, W)
     context = x0[:, :, :1]
     models = {name: load_world_model(name, device=device) for name in args.models}
     gen = torch.Generator(device=device).manual_seed(args.seed)
@@ -94,14 +93,14 @@ def run(args) -> dict:
     for t in args.times:
         eps = torch.randn(x0.shape, device=device, generator=gen)
         sigma = torch.full(x0.shape[:1] + x0.shape[2:3], float(t), device=device)  # (B, T')
-        sigma[:, 0] = 0.0
+        sigma[:, :NUM_CONTEXT_FRAMES] = CONTEXT_T  # the context stays clean, as in SFT and sampling
         x_t = add_noise(x0, eps, sigma)
         rows[NO_DENOISING][str(t)] = scores(x_t, x0, eps)
         rows[POSTERIOR][str(t)] = scores(posterior_mean(x_t, context, t, args.residual_std), x0, eps)
         for name, model in models.items():
             for label, a in commands:
                 with torch.no_grad():
-                    v = model(x_t, sigma, context, a).float()
+                    v = predict(model, x_t, t, context, a).float()
                 rows[name + label][str(t)] = scores(x_t - t * v, x0, eps)
     return {
         "benchmark": "denoise_profile",

@@ -35,12 +35,11 @@ ncu_s=0
 if [ $(( $(left) - ncu_s - 120 )) -lt 60 ]; then  # the timings come first: too little left for both
   echo "[job] $(left) s left: too little for the timings and the profiles; profiles skipped (JOB_S >= 480 runs both)"
   ncu_s=0
-  NO_NCU=1
 fi
 timeout $(( $(left) - ncu_s - 10 )) python3 benchmarks/kernels.py --device cuda --budget-s $(( $(left) - ncu_s - 120 )) \
   ${OPS:+--ops $OPS} --json $OUT/kernels_cuda.json > $OUT/kernels.log 2>&1
 echo "[job] benchmark rc $? after $(( $(date +%s) - T0 )) s"
-if [ -z "${NO_NCU:-}" ] && [ $ncu_s -gt 0 ] && [ $(left) -gt 40 ]; then
+if [ $ncu_s -gt 0 ] && [ $(left) -gt 40 ]; then
   timeout $(( $(left) - 5 )) python3 benchmarks/kernels.py --device cuda --ncu-only --json $OUT/kernels_ncu.json \
     > $OUT/ncu.log 2>&1
   echo "[job] ncu rc $? after $(( $(date +%s) - T0 )) s"

@@ -2,8 +2,8 @@
 
 Several processes can share one cache. Each claims the lowest index no process has claimed yet (an
 exclusively created file under the cache's ``claims/``), so fast and slow renderers (GPU and CPU) fill one
-contiguous prefix at their combined rate; ``--no-claims`` gives process ``j`` of ``P`` the fixed indices
-``j, j + P, ...`` instead, where the slowest process sets the prefix. ``--until`` is an absolute deadline
+contiguous prefix at their combined rate (``--worker`` / ``--workers`` only name the process in its log
+line). ``--until`` is an absolute deadline
 (seconds since the epoch): processes started at different times stop together, their start-up included.
 ``--count`` prints the length of the contiguous prefix (what ``num_train`` may be set to without any clip
 being rendered later, on the CPU, during training).
@@ -44,7 +44,6 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--budget-s", type=float, default=60.0, help="seconds from this process's first clip")
     p.add_argument("--until", type=float, default=None, help="absolute deadline, seconds since the epoch")
-    p.add_argument("--no-claims", action="store_true", help="fixed indices j, j + P, ... per process")
     p.add_argument("--device", default="cuda")
     p.add_argument("--count", action="store_true", help="print the contiguous cached prefix and exit")
     p.add_argument(
@@ -64,10 +63,7 @@ def main() -> None:
         return
     t0, n = time.time(), 0
     end = t0 + a.budget_s if a.until is None else min(t0 + a.budget_s, a.until)
-    indices = (
-        range(a.worker, a.max_clips, a.workers) if a.no_claims else claimed(ds.cache / "claims", a.max_clips)
-    )
-    indices = iter(indices)
+    indices = claimed(ds.cache / "claims", a.max_clips)
     while time.time() <= end:  # the deadline before each claim: a claimed index is always rendered
         index = next(indices, None)
         if index is None:

@@ -117,10 +117,10 @@ def _arrow(spec: MetricSpec) -> str:
 def _cell(stat: Stat | None, spec: MetricSpec, with_std: bool, value: str = "mean") -> str:
     if stat is None:
         return "–"
-    mean = _fmt(getattr(stat, value) * spec.scale, spec.digits)
+    shown = _fmt(getattr(stat, value) * spec.scale, spec.digits)
     if not with_std:
-        return mean
-    return f"{mean} ± {_fmt(stat.std * spec.scale, spec.digits)}"
+        return shown
+    return f"{shown} ± {_fmt(stat.std * spec.scale, spec.digits)}"
 
 
 def _json_cell(stat: Stat | None, spec: MetricSpec) -> dict[str, Any] | None:
