@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.action_response import held_out, report, scaled  # noqa: E402
 from benchmarks.grpo_throughput import hardware_name  # noqa: E402
 
-TIMES = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9)
+TIMES = (0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 0.97, 0.999)  # 0.97, 0.999: where the sampler starts
 NO_DENOISING, POSTERIOR = "no denoising", "posterior mean"
 NO_TRANSLATION, NO_ROTATION = ", translation zeroed", ", rotation zeroed"
 

@@ -20,6 +20,7 @@ from torch import nn
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
 from rlwg.diffusion import CPU_NUM_STEPS, DEFAULT_SHIFT, add_noise, rollout, velocity_target
+from rlwg.diffusion.schedule import shift_time
 from rlwg.diffusion.rollout import CONTEXT_T, NUM_CONTEXT_FRAMES
 from rlwg.models import (
     ACTIONDIT_PRESETS,
@@ -61,13 +62,18 @@ class FlowMatchingLoss(Options):
     """Per-sample rectified-flow velocity MSE over the generated latent frames, ``(B,)``; SFT's ``loss``.
 
     ``t = sigmoid(P_mean + P_std n)`` is logit-normal, which is EDM's log-normal ``sigma = t / (1 - t)``
-    with the same ``P_mean``, ``P_std``.
+    with the same ``P_mean``, ``P_std``. With ``shift`` s != 1 that draw is carried through SD3's timestep
+    shift ``t' = s t / (1 + (s - 1) t)`` (``rlwg.diffusion.shift_time``, the sampler's own schedule), so
+    the training density puts as much mass at high noise as the sampler puts steps: at s = 3 (the
+    sampler's default) 9 % of training samples fall above t = 0.92, where its first two steps decide the
+    motion, against 0.8 % at s = 1.
 
     Args:
         weighting: ``"edm"`` multiplies by ``edm_velocity_weight``, ``"uniform"`` by 1.
         loss_scale: the paper's EDM loss scale (10).
         sigma_data: EDM's data std in the weight.
         p_mean, p_std: the logit-normal's location and scale.
+        shift: timestep shift applied to the logit-normal draw (1: none).
         action_dropout: probability that a training sample's actions are dropped (``action_mask``), so
             that classifier-free guidance works at sampling time.
     """
@@ -77,6 +83,7 @@ class FlowMatchingLoss(Options):
     sigma_data: float = 1.0
     p_mean: float = 0.0
     p_std: float = 1.0
+    shift: float = 1.0
     action_dropout: float = 0.1
 
     def problems(self) -> dict[str, str | None]:
@@ -88,6 +95,7 @@ class FlowMatchingLoss(Options):
             "sigma_data": n(self.sigma_data, low=0, low_open=True),
             "p_mean": n(self.p_mean),
             "p_std": n(self.p_std, low=0, low_open=True),
+            "shift": n(self.shift, low=0, low_open=True),
             "action_dropout": n(self.action_dropout, low=0, high=1, high_open=True),
         }
 
@@ -95,6 +103,8 @@ class FlowMatchingLoss(Options):
         B, _, Tl = x_0.shape[:3]
         n = torch.randn(B, device=x_0.device, generator=generator)  # (B,)
         t = torch.sigmoid(self.p_mean + self.p_std * n)  # (B,)
+        if self.shift != 1.0:
+            t = shift_time(t, self.shift)
         eps = torch.randn(x_0.shape, device=x_0.device, generator=generator, dtype=x_0.dtype)
         sigma = t[:, None].repeat(1, Tl)  # (B, T')
         sigma[:, :NUM_CONTEXT_FRAMES] = CONTEXT_T

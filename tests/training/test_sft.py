@@ -56,6 +56,28 @@ def test_loss_value_matches_a_naive_reference():
     torch.testing.assert_close(loss, 10.0 * (t**2 + (1 - t) ** 2) * mse)
 
 
+@pytest.mark.parametrize("shift", [1.0, 3.0])
+def test_training_times_follow_the_shifted_logit_normal(shift):
+    """The flow times the loss draws, against the closed-form quantiles of the shifted logit-normal."""
+    seen = []
+
+    def record(x_t, sigma, ctx, a, action_mask=None):
+        seen.append(sigma[:, 1].clone())
+        return torch.zeros_like(x_t)
+
+    x_0 = torch.zeros(4096, 1, 2, 1, 1)
+    FlowMatchingLoss(p_mean=0.3, p_std=1.2, shift=shift)(
+        record, x_0, torch.zeros(4096, 1, 6), generator=torch.Generator().manual_seed(0)
+    )
+    t = seen[0].double().sort().values
+    q = torch.tensor([0.05, 0.25, 0.5, 0.75, 0.95, 0.99], dtype=torch.float64)
+    base = torch.sigmoid(0.3 + 1.2 * math.sqrt(2) * torch.erfinv(2 * q - 1))
+    expected = shift * base / (1 + (shift - 1) * base)
+    torch.testing.assert_close(t[(q * 4096).long()], expected, atol=0.02, rtol=0)
+    with pytest.raises(ValueError, match="shift"):
+        FlowMatchingLoss(shift=0.0)
+
+
 def test_loss_decreases_on_a_tiny_overfit_set():
     torch.manual_seed(0)
     module = SFTModule(
