@@ -20,8 +20,8 @@ from torch import nn
 from torchmetrics.functional.image import peak_signal_noise_ratio
 
 from rlwg.diffusion import CPU_NUM_STEPS, DEFAULT_SHIFT, add_noise, rollout, velocity_target
-from rlwg.diffusion.schedule import shift_time
 from rlwg.diffusion.rollout import CONTEXT_T, NUM_CONTEXT_FRAMES
+from rlwg.diffusion.schedule import shift_time
 from rlwg.models import (
     ACTIONDIT_PRESETS,
     GROWABLE_OPTIONS,
