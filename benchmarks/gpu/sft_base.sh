@@ -7,6 +7,7 @@
 #   3. python -m rlwg.evaluate on the exports, the shipped sft_default, copy-x0 and the oracle: seen and
 #      counterfactual, EVAL_SEQ held-out sequences x 4 rollouts, 10 steps at EVAL_ETA (0: the ODE), the same
 #      seed for all; then benchmarks/action_response.py of each model (does it follow the commanded motion).
+# EXTRA_EVAL="name=path ..." adds earlier exports to the evaluation (paired with the new ones: same seed).
 # SPEED_SCALE="lo hi" renders the training clips with RenderOptions.speed_scale (translation varied apart
 # from rotation).
 # Run from the repo root on the device machine with $OUT set and .whl carried:
@@ -119,7 +120,7 @@ wait "${S[@]}"
 # 3. the evaluation, bounded by what is left of the slot
 left=$(( SLOT_S - $(elapsed) - 10 ))
 echo "[sft_base] evaluation with $left s left"
-timeout $(( left - 60 )) python3 -m rlwg.evaluate --checkpoints sft_default=sft_default "${CKPTS[@]}" copy-x0 oracle \
+timeout $(( left - 60 )) python3 -m rlwg.evaluate --checkpoints sft_default=sft_default ${EXTRA_EVAL:-} "${CKPTS[@]}" copy-x0 oracle \
   --regimes seen counterfactual --num-sequences $EVAL_SEQ --rollouts 4 --steps 10 --eta $EVAL_ETA --batch-size 16 \
   --seed 0 --device $EVAL_DEVICE --out $OUT/eval --no-figures --no-progress > $OUT/logs/eval.log 2>&1
 echo "[sft_base] evaluation rc $? after $(elapsed) s"
