@@ -54,6 +54,10 @@ model:
     loss:
       sigma_data: 0.5
       action_dropout: 0.1
+      # SD3's timestep shift on the training draw (FlowMatchingLoss): more training at high noise, where
+      # the sampler's first steps decide the motion. The shipped sft_default learned to follow the
+      # commanded translation only with it (benchmarks/results/sft.md, session 11: shift 3, then 5).
+      shift: 5.0
     schedule:
       # lr after the warm-up: constant (the paper). "cosine" falls to min_lr_ratio * lr over `seconds`
       # of wall clock (for runs bounded by --trainer.max_time), or `steps`, or the trainer's max_steps;
@@ -71,6 +75,9 @@ data:
   class_path: rlwg.data.synthetic.SyntheticDataModule
   init_args:
     regime: seen
+    # each clip's speed scaled by a factor drawn per clip (turns unchanged), so translation varies apart
+    # from rotation (the shipped sft_default's last 26638 clips)
+    speed_scale: [0.25, 2.0]
     num_train: 2000
     num_val: 16
     batch_size: 8

@@ -51,6 +51,7 @@ model:
     loss:
       sigma_data: 0.5
       action_dropout: 0.1
+      shift: 5.0  # timestep shift of the training draw, as configs/sft.yaml (benchmarks/results/sft.md, session 11)
     schedule:
       # lr after the warm-up: constant (the paper). "cosine" falls to min_lr_ratio * lr over `seconds`
       # of wall clock (for runs bounded by --trainer.max_time), or `steps`, or the trainer's max_steps;

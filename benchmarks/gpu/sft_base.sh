@@ -15,7 +15,7 @@
 # Variants (name:init:lr:rays[:parametrisation[:shift]]): init is a shipped name or an export carried in the
 # tree; rays=1 grows the weights with camera_rays (rlwg.models.ActionDiT); a parametrisation (e.g. context_x)
 # retargets the weights' output layer (rlwg.models.load_pretrained), an empty one keeps the weights' own;
-# shift is the training loss's timestep shift (FlowMatchingLoss.shift, default 1). CPU smoke run (about 3 minutes on 2 cores):
+# shift is the training loss's timestep shift (FlowMatchingLoss.shift; empty: configs/sft.yaml's). CPU smoke run (about 3 minutes on 2 cores):
 #   OUT=$(mktemp -d) PATH=$PWD/.venv/bin:$PATH ACCEL=cpu PREC=32-true RDEV=cpu THROUGHPUT=0 SFT_S=40 SFT_WORKERS=1 \
 #     RENDER_S=15 CPU_RENDERERS=2 GPU_RENDERERS=0 BATCH=4 EVAL_SEQ=2 EVAL_DEVICE=cpu VARIANTS="R:sft_default:1.5e-4:1" \
 #     bash benchmarks/gpu/sft_base.sh
@@ -44,7 +44,7 @@ EVAL_DEVICE=${EVAL_DEVICE:-cuda}
 EVAL_ETA=${EVAL_ETA:-0}            # 0: the ODE, clean frames (at eta 1 every step's noise leaves grain the evaluator misreads)
 VARIANTS=${VARIANTS:-"B:sft_default:3e-4:0 R:sft_default:3e-4:1"}
 CACHE=${CACHE:-/tmp/cache}
-SPEED_SCALE=${SPEED_SCALE:-"1.0 1.0"}  # RenderOptions.speed_scale of every training clip (lo hi)
+SPEED_SCALE=${SPEED_SCALE:-"0.25 2.0"}  # RenderOptions.speed_scale of every training clip (lo hi), configs/sft.yaml's
 read -r SS_LO SS_HI <<< "$SPEED_SCALE"
 mkdir -p $OUT/logs
 elapsed() { echo $(( $(date +%s) - T0 )); }
@@ -87,10 +87,11 @@ SFT_TIME=$(printf "00:00:%02d:%02d" $(( SFT_S / 60 )) $(( SFT_S % 60 )))
 SCHED_S=$(( SFT_S - 10 ))
 echo "[sft_base] SFT for $SFT_TIME" | tee -a $OUT/logs/render.log
 sft() {  # name init lr rays [parametrisation [shift]]
-  local name=$1 init=$2 lr=$3 rays=$4 par=${5:-} tshift=${6:-1.0} grow=()
+  local name=$1 init=$2 lr=$3 rays=$4 par=${5:-} tshift=${6:-} grow=() extra=()
   [ "$rays" = 1 ] && grow+=('"camera_rays": true')
   [ -n "$par" ] && grow+=("\"parametrisation\": \"$par\"")
   grow=$( [ ${#grow[@]} -gt 0 ] && (IFS=,; echo "{${grow[*]}}") || echo null )
+  [ -n "$tshift" ] && extra+=(--model.init_args.loss.shift "$tshift")
   mkdir -p $OUT/sft_$name
   python3 -m rlwg.fit --config configs/sft.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
     --trainer.max_time $SFT_TIME --trainer.max_steps 1000000 --trainer.enable_checkpointing false \
@@ -100,7 +101,7 @@ sft() {  # name init lr rays [parametrisation [shift]]
     --data.init_args.num_workers $SFT_WORKERS --data.init_args.cache_dir $CACHE \
     --data.init_args.speed_scale "[$SS_LO, $SS_HI]" \
     --model.init_args.world_model $init --model.init_args.world_model_kwargs "$grow" --model.init_args.loss.sigma_data 0.5 \
-    --model.init_args.loss.shift $tshift \
+    "${extra[@]}" \
     --model.init_args.optimizer.lr $lr --model.init_args.schedule.warmup_steps 100 --model.init_args.validation.num_rollouts 8 \
     --model.init_args.schedule.kind cosine --model.init_args.schedule.seconds $SCHED_S \
     --model.init_args.export_path $OUT/sft_$name/sft_$name > $OUT/logs/sft_$name.log 2>&1
@@ -111,7 +112,7 @@ S=()
 CKPTS=()
 for v in $VARIANTS; do
   IFS=: read -r name init lr rays par tshift <<< "$v"
-  sft $name $init $lr $rays "$par" "${tshift:-1.0}" &
+  sft $name $init $lr $rays "$par" "$tshift" &
   S+=($!)
   CKPTS+=("$name=$OUT/sft_$name/sft_$name.safetensors")
 done

@@ -40,6 +40,7 @@ BAD = {
         "sigma_data": (-1.0, "must be a finite number > 0, got -1.0"),
         "p_mean": (NAN, "must be a finite number, got nan"),
         "p_std": (0.0, "must be a finite number > 0, got 0.0"),
+        "shift": (-2.0, "must be a finite number > 0, got -2.0"),
         "action_dropout": (1.0, "must be a finite number >= 0 and < 1, got 1.0"),
     },
     ValidationOptions: {
