@@ -7,8 +7,10 @@
 #   STAGE=train bash benchmarks/gpu/grounding.sh   # GRPO: every run of RUNS continues to ITERS iterations
 #   STAGE=eval  bash benchmarks/gpu/grounding.sh   # python -m rlwg.evaluate of SFT and every run's policy
 #
-# RUNS: name=rewards:seed:advantage_source, rewards one of tr | trd | trdv (Table 1's sets),
-# advantage_source group (GRPO) or random (the null control: z-scored noise for advantages, same budget).
+# RUNS: name=rewards:seed:advantage_source[:lr], rewards one of tr | trd | trdv (Table 1's sets),
+# advantage_source group (GRPO) or random (the null control: z-scored noise for advantages, same budget),
+# lr the run's learning rate (empty: configs/grounding.yaml's), e.g. a null at two rates before the long runs:
+#   RUNS="n5=tr:0:random:5e-5 n1=tr:0:random:1e-5 g1=tr:0:group:1e-5"
 # Each run is configs/grounding.yaml (16 contexts x G 8 = 128 rollouts per iteration, 10 SDE steps, 6
 # trained, the fast path) with its rewards and seed; a run whose state holds k iterations continues from
 # its fp16 policy with the KL still to sft_default and the seeds, noise and data order of the
@@ -80,18 +82,19 @@ P=()
 NAMES=()
 for spec in $RUNS; do
   name=${spec%%=*}; rest=${spec#*=}
-  IFS=: read -r set seed source <<< "$rest"
+  IFS=: read -r set seed source lr <<< "$rest"
   rewards=$(rewards_of "$set") || exit 2
   start=$(done_iterations $STATE/${name}_fp16.json) || exit 1
   if [ "$start" -ge "$ITERS" ]; then
     echo "[grounding] $name: already $start >= ITERS=$ITERS iterations" | tee -a $OUT/logs/times.txt; continue
   fi
   ARGS=(--trainer.max_steps $(( ITERS - start )))
+  [ -n "$lr" ] && ARGS+=(--model.init_args.update.lr $lr)
   if [ "$start" -gt 0 ]; then
     ARGS+=(--model.init_args.world_model $STATE/${name}_fp16.safetensors --model.init_args.reference_model sft_default
       --model.init_args.start_iteration $start)
   fi
-  echo "[grounding] $name ($set, seed $seed, $source): iteration $start -> $ITERS" | tee -a $OUT/logs/times.txt
+  echo "[grounding] $name ($set, seed $seed, $source${lr:+, lr $lr}): iteration $start -> $ITERS" | tee -a $OUT/logs/times.txt
   # the logger's name is <run>_log: rlwg.fit reads a bare null (the null control's name) as None
   python3 -m rlwg.fit --config configs/grounding.yaml --trainer.accelerator $ACCEL --trainer.precision $PREC \
     --trainer.max_time $GRPO_TIME --seed_everything $seed --model.init_args.sampler.seed $seed \
