@@ -66,7 +66,7 @@ class FlowMatchingLoss(Options):
     shift ``t' = s t / (1 + (s - 1) t)`` (``rlwg.diffusion.shift_time``, the sampler's own schedule), so
     the training density puts as much mass at high noise as the sampler puts steps: at s = 3 (the
     sampler's default) 9 % of training samples fall above t = 0.92, where its first two steps decide the
-    motion, against 0.8 % at s = 1.
+    motion, against 0.7 % at s = 1.
 
     Args:
         weighting: ``"edm"`` multiplies by ``edm_velocity_weight``, ``"uniform"`` by 1.
