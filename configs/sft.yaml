@@ -45,12 +45,14 @@ model:
   class_path: rlwg.training.SFTModule
   init_args:
     world_model: ActionDiT_CPU
-    # EDM preconditioning around the context frame (rlwg.models.ActionDiT docstring): the model
-    # starts from "x0 plus a residual of std 0.5", the measured RMS frame change of `seen` clips
-    # in [-1, 1] units; sigma_data = residual_std makes the loss unit-weighted in the raw output.
+    # x-prediction around the context frame (rlwg.models.ActionDiT docstring): the network outputs the
+    # clean residual "x0 - context" in units of residual_std 0.5, the measured RMS frame change of `seen`
+    # clips in [-1, 1] units; per-token camera rays carry the commanded motion to every patch. The
+    # shipped sft_default has both (benchmarks/results/sft.md, sessions 8 and 12).
     world_model_kwargs:
-      parametrisation: context_edm
+      parametrisation: context_x
       residual_std: 0.5
+      camera_rays: true
     loss:
       sigma_data: 0.5
       action_dropout: 0.1

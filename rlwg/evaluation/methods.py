@@ -97,18 +97,22 @@ class ModelMethod:
     def __call__(
         self, batch: Mapping[str, Any], rollouts: int, seeds: Sequence[int], *, eta: float | None = None
     ) -> torch.Tensor:
-        """``rollouts`` per sequence at the method's ``eta``, or at ``eta`` when given (0: the ODE)."""
+        """``rollouts`` per sequence at the method's ``eta``, or at ``eta`` when given (0: the ODE, whose
+        rollouts of a sequence are identical, so it is sampled once per sequence and repeated)."""
         from rlwg.diffusion.rollout import rollout
 
         eta = self.eta if eta is None else eta
         frames, actions = batch["frames"], batch["actions"]  # (B, T, 3, H, W), (B, T-1, 6)
+        # The ODE (eta 0) has no per-step noise, and a sequence's rollouts share its initial noise (the
+        # sampler's same_noise, the paper's group noise): its K rollouts are one video, sampled once.
+        sampled = 1 if eta == 0 else rollouts
         # one batched sampler call; each sequence draws the noise of its own seed, as it would alone
         traj = rollout(
             self.model,
             self.autoencoder,
             frames[:, 0].to(self.device),  # (B, 3, H, W)
             actions.to(self.device),  # (B, T-1, 6)
-            rollouts,
+            sampled,
             num_steps=self.num_steps,
             shift=self.shift,
             eta=eta,
@@ -116,7 +120,7 @@ class ModelMethod:
             cfg_scale=self.cfg_scale,
             seed=[int(seed) for seed in seeds],
         )
-        return traj.video.float().cpu()  # (B*K, T, 3, H, W)
+        return traj.video.float().cpu().repeat_interleave(rollouts // sampled, dim=0)  # (B*K, T, 3, H, W)
 
 
 def build_method(

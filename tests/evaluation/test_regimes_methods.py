@@ -234,3 +234,38 @@ def test_reward_curves_show_the_rewards_kl_and_unreadable_share_not_timings_or_s
         "reward/sum/mean", "reward/rot/mean", "reward/trans/mean", "val/reward", "kl_ref", "invalid_ratio"
     ]  # fmt: skip
     assert figures.curve_columns(["kl_ref", "sec/rewards"]) == []
+
+
+def test_ode_rollouts_are_sampled_once_and_equal_the_sampler_s_group(sources, monkeypatch):
+    import importlib
+
+    # the module itself: the package exports a function of the same name
+    sampler = importlib.import_module("rlwg.diffusion.rollout")
+    from rlwg.diffusion.rollout import rollout
+    from rlwg.evaluation.methods import ModelMethod
+    from rlwg.models import PixelAutoencoder
+
+    torch.manual_seed(0)
+    model = ActionDiT_CPU(dim=48, depth=1, heads=2, adaln_rank=8)
+    batch = collate([sources[0][0], sources[0][1]])
+    seeds = [11, 12]
+    groups = []
+
+    def counted(*args, **kwargs):
+        groups.append(args[4])
+        return rollout(*args, **kwargs)
+
+    monkeypatch.setattr(sampler, "rollout", counted)
+    ode = ModelMethod("m", model, num_steps=3, eta=0.0)(batch, 3, seeds)
+    assert groups == [1]  # one video per sequence, repeated
+    assert ode.shape == (6, FRAMES, 3, H, W)
+    # the sampler asked for the whole group (what the method did before it sampled once)
+    group = rollout(
+        model, PixelAutoencoder(), batch["frames"][:, 0], batch["actions"], 3, num_steps=3, eta=0.0,
+        seed=seeds,
+    ).video.float()  # fmt: skip
+    torch.testing.assert_close(ode, group, atol=1e-5, rtol=0)
+    assert not torch.equal(ode[0], ode[3])  # two sequences, two videos
+    sde = ModelMethod("m", model, num_steps=3, eta=1.0)(batch, 3, seeds)
+    assert groups == [1, 3]
+    assert sde.shape == ode.shape and not torch.allclose(sde[0], sde[1])  # the SDE's rollouts differ
