@@ -160,3 +160,20 @@ def test_analyse_a_per_batch_run_with_named_levers(snr, tmp_path):
     same = rows["eq9 (today), action pathway + adaLN"]
     assert combo["pairwise"]["estimate"] == pytest.approx(same["pairwise"]["estimate"])
     assert combo["batches"] == 6 and combo["rollouts_per_batch"] == 16
+
+
+def test_library_patterns_select_the_benchmark_s_lever_groups(snr):
+    """``update.trained_parameters``'s named patterns train exactly the groups the signal was measured on."""
+    import re
+
+    from rlwg.models import ActionDiT_CPU
+    from rlwg.training.grpo_options import ACTION_ADALN, ACTION_PATHWAY
+
+    model = ActionDiT_CPU(dim=48, depth=2, heads=2, adaln_rank=8, camera_rays=True)
+    names = [name for name, _ in model.named_parameters()]
+    levers = ((ACTION_PATHWAY, "action embedder only"), (ACTION_ADALN, "action pathway + adaLN"))
+    for pattern, lever in levers:
+        groups = set(snr.PARAMETER_LEVERS[lever])
+        chosen = {n for n in names if re.match(pattern, n)}
+        assert chosen == {n for n in names if snr.parameter_group(n) in groups}, lever
+        assert chosen and any(n.startswith("ray_embed") for n in chosen)

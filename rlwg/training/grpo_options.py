@@ -163,7 +163,8 @@ class UpdateOptions(AdamWOptions):
             recomputed log-probs of the first update equal the stored ones bit for bit).
         trained_parameters: a regular expression; only the world model's parameters whose names it
             matches from the start (``re.match``) are trained, the rest stay frozen (``None``: all of
-            them). :data:`ACTION_ADALN` is ``ActionDiT``'s action pathway and adaLN modulation.
+            them). :data:`ACTION_ADALN` is ``ActionDiT``'s action pathway and adaLN modulation,
+            :data:`ACTION_PATHWAY` the action pathway alone.
     """
 
     timestep_fraction: float = 0.6
@@ -196,6 +197,11 @@ ACTION_ADALN = r"(action_embedder|ray_embed|blocks\.\d+\.adaLN_modulation)\."
 """``update.trained_parameters`` for ``ActionDiT``: the action embedder, the camera-ray projection and each
 block's adaLN modulation (about a fifth of its parameters), the pathway that carries the command into the
 network (``benchmarks/results/grpo_snr.md``: twice the per-rollout signal of training every parameter)."""
+
+ACTION_PATHWAY = r"(action_embedder|ray_embed)\."
+"""``update.trained_parameters`` for ``ActionDiT``: the action embedder and the camera-ray projection only,
+where the commanded motion enters (446,016 of the shipped model's 4,994,496 parameters;
+``benchmarks/results/grpo_snr.md`` measures its per-rollout signal against training every parameter)."""
 
 
 def _pattern_problem(pattern: str | None) -> str | None:
