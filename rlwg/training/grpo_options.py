@@ -196,7 +196,8 @@ class UpdateOptions(AdamWOptions):
 ACTION_ADALN = r"(action_embedder|ray_embed|blocks\.\d+\.adaLN_modulation)\."
 """``update.trained_parameters`` for ``ActionDiT``: the action embedder, the camera-ray projection and each
 block's adaLN modulation (about a fifth of its parameters), the pathway that carries the command into the
-network (``benchmarks/results/grpo_snr.md``: twice the per-rollout signal of training every parameter)."""
+network (``benchmarks/results/grpo_snr.md`` measures its per-rollout signal against training every
+parameter)."""
 
 ACTION_PATHWAY = r"(action_embedder|ray_embed)\."
 """``update.trained_parameters`` for ``ActionDiT``: the action embedder and the camera-ray projection only,
