@@ -53,6 +53,15 @@ VARIANTS = {
     "fp32_cref": InferenceOptions(precision="fp32", compile_refine=True),
     "fp32_par": InferenceOptions(precision="fp32", parallel_pairs=True),
     "fp32_cref_par": InferenceOptions(precision="fp32", compile_refine=True, parallel_pairs=True),
+    "fp32_graph": InferenceOptions(precision="fp32", cuda_graph=True),
+    "fp32_cref_graph": InferenceOptions(precision="fp32", compile_refine=True, cuda_graph=True),
+    "fp32_par_graph": InferenceOptions(precision="fp32", parallel_pairs=True, cuda_graph=True),
+    "fp32_cref_par_graph": InferenceOptions(
+        precision="fp32", compile_refine=True, parallel_pairs=True, cuda_graph=True
+    ),
+    "fp32_cl_cnet_cref_graph": InferenceOptions(
+        precision="fp32", channels_last=True, compile_net=True, compile_refine=True, cuda_graph=True
+    ),
 }
 PHASES = ("tiny_geometry.net", "tiny_geometry.refine", "tiny_geometry.consistency")
 

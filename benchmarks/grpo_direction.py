@@ -73,6 +73,17 @@ def _trained(module, lever: str) -> list[tuple[str, torch.nn.Parameter]]:
     return named
 
 
+def batch_contexts(pool: dict, b: int, per_batch: int = 4) -> dict:
+    """Batch ``b``'s contexts: the next ``per_batch`` of ``pool`` in turn (a pool of 4 gives the config's
+    same 4 every batch)."""
+    n = pool["frames"].shape[0]
+    first = (per_batch * b) % n
+    return {
+        k: v[first : first + per_batch] if torch.is_tensor(v) or isinstance(v, list) else v
+        for k, v in pool.items()
+    }
+
+
 def cmd_estimate(args) -> None:
     """Accumulate the GRPO and null directions over ``--batches`` batches (resumable: ``state.pt``)."""
     from grpo_signal import contexts
@@ -93,6 +104,7 @@ def cmd_estimate(args) -> None:
         "advantage": args.advantage,
         "params": args.params,
         "nulls": args.nulls,
+        "train_contexts": args.train_contexts,
     }
     state_path = out / "state.pt"
     state = torch.load(state_path, weights_only=False) if state_path.exists() else None
@@ -128,10 +140,13 @@ def cmd_estimate(args) -> None:
             "threads": args.threads,
             "meta": meta,
         }
-    train = contexts()
+    if args.train_contexts < 4 or args.train_contexts % 4:
+        raise SystemExit(f"--train-contexts must be a multiple of 4 (4 per batch), got {args.train_contexts}")
+    pool = contexts(num=args.train_contexts)
     while state["batches"] < args.batches:
         b = state["batches"]
         t0 = time.perf_counter()
+        train = batch_contexts(pool, b)
         traj = module.sample(train, G, module.context_seeds(train, NOISE_STREAM, b))
         scores = module.rewards(traj, train, module.evaluate(traj.video))
         finite = torch.isfinite(traj.video).flatten(1).all(1)
@@ -323,6 +338,12 @@ def main(argv: list[str] | None = None) -> dict | None:
     est.add_argument("--params", default="all parameters", help="a parameter lever of grpo_snr.py")
     est.add_argument("--nulls", type=int, default=2, help="random-advantage directions on the same rollouts")
     est.add_argument("--world-model", default="sft_default")
+    est.add_argument(
+        "--train-contexts",
+        type=int,
+        default=4,
+        help="training contexts (seen/train) the batches cycle through, 4 a batch; 4: the config's",
+    )
     est.add_argument("--threads", type=int, default=2)
     chk = sub.add_parser("check", help="step along each direction; paired held-out T before and after")
     chk.add_argument("runs", nargs="+")

@@ -58,10 +58,11 @@ def build(world_model: str, **groups: dict) -> GRPOModule:
     return module
 
 
-def contexts(regime: str = "seen", split: str = "train", cache_dir: str | None = None) -> dict:
-    """The config's 4 contexts of ``regime``/``split`` as one batch (frames ``(4, 13, 3, 64, 64)``)."""
+def contexts(regime: str = "seen", split: str = "train", cache_dir: str | None = None, num: int = 4) -> dict:
+    """The first ``num`` contexts of ``regime``/``split`` as one batch (frames ``(num, 13, 3, 64, 64)``);
+    the default 4 are the config's training contexts."""
     dm = SyntheticDataModule(
-        regime="seen", num_train=4, num_val=4, num_eval=4, batch_size=4, cache_dir=cache_dir
+        regime="seen", num_train=num, num_val=num, num_eval=num, batch_size=4, cache_dir=cache_dir
     )
     dataset = dm.dataset(regime, split)
     return default_collate([dataset[i] for i in range(len(dataset))])

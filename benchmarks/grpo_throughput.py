@@ -21,6 +21,8 @@ Paths (``--paths``, run one after the other in one process, so on one machine an
 - ``fast_eval``: ``fast`` with the 3D evaluator's inference options ``FAST_EVAL_OPTIONS`` (channels-last,
   compiled network and Gauss-Newton stage: ``configs/grounding.yaml``'s ``evaluator_inference``, which
   ``today`` and ``fast`` set to null; ``benchmarks/evaluator_speed.py`` times each option alone).
+- ``fast_graph``: ``fast_eval`` with the geometry after the evaluator's network replayed from a CUDA graph
+  (``InferenceOptions.cuda_graph``).
 
 Printed: a table per path (rollouts/s, seconds per phase, peak memory, FLOPs, MFU per phase against
 the FLOP floor from counted FLOPs and the matmul rate measured in the same run) and the ratio fast/today;
@@ -97,7 +99,8 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
     else:
         args += ["--trainer.accelerator=gpu", "--trainer.devices=1", "--trainer.precision=bf16-mixed"]
     # the evaluator's inference options: none on today's and the fast path, FAST_EVAL_OPTIONS on fast_eval
-    inference = json.dumps(FAST_EVAL_OPTIONS) if path == "fast_eval" else "null"
+    inference = {"fast_eval": FAST_EVAL_OPTIONS, "fast_graph": FAST_GRAPH_OPTIONS}.get(path)
+    inference = json.dumps(inference) if inference else "null"
     args += [f"--model.init_args.evaluator_inference={inference}"]
     if path == "today":
         group = 8 if size.startswith("grounding") else 4
@@ -105,12 +108,12 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
             "--model.init_args.sampler.batch_size=1",
             f"--model.init_args.update.micro_batch_size={group}",
         ]
-    elif path in ("fast", "fast_eval"):
+    elif path in ("fast", "fast_eval", "fast_graph"):
         args += ["--data.init_args.context_only=true"]
         if device != "cpu":
             args += ["--model.init_args.compile_blocks=true"]
     else:
-        raise ValueError(f"unknown path {path!r}; choose today, fast or fast_eval")
+        raise ValueError(f"unknown path {path!r}; choose today, fast, fast_eval or fast_graph")
     return args
 
 
@@ -118,6 +121,8 @@ def cli_args(size: str, path: str, device: str, max_steps: int, workers: int) ->
 # rlwg.evaluators.tiny_geometry.InferenceOptions), as configs/grounding.yaml sets them: channels-last
 # convolutions, compiled network and Gauss-Newton stage, the trunk at the trainer's precision
 FAST_EVAL_OPTIONS = {"channels_last": True, "compile_net": True, "compile_refine": True}
+# and the geometry after the network captured as one CUDA graph per shape (InferenceOptions.cuda_graph)
+FAST_GRAPH_OPTIONS = {**FAST_EVAL_OPTIONS, "cuda_graph": True}
 
 
 class IterationTimer(Callback):
@@ -291,9 +296,9 @@ def table(results: list[dict], rate: dict, hardware: str) -> str:
         lines.append(
             f"fast / today rollouts/s: {by['fast']['rollouts_per_s'] / by['today']['rollouts_per_s']:.2f}x"
         )
-    if "fast" in by and "fast_eval" in by:
-        ratio = by["fast_eval"]["rollouts_per_s"] / by["fast"]["rollouts_per_s"]
-        lines.append(f"fast_eval / fast rollouts/s: {ratio:.2f}x")
+    for a, b in (("fast_eval", "fast"), ("fast_graph", "fast_eval")):
+        if a in by and b in by:
+            lines.append(f"{a} / {b} rollouts/s: {by[a]['rollouts_per_s'] / by[b]['rollouts_per_s']:.2f}x")
     return "\n".join(lines)
 
 
@@ -331,7 +336,9 @@ def side_by_side(args, copies: int) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", choices=tuple(SIZES), default="demo")
-    p.add_argument("--paths", default="today,fast", help="comma-separated: today, fast, fast_eval")
+    p.add_argument(
+        "--paths", default="today,fast", help="comma-separated: today, fast, fast_eval, fast_graph"
+    )
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--iters", type=int, default=3, help="timed iterations per path")
     p.add_argument("--warmup", type=int, default=1, help="untimed first iterations per path (compilation)")
@@ -367,8 +374,9 @@ def main(argv: list[str] | None = None) -> dict:
     by = out["rollouts_per_s"]
     if "today" in by and "fast" in by:
         out["speedup_fast_over_today"] = by["fast"] / by["today"]
-    if "today" in by and "fast_eval" in by:
-        out["speedup_fast_eval_over_today"] = by["fast_eval"] / by["today"]
+    for name in ("fast_eval", "fast_graph"):
+        if "today" in by and name in by:
+            out[f"speedup_{name}_over_today"] = by[name] / by["today"]
     if args.side_by_side:
         out["side_by_side"] = side_by_side(args, args.side_by_side)
         alone = by.get("fast")

@@ -14,12 +14,12 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  # 20 iterations of all 4 training contexts (16 rollouts each); max_time is only a guard: a run it
-  # cuts short loses the paired last iterations (noise_period below)
-  max_steps: 20
+  # 16 iterations of all 4 training contexts (16 rollouts each, about 30 s an iteration on 2 cores);
+  # max_time is only a guard: a run it cuts short loses the paired last iterations (noise_period below)
+  max_steps: 16
   max_time: "00:00:12:00"
   log_every_n_steps: 1
-  val_check_interval: 10
+  val_check_interval: 8
   check_val_every_n_epoch: null
   limit_val_batches: 1
   num_sanity_val_steps: 0
@@ -72,10 +72,10 @@ model:
     group_size: 4
     sampler:
       num_steps: 10
-      # iterations 18 and 19 replay the contexts and noise of 0 and 1: the first-versus-last 10 % of the
+      # iterations 14 and 15 replay the contexts and noise of 0 and 1: the first-versus-last 2 iterations'
       # summed reward is a paired comparison (same contexts, same noise), not two independent draws;
-      # with another max_steps set it to max_steps - round(0.1 max_steps), or null for fresh noise throughout
-      noise_period: 18
+      # with another max_steps set it to max_steps - 2, or null for fresh noise throughout
+      noise_period: 14
     advantage:
       # an unreadable rollout of a mixed group gets a negative advantage instead of none, so the policy is
       # not free to drift into videos the evaluator cannot read (rlwg.rewards.advantage)

@@ -37,6 +37,8 @@ def test_the_paths_build_through_the_library_cli(bench):
 
 def test_fast_eval_is_the_fast_path_with_the_evaluator_options(bench):
     """fast_eval differs from fast only in evaluator_inference, which reaches the module's evaluator."""
+    import dataclasses
+
     import torch
 
     from rlwg.fit import build_cli
@@ -54,6 +56,8 @@ def test_fast_eval_is_the_fast_path_with_the_evaluator_options(bench):
     assert evaluator.inference.channels_last and evaluator.inference.compile_refine
     assert evaluator.inference.compile_net and evaluator.inference.precision == "ambient"
     assert evaluator.encoder.s1[0].weight.is_contiguous(memory_format=torch.channels_last)
+    graphed = build_cli(bench.cli_args("demo", "fast_graph", "cpu", 2, 0)).model.geometry_evaluator
+    assert graphed.inference == dataclasses.replace(evaluator.inference, cuda_graph=True)
 
 
 def test_rates_and_table_from_a_measured_result(bench):

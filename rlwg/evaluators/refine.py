@@ -15,20 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from rlwg.evaluators.corruptions import gaussian_blur
-from rlwg.geometry import backproject, compose, invert
-
-
-def skew(w: Tensor) -> Tensor:
-    """``(..., 3) -> (..., 3, 3)`` with ``skew(w) @ x = w x x``."""
-    z = torch.zeros_like(w[..., 0])
-    return torch.stack(
-        [
-            torch.stack([z, -w[..., 2], w[..., 1]], -1),
-            torch.stack([w[..., 2], z, -w[..., 0]], -1),
-            torch.stack([-w[..., 1], w[..., 0], z], -1),
-        ],
-        -2,
-    )
+from rlwg.geometry import backproject, compose, invert, rotvec_to_matrix
 
 
 def _sample(img: Tensor, uv: Tensor, H: int, W: int) -> Tensor:
@@ -93,7 +80,7 @@ def align_pair(
         enough = inside.sum(1) >= 64  # (N,) too little overlap: keep the estimate
         # solve_ex: the same LU solve without solve's error check, which waits for the GPU every iteration
         xi = torch.linalg.solve_ex(A, -b[..., None])[0][..., 0] * enough[:, None]  # (N, 6)
-        dR = torch.linalg.matrix_exp(skew(xi[:, 3:]))  # (N, 3, 3)
+        dR = rotvec_to_matrix(xi[:, 3:])  # (N, 3, 3), exp of the rotation part: no host sync, graph-safe
         R, t = compose(dR, xi[:, :3], R, t)  # exp(xi) T, with the translation part to first order
     return R, t
 

@@ -27,6 +27,7 @@ import contextlib
 import hashlib
 import json
 import math
+import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -70,6 +71,10 @@ class InferenceOptions(Options):
     parallel_pairs: refine all consecutive pairs of a clip at once and chain the depth scales after
         (``rlwg.evaluators.refine.refine_clip``'s ``parallel``): a twelfth of the refinement's launches,
         readings slightly different from the sequential refinement's.
+    cuda_graph: on a CUDA device, capture everything after the network (the refinement, the chaining and
+        the consistency check: thousands of small kernels) as one CUDA graph per input shape and replay
+        it, the same kernels with one launch. Ignored on other devices; where capture fails the call
+        runs eagerly and warns once.
     """
 
     precision: str = "ambient"
@@ -77,6 +82,7 @@ class InferenceOptions(Options):
     compile_net: bool = False
     compile_refine: bool = False
     parallel_pairs: bool = False
+    cuda_graph: bool = False
 
     def problems(self) -> dict[str, str | None]:
         def flag(name: str) -> str | None:
@@ -88,7 +94,7 @@ class InferenceOptions(Options):
             "precision": check_choice(self.precision, ("ambient", "fp32", "bf16")),
             **{
                 name: flag(name)
-                for name in ("channels_last", "compile_net", "compile_refine", "parallel_pairs")
+                for name in ("channels_last", "compile_net", "compile_refine", "parallel_pairs", "cuda_graph")
             },
         }
 
@@ -207,6 +213,7 @@ class TinyGeometryNet(nn.Module):
         self.initialize_weights()
         self.inference = InferenceOptions()
         self._compiled_net = self._compiled_align = None
+        self._graphs: dict = {}  # (shape, device) -> (static inputs, static outputs, graph), or None
 
     def configure_inference(self, options: InferenceOptions | None = None, **fields) -> TinyGeometryNet:
         """How the frozen evaluator runs (``__call__``): see :class:`InferenceOptions`; what it computes
@@ -217,6 +224,7 @@ class TinyGeometryNet(nn.Module):
             self.to(memory_format=torch.channels_last if opts.channels_last else torch.contiguous_format)
         self._compiled_net = torch.compile(self.forward, dynamic=False) if opts.compile_net else None
         self._compiled_align = torch.compile(align_pair, dynamic=False) if opts.compile_refine else None
+        self._graphs = {}  # captured with the previous options' kernels
         self.inference = opts
         return self
 
@@ -265,6 +273,46 @@ class TinyGeometryNet(nn.Module):
         dense = self.depth_head(grid, skips).float().view(B, T, 2, S, S)  # (B, T, 2, S, S)
         return R, t, dense[:, :, 0], dense[:, :, 1]
 
+    def _geometry(self, frames: Tensor, R: Tensor, t: Tensor, depth: Tensor) -> tuple[Tensor, ...]:
+        """Everything after the network, in fp32: the refinement of the regressed poses and depth, the
+        chaining to frame 0, the consistency check. -> ``R, t, depth, ratio, contrast``."""
+        opts = self.inference
+        if self.config.refine_iters:
+            R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
+            with record_function("tiny_geometry.refine"):
+                R_rel, t_rel, depth = refine_clip(
+                    frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters,
+                    self._compiled_align or align_pair, parallel=opts.parallel_pairs,
+                )  # fmt: skip
+            R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
+        with record_function("tiny_geometry.consistency"):
+            ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
+        return R, t, depth, ratio, contrast
+
+    def _graphed_geometry(self, *inputs: Tensor) -> tuple[Tensor, ...]:
+        """:meth:`_geometry` replayed from a CUDA graph captured once per input shape (``cuda_graph``)."""
+        key = (tuple(tuple(x.shape) for x in inputs), inputs[0].device)
+        if key not in self._graphs:
+            try:
+                self._graphs[key] = _capture(self._geometry, inputs)
+            except RuntimeError as err:  # an op that synchronises with the host cannot be captured
+                warnings.warn(
+                    f"TinyGeometryNet: cuda_graph capture failed ({str(err).splitlines()[0]}); "
+                    "the geometry runs eagerly for this shape",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                torch.cuda.synchronize(inputs[0].device)
+                self._graphs[key] = None
+        entry = self._graphs[key]
+        if entry is None:
+            return self._geometry(*inputs)
+        static, outputs, graph = entry
+        for dst, src in zip(static, inputs):
+            dst.copy_(src)
+        graph.replay()
+        return tuple(o.clone() for o in outputs)  # the next replay overwrites the static outputs
+
     @torch.no_grad()
     def __call__(self, video: Tensor) -> GeometryEstimate:
         if self.training:
@@ -284,19 +332,29 @@ class TinyGeometryNet(nn.Module):
             R, t, log_depth, valid_logit = (self._compiled_net or self.forward)(frames)
         depth = torch.where(valid_logit > 0, log_depth.exp(), torch.full_like(log_depth, float("inf")))
         with torch.autocast(frames.device.type, enabled=False):  # geometry in fp32 even under AMP
-            if self.config.refine_iters:
-                R_rel, t_rel = consecutive_relative_poses(R, t)  # (B, T-1, 3, 3), (B, T-1, 3)
-                with record_function("tiny_geometry.refine"):
-                    R_rel, t_rel, depth = refine_clip(
-                        frames, depth, R_rel, t_rel, self.K_net, self.config.refine_iters,
-                        self._compiled_align or align_pair, parallel=opts.parallel_pairs,
-                    )  # fmt: skip
-                R, t = chain(R_rel, t_rel)  # (B, T, 3, 3), (B, T, 3)
-            with record_function("tiny_geometry.consistency"):
-                ratio, contrast = photometric_consistency(frames, depth, R, t, self.K_net)  # (B,), (B,)
+            inputs = (frames, R.float(), t.float(), depth.float())
+            if opts.cuda_graph and frames.is_cuda:
+                R, t, depth, ratio, contrast = self._graphed_geometry(*inputs)
+            else:
+                R, t, depth, ratio, contrast = self._geometry(*inputs)
         K = self.K_net.expand(B, T, 3, 3)  # (B, T, 3, 3)
         valid = (ratio < self.config.valid_ratio) & (contrast > self.config.valid_min_contrast)
         return GeometryEstimate(R=R, t=t, depth=depth, K=K.clone(), metric_scale=None, valid=valid)
+
+
+def _capture(fn, inputs: tuple[Tensor, ...]):
+    """``fn`` captured as a CUDA graph on copies of ``inputs``: (static inputs, static outputs, graph)."""
+    static = tuple(x.clone() for x in inputs)
+    side = torch.cuda.Stream(device=static[0].device)
+    side.wait_stream(torch.cuda.current_stream(static[0].device))
+    with torch.cuda.stream(side):  # warm-up off the capturing stream (compiled kernels, allocator pools)
+        for _ in range(2):
+            fn(*static)
+    torch.cuda.current_stream(static[0].device).wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        outputs = fn(*static)
+    return static, outputs, graph
 
 
 def photometric_consistency(

@@ -6,7 +6,7 @@ as accurate and faster for Euler angles and back-projection, and ties on Umeyama
 
 from rlwg.geometry.alignment import align_scale_lstsq, umeyama
 from rlwg.geometry.camera import backproject, default_intrinsics, pixel_grid, project
-from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler, quaternion_to_matrix
+from rlwg.geometry.rotations import euler_to_matrix, matrix_to_euler, quaternion_to_matrix, rotvec_to_matrix
 from rlwg.geometry.se3 import (
     actions_to_poses,
     compose,
@@ -31,5 +31,6 @@ __all__ = [
     "project",
     "quaternion_to_matrix",
     "relative_pose",
+    "rotvec_to_matrix",
     "umeyama",
 ]

@@ -1,4 +1,5 @@
-"""Euler angles <-> rotation matrices in the convention of docs/conventions.md.
+"""Euler angles <-> rotation matrices in the convention of docs/conventions.md, and the exponential of
+rotation vectors.
 
 ``R = R_y(yaw) @ R_x(pitch) @ R_z(roll)``: yaw about the camera's y axis (down), pitch about x
 (right), roll about z (forward), angles in radians, right-handed, OpenCV camera axes.
@@ -55,5 +56,31 @@ def quaternion_to_matrix(q: Tensor) -> Tensor:
         (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)  # (..., 3, 3)
+
+
+def rotvec_to_matrix(w: Tensor) -> Tensor:
+    """The rotation ``exp([w]x)`` of rotation vectors ``w (..., 3)`` (axis times angle, radians) ->
+    ``(..., 3, 3)``, by Rodrigues' formula ``I + a [w]x + b [w]x^2`` with ``a = sin(theta) / theta``,
+    ``b = 2 sin^2(theta / 2) / theta^2`` (no cancellation at small angles), their Taylor series below
+    ``theta = 1e-4``.
+
+    Equal to ``torch.linalg.matrix_exp`` of the skew matrix, but elementwise: no host synchronisation
+    (the CUDA ``matrix_exp`` reads its scaling exponents on the host), so it runs inside a CUDA graph.
+    """
+    if w.shape[-1] != 3:
+        raise ValueError(f"w must have shape (..., 3), got {tuple(w.shape)}")
+    theta2 = (w * w).sum(-1)  # (...)
+    small = theta2 < 1e-8
+    theta = torch.where(small, torch.ones_like(theta2), theta2).sqrt()  # (...), 1 where small
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)  # (...)
+    b = torch.where(small, 0.5 - theta2 / 24, 2 * torch.sin(theta / 2) ** 2 / theta**2)  # (...)
+    x, y, z = w.unbind(-1)  # (...) each
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    rows = (
+        (1 - b * (yy + zz), b * xy - a * z, b * xz + a * y),
+        (b * xy + a * z, 1 - b * (xx + zz), b * yz - a * x),
+        (b * xz - a * y, b * yz + a * x, 1 - b * (xx + yy)),
     )
     return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)  # (..., 3, 3)

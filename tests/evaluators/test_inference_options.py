@@ -80,3 +80,35 @@ def test_parallel_pairs_reads_true_renders_as_the_sequential_refinement_does():
     finite = seq.depth.isfinite() & par.depth.isfinite()
     assert torch.equal(seq.depth.isfinite(), par.depth.isfinite())
     assert ((par.depth - seq.depth)[finite].abs() / seq.depth[finite]).max() < 1e-3
+
+
+def test_cuda_graph_is_ignored_off_cuda():
+    net, video = _net(), _video()
+    ref = net(video)
+    est = net.configure_inference(cuda_graph=True)(video)
+    assert torch.equal(est.t, ref.t) and torch.equal(est.R, ref.R) and torch.equal(est.valid, ref.valid)
+    assert net._graphs == {}  # nothing captured on the CPU
+    with pytest.raises(ValueError, match="cuda_graph must be True or False"):
+        InferenceOptions(cuda_graph="yes")
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("compile_refine", [False, True])
+def test_cuda_graph_replays_what_the_eager_call_computes(compile_refine):
+    """The captured geometry gives the eager readings of the shipped evaluator for two different batches
+    of one shape (the second a replay on new inputs), and a new shape gets its own graph."""
+    from rlwg.data.synthetic import sample_sequence
+    from rlwg.evaluators.tiny_geometry import load_pretrained
+
+    frames = [sample_sequence("seen", "eval", i, num_frames=13)["frames"] for i in range(6)]
+    a, b = torch.stack(frames[:3]).cuda(), torch.stack(frames[3:]).cuda()
+    noisy = (b + 0.05 * torch.randn_like(b)).clamp(0, 1)  # a model-like video: not the true render
+    net = load_pretrained().cuda().configure_inference(precision="fp32", compile_refine=compile_refine)
+    eager = [net(v) for v in (a, b, noisy, a[:2])]
+    net.configure_inference(precision="fp32", compile_refine=compile_refine, cuda_graph=True)
+    graphed = [net(v) for v in (a, b, noisy, a[:2])]
+    assert sum(g is not None for g in net._graphs.values()) == 2  # (3, ...) and (2, ...)
+    for e, g in zip(eager, graphed):
+        assert torch.allclose(g.t, e.t, atol=1e-5) and torch.allclose(g.R, e.R, atol=1e-5)
+        assert torch.equal(g.valid, e.valid)
+        assert torch.equal(g.depth.isfinite(), e.depth.isfinite())

@@ -196,3 +196,31 @@ def test_bad_shapes_raise():
         align_scale_lstsq(torch.zeros(4, 3), torch.zeros(5, 3))
     with pytest.raises(ValueError, match="at least 3"):
         umeyama(torch.zeros(2, 3), torch.zeros(2, 3))
+
+
+def test_rotvec_to_matrix_is_the_matrix_exponential():
+    """Rodrigues against torch.linalg.matrix_exp of the skew matrix (float64), from 0 through the small-angle
+    branch's edge to pi; float32 within rounding; a rotation; its axis is fixed and its angle is |w|."""
+    from rlwg.geometry import rotvec_to_matrix
+
+    def skew(v):  # [v]x, with skew(v) @ u = v x u
+        S = torch.zeros(*v.shape[:-1], 3, 3, dtype=v.dtype)
+        S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+        return S - S.transpose(-1, -2)
+
+    g = torch.Generator().manual_seed(0)
+    axis = torch.nn.functional.normalize(torch.randn(8, 3, generator=g, dtype=torch.float64), dim=-1)
+    angles = torch.tensor([0.0, 1e-9, 9e-5, 1.1e-4, 1e-3, 0.1, 1.0, math.pi], dtype=torch.float64)
+    w = axis * angles[:, None]  # (8, 3)
+    R = rotvec_to_matrix(w)
+    assert torch.allclose(R, torch.linalg.matrix_exp(skew(w)), atol=1e-13, rtol=0)
+    assert torch.allclose(
+        R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(8, 3, 3), atol=1e-13
+    )
+    assert torch.allclose((R @ axis[..., None])[..., 0], axis, atol=1e-13)  # the axis is fixed
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    assert torch.allclose(torch.acos(cos)[4:], angles[4:], atol=1e-9)
+    R32 = rotvec_to_matrix(w.float())
+    assert R32.dtype == torch.float32 and (R32.double() - R).abs().max() < 1e-6
+    with pytest.raises(ValueError, match=r"w must have shape \(\.\.\., 3\)"):
+        rotvec_to_matrix(torch.zeros(4, 4))
