@@ -41,6 +41,8 @@ PREC=${PREC:-bf16-mixed}
 DEV=${DEV:-cuda}
 NUM_SEQ=${NUM_SEQ:-48}
 ROLLOUTS=${ROLLOUTS:-4}
+REGIMES=${REGIMES:-seen counterfactual unseen}
+EVAL_S=${EVAL_S:-100000}            # the evaluation's time limit, seconds
 EXTRA=${EXTRA:-}
 R=/tmp/grounding
 mkdir -p $R $OUT/logs
@@ -67,7 +69,9 @@ if [ "$STAGE" = eval ]; then
     name=${spec%%=*}
     [ -f $STATE/${name}_fp16.safetensors ] && CK+=($name=$STATE/${name}_fp16.safetensors)
   done
-  python3 -m rlwg.evaluate --checkpoints "${CK[@]}" copy-x0 oracle --regimes seen counterfactual unseen \
+  # a time limit (EVAL_S) keeps what was evaluated: the records are written a regime at a time (one batch
+  # of NUM_SEQ sequences, every method), and the packing below still runs
+  timeout $EVAL_S python3 -m rlwg.evaluate --checkpoints "${CK[@]}" copy-x0 oracle --regimes $REGIMES \
     --num-sequences $NUM_SEQ --rollouts $ROLLOUTS --steps 10 --batch-size 48 --device $DEV \
     --num-exhibits 1 --no-progress --out $OUT/eval > $OUT/logs/evaluate.log 2>&1
   echo "[grounding] evaluation done after $(( $(date +%s) - T0 )) s" | tee -a $OUT/logs/times.txt
