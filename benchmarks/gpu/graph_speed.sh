@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call for issue 30 (rollouts per second): does replaying the 3D evaluator's geometry from a CUDA
 # graph (InferenceOptions.cuda_graph) make the evaluator and the loop faster, with the same readings?
+#   0. benchmarks/sync_points.py: the host synchronisations left in one eager and one graphed call;
 #   1. the GPU tests of the option (graphed readings equal the eager ones, with and without the compiled
 #      Gauss-Newton stage; a new shape gets its own graph);
 #   2. benchmarks/evaluator_speed.py: TinyGeometryNet.__call__ on 128 videos, today's grounding options
@@ -18,18 +19,21 @@ fi
 python3 -c "import jsonargparse, omegaconf" || { echo "[graph_speed] .whl must hold jsonargparse and omegaconf (benchmarks/gpu/LEDGER.md)"; exit 1; }
 T0=$(date +%s)
 elapsed() { echo $(( $(date +%s) - T0 )); }
-TEST_S=${TEST_S:-150}
-SPEED_S=${SPEED_S:-170}
-TP_S=${TP_S:-220}
+TEST_S=${TEST_S:-120}
+SPEED_S=${SPEED_S:-150}
+TP_S=${TP_S:-190}
 VARIANTS=${VARIANTS:-fp32_cref,fp32_cref_graph,fp32_graph,fp32_cref_par_graph}
 L=$OUT/logs
 mkdir -p $L
 { nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv 2>/dev/null; python3 -c "import torch, lightning; print(torch.__version__, lightning.__version__)"; } > $L/machine.txt
 
+timeout 90 python3 benchmarks/sync_points.py --videos 4 --variants plain cuda_graph --out $OUT/sync_points.json > $L/sync_points.log 2>&1
+echo "[graph_speed] sync_points rc $? after $(elapsed) s"; tail -n 6 $L/sync_points.log
+
 timeout $TEST_S python3 -m pytest -q -p no:cacheprovider tests/evaluators/test_inference_options.py -k cuda_graph > $L/tests.log 2>&1
 echo "[graph_speed] tests rc $? after $(elapsed) s"; tail -n 5 $L/tests.log
 
-timeout $SPEED_S python3 benchmarks/evaluator_speed.py --device cuda --videos 128 --repeats 3 --warmup 2 \
+timeout $SPEED_S python3 benchmarks/evaluator_speed.py --device cuda --videos 128 --repeats 3 --warmup 1 \
   --variants $VARIANTS --out $OUT/evaluator_speed_graph.json > $L/evaluator_speed.log 2>&1
 echo "[graph_speed] evaluator_speed rc $? after $(elapsed) s"; grep -v "^\[evaluator_speed\]" $L/evaluator_speed.log | tail -n 12
 
