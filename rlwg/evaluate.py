@@ -48,10 +48,21 @@ from rlwg.usage import ArgumentParser, UsageError, count, positive, run_program
 # Settings that change what a stored record means: a resumed run must agree on all of them.
 FROZEN_SETTINGS = (
     "data", "unseen_data", "split", "counterfactual", "rollouts", "eta", "steps", "shift", "cfg_scale",
-    "seed", "evaluator", "dtri_gamma", "size", "sde_steps",
+    "seed", "evaluator", "dtri_gamma", "size", "sde_steps", "evaluator_inference",
 )  # fmt: skip
 # what a run stored before a setting existed meant
-SETTING_DEFAULTS = {"size": [64, 64], "sde_steps": None}
+SETTING_DEFAULTS = {"size": [64, 64], "sde_steps": None, "evaluator_inference": None}
+
+
+def _json_object(text: str) -> dict:
+    """A JSON object on the command line (``--evaluator-inference``)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object of option fields, got {text!r}")
+    return value
 
 
 def _name_spec(text: str) -> tuple[str, str]:
@@ -123,6 +134,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(built without arguments) for an adapter",
     )
     p.add_argument(
+        "--evaluator-inference",
+        type=_json_object,
+        default=None,
+        metavar="JSON",
+        help="how the 3D evaluator runs: InferenceOptions fields of TinyGeometryNet, e.g. "
+        '\'{"compile_refine": true, "cuda_graph": true}\' on a GPU (readings move by about 1e-4 m)',
+    )
+    p.add_argument(
         "--dtri-gamma", type=positive, default=0.03, help="DTRI inlier threshold (the paper prints 0.0103)"
     )
     p.add_argument(
@@ -177,11 +196,20 @@ def _check_resume(args: argparse.Namespace, run_file: Path) -> dict:
 
 
 def fingerprint(evaluator) -> str:
-    """A hash of the evaluator's code and weights: records scored by another evaluator must not mix."""
+    """A hash of the evaluator's code and weights: records scored by another evaluator must not mix. The
+    code is the evaluator's module and, for one of rlwg's, every module of ``rlwg/evaluators/`` and
+    ``rlwg/geometry/`` beside it (the refinement and camera geometry it calls)."""
     h = hashlib.sha1()
     source = getattr(sys.modules.get(type(evaluator).__module__), "__file__", None)
     if source is not None:
-        h.update(Path(source).read_bytes())
+        package = Path(__file__).resolve().parent
+        files = [Path(source).resolve()]
+        if package in files[0].parents:
+            files += sorted((package / "evaluators").glob("*.py")) + sorted(
+                (package / "geometry").glob("*.py")
+            )
+        for path in dict.fromkeys(files):
+            h.update(path.read_bytes())
     if isinstance(evaluator, torch.nn.Module):
         for name, tensor in sorted(evaluator.state_dict().items()):
             h.update(name.encode())
@@ -338,6 +366,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
         geometry_evaluator = _geometry_evaluator(args.evaluator, args.device)
     except (ValueError, OSError, ImportError, AttributeError) as err:
         raise UsageError(f"--evaluator {args.evaluator}: {err}") from err
+    from rlwg.training.policy import configure_evaluator
+
+    try:
+        configure_evaluator(
+            geometry_evaluator, args.evaluator_inference, "rlwg.evaluate", "--evaluator-inference"
+        )
+    except ValueError as err:
+        raise UsageError(str(err)) from err
     stamp = fingerprint(geometry_evaluator)
     if run_record.setdefault("evaluator_fingerprint", stamp) != stamp:
         raise UsageError(

@@ -274,16 +274,19 @@ def export_metadata(h, o, source: str, global_step: int, iterations: int) -> dic
     }
 
 
-def configure_evaluator(evaluator, inference: dict | None) -> None:
-    """Give the frozen geometry evaluator GRPOModule's ``evaluator_inference`` (``InferenceOptions`` fields);
-    ``None`` leaves it as it is. Refused for an evaluator without ``configure_inference``."""
+def configure_evaluator(
+    evaluator, inference: dict | None, owner: str = "GRPOModule", name: str = "evaluator_inference"
+) -> None:
+    """Give the frozen geometry evaluator ``inference`` (``InferenceOptions`` fields: GRPOModule's
+    ``evaluator_inference``, ``rlwg.evaluate``'s ``--evaluator-inference``); ``None`` leaves it as it is.
+    Refused for an evaluator without ``configure_inference``; ``owner`` and ``name`` name the setting."""
     if inference is None:
         return
     if not hasattr(evaluator, "configure_inference"):
         raise ValueError(
-            f"GRPOModule: evaluator_inference is set, but {type(evaluator).__name__} has no "
-            "configure_inference: drop the option"
+            f"{owner}: {name} is set, but {type(evaluator).__name__} has no configure_inference: "
+            "drop the option"
         )
     from rlwg.evaluators.tiny_geometry import InferenceOptions
 
-    evaluator.configure_inference(InferenceOptions.coerce(inference, "GRPOModule", "evaluator_inference"))
+    evaluator.configure_inference(InferenceOptions.coerce(inference, owner, name))

@@ -193,6 +193,43 @@ def test_resume_refuses_a_changed_evaluator(cli, tmp_path):
     cli(out, "--checkpoints", "copy-x0", "--regimes", "seen", "--resume", n=1)  # the same one resumes
 
 
+def test_evaluator_inference_reaches_the_evaluator_and_is_a_frozen_setting(cli, tmp_path):
+    """--evaluator-inference configures the 3D evaluator, is stored in run.json, and a resume with other
+    options is refused (they move the readings); bad options are named."""
+    built = []
+
+    def recording():
+        built.append(_evaluator())
+        return built[-1]
+
+    out = tmp_path / "run"
+    opts = ["--checkpoints", "copy-x0", "--regimes", "seen"]
+    cli(out, *opts, "--evaluator-inference", '{"parallel_pairs": true}', n=1, evaluator=recording)
+    assert built[-1].inference.parallel_pairs
+    assert json.loads((out / "run.json").read_text())["evaluator_inference"] == {"parallel_pairs": True}
+    with pytest.raises(SystemExit, match="evaluator_inference"):
+        cli(out, *opts, "--resume", n=1)
+    with pytest.raises(SystemExit, match="has no option.*'cuda_grph'"):
+        cli(tmp_path / "a", *opts, "--evaluator-inference", '{"cuda_grph": true}', n=1)
+    with pytest.raises(SystemExit):
+        cli(tmp_path / "b", *opts, "--evaluator-inference", "cuda_graph", n=1)  # not JSON
+    assert not (tmp_path / "a").exists()
+
+
+def test_fingerprint_covers_the_refinement_code(monkeypatch):
+    """The evaluator's fingerprint changes when the refinement it calls changes (rlwg/evaluators/refine.py),
+    not only its own module."""
+    from pathlib import Path
+
+    net = _evaluator()
+    before = evaluate_cli.fingerprint(net)
+    read = Path.read_bytes
+    monkeypatch.setattr(
+        Path, "read_bytes", lambda self: read(self) + (b"#" if self.name == "refine.py" else b"")
+    )
+    assert evaluate_cli.fingerprint(net) != before
+
+
 def test_a_folder_of_another_size_is_resized_and_the_report_names_it(tiny_model, tmp_path, capsys):
     """Frames of 40 x 48 in a sequence folder reach the model at --size (K rescaled); the report says
     the truth is the folder's recorded frames, not the synthetic world's render."""
