@@ -14,7 +14,9 @@
 # G = 8, AdamW (0.1, (0.9, 0.99), 1e-8), bf16, cfg 0. Not in the paper's table, chosen here:
 # clip 1e-4 and KL beta 0.04 with the KL in Flow-GRPO's per-step form (kl_form flow_grpo), the peer
 # these values come from; under the exact transition KL the same beta anchors 12-28x harder over the
-# 6 trained steps of this schedule (rlwg.training.grpo_loss). lr 5e-5, half the paper's 1e-4.
+# 6 trained steps of this schedule (rlwg.training.grpo_loss). lr 1e-5, a tenth of the paper's 1e-4: at
+# 5e-5 the null control (random advantages) alone made R 2 rad worse and half the rollouts unreadable in
+# 2304 rollouts, at 1e-5 it stayed within noise of SFT on T and R (docs/results.md, session 13).
 # The fast path (benchmarks/results/grpo_throughput.md): every context in one sampler call, one update
 # forward per trained step, compiled blocks, only frame 0 of each context rendered.
 seed_everything: 0
@@ -57,7 +59,7 @@ model:
       timestep_fraction: 0.6
       kl_beta: 0.04
       kl_form: flow_grpo
-      lr: 5.0e-5
+      lr: 1.0e-5
     compile_blocks: true
     # the 3D evaluator: channels-last, compiled network and Gauss-Newton stage (2.3x its phase on an H100)
     evaluator_inference: {channels_last: true, compile_net: true, compile_refine: true}
