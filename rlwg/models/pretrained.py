@@ -49,10 +49,22 @@ def _resolve(name_or_path: str | Path) -> tuple[Path, Path]:
 
 
 def save_pretrained(
-    model: nn.Module, path: str | Path, *, metadata: dict | None = None, dtype: torch.dtype = torch.float16
+    model: nn.Module,
+    path: str | Path,
+    *,
+    metadata: dict | None = None,
+    dtype: torch.dtype = torch.float16,
+    base: str | Path | None = None,
 ) -> tuple[Path, Path]:
     """Write ``<path>.safetensors`` (tensors cast to ``dtype``) and ``<path>.json`` (with the weights'
     ``weights_sha256``); returns both paths.
+
+    ``base`` (a shipped name or an export of the same architecture): store the difference
+    ``model - base`` instead of the weights, and the base's name and ``weights_sha256`` as ``delta_of``;
+    :func:`load_pretrained` adds the base back. A fine-tuning update is small next to the weights, so in
+    half precision the difference keeps it to 5e-4 of itself (3e-8 absolute below fp16's smallest normal,
+    6e-5), where rounding the weights (spacing 3e-5 near 0.05) loses an update of a few steps at lr 1e-5:
+    the form in which a run at a small learning rate continues across jobs.
 
     Each file is written to a temp beside it and renamed into place (``rlwg.files``), the weights
     first: an interrupted export leaves the previous pair, or no pair, never a truncated file.
@@ -61,8 +73,18 @@ def save_pretrained(
     if name not in ARCHITECTURES or not hasattr(model, "config"):
         raise TypeError(f"save_pretrained exports {sorted(ARCHITECTURES)} models, got {name}")
     stem = Path(path).with_suffix("")
-    tensors = {k: v.detach().to("cpu", dtype).contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().to("cpu") for k, v in model.state_dict().items()}
+    delta_of = None
+    if base is not None:
+        reference = load_pretrained(base).state_dict()
+        if reference.keys() != state.keys() or any(reference[k].shape != v.shape for k, v in state.items()):
+            raise ValueError(f"save_pretrained: base {base} is not the same architecture as the model")
+        state = {k: v.float() - reference[k] for k, v in state.items()}
+        delta_of = {"name": str(base), "weights_sha256": read_pretrained_config(base).get("weights_sha256")}
+    tensors = {k: v.to(dtype).contiguous() for k, v in state.items()}
     config = {"architecture": name, "model_kwargs": model.config, "dtype": str(dtype).removeprefix("torch.")}
+    if delta_of is not None:
+        config["delta_of"] = delta_of
     config.update(metadata or {})
     json.dumps(config)  # fails here, before any file, if not JSON
     with atomic_file(stem.with_suffix(".safetensors")) as tmp:
@@ -84,6 +106,26 @@ def read_pretrained_config(name_or_path: str | Path = "sft_default") -> dict:
             f"{sorted(ARCHITECTURES)}) and 'model_kwargs', as rlwg.models.save_pretrained writes"
         )
     return config
+
+
+def _add_base(delta: dict, delta_of: dict, config_path: Path) -> dict:
+    """The weights ``base + delta`` of an export written with ``save_pretrained(base=...)``, after checking
+    that the base is the one it was taken from."""
+    base = delta_of.get("name")
+    try:
+        recorded = read_pretrained_config(base).get("weights_sha256")
+    except (FileNotFoundError, ValueError) as err:
+        raise ValueError(
+            f"{config_path} is a difference from {base!r}, which cannot be read: {err}"
+        ) from None
+    if recorded != delta_of.get("weights_sha256"):
+        raise ValueError(
+            f"{config_path} is a difference from {base!r} as it was (weights_sha256 "
+            f"{delta_of.get('weights_sha256')}), but {base!r} now has {recorded}: restore that base (git "
+            "history) to load it"
+        )
+    reference = load_pretrained(base).state_dict()
+    return {k: v + reference[k].float() for k, v in delta.items()}
 
 
 def load_pretrained(
@@ -124,6 +166,9 @@ def load_pretrained(
     model = ARCHITECTURES[config["architecture"]](**kwargs)
     new = [k for k in grow if config["model_kwargs"].get(k) != grow[k]]
     state = load_safetensors(weights, sha256=config.get("weights_sha256"), recorded_in=config_path)
+    state = {k: v.to(torch.float32) for k, v in state.items()}
+    if "delta_of" in config:  # a difference from its base (save_pretrained's ``base``): add the base back
+        state = _add_base(state, config["delta_of"], config_path)
     state = {k: v.to(dtype) for k, v in state.items()}
     try:
         missing, unexpected = model.load_state_dict(state, strict=not new)

@@ -149,6 +149,37 @@ def test_save_and_load_pretrained_round_trip(tmp_path):
         load_pretrained("no_such_model")
 
 
+def test_a_difference_from_a_base_keeps_a_small_update_that_half_precision_rounds_away(tmp_path):
+    """save_pretrained(base=...) stores model - base in fp16 and load_pretrained adds the base back: an update
+    of 1e-5 per weight (one Adam step at lr 1e-5, a subnormal in fp16) survives to within 4e-8, where the
+    fp16 weights lose half of it or more; a changed base is refused by name."""
+    base = _randomise(ActionDiT_CPU(dim=48, depth=1, heads=2))
+    save_pretrained(base, tmp_path / "base")
+    base = load_pretrained(tmp_path / "base")  # the base as it is stored (fp16 values)
+    g = torch.Generator().manual_seed(1)
+    step = {k: 1e-5 * torch.randn(v.shape, generator=g).sign() for k, v in base.state_dict().items()}
+    policy = load_pretrained(tmp_path / "base")
+    with torch.no_grad():
+        for k, p in policy.state_dict().items():
+            p.add_(step[k])
+    save_pretrained(policy, tmp_path / "delta", base=tmp_path / "base", metadata={"iterations": 3})
+    save_pretrained(policy, tmp_path / "plain")
+    assert read_pretrained_config(tmp_path / "delta")["delta_of"]["name"] == str(tmp_path / "base")
+    delta, plain = load_pretrained(tmp_path / "delta"), load_pretrained(tmp_path / "plain")
+    for k, b in base.state_dict().items():
+        kept = delta.state_dict()[k] - b
+        assert (kept - step[k]).abs().max() <= 4e-8, k
+    lost = [(plain.state_dict()[k] - b - step[k]).abs().max() for k, b in base.state_dict().items()]
+    assert max(lost) > 0.5e-5  # rounding the weights themselves loses half a step or more somewhere
+    with torch.no_grad():
+        base.state_dict()["final_layer.linear.bias"].add_(1.0)
+    save_pretrained(base, tmp_path / "base")  # the base changed after the difference was taken
+    with pytest.raises(ValueError, match="is a difference from .*restore that base"):
+        load_pretrained(tmp_path / "delta")
+    with pytest.raises(ValueError, match="not the same architecture"):
+        save_pretrained(ActionDiT_CPU(dim=32, depth=1, heads=2), tmp_path / "x", base=tmp_path / "base")
+
+
 def _naive_attention(attn, x):
     # x (L, D) float64: per-head softmax(q k^T / sqrt(d)) v with explicit loops over heads
     L, D = x.shape
