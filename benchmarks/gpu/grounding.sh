@@ -15,9 +15,10 @@
 # trained, the fast path) with its rewards and seed; a run whose state holds k iterations continues from
 # its fp16 policy with the KL still to sft_default and the seeds, noise and data order of the
 # uninterrupted run (GRPOModule start_iteration; AdamW's moments restart, the policy restarts from its
-# fp16 rounding). The runs of a slot train side by side on the one GPU, each under GRPO_TIME.
+# export, a difference from sft_default kept to 5e-4 of itself). The runs of a slot train side by side on the one GPU, each under GRPO_TIME.
 #
-# What comes back ($OUT, at most 8 files): <name>_fp16.safetensors per run (9.9 MB each) and state.tgz
+# What comes back ($OUT, at most 8 files): <name>_fp16.safetensors per run (9.9 MB each: the policy's
+# difference from sft_default in fp16, which rlwg.models.load_pretrained adds back) and state.tgz
 # (<name>_fp16.json, <name>_metrics.csv over all slots so far, logs/). Between calls, here:
 #   mkdir -p .grounding && cp <files_at>/*_fp16.safetensors .grounding/ && tar xzf <files_at>/state.tgz -C .grounding/
 # (.grounding/ is git-ignored; its files are also kept in the repository under docs/results/grounding/
@@ -124,7 +125,9 @@ from pathlib import Path
 from rlwg.models import load_pretrained, save_pretrained
 stem, out, previous, current, offset, merged = sys.argv[1:7]
 meta = {k: v for k, v in json.load(open(stem + ".json")).items() if k not in ("architecture", "model_kwargs", "dtype")}
-save_pretrained(load_pretrained(stem + ".safetensors"), out, metadata=meta)
+# the difference from sft_default in fp16 (save_pretrained's base): a run at lr 1e-5 continues from it
+# without the rounding of fp16 weights (spacing 3e-5 near 0.05) undoing its last steps
+save_pretrained(load_pretrained(stem + ".safetensors"), out, metadata=meta, base="sft_default")
 rows, columns = [], []
 for path, shift in ((previous, 0), (current, int(offset))):
     if not Path(path).exists():
