@@ -73,20 +73,9 @@ def _trained(module, lever: str) -> list[tuple[str, torch.nn.Parameter]]:
     return named
 
 
-def batch_contexts(pool: dict, b: int, per_batch: int = 4) -> dict:
-    """Batch ``b``'s contexts: the next ``per_batch`` of ``pool`` in turn (a pool of 4 gives the config's
-    same 4 every batch)."""
-    n = pool["frames"].shape[0]
-    first = (per_batch * b) % n
-    return {
-        k: v[first : first + per_batch] if torch.is_tensor(v) or isinstance(v, list) else v
-        for k, v in pool.items()
-    }
-
-
 def cmd_estimate(args) -> None:
     """Accumulate the GRPO and null directions over ``--batches`` batches (resumable: ``state.pt``)."""
-    from grpo_signal import contexts
+    from grpo_signal import batch_contexts, contexts
 
     from rlwg.diffusion import recompute_transition, transition_log_prob
     from rlwg.rewards import source_advantages

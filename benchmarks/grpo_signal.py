@@ -68,6 +68,17 @@ def contexts(regime: str = "seen", split: str = "train", cache_dir: str | None =
     return default_collate([dataset[i] for i in range(len(dataset))])
 
 
+def batch_contexts(pool: dict, b: int, per_batch: int = 4) -> dict:
+    """Batch ``b``'s contexts: the next ``per_batch`` of ``pool`` in turn (a pool of 4 gives the config's
+    same 4 every batch)."""
+    n = pool["frames"].shape[0]
+    first = (per_batch * b) % n
+    return {
+        k: v[first : first + per_batch] if torch.is_tensor(v) or isinstance(v, list) else v
+        for k, v in pool.items()
+    }
+
+
 def _zscore(x: torch.Tensor, G: int) -> torch.Tensor:
     """Within-group z-score of one reward ``(N,)``, invalid rollouts 0 (eq. 10 for a single term)."""
     adv, _ = group_advantages({"r": x}, G)

@@ -308,7 +308,7 @@ def probe_module(world_model: str, sde_steps=None, eta=None, group_size=None):
 
 def cmd_record(args) -> None:
     """Sample batches, score them, and save each rollout's sketched per-step gradient of ``log p``."""
-    from grpo_signal import contexts
+    from grpo_signal import batch_contexts, contexts
 
     from rlwg.rewards.advantage import group_advantages
     from rlwg.training.grpo_loss import trained_steps
@@ -326,7 +326,12 @@ def cmd_record(args) -> None:
     named = [(n, p) for n, p in module.world_model.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
     sketch = GradientSketch(named, args.sketch, args.lora_rank, seed=1234).to(args.device)
-    train = {k: v.to(args.device) if torch.is_tensor(v) else v for k, v in contexts().items()}
+    if args.train_contexts < 4 or args.train_contexts % 4:
+        raise SystemExit(f"--train-contexts must be a multiple of 4 (4 per batch), got {args.train_contexts}")
+    pool = {
+        k: v.to(args.device) if torch.is_tensor(v) else v
+        for k, v in contexts(num=args.train_contexts).items()
+    }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -346,6 +351,7 @@ def cmd_record(args) -> None:
         "threads": args.threads,
         "host": torch.cuda.get_device_name() if args.device == "cuda" else platform.machine(),
         "device": args.device,
+        "train_contexts": args.train_contexts,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     for b in range(args.start, args.start + args.batches):
@@ -353,6 +359,7 @@ def cmd_record(args) -> None:
         if path.exists():
             continue
         t0 = time.perf_counter()
+        train = batch_contexts(pool, b)  # the config's 4 every batch, or the next 4 of --train-contexts
         traj = module.sample(train, G, module.context_seeds(train, args.stream, b))
         t_sample = time.perf_counter() - t0
         scores = module.rewards(traj, train, module.evaluate(traj.video))  # name -> (N,)
@@ -636,6 +643,12 @@ def main() -> None:
     rec.add_argument("--sketch", type=int, default=8192, help="count-sketch buckets per parameter group")
     rec.add_argument("--lora-rank", type=int, default=4)
     rec.add_argument("--world-model", default="sft_default")
+    rec.add_argument(
+        "--train-contexts",
+        type=int,
+        default=4,
+        help="training contexts (seen/train) the batches cycle through, 4 a batch; 4: the config's",
+    )
     rec.add_argument("--threads", type=int, default=1)
     rec.add_argument("--device", default="cpu")
     rec.add_argument(

@@ -33,18 +33,19 @@ def test_directions_half_cosine_by_hand(bench):
     assert torch.allclose(d["vector"], torch.tensor([0.5, 0.25, 0.0], dtype=torch.float64))
 
 
-def test_batches_cycle_through_the_training_pool(bench, load_benchmark):
+def test_batches_cycle_through_the_training_pool(load_benchmark):
     """--train-contexts 8: batch b holds contexts 4b..4b+3 of the pool, modulo 8; the pool's first 4 are
     the config's 4 training contexts (what every batch used before)."""
-    contexts = load_benchmark("grpo_signal").contexts
+    signal = load_benchmark("grpo_signal")
+    contexts, batch_contexts = signal.contexts, signal.batch_contexts
     pool = contexts(num=8)
-    assert [bench.batch_contexts(pool, b)["index"].tolist() for b in range(3)] == [
+    assert [batch_contexts(pool, b)["index"].tolist() for b in range(3)] == [
         [0, 1, 2, 3],
         [4, 5, 6, 7],
         [0, 1, 2, 3],
     ]
-    assert bench.batch_contexts(pool, 1)["regime"] == pool["regime"][4:8]
-    assert torch.equal(bench.batch_contexts(pool, 0)["frames"], contexts()["frames"])
+    assert batch_contexts(pool, 1)["regime"] == pool["regime"][4:8]
+    assert torch.equal(batch_contexts(pool, 0)["frames"], contexts()["frames"])
 
 
 def test_check_zero_step_is_exact_and_a_step_moves_t(bench, tmp_path):
