@@ -75,7 +75,7 @@ def _trained(module, lever: str) -> list[tuple[str, torch.nn.Parameter]]:
 
 def cmd_estimate(args) -> None:
     """Accumulate the GRPO and null directions over ``--batches`` batches (resumable: ``state.pt``)."""
-    from grpo_signal import batch_contexts, contexts
+    from grpo_signal import batch_contexts, training_pool
 
     from rlwg.diffusion import recompute_transition, transition_log_prob
     from rlwg.rewards import source_advantages
@@ -129,9 +129,7 @@ def cmd_estimate(args) -> None:
             "threads": args.threads,
             "meta": meta,
         }
-    if args.train_contexts < 4 or args.train_contexts % 4:
-        raise SystemExit(f"--train-contexts must be a multiple of 4 (4 per batch), got {args.train_contexts}")
-    pool = contexts(num=args.train_contexts)
+    pool = training_pool(args.train_contexts)
     while state["batches"] < args.batches:
         b = state["batches"]
         t0 = time.perf_counter()
@@ -315,6 +313,8 @@ def _print_row(run: str, row: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict | None:
+    from grpo_signal import add_train_contexts_argument
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     est = sub.add_parser("estimate", help="accumulate the GRPO and null directions over training batches")
@@ -327,12 +327,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     est.add_argument("--params", default="all parameters", help="a parameter lever of grpo_snr.py")
     est.add_argument("--nulls", type=int, default=2, help="random-advantage directions on the same rollouts")
     est.add_argument("--world-model", default="sft_default")
-    est.add_argument(
-        "--train-contexts",
-        type=int,
-        default=4,
-        help="training contexts (seen/train) the batches cycle through, 4 a batch; 4: the config's",
-    )
+    add_train_contexts_argument(est)
     est.add_argument("--threads", type=int, default=2)
     chk = sub.add_parser("check", help="step along each direction; paired held-out T before and after")
     chk.add_argument("runs", nargs="+")

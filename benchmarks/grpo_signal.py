@@ -68,6 +68,23 @@ def contexts(regime: str = "seen", split: str = "train", cache_dir: str | None =
     return default_collate([dataset[i] for i in range(len(dataset))])
 
 
+def add_train_contexts_argument(parser) -> None:
+    """``--train-contexts N`` of a benchmark whose batches take 4 training contexts each."""
+    parser.add_argument(
+        "--train-contexts",
+        type=int,
+        default=4,
+        help="training contexts (seen/train) the batches cycle through, 4 a batch; 4: the config's",
+    )
+
+
+def training_pool(num: int) -> dict:
+    """The first ``num`` training contexts (``--train-contexts``), which :func:`batch_contexts` cycles."""
+    if num < 4 or num % 4:
+        raise SystemExit(f"--train-contexts must be a multiple of 4 (4 per batch), got {num}")
+    return contexts(num=num)
+
+
 def batch_contexts(pool: dict, b: int, per_batch: int = 4) -> dict:
     """Batch ``b``'s contexts: the next ``per_batch`` of ``pool`` in turn (a pool of 4 gives the config's
     same 4 every batch)."""

@@ -308,7 +308,7 @@ def probe_module(world_model: str, sde_steps=None, eta=None, group_size=None):
 
 def cmd_record(args) -> None:
     """Sample batches, score them, and save each rollout's sketched per-step gradient of ``log p``."""
-    from grpo_signal import batch_contexts, contexts
+    from grpo_signal import batch_contexts, training_pool
 
     from rlwg.rewards.advantage import group_advantages
     from rlwg.training.grpo_loss import trained_steps
@@ -326,12 +326,8 @@ def cmd_record(args) -> None:
     named = [(n, p) for n, p in module.world_model.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
     sketch = GradientSketch(named, args.sketch, args.lora_rank, seed=1234).to(args.device)
-    if args.train_contexts < 4 or args.train_contexts % 4:
-        raise SystemExit(f"--train-contexts must be a multiple of 4 (4 per batch), got {args.train_contexts}")
-    pool = {
-        k: v.to(args.device) if torch.is_tensor(v) else v
-        for k, v in contexts(num=args.train_contexts).items()
-    }
+    pool = training_pool(args.train_contexts)
+    pool = {k: v.to(args.device) if torch.is_tensor(v) else v for k, v in pool.items()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     meta = {
@@ -626,6 +622,8 @@ def cmd_pool(args) -> None:
 
 
 def main() -> None:
+    from grpo_signal import add_train_contexts_argument
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     rec = sub.add_parser("record", help="sample batches and save their sketched per-rollout gradients")
@@ -643,12 +641,7 @@ def main() -> None:
     rec.add_argument("--sketch", type=int, default=8192, help="count-sketch buckets per parameter group")
     rec.add_argument("--lora-rank", type=int, default=4)
     rec.add_argument("--world-model", default="sft_default")
-    rec.add_argument(
-        "--train-contexts",
-        type=int,
-        default=4,
-        help="training contexts (seen/train) the batches cycle through, 4 a batch; 4: the config's",
-    )
+    add_train_contexts_argument(rec)
     rec.add_argument("--threads", type=int, default=1)
     rec.add_argument("--device", default="cpu")
     rec.add_argument(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import traceback
 import warnings
 from collections import Counter
@@ -18,16 +19,17 @@ from pathlib import Path
 
 import torch
 
-VARIANTS = {
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path.pop(0)  # benchmarks/kernels.py would shadow the PyPI package `kernels`
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.grpo_throughput import FAST_EVAL_OPTIONS, FAST_GRAPH_OPTIONS  # noqa: E402
+
+VARIANTS = {  # the inference options; the grounding ones are grpo_throughput.py's fast_eval / fast_graph
     "plain": {"precision": "fp32"},
     "cuda_graph": {"precision": "fp32", "cuda_graph": True},
-    "grounding": {"channels_last": True, "compile_net": True, "compile_refine": True},
-    "grounding_graph": {
-        "channels_last": True,
-        "compile_net": True,
-        "compile_refine": True,
-        "cuda_graph": True,
-    },
+    "grounding": FAST_EVAL_OPTIONS,
+    "grounding_graph": FAST_GRAPH_OPTIONS,
 }
 
 

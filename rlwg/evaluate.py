@@ -366,7 +366,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
         geometry_evaluator = _geometry_evaluator(args.evaluator, args.device)
     except (ValueError, OSError, ImportError, AttributeError) as err:
         raise UsageError(f"--evaluator {args.evaluator}: {err}") from err
-    from rlwg.training.policy import configure_evaluator
+    from rlwg.evaluators.tiny_geometry import configure_evaluator
 
     try:
         configure_evaluator(

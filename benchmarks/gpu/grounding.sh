@@ -15,7 +15,8 @@
 # trained, the fast path) with its rewards and seed; a run whose state holds k iterations continues from
 # its fp16 policy with the KL still to sft_default and the seeds, noise and data order of the
 # uninterrupted run (GRPOModule start_iteration; AdamW's moments restart, the policy restarts from its
-# export, a difference from sft_default kept to 5e-4 of itself). The runs of a slot train side by side on the one GPU, each under GRPO_TIME.
+# export, a difference from sft_default kept to 5e-4 of itself). The runs of a slot train side by side on
+# the one GPU, each under GRPO_TIME.
 #
 # What comes back ($OUT, at most 8 files): <name>_fp16.safetensors per run (9.9 MB each: the policy's
 # difference from sft_default in fp16, which rlwg.models.load_pretrained adds back) and state.tgz

@@ -357,6 +357,22 @@ def _capture(fn, inputs: tuple[Tensor, ...]):
     return static, outputs, graph
 
 
+def configure_evaluator(
+    evaluator, inference: dict | None, owner: str = "GRPOModule", name: str = "evaluator_inference"
+) -> None:
+    """Give the frozen geometry evaluator ``inference`` (``InferenceOptions`` fields: GRPOModule's
+    ``evaluator_inference``, ``rlwg.evaluate``'s ``--evaluator-inference``); ``None`` leaves it as it is.
+    Refused for an evaluator without ``configure_inference``; ``owner`` and ``name`` name the setting."""
+    if inference is None:
+        return
+    if not hasattr(evaluator, "configure_inference"):
+        raise ValueError(
+            f"{owner}: {name} is set, but {type(evaluator).__name__} has no configure_inference: "
+            "drop the option"
+        )
+    evaluator.configure_inference(InferenceOptions.coerce(inference, owner, name))
+
+
 def photometric_consistency(
     frames: Tensor, depth: Tensor, R: Tensor, t: Tensor, K: Tensor
 ) -> tuple[Tensor, Tensor]:

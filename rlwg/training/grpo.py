@@ -26,6 +26,7 @@ from rlwg.data.loader import advance_fresh_loader
 from rlwg.diffusion import Trajectory, recompute_transition
 from rlwg.evaluators.offload import call_evaluator
 from rlwg.evaluators.protocols import GeometryEvaluator, VideoEvaluator
+from rlwg.evaluators.tiny_geometry import configure_evaluator
 from rlwg.rewards.advantage import batch_advantages, source_advantages
 from rlwg.rewards.registry import Evaluation, build_rewards
 from rlwg.rewards.scores import metric_scores
@@ -44,7 +45,6 @@ from rlwg.training.grpo_options import (
 from rlwg.training.lora import LoRAConfig, adapters_disabled, as_lora_config, export_merged
 from rlwg.training.policy import (
     build_networks,
-    configure_evaluator,
     export_metadata,
     policy_modules,
     prepare_blocks,

@@ -272,21 +272,3 @@ def export_metadata(h, o, source: str, global_step: int, iterations: int) -> dic
             "cfg_scale": o.sampler.cfg_scale,
         },
     }
-
-
-def configure_evaluator(
-    evaluator, inference: dict | None, owner: str = "GRPOModule", name: str = "evaluator_inference"
-) -> None:
-    """Give the frozen geometry evaluator ``inference`` (``InferenceOptions`` fields: GRPOModule's
-    ``evaluator_inference``, ``rlwg.evaluate``'s ``--evaluator-inference``); ``None`` leaves it as it is.
-    Refused for an evaluator without ``configure_inference``; ``owner`` and ``name`` name the setting."""
-    if inference is None:
-        return
-    if not hasattr(evaluator, "configure_inference"):
-        raise ValueError(
-            f"{owner}: {name} is set, but {type(evaluator).__name__} has no configure_inference: "
-            "drop the option"
-        )
-    from rlwg.evaluators.tiny_geometry import InferenceOptions
-
-    evaluator.configure_inference(InferenceOptions.coerce(inference, owner, name))
